@@ -1,0 +1,449 @@
+"""Configuration: defaults -> YAML file -> ``--set`` overrides -> validation.
+
+Every key has a default here (the embedded default is ``configs/sim.yaml``'s
+content); a file only states what differs. Validation knows every key: an
+unknown key, a wrong type or an out-of-range value raises :class:`ConfigError`
+whose message names the dotted key and the problem, in one line.
+
+Merging rules: mappings merge key by key, except "kinded" sections (a mapping
+with a ``kind`` key, e.g. ``reference``) which a new value replaces whole when
+it names a different kind; lists and scalars replace. ``null`` is allowed only
+where the spec says so (``controller.tracking_q``).
+"""
+from __future__ import annotations
+
+import copy
+import math
+import os
+from typing import Any
+
+import yaml
+
+from .errors import ConfigError
+
+# --- bench flow polynomials -------------------------------------------------
+# Source: the Siconos tutorials' model of the same Nantes bench
+# (siconos-tutorials, examples/control/SMC/electro_pneumatic_nantesPlugin),
+# written there as dp/dt = (C/V)[phi_s + psi_s u] - k S v p / V with
+# C = 133.641661725 and p in Pa. Eq. (1) writes krT/V [phi + psi u - S p v/(rT)],
+# so phi = phi_s * C/(k r T) (mass flow, kg/s; psi in kg/s/V). Highest power first.
+SICONOS_C = 133.641661725
+_SCALE = SICONOS_C / (1.2 * 287.0 * 293.0)
+_PHI_S = [6.95536270702858e-32, -1.54181893025638e-25, 1.21454472133664e-19,
+          -4.47823017035973e-14, 6.78962532904015e-9, 8.53342339766871e-5]
+_PSI_PLUS_S = [-1.10088063828155e-27, 1.96424682992079e-21, -1.36184599900831e-15,
+               4.32959552123787e-10, -6.27567493976828e-5, 14.462054466034]
+_PSI_MINUS_S = [6.42465433109007e-28, -1.38377833290208e-21, 1.14855459001783e-15,
+                -4.59203872247267e-10, 1.05066798974752e-4, -6.59951125132568]
+
+PLANT_DEFAULTS = {
+    "mass": 3.4,                 # kg (Table I)
+    "friction": 50.0,            # b_v, N s/m
+    "area": 0.0045,              # S, m^2
+    "half_volume": 3.40e-4,      # V0, m^3 (Table I; the Siconos model used 3.742e-4)
+    "polytropic": 1.2,           # k
+    "gas_constant": 287.0,       # r, J/(kg K)
+    "temperature": 293.0,        # T, K
+    "supply_pressure": 7.0e5,    # Pa absolute
+    "exhaust_pressure": 1.0e5,   # Pa absolute
+    "stroke": 0.072,             # |y| end stops, m (hard stops in the simulation)
+    "phi": [c * _SCALE for c in _PHI_S],
+    "psi_plus": [c * _SCALE for c in _PSI_PLUS_S],
+    "psi_minus": [c * _SCALE for c in _PSI_MINUS_S],
+}
+
+DEFAULTS: dict[str, Any] = {
+    "hal": {"backend": "sim"},
+    "loop": {
+        "rate_hz": 1000.0,
+        "mode": "realtime",          # realtime | fast
+        "duration": 10.0,            # s; 0 = until signalled
+        "trigger": "timer",          # timer | sensor_frame
+        "overrun_policy": "count",   # count | fault
+        "overrun_fault_streak": 10,  # consecutive overruns that fault under policy "fault"
+        "priority": 80,              # SCHED_FIFO priority when permitted; 0 = do not ask
+        "cpu": None,                 # CPU affinity (int) or null
+        "lock_memory": True,
+        "busy_wait_us": 0.0,         # spin this long before each deadline (trades CPU for latency)
+    },
+    "controller": {
+        "kind": "ismc",              # ismc | ism_sign
+        "tf": 2.0,                   # predefined convergence time, s
+        "q": [1.0, 1.0, 1.0],        # Riccati weight diag (R = 1); the paper's Q = I
+        "tracking_q": [1.0e6, 1.0e4, 1.0e2],  # LQ weight diag of the 2-DOF tracking gain, or null
+        "psi_form": "estimated_acceleration",  # printed | estimated_acceleration (see docs/control.md)
+        "estimator": "auto",         # auto | exact | levant
+        "differentiator": {"L": 10.0},
+        "observer": {
+            "k1": 100.0,
+            "k2": 100.0,
+            "G": [0.0, 0.0, 1.0],
+            "rho": 40.0,             # declared bound on |G B dDelta/dt| for gain condition (13)
+            "discretisation": "implicit",  # implicit | explicit
+        },
+        "sign_gain": 150.0,          # ism_sign: gain of -G sign(s), m/s^3
+        "model": {},                 # overrides of plant parameters for the controller's model
+    },
+    "reference": {"kind": "sine", "amplitude": 0.04, "omega": 1.0, "offset": 0.0, "phase": 0.0},
+    "disturbance": [{"kind": "sine", "amplitude": 500.0, "omega": 0.5, "phase": 0.0}],
+    "sensors": {
+        "ideal": False,
+        "position_resolution": 1.0e-6,  # m
+        "pressure_noise": 300.0,        # Pa, standard deviation
+        "seed": 0,
+    },
+    "limits": {"u_max": 10.0},
+    "plant": copy.deepcopy(PLANT_DEFAULTS),
+    "sim": {"substeps": 4, "faults": []},
+    "record": {
+        "path": "runs/run.mcap",
+        "enabled": True,
+        "queue_size": 8192,          # cycles buffered between the loop and the writer thread
+        "chunk_size": 65536,         # bytes per MCAP chunk
+        "rotate_mb": 0.0,            # 0 = never rotate by size
+        "rotate_s": 0.0,             # 0 = never rotate by time
+    },
+    "can": {
+        "interface": "socketcan",
+        "channel": "can0",
+        "dbc": "configs/epneu.dbc",
+        "bitrate": 1000000,
+        "ids": {"command_p": 0x101, "command_n": 0x102, "sensors": 0x201, "status": 0x301},
+        "stale_after_s": 0.005,
+        "max_tx_failures": 5,
+        "max_bad_frames_per_s": 10.0,
+        "receive_own_messages": False,
+    },
+    "safety": {
+        "stroke_limit": 0.072,
+        "stroke_margin": 0.002,
+        "v_max": 1.0,
+        "p_min": 1.0e5,
+        "p_max": 7.0e5,
+        "stale_cycles": 5,
+        "max_saturated_s": 0.5,
+        "max_observer_output": 5000.0,
+        "safe_voltage": 0.0,
+        "on_fault": "stay",          # stay | exit
+        "enabled": True,
+    },
+}
+
+
+# --- spec --------------------------------------------------------------------
+class _S:
+    """A leaf of the spec: check(value, key) -> normalised value or raise."""
+
+    nullable = False
+
+    def check(self, v, key):
+        raise NotImplementedError
+
+
+class Num(_S):
+    def __init__(self, lo=-math.inf, hi=math.inf, lo_open=False, integer=False, nullable=False):
+        self.lo, self.hi, self.lo_open, self.integer, self.nullable = lo, hi, lo_open, integer, nullable
+
+    def check(self, v, key):
+        if v is None and self.nullable:
+            return None
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ConfigError(key, f"expected a {'whole ' if self.integer else ''}number, got {_show(v)}")
+        if self.integer and float(v) != int(v):
+            raise ConfigError(key, f"expected a whole number, got {v!r}")
+        if not math.isfinite(v):
+            raise ConfigError(key, f"must be finite, got {v!r}")
+        if (v <= self.lo if self.lo_open else v < self.lo) or v > self.hi:
+            lo = "(" if self.lo_open else "["
+            raise ConfigError(key, f"{v!r} is out of range {lo}{self.lo}, {self.hi}]")
+        return int(v) if self.integer else float(v)
+
+
+class Choice(_S):
+    def __init__(self, *options):
+        self.options = options
+
+    def check(self, v, key):
+        if v not in self.options:
+            raise ConfigError(key, f"expected one of {', '.join(map(str, self.options))}; got {_show(v)}")
+        return v
+
+
+class Bool(_S):
+    def check(self, v, key):
+        if not isinstance(v, bool):
+            raise ConfigError(key, f"expected true or false, got {_show(v)}")
+        return v
+
+
+class Str(_S):
+    def __init__(self, nullable=False):
+        self.nullable = nullable
+
+    def check(self, v, key):
+        if v is None and self.nullable:
+            return None
+        if not isinstance(v, str) or not v:
+            raise ConfigError(key, f"expected a non-empty string, got {_show(v)}")
+        return v
+
+
+class Vec(_S):
+    def __init__(self, n, lo=-math.inf, nullable=False):
+        self.n, self.lo, self.nullable = n, lo, nullable
+
+    def check(self, v, key):
+        if v is None and self.nullable:
+            return None
+        if not isinstance(v, (list, tuple)) or len(v) != self.n:
+            raise ConfigError(key, f"expected a list of {self.n} numbers, got {_show(v)}")
+        return [Num(lo=self.lo).check(x, f"{key}[{i}]") for i, x in enumerate(v)]
+
+
+class Kinded(_S):
+    """A mapping with a ``kind`` key choosing which other keys are allowed."""
+
+    def __init__(self, kinds: dict[str, dict[str, tuple[_S, Any]]]):
+        self.kinds = kinds  # kind -> {field: (spec, default or REQUIRED)}
+
+    def check(self, v, key):
+        if not isinstance(v, dict):
+            raise ConfigError(key, f"expected a mapping with a 'kind', got {_show(v)}")
+        kind = v.get("kind")
+        if kind not in self.kinds:
+            raise ConfigError(f"{key}.kind", f"expected one of {', '.join(self.kinds)}; got {_show(kind)}")
+        fields = self.kinds[kind]
+        out = {"kind": kind}
+        for name, value in v.items():
+            if name == "kind":
+                continue
+            if name not in fields:
+                raise ConfigError(f"{key}.{name}", f"unknown key for kind {kind!r} (allowed: {', '.join(fields) or 'none'})")
+            out[name] = fields[name][0].check(value, f"{key}.{name}")
+        for name, (spec, default) in fields.items():
+            if name not in out:
+                if default is REQUIRED:
+                    raise ConfigError(f"{key}.{name}", f"required for kind {kind!r}")
+                out[name] = default
+        return out
+
+
+class ListOf(_S):
+    def __init__(self, item: _S):
+        self.item = item
+
+    def check(self, v, key):
+        if v is None:
+            return []
+        if not isinstance(v, list):
+            raise ConfigError(key, f"expected a list, got {_show(v)}")
+        return [self.item.check(x, f"{key}[{i}]") for i, x in enumerate(v)]
+
+
+REQUIRED = object()
+_POS = dict(lo=0.0, lo_open=True)
+POLY = Vec(6)
+
+PLANT_SPEC = {
+    "mass": Num(**_POS), "friction": Num(lo=0.0), "area": Num(**_POS),
+    "half_volume": Num(**_POS), "polytropic": Num(lo=1.0, hi=1.67),
+    "gas_constant": Num(**_POS), "temperature": Num(**_POS),
+    "supply_pressure": Num(**_POS), "exhaust_pressure": Num(**_POS),
+    "stroke": Num(**_POS), "phi": POLY, "psi_plus": POLY, "psi_minus": POLY,
+}
+
+REFERENCE_SPEC = Kinded({
+    "sine": {"amplitude": (Num(), 0.04), "omega": (Num(lo=0.0), 1.0),
+             "offset": (Num(), 0.0), "phase": (Num(), 0.0)},
+    "constant": {"value": (Num(), 0.04)},
+    "smooth_step": {"start_value": (Num(), 0.0), "end_value": (Num(), 0.04),
+                    "start": (Num(lo=0.0), 0.0), "duration": (Num(**_POS), 2.0)},
+})
+
+DISTURBANCE_SPEC = ListOf(Kinded({
+    "sine": {"amplitude": (Num(), REQUIRED), "omega": (Num(lo=0.0), REQUIRED), "phase": (Num(), 0.0)},
+    "step": {"amplitude": (Num(), REQUIRED), "at": (Num(lo=0.0), 0.0)},
+    "constant": {"amplitude": (Num(), REQUIRED)},
+}))
+
+FAULT_KINDS = ("dropout", "stuck", "spike", "nan", "pressure_fail", "valve_stuck", "stall")
+FAULT_SPEC = ListOf(Kinded({k: {"start": (Num(lo=0.0), REQUIRED), "duration": (Num(lo=0.0), 0.1),
+                                "value": (Num(nullable=True), None)} for k in FAULT_KINDS}))
+
+SPEC: dict[str, Any] = {
+    "hal": {"backend": Choice("sim", "socketcan")},
+    "loop": {
+        "rate_hz": Num(lo=1.0, hi=20000.0), "mode": Choice("realtime", "fast"),
+        "duration": Num(lo=0.0), "trigger": Choice("timer", "sensor_frame"),
+        "overrun_policy": Choice("count", "fault"), "overrun_fault_streak": Num(lo=1, integer=True),
+        "priority": Num(lo=0, hi=99, integer=True), "cpu": Num(lo=0, integer=True, nullable=True),
+        "lock_memory": Bool(), "busy_wait_us": Num(lo=0.0, hi=1000.0),
+    },
+    "controller": {
+        "kind": Choice("ismc", "ism_sign"),
+        "tf": Num(**_POS),
+        "q": Vec(3, lo=0.0),
+        "tracking_q": Vec(3, lo=0.0, nullable=True),
+        "psi_form": Choice("printed", "estimated_acceleration"),
+        "estimator": Choice("auto", "exact", "levant"),
+        "differentiator": {"L": Num(**_POS)},
+        "observer": {"k1": Num(lo=0.0), "k2": Num(lo=0.0), "G": Vec(3), "rho": Num(lo=0.0),
+                     "discretisation": Choice("implicit", "explicit")},
+        "sign_gain": Num(lo=0.0),
+        "model": {k: v for k, v in PLANT_SPEC.items()},  # partial: only given keys
+    },
+    "reference": REFERENCE_SPEC,
+    "disturbance": DISTURBANCE_SPEC,
+    "sensors": {"ideal": Bool(), "position_resolution": Num(lo=0.0), "pressure_noise": Num(lo=0.0),
+                "seed": Num(lo=0, integer=True)},
+    "limits": {"u_max": Num(**_POS, hi=10.0)},
+    "plant": PLANT_SPEC,
+    "sim": {"substeps": Num(lo=1, hi=1000, integer=True), "faults": FAULT_SPEC},
+    "record": {"path": Str(), "enabled": Bool(), "queue_size": Num(lo=16, integer=True),
+               "chunk_size": Num(lo=1024, integer=True), "rotate_mb": Num(lo=0.0), "rotate_s": Num(lo=0.0)},
+    "can": {
+        "interface": Str(), "channel": Str(), "dbc": Str(), "bitrate": Num(lo=1, integer=True),
+        "ids": {k: Num(lo=0, hi=0x7FF, integer=True) for k in ("command_p", "command_n", "sensors", "status")},
+        "stale_after_s": Num(**_POS), "max_tx_failures": Num(lo=1, integer=True),
+        "max_bad_frames_per_s": Num(lo=0.0), "receive_own_messages": Bool(),
+    },
+    "safety": {
+        "stroke_limit": Num(**_POS), "stroke_margin": Num(lo=0.0), "v_max": Num(**_POS),
+        "p_min": Num(lo=0.0), "p_max": Num(**_POS), "stale_cycles": Num(lo=1, integer=True),
+        "max_saturated_s": Num(**_POS), "max_observer_output": Num(**_POS),
+        "safe_voltage": Num(lo=-10.0, hi=10.0), "on_fault": Choice("stay", "exit"), "enabled": Bool(),
+    },
+}
+
+# Sections that hold partial overrides: every key optional, none defaulted.
+_PARTIAL = {("controller", "model")}
+
+
+def _show(v) -> str:
+    s = repr(v)
+    return s if len(s) <= 60 else s[:57] + "..."
+
+
+# --- loading -----------------------------------------------------------------
+def merge(base: Any, new: Any) -> Any:
+    """Return base updated by new (see module doc for the rules)."""
+    if isinstance(base, dict) and isinstance(new, dict):
+        if "kind" in base and "kind" in new and new["kind"] != base["kind"]:
+            return copy.deepcopy(new)
+        out = copy.deepcopy(base)
+        for k, v in new.items():
+            out[k] = merge(base[k], v) if k in base else copy.deepcopy(v)
+        return out
+    return copy.deepcopy(new)
+
+
+def parse_set(item: str) -> tuple[list[str], Any]:
+    """``a.b.c=YAML`` -> (["a","b","c"], value)."""
+    if "=" not in item:
+        raise ConfigError(item, "--set expects dotted.key=value")
+    key, _, text = item.partition("=")
+    key = key.strip()
+    if not key or any(not p for p in key.split(".")):
+        raise ConfigError(key or item, "--set expects dotted.key=value")
+    try:
+        value = yaml.safe_load(text) if text.strip() else None
+    except yaml.YAMLError as exc:
+        raise ConfigError(key, f"value is not valid YAML ({_yaml_problem(exc)})") from None
+    return key.split("."), value
+
+
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+    return f"{problem} at line {mark.line + 1}, column {mark.column + 1}" if mark else problem
+
+
+def _nest(path: list[str], value: Any) -> dict:
+    for p in reversed(path):
+        value = {p: value}
+    return value
+
+
+def load_file(path: str) -> dict:
+    """Read a YAML configuration file (a mapping); errors name the file."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            text = fh.read()
+    except OSError as exc:
+        raise ConfigError("--config", f"cannot read {path}: {exc.strerror or exc}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError("--config", f"{path} is not valid YAML: {_yaml_problem(exc)}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError("--config", f"{path} must hold a mapping at top level, got {type(data).__name__}")
+    return data
+
+
+def build(file_data: dict | None = None, sets: list[str] | tuple = (), base_dir: str | None = None) -> dict:
+    """Defaults <- file <- --set, then validate. Returns a complete, normalised config."""
+    cfg = copy.deepcopy(DEFAULTS)
+    if file_data:
+        cfg = merge(cfg, file_data)
+    for item in sets:
+        path, value = parse_set(item)
+        cfg = merge(cfg, _nest(path, value))
+    cfg = validate(cfg)
+    cfg["_base_dir"] = base_dir or os.getcwd()
+    return cfg
+
+
+def load(path: str | None = None, sets: list[str] | tuple = ()) -> dict:
+    data = load_file(path) if path else {}
+    base = os.path.dirname(os.path.abspath(path)) if path else None
+    return build(data, sets, base)
+
+
+def validate(cfg: Any) -> dict:
+    return _check_tree(cfg, SPEC, "", partial=False)
+
+
+def _check_tree(value: Any, spec: Any, key: str, partial: bool) -> Any:
+    if isinstance(spec, _S):
+        return spec.check(value, key or "<root>")
+    # spec is a mapping of sub-specs
+    if not isinstance(value, dict):
+        raise ConfigError(key or "<root>", f"expected a mapping, got {_show(value)}")
+    out = {}
+    for k, v in value.items():
+        sub = f"{key}.{k}" if key else str(k)
+        if k == "_base_dir" and not key:
+            continue
+        if k not in spec:
+            close = [s for s in spec if s.startswith(str(k)[:3])]
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            raise ConfigError(sub, f"unknown key{hint}")
+        child_partial = tuple(sub.split(".")) in _PARTIAL
+        out[k] = _check_tree(v, spec[k], sub, child_partial)
+    if not partial:
+        for k in spec:
+            if k not in out:
+                sub = f"{key}.{k}" if key else k
+                raise ConfigError(sub, "missing")
+    return out
+
+
+def resolve_path(cfg: dict, path: str) -> str:
+    """A path from the configuration, relative to the config file's folder, else the cwd."""
+    if os.path.isabs(path):
+        return path
+    cand = os.path.join(cfg.get("_base_dir", os.getcwd()), path)
+    if os.path.exists(cand) or not os.path.exists(path):
+        return cand if os.path.exists(cand) else path
+    return path
+
+
+def controller_plant(cfg: dict) -> dict:
+    """The plant parameters the controller's model uses (plant + controller.model overrides)."""
+    return {**cfg["plant"], **cfg["controller"]["model"]}
+
+
+def dump(cfg: dict) -> str:
+    return yaml.safe_dump({k: v for k, v in cfg.items() if not k.startswith("_")}, sort_keys=False)
