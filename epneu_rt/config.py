@@ -325,14 +325,18 @@ def _show(v) -> str:
 
 
 # --- loading -----------------------------------------------------------------
-def merge(base: Any, new: Any) -> Any:
+KINDED_SECTIONS = {"reference"}
+
+
+def merge(base: Any, new: Any, path: str = "") -> Any:
     """Return base updated by new (see module doc for the rules)."""
     if isinstance(base, dict) and isinstance(new, dict):
-        if "kind" in base and "kind" in new and new["kind"] != base["kind"]:
+        if path in KINDED_SECTIONS and "kind" in new and new["kind"] != base.get("kind"):
             return copy.deepcopy(new)
         out = copy.deepcopy(base)
         for k, v in new.items():
-            out[k] = merge(base[k], v) if k in base else copy.deepcopy(v)
+            sub = f"{path}.{k}" if path else str(k)
+            out[k] = merge(base[k], v, sub) if k in base else copy.deepcopy(v)
         return out
     return copy.deepcopy(new)
 

@@ -1,0 +1,197 @@
+"""Controllers: the paper's ISMC and the comparison controller [18].
+
+Lifecycle (ros2_control's configure -> activate, in two methods)::
+
+    ctl = build_controller(cfg)    # gains, Riccati, observer: everything that does not need x(0)
+    design = ctl.arm(t0, m0)        # design for the measured x(0): delta(0), nominal trajectory
+    u = ctl.step(t, m)              # every cycle; returns u (V) after saturation
+    ctl.applied(u_out)              # if the loop sent something else (safe state), say so
+
+After each step the intermediate signals are attributes (``sigma``,
+``sigma_dot``, ``sigma_ddot``, ``u_n``, ``u_d``, ``delta_hat``, ...) for the
+recorder; nothing is allocated for them.
+
+``ismc`` (eqs. 4, 14, 15): u = (-Psi + u_n + u_d) / Phi, u_d = -Delta_hat from
+the super-twisting observer. With ``controller.tracking_q`` set, the nominal
+part is the two-degree-of-freedom form u_n = u*(t) - K (x - x*(t)) around the
+paper's nominal trajectory (x*, u*) propagated from x(0) - identical to the
+paper's law when x = x*, but with a stiff correction for what the observer
+leaves (see docs/control.md). ``tracking_q: null`` is the law as printed.
+
+``ism_sign`` ([18], Laghrouche, Plestan & Glumineau 2007): same nominal, plus
+integral sliding s = x3 - x3(0) - int(u_n) and u_1 = -G sign(s).
+"""
+from __future__ import annotations
+
+import math
+
+from . import design as dm
+from . import reference as refmod
+from .config import controller_plant
+from .errors import DesignError
+from .estimators import SuperTwistingObserver, make_estimator
+from .model import BenchModel, BenchParams, solve_input
+
+
+class _Base:
+    kind = "base"
+
+    def __init__(self, cfg: dict):
+        c = cfg["controller"]
+        self.period = 1.0 / cfg["loop"]["rate_hz"]
+        self.tf = float(c["tf"])
+        if not self.tf > 0:
+            raise DesignError(f"controller.tf must be > 0, got {self.tf}")
+        self.u_max = float(cfg["limits"]["u_max"])
+        self.model = BenchModel(BenchParams.from_config(controller_plant(cfg)))
+        self.reference = refmod.from_config(cfg["reference"])
+        self.estimator = make_estimator(c["estimator"], c["differentiator"], cfg["sensors"]["ideal"])
+        self.use_accel = c["psi_form"] == "estimated_acceleration"
+        self.M = dm.riccati(c["q"])
+        self._m = [float(v) for v in self.M[2]]  # B'M
+        tq = c["tracking_q"]
+        self.K = [float(v) for v in dm.lqr_gain(tq)] if tq is not None else None
+        self.traj = None
+        self._reset_signals()
+
+    def _reset_signals(self):
+        self.t0 = 0.0
+        self.t_prev = None
+        self.sigma = self.sigma_dot = self.sigma_ddot = 0.0
+        self.y_ref = self.y_hat = self.v_hat = 0.0
+        self.u_n = self.u_d = self.delta_hat = 0.0
+        self.sigma_star = 0.0
+        self.psi = 0.0
+        self.phi_pos = self.phi_neg = 1.0
+        self.u_unsat = self.u = 0.0
+        self.saturated = False
+        self.after_tf = False
+        self._ubar_applied = 0.0
+
+    # --- arming -------------------------------------------------------------
+    def initial_state(self, t0: float, m0) -> list[float]:
+        """x(0) = [sigma, sigma', sigma''] from the first measurement (rest if v, a unmeasured)."""
+        yr, ydr, yddr, _ = self.reference.at(0.0)
+        v = 0.0 if math.isnan(m0.velocity) else m0.velocity
+        a = 0.0 if math.isnan(m0.acceleration) else m0.acceleration
+        return [m0.position - yr, v - ydr, a - yddr]
+
+    def arm(self, t0: float, m0) -> dict:
+        """Design for the measured x(0); returns the design summary (tf, x0, M, delta0)."""
+        self._reset_signals()
+        self.t0 = float(t0)
+        self.estimator.reset(m0)
+        x0 = self.initial_state(t0, m0)
+        self.traj = dm.NominalTrajectory(self.M, self.tf, x0, self.period)
+        self.x0 = x0
+        self._arm_extra(x0)
+        return {"kind": self.kind, "tf": self.tf, "x0": list(x0), "M": self.M.tolist(),
+                "delta0": self.traj.delta0.tolist(), "tracking_K": self.K, "period": self.period}
+
+    def _arm_extra(self, x0):
+        pass
+
+    # --- per cycle ----------------------------------------------------------
+    def step(self, t: float, m) -> float:
+        """One control cycle at loop time t with measurement m; returns saturated u (V)."""
+        tr = t - self.t0
+        dt = self.period if self.t_prev is None else t - self.t_prev
+        self.t_prev = t
+        # reference and state estimate
+        y_r, yd_r, ydd_r, yddd_r = self.reference.at(tr)
+        y, v, a = self.estimator.step(m, dt)
+        x1, x2, x3 = y - y_r, v - yd_r, a - ydd_r
+        self.y_ref, self.y_hat, self.v_hat = y_r, y, v
+        self.sigma, self.sigma_dot, self.sigma_ddot = x1, x2, x3
+
+        # nominal part (eq. 14), on the nominal trajectory's own clock
+        traj = self.traj
+        k = int(tr / self.period + 0.5)
+        while traj.k < k:
+            traj.advance()
+        xs1, xs2, xs3, us = traj.values()
+        self.sigma_star = xs1
+        self.after_tf = traj.k > traj._n_tf
+        K = self.K
+        if K is not None:
+            u_n = us - (K[0] * (x1 - xs1) + K[1] * (x2 - xs2) + K[2] * (x3 - xs3))
+        else:
+            mm = self._m
+            u_n = -(mm[0] * x1 + mm[1] * x2 + mm[2] * x3)
+            if not self.after_tf:
+                u_n += traj.state[5]  # B' delta(t)
+        self.u_n = u_n
+
+        # disturbance-rejection part
+        u_d = self._robust_term(x1, x2, x3, dt)
+        self.u_d = u_d
+        ubar = u_n + u_d
+
+        # invert the jerk channel, eq. (4), sign-consistently, then saturate
+        psi, phi_p, phi_n = self.model.psi_phi(y, v, m.p_P, m.p_N, yddd_r, a if self.use_accel else None)
+        self.psi, self.phi_pos, self.phi_neg = psi, phi_p, phi_n
+        u = solve_input(psi, phi_p, phi_n, ubar)
+        self.u_unsat = u
+        lim = self.u_max
+        if u > lim:
+            u = lim
+        elif u < -lim:
+            u = -lim
+        self.saturated = u != self.u_unsat
+        self.applied(u)
+        return u
+
+    def applied(self, u: float) -> None:
+        """Tell the controller what was really applied over the coming interval (anti-windup)."""
+        self.u = u
+        self._ubar_applied = self.psi + (self.phi_pos if u >= 0.0 else self.phi_neg) * u
+
+    def _robust_term(self, x1, x2, x3, dt) -> float:
+        raise NotImplementedError
+
+
+class ISMC(_Base):
+    """The paper's controller: predefined-time nominal + super-twisting disturbance observer."""
+
+    kind = "ismc"
+
+    def __init__(self, cfg: dict):
+        super().__init__(cfg)
+        o = cfg["controller"]["observer"]
+        self.observer = SuperTwistingObserver(o["k1"], o["k2"], o["G"], o["rho"], o["discretisation"])
+
+    def _arm_extra(self, x0):
+        self.observer.reset(x0)
+
+    def _robust_term(self, x1, x2, x3, dt):
+        self.delta_hat = self.observer.step((x1, x2, x3), self._ubar_applied, dt)
+        return -self.delta_hat  # eq. (15)
+
+
+class ISMSign(_Base):
+    """[18]: the same nominal with a discontinuous integral sliding term u_1 = -G sign(s)."""
+
+    kind = "ism_sign"
+
+    def __init__(self, cfg: dict):
+        super().__init__(cfg)
+        self.gain = float(cfg["controller"]["sign_gain"])
+
+    def _arm_extra(self, x0):
+        self._x3_0 = x0[2]
+        self._int_un = 0.0
+        self._un_prev = 0.0
+
+    def _robust_term(self, x1, x2, x3, dt):
+        self._int_un += dt * self._un_prev
+        self._un_prev = self.u_n
+        s = x3 - self._x3_0 - self._int_un
+        self.delta_hat = s  # recorded: the sliding variable
+        return -self.gain if s > 0.0 else (self.gain if s < 0.0 else 0.0)
+
+
+KINDS = {"ismc": ISMC, "ism_sign": ISMSign}
+
+
+def build_controller(cfg: dict) -> _Base:
+    return KINDS[cfg["controller"]["kind"]](cfg)

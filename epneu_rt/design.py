@@ -1,0 +1,176 @@
+r"""Design math for the predefined-time nominal control, as pure functions.
+
+The nominal system is the chain of three integrators of eq. (6),
+:math:`\dot x = A x + B \bar u`, :math:`x = [\sigma, \dot\sigma, \ddot\sigma]^T`.
+Theorem 1 / eq. (14):
+
+.. math::
+
+    0 = M A + A^T M - M B B^T M + Q, \quad A_c = A - B B^T M \\
+    u_n = -B^T M x + B^T \delta(t), \quad \dot\delta = -A_c^T \delta \\
+    x(t_F) = e^{A_c t_F} x_0 + W \delta(0) = 0
+    \;\Rightarrow\; \delta(0) = -W^{-1} e^{A_c t_F} x_0, \\
+    W = \int_0^{t_F} e^{A_c (t_F - s)} B B^T e^{-A_c^T s} ds
+
+``W`` comes from one matrix exponential of the block matrix
+``H = [[A_c, B B^T], [0, -A_c^T]]``: ``expm(H t) = [[e^{A_c t}, W(t)], [0, e^{-A_c^T t}]]``.
+The same block exponential at the loop period gives the exact discrete
+propagation of (x*, delta), used by :class:`NominalTrajectory`.
+
+Example::
+
+    >>> M = riccati([1, 1, 1])
+    >>> delta0 = initial_costate(M, 2.0, [0.0, -0.04, 0.0])   # [0.9079, 0.8989, 0.2791]
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import expm, solve_continuous_are
+
+from .errors import DesignError
+
+A = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0]])
+B = np.array([[0.0], [0.0], [1.0]])
+
+
+def _weight(q, name="Q") -> np.ndarray:
+    """A 3-vector (diagonal) or 3x3 symmetric PSD matrix -> 3x3 array."""
+    q = np.array(q, dtype=float, ndmin=1)
+    if q.shape == (3,):
+        q = np.diag(q)
+    if q.shape != (3, 3):
+        raise DesignError(f"{name} must be 3 diagonal weights or a 3x3 matrix, got shape {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise DesignError(f"{name} must be finite")
+    if not np.allclose(q, q.T, atol=1e-12 * max(1.0, np.abs(q).max())):
+        raise DesignError(f"{name} must be symmetric")
+    eig = np.linalg.eigvalsh(q)
+    if eig.min() < -1e-12 * max(1.0, eig.max()):
+        raise DesignError(f"{name} must be positive semi-definite (smallest eigenvalue {eig.min():.3g})")
+    return q
+
+
+def riccati(q) -> np.ndarray:
+    """M solving 0 = MA + A'M - MBB'M + Q (R = 1) for the integrator chain."""
+    Q = _weight(q)
+    try:
+        M = solve_continuous_are(A, B, Q, np.eye(1))
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise DesignError(f"Riccati equation has no stabilising solution for Q={Q.tolist()}: {exc}") from None
+    return 0.5 * (M + M.T)
+
+
+def lqr_gain(q) -> np.ndarray:
+    """Row vector K = B'M of the LQ state feedback u = -K x (R = 1)."""
+    return (B.T @ riccati(q)).ravel()
+
+
+def closed_loop(M) -> np.ndarray:
+    return A - B @ B.T @ np.asarray(M, dtype=float)
+
+
+def _block(M, t) -> np.ndarray:
+    Ac = closed_loop(M)
+    H = np.zeros((6, 6))
+    H[:3, :3] = Ac
+    H[:3, 3:] = B @ B.T
+    H[3:, 3:] = -Ac.T
+    return expm(H * t)
+
+
+def gramian(M, tf) -> tuple[np.ndarray, np.ndarray]:
+    """(e^{A_c tF}, W(tF)) for the terminal-constraint problem."""
+    tf = _check_tf(tf)
+    E = _block(M, tf)
+    return E[:3, :3], E[:3, 3:]
+
+
+def _check_tf(tf) -> float:
+    try:
+        tf = float(tf)
+    except (TypeError, ValueError):
+        raise DesignError(f"tF must be a number, got {tf!r}") from None
+    if not np.isfinite(tf) or tf <= 0.0:
+        raise DesignError(f"tF must be > 0 s, got {tf!r}")
+    return tf
+
+
+def initial_costate(M, tf, x0) -> np.ndarray:
+    """delta(0) such that the nominal closed loop reaches x(tF) = 0 from x0."""
+    x0 = np.array(x0, dtype=float).reshape(3)
+    if not np.all(np.isfinite(x0)):
+        raise DesignError(f"x(0) must be finite, got {x0.tolist()}")
+    Phi, W = gramian(M, tf)
+    cond = np.linalg.cond(W)
+    if not np.isfinite(cond) or cond > 1e14:
+        raise DesignError(f"Gramian W(tF={tf}) is singular (condition number {cond:.3g})")
+    return -np.linalg.solve(W, Phi @ x0)
+
+
+class NominalTrajectory:
+    """Exact discrete propagation of the nominal x*(t), delta(t) and u*(t).
+
+    Step k gives the values at t = k*period. For t > tF: delta is switched
+    off (eq. 14) and x* = 0, u* = 0 (x*(tF) = 0 by construction).
+    Plain floats per step (a 6x6 matrix-vector product unrolled by hand is
+    cheaper than numpy for one vector).
+    """
+
+    def __init__(self, M, tf: float, x0, period: float):
+        self.M = np.asarray(M, dtype=float)
+        self.tf = _check_tf(tf)
+        if not period > 0:
+            raise DesignError(f"period must be > 0, got {period!r}")
+        self.period = float(period)
+        self.x0 = np.array(x0, dtype=float).reshape(3)
+        self.delta0 = initial_costate(self.M, self.tf, self.x0)
+        self._E = [list(map(float, row)) for row in _block(self.M, self.period)]
+        self._m3 = [float(v) for v in self.M[2]]  # B'M
+        self.reset()
+
+    def reset(self) -> None:
+        self.k = 0
+        self.state = [*map(float, self.x0), *map(float, self.delta0)]
+        self._n_tf = int(round(self.tf / self.period))
+
+    def values(self):
+        """(x1*, x2*, x3*, u*) at the current step."""
+        s = self.state
+        if self.k > self._n_tf:
+            return 0.0, 0.0, 0.0, 0.0
+        m = self._m3
+        u = -(m[0] * s[0] + m[1] * s[1] + m[2] * s[2]) + s[5]
+        return s[0], s[1], s[2], u
+
+    def advance(self) -> None:
+        if self.k <= self._n_tf:  # past tF nothing moves (and delta would grow unboundedly)
+            s = self.state
+            self.state = [sum(e * x for e, x in zip(row, s)) for row in self._E]
+        self.k += 1
+
+    def sample(self, n: int) -> np.ndarray:
+        """Array (n, 5): t, x1*, x2*, x3*, u* for steps 0..n-1 (restarts the trajectory)."""
+        self.reset()
+        out = np.empty((n, 5))
+        for i in range(n):
+            out[i, 0] = self.k * self.period
+            out[i, 1:] = self.values()
+            self.advance()
+        self.reset()
+        return out
+
+
+def simulate_nominal(M, tf, x0, period=1e-3):
+    """Propagate the integrator chain under u = -B'Mx + B'delta(t) to tF; return x(tF)."""
+    traj = NominalTrajectory(M, tf, x0, period)
+    n = int(round(tf / period))
+    for _ in range(n):
+        traj.advance()
+    return np.array(traj.state[:3])
+
+
+def design_summary(q, tf, x0) -> dict:
+    """The design as stored in logs and summaries."""
+    M = riccati(q)
+    return {"tf": float(tf), "q": [float(v) for v in np.diag(_weight(q))], "x0": [float(v) for v in x0],
+            "M": M.round(12).tolist(), "delta0": initial_costate(M, tf, x0).tolist()}

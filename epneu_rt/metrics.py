@@ -1,0 +1,55 @@
+"""Tracking and control figures of a run, computed the same way everywhere
+(closed-loop simulation, runtime summary, report)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def tracking(t, sigma, tf: float) -> dict:
+    """sigma: tracking error (true position where known). Values in metres."""
+    t = np.asarray(t, dtype=float)
+    sigma = np.asarray(sigma, dtype=float)
+    if t.size == 0:
+        return {"sigma_at_tf": None, "sigma_at_half_tf": None, "max_abs_sigma_after_tf": None,
+                "rms_sigma_after_tf": None, "max_abs_sigma": None}
+
+    def at(time):
+        if time > t[-1] + 0.5 * _dt(t):
+            return None
+        return float(abs(sigma[int(np.argmin(np.abs(t - time)))]))
+
+    after = t >= tf - 1e-9
+    tail = sigma[after]
+    return {
+        "sigma_at_tf": at(tf),
+        "sigma_at_half_tf": at(0.5 * tf),
+        "max_abs_sigma_after_tf": float(np.max(np.abs(tail))) if tail.size else None,
+        "rms_sigma_after_tf": float(np.sqrt(np.mean(tail ** 2))) if tail.size else None,
+        "max_abs_sigma": float(np.nanmax(np.abs(sigma))),
+    }
+
+
+def control(u, u_max: float) -> dict:
+    u = np.asarray(u, dtype=float)
+    if u.size == 0:
+        return {"max_abs_u": None, "total_variation_u": None, "saturated_fraction": None}
+    return {
+        "max_abs_u": float(np.max(np.abs(u))),
+        "total_variation_u": float(np.sum(np.abs(np.diff(u)))),
+        "saturated_fraction": float(np.mean(np.abs(u) >= u_max * (1 - 1e-12))),
+    }
+
+
+def _dt(t):
+    return float(t[1] - t[0]) if len(t) > 1 else 0.0
+
+
+def diverged(sigma, bound: float = 0.072) -> bool:
+    s = np.asarray(sigma, dtype=float)
+    return bool(np.any(~np.isfinite(s)) or np.any(np.abs(s) > 2 * bound))
+
+
+def fmt(x, scale=1.0, digits=3) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x * scale:.{digits}g}"
