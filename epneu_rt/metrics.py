@@ -53,3 +53,62 @@ def diverged(sigma, bound: float = 0.072) -> bool:
 
 def fmt(x, scale=1.0, digits=3) -> str:
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x * scale:.{digits}g}"
+
+
+class OnlineStats:
+    """The figures of :func:`tracking` and :func:`control`, accumulated cycle by cycle
+    in constant memory (for the daemon, whose runs may last hours)."""
+
+    def __init__(self, tf: float, period: float, u_max: float):
+        self.tf = tf
+        self.k_tf = int(round(tf / period))
+        self.k_half = int(round(0.5 * tf / period))
+        self.t_after = tf - 1e-9
+        self.u_max = u_max * (1 - 1e-12)
+        self.n = 0
+        self.sigma_at_tf = None
+        self.sigma_at_half_tf = None
+        self.sup_after = 0.0
+        self.sq_after = 0.0
+        self.n_after = 0
+        self.sup_all = 0.0
+        self.u_abs_max = 0.0
+        self.tv = 0.0
+        self.n_sat = 0
+        self._u_prev = None
+
+    def add(self, k: int, t: float, sigma: float, u: float) -> None:
+        a = abs(sigma)
+        if k == self.k_tf:
+            self.sigma_at_tf = a
+        if k == self.k_half:
+            self.sigma_at_half_tf = a
+        if a > self.sup_all or a != a:
+            self.sup_all = a
+        if t >= self.t_after:
+            self.n_after += 1
+            self.sq_after += sigma * sigma
+            if a > self.sup_after or a != a:
+                self.sup_after = a
+        au = abs(u)
+        if au > self.u_abs_max:
+            self.u_abs_max = au
+        if au >= self.u_max:
+            self.n_sat += 1
+        if self._u_prev is not None:
+            self.tv += abs(u - self._u_prev)
+        self._u_prev = u
+        self.n += 1
+
+    def tracking(self) -> dict:
+        after = self.n_after > 0
+        return {"sigma_at_tf": self.sigma_at_tf, "sigma_at_half_tf": self.sigma_at_half_tf,
+                "max_abs_sigma_after_tf": self.sup_after if after else None,
+                "rms_sigma_after_tf": math.sqrt(self.sq_after / self.n_after) if after else None,
+                "max_abs_sigma": self.sup_all if self.n else None}
+
+    def control(self) -> dict:
+        if not self.n:
+            return {"max_abs_u": None, "total_variation_u": None, "saturated_fraction": None}
+        return {"max_abs_u": self.u_abs_max, "total_variation_u": self.tv,
+                "saturated_fraction": self.n_sat / self.n}

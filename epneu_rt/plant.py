@@ -59,11 +59,13 @@ class Plant:
         self.stroke = params.stroke
         self.reset()
 
-    def reset(self, y: float = 0.0, v: float = 0.0) -> None:
-        """y = 0, v = 0, both pressures at the u = 0 equilibrium of phi."""
-        p_eq = self.model.equilibrium_pressure()
+    def reset(self, y: float = 0.0, v: float = 0.0, p_P: float | None = None, p_N: float | None = None) -> None:
+        """Default: y = 0, v = 0, both pressures at the u = 0 equilibrium of phi."""
+        p_eq = self.model.equilibrium_pressure() if p_P is None or p_N is None else None
         self.t = 0.0
-        self.y, self.v, self.p_P, self.p_N = float(y), float(v), p_eq, p_eq
+        self.y, self.v = float(y), float(v)
+        self.p_P = float(p_P) if p_P is not None else p_eq
+        self.p_N = float(p_N) if p_N is not None else p_eq
         self.at_stop = False
 
     def acceleration(self) -> float:

@@ -31,12 +31,18 @@ class SimResult:
         return self.data[:, self.columns.index(name)]
 
 
-def simulate(cfg: dict, duration: float | None = None) -> SimResult:
-    """Run the configured controller against the configured plant for ``duration`` s."""
+def simulate(cfg: dict, duration: float | None = None, initial: tuple | None = None) -> SimResult:
+    """Run the configured controller against the configured plant for ``duration`` s.
+
+    ``initial``: optional plant state (y, v, p_P, p_N); default rest at y = 0
+    with both pressures at the u = 0 equilibrium.
+    """
     duration = cfg["loop"]["duration"] if duration is None else duration
     period = 1.0 / cfg["loop"]["rate_hz"]
     n = int(round(duration / period))
     plant = plant_from_config(cfg)
+    if initial is not None:
+        plant.reset(*initial)
     sensors = SensorModel(cfg["sensors"])
     ctl = build_controller(cfg)
     m = sensors.sample(plant, 0)

@@ -1,0 +1,247 @@
+"""``epneu-run``: parse -> load config -> build -> arm -> run -> summary.
+
+Exit codes: 0 run completed (duration reached or SIGINT/SIGTERM), 2 bad
+configuration or refused arming (one line on stderr naming the key/problem),
+1 the bench could not be opened or an unexpected error, 3 a fault latched
+during the run (outputs went to the safe state; see the summary's ``faults``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import time
+import warnings
+
+from . import __version__
+from . import config as config_mod
+from .errors import ArmingError, ConfigError, DesignError
+
+log = logging.getLogger("epneu_rt")
+
+EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_FAULT = 0, 1, 2, 3
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(prog="epneu-run", description=__doc__.splitlines()[0])
+    p.add_argument("--config", help="YAML configuration (default: the embedded sim default)")
+    p.add_argument("--duration", type=float, help="run length in s (loop.duration); 0 = until signalled")
+    p.add_argument("--fast", action="store_true", help="simulated time, as fast as possible (sim backend)")
+    p.add_argument("--output", help="MCAP file to record to (record.path)")
+    p.add_argument("--summary", help="write the run's summary as JSON to this file")
+    p.add_argument("--set", action="append", default=[], metavar="dotted.key=value",
+                   help="override a configuration key (value parsed as YAML); repeatable")
+    p.add_argument("--no-record", action="store_true", help="do not record (record.enabled: false)")
+    p.add_argument("--print-config", action="store_true", help="print the resolved configuration and exit")
+    p.add_argument("--quiet", action="store_true", help="only warnings and the summary")
+    p.add_argument("--version", action="version", version=f"epneu-rt {__version__}")
+    return p.parse_args(argv)
+
+
+def load_config(args) -> dict:
+    sets = []
+    if args.duration is not None:
+        sets.append(f"loop.duration={args.duration!r}")
+    if args.fast:
+        sets.append("loop.mode=fast")
+    if args.output:
+        sets.append(f"record.path={json.dumps(args.output)}")
+    if args.no_record:
+        sets.append("record.enabled=false")
+    cfg = config_mod.load(args.config, [*sets, *args.set])
+    cross_check(cfg)
+    return cfg
+
+
+def cross_check(cfg: dict) -> None:
+    """Checks that involve several keys."""
+    if cfg["loop"]["mode"] == "fast" and cfg["hal"]["backend"] != "sim":
+        raise ConfigError("loop.mode", "fast (simulated time) needs hal.backend: sim")
+    if cfg["plant"]["exhaust_pressure"] >= cfg["plant"]["supply_pressure"]:
+        raise ConfigError("plant.exhaust_pressure", "must be below plant.supply_pressure")
+    s = cfg["safety"]
+    if s["stroke_margin"] >= s["stroke_limit"]:
+        raise ConfigError("safety.stroke_margin", "must be smaller than safety.stroke_limit")
+    if s["p_min"] >= s["p_max"]:
+        raise ConfigError("safety.p_min", "must be below safety.p_max")
+    if cfg["hal"]["backend"] == "socketcan":
+        dbc = config_mod.resolve_path(cfg, cfg["can"]["dbc"])
+        if not os.path.isfile(dbc) or not os.access(dbc, os.R_OK):
+            raise ConfigError("can.dbc", f"cannot read DBC file {dbc}")
+
+
+def main(argv=None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    try:
+        cfg = load_config(args)
+    except ConfigError as exc:
+        print(f"epneu-run: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    if args.print_config:
+        print(config_mod.dump(cfg), end="")
+        return EXIT_OK
+    try:
+        return run(cfg, args.summary)
+    except ConfigError as exc:
+        print(f"epneu-run: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except ArmingError as exc:
+        print(f"epneu-run: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+
+
+def run(cfg: dict, summary_path: str | None = None) -> int:
+    """Build everything from a validated configuration, run, report. Returns the exit code."""
+    from hal import HalConfigError, HalError, backend_class
+
+    from . import arming
+    from .controller import build_controller
+    from .loop import Runtime
+    from .sdnotify import Notifier
+
+    try:
+        backend = backend_class(cfg["hal"]["backend"])(cfg)
+    except HalConfigError as exc:
+        raise ConfigError("hal", str(exc)) from None
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            controller = build_controller(cfg)
+        except DesignError as exc:
+            raise ConfigError("controller", str(exc)) from None
+    for w in caught:
+        log.warning("%s", w.message)
+
+    runtime = Runtime(cfg, backend, controller)
+    try:
+        design = runtime.arm()
+    except HalError as exc:
+        print(f"epneu-run: cannot open the bench ({cfg['hal']['backend']}): {exc}", file=sys.stderr)
+        backend.close()
+        return EXIT_ERROR
+    except DesignError as exc:
+        backend.close()
+        raise ConfigError("controller", str(exc)) from None
+    try:
+        pred = arming.check_feasible(cfg, runtime.initial_plant_state())
+    except ArmingError:
+        backend.close()
+        raise
+    log.info("armed: tF=%.3g s x0=%s delta0=%s predicted max|u|=%.3g V", design["tf"],
+             [round(v, 6) for v in design["x0"]], [round(v, 4) for v in design["delta0"]], pred["max_abs_u"])
+
+    recorder = None
+    if cfg["record"]["enabled"]:
+        recorder = _start_recorder(cfg, design, pred)
+        runtime.rec = recorder
+    notifier = Notifier(unset_environment=True)
+    runtime.notifier = notifier
+    runtime.install_signal_handlers()
+    notifier.ready(status=f"armed, tF={design['tf']:g} s")
+
+    wall0 = time.perf_counter()
+    try:
+        runtime.run()
+    finally:
+        wall = time.perf_counter() - wall0
+        notifier.stopping()
+        backend.close()
+        rec_stats = recorder.close() if recorder is not None else {"path": None, "messages": 0}
+
+    summary = build_summary(cfg, runtime, design, pred, wall, rec_stats, backend.stats())
+    print_summary(summary)
+    if summary_path:
+        os.makedirs(os.path.dirname(os.path.abspath(summary_path)), exist_ok=True)
+        with open(summary_path, "w", encoding="utf-8") as fh:
+            json.dump(summary, fh, indent=2, default=_json_default)
+            fh.write("\n")
+    return EXIT_FAULT if summary["faults"] else EXIT_OK
+
+
+def _start_recorder(cfg, design, pred):
+    from .recording import Recorder
+
+    r = cfg["record"]
+    path = r["path"]
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    queue = r["queue_size"]
+    if cfg["loop"]["mode"] == "fast" and cfg["loop"]["duration"] > 0:
+        # simulated time outruns any writer: buffer the whole run rather than drop
+        queue = max(queue, int(cfg["loop"]["duration"] * cfg["loop"]["rate_hz"]) + 64)
+    meta = {
+        "config": {k: v for k, v in cfg.items() if not k.startswith("_")},
+        "config_yaml": {"yaml": config_mod.dump(cfg)},
+        "design": design,
+        "arming": pred,
+        "run": {"version": __version__, "backend": cfg["hal"]["backend"], "mode": cfg["loop"]["mode"]},
+    }
+    rec = Recorder(path, metadata=meta, queue_size=queue, chunk_size=r["chunk_size"],
+                   rotate_mb=r["rotate_mb"], rotate_s=r["rotate_s"])
+    rec.start()
+    return rec
+
+
+def build_summary(cfg, runtime, design, pred, wall, rec_stats, backend_stats) -> dict:
+    timing = runtime.timing()
+    sim_time = runtime.cycles * runtime.period
+    timing["wall_s"] = wall
+    timing["loop_time_s"] = sim_time
+    timing["realtime_factor"] = sim_time / wall if wall > 0 else None
+    return {
+        "design": {"tf": design["tf"], "x0": design["x0"], "M": design["M"], "delta0": design["delta0"],
+                   "kind": design["kind"], "tracking_K": design["tracking_K"]},
+        "arming": pred,
+        "tracking": runtime.stats.tracking(),
+        "control": runtime.stats.control(),
+        "timing": timing,
+        "faults": runtime.fault_list(),
+        "record": rec_stats,
+        "backend": backend_stats,
+        "stop_reason": runtime.stop_reason,
+    }
+
+
+def _json_default(o):
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    try:
+        return float(o)
+    except (TypeError, ValueError):
+        return str(o)
+
+
+def print_summary(s: dict) -> None:
+    from .metrics import fmt
+
+    tr, c, t = s["tracking"], s["control"], s["timing"]
+    lines = [
+        f"epneu-run: {t['cycles']} cycles ({t['loop_time_s']:.3f} s loop time) in {t['wall_s']:.3f} s wall, "
+        f"mode {t['mode']}, realtime factor {fmt(t['realtime_factor'])}, stop: {s['stop_reason']}",
+        f"  design: {s['design']['kind']} tF = {s['design']['tf']:g} s, delta0 = "
+        + "[" + ", ".join(f"{v:.4f}" for v in s["design"]["delta0"]) + "]",
+        f"  tracking: |sigma(tF/2)| = {fmt(tr['sigma_at_half_tf'], 1e3)} mm, |sigma(tF)| = "
+        f"{fmt(tr['sigma_at_tf'], 1e3)} mm, sup after tF = {fmt(tr['max_abs_sigma_after_tf'], 1e3)} mm, "
+        f"rms after tF = {fmt(tr['rms_sigma_after_tf'], 1e3)} mm",
+        f"  control: max |u| = {fmt(c['max_abs_u'])} V, total variation = {fmt(c['total_variation_u'])} V, "
+        f"saturated {fmt(c['saturated_fraction'], 100)} %",
+        f"  timing: compute p50/p99/max = {fmt(t['compute_us']['p50'])}/{fmt(t['compute_us']['p99'])}/"
+        f"{fmt(t['compute_us']['max'])} us, wake-up p50/p99/max = {fmt(t['wakeup_latency_us']['p50'])}/"
+        f"{fmt(t['wakeup_latency_us']['p99'])}/{fmt(t['wakeup_latency_us']['max'])} us, overruns {t['overruns']}",
+        f"  record: {s['record'].get('path')} ({s['record'].get('messages', 0)} cycle messages"
+        + (f", {s['record']['dropped']} dropped" if s["record"].get("dropped") else "") + ")",
+    ]
+    if s["faults"]:
+        f0 = s["faults"][0]
+        lines.append(f"  FAULT: {len(s['faults'])} latched, first at t = {f0['t']:.4f} s: {f0['kind']} {f0['detail']}")
+    else:
+        lines.append("  faults: none")
+    print("\n".join(lines), flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,114 @@
+"""Safety supervisor: checked every cycle, a fault latches.
+
+Checks (``safety.*``), in the order they are evaluated:
+
+===================  ====================================================================
+kind                 condition
+===================  ====================================================================
+non_finite           NaN/inf in a measured value, an estimate or the computed u
+sensor_stale         no new sample (same seq) for ``stale_cycles`` cycles
+sensor_stuck         new samples whose position and both pressures are bit-identical to
+                     the previous ones for ``stale_cycles`` cycles (real ADCs always
+                     show noise; a frozen node repeats itself)
+position_jump        |dy| between consecutive samples > v_max*dt + 3 um: faster than the
+                     speed limit allows, i.e. a spike or a broken sensor
+stroke_limit         |y| > stroke_limit - stroke_margin
+speed_limit          |v_hat| > v_max
+pressure_limit       p_P or p_N outside [p_min, p_max]
+estimator_divergence |Delta_hat| > max_observer_output
+saturation_held      |u| at limits.u_max for longer than max_saturated_s
+===================  ====================================================================
+
+Overrun streaks and bus errors are detected by the loop and the backend and
+latched through :meth:`Supervisor.latch` as well. The check itself is plain
+float comparisons; a fault's detail dict is built only when one trips.
+"""
+from __future__ import annotations
+
+import math
+
+
+class Supervisor:
+    def __init__(self, cfg: dict):
+        s = cfg["safety"]
+        self.enabled = s["enabled"]
+        self.y_lim = s["stroke_limit"] - s["stroke_margin"]
+        self.v_max = s["v_max"]
+        self.p_min, self.p_max = s["p_min"], s["p_max"]
+        self.stale_cycles = s["stale_cycles"]
+        self.max_sat_cycles = max(1, int(round(s["max_saturated_s"] * cfg["loop"]["rate_hz"])))
+        self.max_obs = s["max_observer_output"]
+        self.jump_slack = 3e-6 + cfg["sensors"]["position_resolution"]
+        self.fault = None          # (t, kind, detail) of the first fault, latched
+        self.faults = []           # every latched fault (the first one decides)
+        self.reset()
+
+    def reset(self):
+        self._seq = None
+        self._same_seq = 0
+        self._same_val = 0
+        self._last = None          # (t, y, pP, pN)
+        self._sat = 0
+
+    @property
+    def faulted(self) -> bool:
+        return self.fault is not None
+
+    def latch(self, t: float, kind: str, **detail) -> tuple:
+        f = (t, kind, detail)
+        self.faults.append(f)
+        if self.fault is None:
+            self.fault = f
+        return f
+
+    def check_measurement(self, t, m):
+        """Checks that need only the sample. Returns a fault kind or None."""
+        if not self.enabled:
+            return None
+        y, pP, pN = m.position, m.p_P, m.p_N
+        if not (math.isfinite(y) and math.isfinite(pP) and math.isfinite(pN)):
+            return self.latch(t, "non_finite", position=y, p_P=pP, p_N=pN)
+        if m.seq == self._seq:
+            self._same_seq += 1
+            if self._same_seq >= self.stale_cycles:
+                return self.latch(t, "sensor_stale", seq=m.seq, cycles=self._same_seq)
+            return None
+        self._seq = m.seq
+        self._same_seq = 0
+        last = self._last
+        self._last = (m.t, y, pP, pN)
+        if last is not None:
+            if y == last[1] and pP == last[2] and pN == last[3]:
+                self._same_val += 1
+                if self._same_val >= self.stale_cycles:
+                    return self.latch(t, "sensor_stuck", position=y, p_P=pP, p_N=pN, cycles=self._same_val)
+            else:
+                self._same_val = 0
+            dt = m.t - last[0]
+            if abs(y - last[1]) > self.v_max * max(dt, 0.0) + self.jump_slack:
+                return self.latch(t, "position_jump", position=y, previous=last[1], dt=dt)
+        if abs(y) > self.y_lim:
+            return self.latch(t, "stroke_limit", position=y, limit=self.y_lim)
+        if not (self.p_min <= pP <= self.p_max and self.p_min <= pN <= self.p_max):
+            return self.latch(t, "pressure_limit", p_P=pP, p_N=pN, p_min=self.p_min, p_max=self.p_max)
+        return None
+
+    def check_control(self, t, ctl, u):
+        """Checks on the controller's estimates and output."""
+        if not self.enabled:
+            return None
+        v = ctl.v_hat
+        if not (math.isfinite(u) and math.isfinite(v) and math.isfinite(ctl.sigma_ddot)
+                and math.isfinite(ctl.delta_hat)):
+            return self.latch(t, "non_finite", u=u, v_hat=v, sigma_ddot=ctl.sigma_ddot, delta_hat=ctl.delta_hat)
+        if abs(v) > self.v_max:
+            return self.latch(t, "speed_limit", v_hat=v, limit=self.v_max)
+        if abs(ctl.delta_hat) > self.max_obs and ctl.kind == "ismc":
+            return self.latch(t, "estimator_divergence", delta_hat=ctl.delta_hat, limit=self.max_obs)
+        if ctl.saturated:
+            self._sat += 1
+            if self._sat >= self.max_sat_cycles:
+                return self.latch(t, "saturation_held", u=u, cycles=self._sat)
+        else:
+            self._sat = 0
+        return None

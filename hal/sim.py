@@ -1,0 +1,128 @@
+"""``sim`` backend: the bench as software (plant-in-the-loop).
+
+Integrates eq. (1) of the paper with the bench's flow polynomials between
+cycles (zero-order hold on u; RK4 with ``sim.substeps`` sub-steps, see
+:mod:`epneu_rt.plant`), applies the configured external force, models the
+sensors (``sensors.*``) and the hard end stops. Time is the loop's: ``read(now)``
+first advances the plant to ``now`` with the last command, then samples it, so
+the backend runs unchanged in wall-clock and in simulated time.
+
+Fault injection (``sim.faults``: list of {kind, start, duration, value}),
+active for start <= t < start + duration:
+
+=============  ==========================================================  ==================
+kind           effect                                                      value (default)
+=============  ==========================================================  ==================
+dropout        no new sample: read() repeats the last one (same seq)       -
+stuck          sensor frozen: last values repeated with a new seq          -
+spike          position reading offset by value                            m (0.01)
+nan            position reads NaN                                          -
+pressure_fail  p_P reads value (supply failure seen by the sensor)         Pa (0.2e5)
+valve_stuck    the valves ignore commands and hold value                   V (2.0)
+stall          read() blocks the calling thread for ``duration`` (wall)    -
+=============  ==========================================================  ==================
+
+Limits: one plant, one process; no CAN timing; the stall fault blocks in
+wall-clock time only (it is meant for realtime-mode tests).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+from epneu_rt.model import BenchParams
+from epneu_rt.plant import Disturbance, Plant, SensorModel
+
+from .base import BenchBackend, HalConfigError, Measurement
+
+_DEFAULT_VALUE = {"spike": 0.01, "pressure_fail": 0.2e5, "valve_stuck": 2.0}
+
+
+class SimBackend(BenchBackend):
+    name = "sim"
+    supports_fast = True
+
+    def __init__(self, cfg: dict):
+        try:
+            params = BenchParams.from_config(cfg["plant"])
+            self.plant = Plant(params, Disturbance(cfg["disturbance"]), cfg["sim"]["substeps"])
+        except (KeyError, ValueError) as exc:
+            raise HalConfigError(f"sim backend: {exc}") from None
+        self.sensors_cfg = cfg["sensors"]
+        self.faults = [dict(f, value=f["value"] if f["value"] is not None else _DEFAULT_VALUE.get(f["kind"]))
+                       for f in cfg["sim"]["faults"]]
+        self._stalled = set()
+        self._opened = False
+        self.reset_counters()
+
+    def reset_counters(self):
+        self.samples = 0
+        self.commands = 0
+
+    # --- contract -----------------------------------------------------------
+    def open(self) -> None:
+        self.plant.reset()
+        self.sensors = SensorModel(self.sensors_cfg)
+        self._u = 0.0
+        self._seq = 0
+        self._last = None
+        self._stalled.clear()
+        self._opened = True
+
+    def read(self, now: float) -> Measurement:
+        plant = self.plant
+        u = self._u
+        for f in self.faults:
+            if f["kind"] == "valve_stuck" and self._active(f, plant.t):
+                u = f["value"]
+        plant.advance(now - plant.t, u)
+        t = plant.t
+        for i, f in enumerate(self.faults):
+            if f["kind"] == "stall" and i not in self._stalled and self._active(f, t):
+                self._stalled.add(i)
+                time.sleep(f["duration"])
+        # a sample every read, so that the noise sequence does not depend on faults
+        m = self.sensors.sample(plant, self._seq + 1)
+        for f in self.faults:
+            if not self._active(f, t):
+                continue
+            kind = f["kind"]
+            if kind == "dropout" and self._last is not None:
+                return self._last
+            if kind == "stuck" and self._last is not None:
+                last = self._last
+                m.position, m.p_P, m.p_N = last.position, last.p_P, last.p_N
+                m.velocity, m.acceleration = last.velocity, last.acceleration
+            elif kind == "spike":
+                m.position += f["value"]
+            elif kind == "nan":
+                m.position = math.nan
+            elif kind == "pressure_fail":
+                m.p_P = f["value"]
+        self._seq += 1
+        self.samples += 1
+        self._last = m
+        return m
+
+    def write(self, u_P: float, u_N: float, now: float) -> None:
+        # eq. (1) has one input u = u_P = -u_N; a mismatched pair is averaged
+        self._u = 0.5 * (u_P - u_N)
+        self.commands += 1
+
+    def safe_state(self) -> None:
+        self._u = 0.0
+
+    def close(self) -> None:
+        self._u = 0.0
+        self._opened = False
+
+    def wait_for_sample(self, timeout: float) -> bool:
+        return True  # a sample is always there: the plant is sampled on demand
+
+    def stats(self) -> dict:
+        return {"samples": self.samples, "commands": self.commands, "end_stop_hit": self.plant.at_stop}
+
+    # --- helpers ------------------------------------------------------------
+    @staticmethod
+    def _active(f, t) -> bool:
+        return f["start"] <= t + 1e-12 < f["start"] + f["duration"]
