@@ -1,0 +1,273 @@
+"""Recorder / read_cycles: real MCAP files written by the writer process, read back."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
+
+from epneu_rt.fields import CYCLE_FIELDS, CYCLE_TOPIC, FAULT_TOPIC, FIELD_INDEX, FIELD_NAMES
+from epneu_rt.recording import Recorder, RecordingError, read_cycles, rotated_name
+
+N = len(FIELD_NAMES)
+
+
+def make_row(i: int, dt: float = 1e-3) -> tuple:
+    vals = [i * dt, i] + [math.sin(0.01 * i + k) * 10.0 ** (k % 7 - 3) for k in range(N - 2)]
+    vals[FIELD_INDEX["flags"]] = i % 32
+    return tuple(vals)
+
+
+def write_rows(path, rows, **kw) -> dict:
+    kw.setdefault("metadata", {"config": {"loop": {"rate_hz": 1000.0}}, "design": {"tf": 2.0}})
+    rec = Recorder(str(path), **kw)
+    rec.start()
+    for r in rows:
+        rec.record(r)
+    return rec.close()
+
+
+def test_round_trip_nan_schema_metadata_faults(tmp_path):
+    path = tmp_path / "run.mcap"
+    rows = [make_row(i) for i in range(3000)]
+    nan_row = list(make_row(3000))
+    nan_row[FIELD_INDEX["y_true"]] = float("nan")
+    nan_row[FIELD_INDEX["sigma"]] = float("inf")
+    rows.append(tuple(nan_row))
+    meta = {"config": {"controller": {"tf": 2.0, "tracking_q": None}, "x": [1, 2.5]},
+            "design": {"tf": 2.0, "K": [[1.0, 2.0, 3.0]], "bad": float("nan")}}
+    rec = Recorder(str(path), metadata=meta)
+    rec.start()
+    for r in rows[:1500]:
+        rec.record(r)
+    rec.record_fault(1.2, "stale", {"cycles": 5, "value": float("nan")})
+    for r in rows[1500:]:
+        rec.record(r)
+    st = rec.close()
+    assert st == rec.close()          # idempotent
+    assert st["messages"] == len(rows) and st["dropped"] == 0 and st["fault_messages"] == 1
+    assert st["files"] == [str(path)] and st["path"] == str(path) and st["error"] is None
+    assert 0 < st["peak_queue"] <= 8192
+
+    log = read_cycles(str(path))
+    assert not log.truncated
+    assert log.names == FIELD_NAMES
+    assert log.data.shape == (len(rows), N)
+    expected = np.array(rows, dtype=float)
+    expected[-1, FIELD_INDEX["sigma"]] = np.nan           # inf is written as null -> NaN
+    assert np.allclose(log.data, expected, rtol=1e-11, atol=0, equal_nan=True)
+    assert np.array_equal(log.column("seq"), np.arange(len(rows)))
+    assert math.isnan(log.column("y_true")[-1])
+    assert log.metadata["config"] == {"controller": {"tf": 2.0, "tracking_q": None}, "x": [1, 2.5]}
+    assert log.metadata["design"] == {"tf": 2.0, "K": [[1.0, 2.0, 3.0]], "bad": None}
+    assert log.metadata["recording"]["start_unix_ns"] > 1.6e18
+    t0 = log.metadata["clock"]["t0_unix_ns"]
+    assert abs(t0 / 1e9 - time.time()) < 120
+    assert log.faults == [{"t": 1.2, "kind": "stale", "detail": {"cycles": 5, "value": None}}]
+
+    # the official readers: seeking reader with summary, CRC-validating stream reader
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == len(rows) + 1
+        schemas = {s.name: s for s in summary.schemas.values()}
+        chans = {c.topic: c for c in summary.channels.values()}
+        assert chans[CYCLE_TOPIC].message_encoding == "json"
+        assert chans[FAULT_TOPIC].message_encoding == "json"
+        cyc = summary.schemas[chans[CYCLE_TOPIC].schema_id]
+        assert cyc.encoding == "jsonschema"
+        schema = json.loads(cyc.data)
+        assert schema["type"] == "object"
+        for name, typ, desc in CYCLE_FIELDS:
+            assert schema["properties"][name] == {"type": typ, "description": desc}
+        assert schemas["epneu_rt.Fault"].encoding == "jsonschema"
+        msgs = list(reader.iter_messages(topics=[CYCLE_TOPIC]))
+        assert len(msgs) == len(rows)
+        _, _, m = msgs[10]
+        assert m.log_time == m.publish_time == 10_000_000
+        d = json.loads(msgs[-1][2].data)
+        assert d["y_true"] is None and d["sigma"] is None and isinstance(d["seq"], int)
+        names = {m.name for m in reader.iter_metadata()}
+        assert {"config", "design", "recording", "clock"} <= names
+    with open(path, "rb") as fh:
+        assert sum(1 for _ in StreamReader(fh, validate_crcs=True).records) > len(rows)
+
+
+def test_drops_counted_when_ring_full(tmp_path):
+    path = tmp_path / "burst.mcap"
+    rows = [make_row(i) for i in range(20000)]
+    st = write_rows(path, rows, queue_size=16)
+    assert st["dropped"] > 0
+    assert st["messages"] + st["dropped"] == len(rows)
+    assert st["peak_queue"] == 16
+    log = read_cycles(path)
+    assert len(log) == st["messages"]
+    assert np.all(np.diff(log.column("seq")) >= 1)       # in order, gaps where dropped
+
+
+def test_record_before_start_and_bad_args(tmp_path):
+    rec = Recorder(str(tmp_path / "x.mcap"), metadata={})
+    with pytest.raises(RecordingError):
+        rec.record(make_row(0))
+    assert rec.close()["messages"] == 0
+    with pytest.raises(TypeError):
+        Recorder(str(tmp_path / "y.mcap"), metadata={"config": [1, 2]})
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises((RecordingError, OSError)):
+        Recorder(str(blocker / "sub" / "z.mcap"), metadata={}).start()
+
+
+def test_rotation_by_time_and_size_stitched(tmp_path):
+    path = tmp_path / "rot.mcap"
+    rows = [make_row(i) for i in range(3500)]           # 3.5 s of log time at 1 kHz
+    st = write_rows(path, rows, rotate_s=1.0)
+    assert st["files"] == [rotated_name(str(path), i) for i in range(4)]
+    assert st["files"][1].endswith("rot.001.mcap")
+    counts = []
+    for f in st["files"]:
+        one = read_cycles([f])
+        assert not one.truncated and one.metadata["design"] == {"tf": 2.0}
+        counts.append(len(one))
+    assert counts == [1000, 1000, 1000, 500]
+    assert read_cycles(st["files"][2]).column("t")[0] == pytest.approx(2.0)
+    log = read_cycles(path)
+    assert len(log) == 3500 and log.files == st["files"]
+    assert np.array_equal(log.column("seq"), np.arange(3500))
+    assert len(read_cycles(st["files"])) == 3500
+
+    # size rotation
+    path2 = tmp_path / "size.mcap"
+    st2 = write_rows(path2, [make_row(i) for i in range(6000)], rotate_mb=0.02, chunk_size=4096)
+    assert len(st2["files"]) >= 3
+    assert all(os.path.getsize(f) < 60_000 for f in st2["files"])
+    assert np.array_equal(read_cycles(path2).column("seq"), np.arange(6000))
+
+    # a stale sibling of an earlier, longer run is not stitched onto a new run
+    st3 = write_rows(path, [make_row(i) for i in range(500)], rotate_s=1.0)
+    assert st3["files"] == [str(path)] and os.path.exists(rotated_name(str(path), 1))
+    assert len(read_cycles(path)) == 500
+
+
+CHILD = textwrap.dedent("""
+    import math, sys, time
+    from epneu_rt.recording import Recorder
+    from epneu_rt.fields import FIELD_NAMES
+    rec = Recorder(sys.argv[1], metadata={"design": {"tf": 1.0}}, queue_size=8192)
+    rec.start()
+    n = len(FIELD_NAMES)
+    t0 = time.monotonic()
+    print("START", time.time(), rec.writer_pid, flush=True)
+    i = 0
+    while True:
+        t = time.monotonic() - t0
+        rec.record((t, i) + tuple(math.sin(t + k) for k in range(n - 2)))
+        i += 1
+        if i % int(sys.argv[2]) == 0:
+            time.sleep(0.001)
+""")
+
+
+def _start_child(tmp_path, path, rows_per_ms=2):
+    script = tmp_path / "child.py"
+    script.write_text(CHILD)
+    proc = subprocess.Popen([sys.executable, str(script), str(path), str(rows_per_ms)], stdout=subprocess.PIPE,
+                            start_new_session=True, text=True)
+    line = proc.stdout.readline().split()
+    assert line and line[0] == "START", line
+    return proc, float(line[1]), int(line[2])
+
+
+@pytest.mark.parametrize("rows_per_ms", [1, 20])
+def test_sigkill_whole_group_loses_at_most_a_chunk_or_second(tmp_path, capsys, rows_per_ms):
+    """kill -9 the loop's whole process group (writer included) while recording."""
+    path = tmp_path / "killed.mcap"
+    proc, start_wall, _writer = _start_child(tmp_path, path, rows_per_ms)
+    time.sleep(2.0)
+    killed_at = time.time()
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    time.sleep(0.05)
+    log = read_cycles(path)
+    assert log.truncated
+    t = log.column("t")
+    expected_last = killed_at - start_wall
+    loss_s = expected_last - t[-1]
+    rate = (len(t) - 1) / (t[-1] - t[0])
+    with capsys.disabled():
+        print(f"\n[recording] SIGKILL loss: {loss_s:.3f} s (~{loss_s * rate:.0f} rows at {rate:.0f} rows/s),"
+              f" {len(t)} rows kept")
+    assert len(t) > 1000
+    assert loss_s < 1.0
+    assert np.array_equal(log.column("seq"), np.arange(len(t)))
+    assert log.metadata["design"] == {"tf": 1.0}
+
+
+def test_parent_sigkill_writer_finishes_file(tmp_path):
+    path = tmp_path / "orphan.mcap"
+    proc, start_wall, writer_pid = _start_child(tmp_path, path)
+    time.sleep(1.0)
+    killed_at = time.time()
+    proc.kill()                                  # only the loop process
+    proc.wait()
+    deadline = time.time() + 10
+    while time.time() < deadline:
+        try:
+            os.kill(writer_pid, 0)
+        except ProcessLookupError:
+            break
+        try:                                     # reap if it became our child (it does not)
+            os.waitpid(writer_pid, os.WNOHANG)
+        except ChildProcessError:
+            pass
+        time.sleep(0.05)
+    log = read_cycles(path)
+    assert not log.truncated                     # footer written: the writer finished the file
+    assert killed_at - start_wall - log.column("t")[-1] < 0.1
+    with open(path, "rb") as fh:
+        assert make_reader(fh).get_summary().statistics.message_count == len(log)
+
+
+def test_not_mcap_and_missing(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        read_cycles(tmp_path / "nope.mcap")
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"hello world, not mcap")
+    with pytest.raises(ValueError):
+        read_cycles(bad)
+
+
+def test_measure_figures(tmp_path, capsys):
+    """Hot-path cost and writer throughput (printed; loose bounds)."""
+    n_rows = 60000
+    rows = [make_row(i) for i in range(n_rows)]
+    rec = Recorder(str(tmp_path / "perf.mcap"), metadata={}, queue_size=n_rows)
+    rec.start()
+    pc = time.perf_counter_ns
+    lat = np.empty(n_rows)
+    record = rec.record
+    t0 = time.perf_counter()
+    for i, r in enumerate(rows):
+        a = pc()
+        record(r)
+        lat[i] = pc() - a
+    while rec.stats()["messages"] < n_rows and time.perf_counter() - t0 < 30:
+        time.sleep(0.002)
+    elapsed = time.perf_counter() - t0
+    st = rec.close()
+    assert st["messages"] == n_rows and st["dropped"] == 0
+    p50, p99 = np.percentile(lat, [50, 99]) / 1000
+    with capsys.disabled():
+        print(f"\n[recording] record() p50 {p50:.2f} us, p99 {p99:.2f} us; "
+              f"writer {n_rows / elapsed:.0f} rows/s (producer flat out on the other core)")
+    assert p50 < 20
+    assert n_rows / elapsed > 5000
