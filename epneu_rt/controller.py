@@ -45,7 +45,7 @@ class _Base:
         self.u_max = float(cfg["limits"]["u_max"])
         self.model = BenchModel(BenchParams.from_config(controller_plant(cfg)))
         self.reference = refmod.from_config(cfg["reference"])
-        self.estimator = make_estimator(c["estimator"], c["differentiator"], cfg["sensors"]["ideal"])
+        self.estimator = make_estimator(c["estimator"], cfg)
         self.use_accel = c["psi_form"] == "estimated_acceleration"
         self.M = dm.riccati(c["q"])
         self._m = [float(v) for v in self.M[2]]  # B'M

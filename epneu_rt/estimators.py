@@ -84,12 +84,19 @@ class LevantDifferentiator:
         return z0, z1, z2
 
 
-def make_estimator(kind: str, cfg_diff: dict, sensors_ideal: bool):
+def make_estimator(kind: str, cfg: dict):
+    """The state estimator named by ``controller.estimator`` (``auto``: exact states when
+    the sensors provide them, else the Levant differentiator)."""
+    c = cfg["controller"]
     if kind == "auto":
-        kind = "exact" if sensors_ideal else "levant"
+        kind = "exact" if cfg["sensors"]["ideal"] else "levant"
     if kind == "exact":
         return ExactStates()
-    return LevantDifferentiator(cfg_diff["L"])
+    if kind == "kalman":
+        from .kalman import KalmanEstimator  # model-based, uses y, p_P, p_N
+
+        return KalmanEstimator(cfg)
+    return LevantDifferentiator(c["differentiator"]["L"])
 
 
 def gain_condition(k1: float, k2: float, rho: float) -> list[str]:
