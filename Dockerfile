@@ -1,0 +1,29 @@
+# epneu-rt in a container. Build: docker build -t epneu-rt .
+# Run (flags and why: docs/container.md):
+#   docker run --rm --init --network host --ulimit rtprio=99 --ulimit memlock=-1 \
+#     --cap-add SYS_NICE -v /etc/epneu-rt:/etc/epneu-rt:ro -v /var/lib/epneu-rt:/var/lib/epneu-rt epneu-rt
+# Debian 12 + Python 3.11: the project's platform.
+FROM python:3.11-slim-bookworm
+
+ENV PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+WORKDIR /opt/epneu-rt
+COPY . .
+# The README's install, unchanged (tests/test_dockerfile.py keeps the two in step).
+RUN python3 -m venv .venv && .venv/bin/pip install -e '.[test]'
+
+# Unprivileged at run time; a fixed uid so a host volume can be chown'ed to it.
+RUN useradd --system --user-group --uid 10001 --no-create-home --home-dir /var/lib/epneu-rt \
+        --shell /usr/sbin/nologin epneu \
+ && install -d -o epneu -g epneu -m 0750 /var/lib/epneu-rt \
+ && install -d -m 0755 /etc/epneu-rt
+USER epneu
+WORKDIR /var/lib/epneu-rt
+VOLUME ["/var/lib/epneu-rt"]
+
+# SIGTERM -> safe voltage, STOPPING, recording closed (docker stop waits 10 s, then SIGKILL).
+STOPSIGNAL SIGTERM
+ENTRYPOINT ["/opt/epneu-rt/.venv/bin/epneu-run"]
+CMD ["--config", "/etc/epneu-rt/bench.yaml"]
