@@ -1,0 +1,499 @@
+"""The bench over CAN, on python-can: backend ``socketcan``.
+
+Any python-can interface named by ``can.interface`` works (``socketcan`` on
+the bench, ``virtual`` or ``udp_multicast`` in tests); the frame layout comes
+from the DBC file ``can.dbc`` (compiled once, see :mod:`hal.can_codec`), the
+wire IDs from ``can.ids``.
+
+Everything happens in the caller's thread: :meth:`read` drains the receive
+queue without blocking, :meth:`wait_for_sample` blocks in ``bus.recv`` until a
+new sensor frame (``loop.trigger: sensor_frame``). There is no listener thread
+(python-can's Notifier thread dies silently on an exception in a listener).
+
+Defined behaviour, each counted in :meth:`stats`; a fault is a
+:class:`~hal.base.HalOperationError` whose ``kind`` names it, raised from the
+next ``read``/``write``/``wait_for_sample`` caller (the loop then calls
+:meth:`safe_state`):
+
+=======================  ==========================================  ====================
+condition                reaction                                    fault ``kind``
+=======================  ==========================================  ====================
+transmit queue full      frame dropped, counted; fault when           ``tx_queue_full``
+(ENOBUFS)                ``can.max_tx_failures`` writes in a row
+                         lost a frame
+other transmit error     counted, fault at once                       ``tx_error``
+bus-off error frame      counted, fault at once                       ``bus_off``
+other error frame        counted, fault at once                       ``can_error``
+foreign ID / RTR /       ignored, counted (``foreign_ids``)           none
+extended / error-free
+  frames not ours
+wrong length (sensors)   dropped, counted (``bad_length``)            ``bad_frames`` above
+counter jump / changed   sample used, counted (``counter_jumps``)     ``can.max_bad_frames_per_s``
+  repeat                                                              over ``bad_frames_window_s``
+exact repeat             ignored (a retransmission), counted          none
+                         (``duplicate_samples``); refreshes the age
+newest sample too old    counted (``stale_reads``)                    ``stale``
+  (> ``stale_after_s``)
+no sensor frame within   ``open()`` fails                             ``no_sensor``
+  ``open_timeout_s``
+receive error            counted                                      ``rx_error``
+non-finite command       safe state, fault                            ``bad_command``
+=======================  ==========================================  ====================
+
+The age of a sample is the wall clock now minus the frame's receive
+timestamp (kernel timestamp on SocketCAN); ``Measurement.t`` is ``now - age``
+on the loop's clock. Measurement.seq is the sensor frame's 8-bit rolling
+counter unwrapped (it advances by the counter difference, so lost samples
+show as a jump in ``seq``).
+
+With ``interface: socketcan`` and ``kernel_filters`` (default), the kernel
+passes only the sensor ID and the two command IDs (a second node commanding
+our servo-distributors is counted as ``command_conflicts``) plus error
+frames, so ``foreign_ids`` then counts only what gets through the filter. On
+other interfaces the backend filters itself and counts every foreign frame.
+
+Optional keys read with defaults (not yet in the validated config):
+``can.open_timeout_s`` (1.0), ``can.status_period_s`` (0.01, 0 = no
+heartbeat), ``can.kernel_filters`` (true), ``can.bad_frames_window_s`` (1.0),
+``can.tx_timeout_s`` (0.0), ``can.bus_options`` (extra keyword arguments for
+``can.Bus``, {}).
+"""
+from __future__ import annotations
+
+import collections
+import errno
+import logging
+import math
+import os
+import time
+
+import can
+
+from . import can_codec
+from .base import BenchBackend, HalConfigError, HalOperationError, Measurement
+
+log = logging.getLogger("epneu.hal.socketcan")
+
+# linux/can/error.h: error class bits (in the error frame's ID)
+CAN_ERR_TX_TIMEOUT = 0x001
+CAN_ERR_LOSTARB = 0x002
+CAN_ERR_CRTL = 0x004
+CAN_ERR_PROT = 0x008
+CAN_ERR_TRX = 0x010
+CAN_ERR_ACK = 0x020
+CAN_ERR_BUSOFF = 0x040
+CAN_ERR_BUSERROR = 0x080
+CAN_ERR_RESTARTED = 0x100
+ERROR_CLASS_NAMES = {CAN_ERR_TX_TIMEOUT: "tx_timeout", CAN_ERR_LOSTARB: "lost_arbitration",
+                     CAN_ERR_CRTL: "controller", CAN_ERR_PROT: "protocol", CAN_ERR_TRX: "transceiver",
+                     CAN_ERR_ACK: "no_ack", CAN_ERR_BUSOFF: "bus_off", CAN_ERR_BUSERROR: "bus_error",
+                     CAN_ERR_RESTARTED: "restarted"}
+
+#: fault kinds in order of precedence when several happen in one drain
+_PRECEDENCE = ("bus_off", "can_error", "rx_error", "tx_error", "tx_queue_full", "bad_frames", "stale")
+
+#: frames drained per read() at most (a flood must not hold the loop)
+MAX_DRAIN = 256
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def error_classes(error_id: int) -> list[str]:
+    """Names of the error classes set in an error frame's ID."""
+    return [n for bit, n in ERROR_CLASS_NAMES.items() if error_id & bit] or [f"{error_id:#x}"]
+
+
+def _is_queue_full(exc: can.CanError) -> bool:
+    code = getattr(exc, "error_code", None)
+    if code in (errno.ENOBUFS, errno.EAGAIN):
+        return True
+    # python-can's socketcan select() timeout and the virtual bus's full receiver queue
+    text = str(exc).lower()
+    return code is None and ("buffer full" in text or "one or more recipients" in text)
+
+
+def resolve_dbc(cfg: dict, path: str) -> str:
+    """The DBC path: absolute; else next to the config file; else cwd; else the project root."""
+    if os.path.isabs(path):
+        return path
+    for base in (cfg.get("_base_dir"), os.getcwd(), _ROOT):
+        if base and os.path.exists(os.path.join(base, path)):
+            return os.path.join(base, path)
+    return path
+
+
+class SocketCanBackend(BenchBackend):
+    """The bench over CAN. ``cfg`` is the whole validated configuration."""
+
+    name = "socketcan"
+    supports_fast = False
+
+    def __init__(self, cfg: dict):
+        try:
+            c = cfg["can"]
+            ids = c["ids"]
+            self.interface = str(c["interface"])
+            self.channel = str(c["channel"])
+            self.dbc_path = resolve_dbc(cfg, str(c["dbc"]))
+            self.bitrate = int(c["bitrate"])
+            self.id_cmd_p, self.id_cmd_n = int(ids["command_p"]), int(ids["command_n"])
+            self.id_sensors, self.id_status = int(ids["sensors"]), int(ids["status"])
+            self.stale_after_s = float(c["stale_after_s"])
+            self.max_tx_failures = int(c["max_tx_failures"])
+            self.max_bad_frames_per_s = float(c["max_bad_frames_per_s"])
+            self.receive_own_messages = bool(c["receive_own_messages"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise HalConfigError(f"can: incomplete configuration ({exc!r})") from None
+        self.open_timeout_s = float(c.get("open_timeout_s", 1.0))
+        self.status_period_s = float(c.get("status_period_s", 0.01))
+        self.kernel_filters = bool(c.get("kernel_filters", True))
+        self.bad_frames_window_s = float(c.get("bad_frames_window_s", 1.0))
+        self.tx_timeout_s = float(c.get("tx_timeout_s", 0.0))
+        self.bus_options = dict(c.get("bus_options", {}) or {})
+        self.safe_voltage = float(cfg.get("safety", {}).get("safe_voltage", 0.0))
+        used = [self.id_cmd_p, self.id_cmd_n, self.id_sensors, self.id_status]
+        if len(set(used)) != len(used):
+            raise HalConfigError(f"can.ids: the four IDs must differ, got {[hex(i) for i in used]}")
+        if self.bad_frames_window_s <= 0 or self.open_timeout_s < 0:
+            raise HalConfigError("can.bad_frames_window_s must be > 0 and can.open_timeout_s >= 0")
+        self._bad_limit = self.max_bad_frames_per_s * self.bad_frames_window_s
+
+        self.layout = can_codec.load(self.dbc_path)  # CodecError (a ValueError) names the problem
+        try:
+            self._c_cmd_p = self.layout[can_codec.CMD_P]
+            self._c_cmd_n = self.layout[can_codec.CMD_N]
+            self._c_sensors = self.layout[can_codec.SENSORS]
+            self._c_status = self.layout[can_codec.STATUS]
+        except can_codec.CodecError as exc:
+            raise HalConfigError(str(exc)) from None
+        for codec, wire in ((self._c_cmd_p, self.id_cmd_p), (self._c_cmd_n, self.id_cmd_n),
+                            (self._c_sensors, self.id_sensors), (self._c_status, self.id_status)):
+            if codec.frame_id != wire:
+                log.warning("%s: DBC %s says ID %#x, can.ids says %#x; the configuration wins on the wire",
+                            codec.name, self.dbc_path, codec.frame_id, wire)
+        if self._c_sensors.signal_names != ("position", "p_P", "p_N", "counter"):
+            raise HalConfigError(f"{self.dbc_path}: {can_codec.SENSORS} must have signals position, p_P, p_N, "
+                                 f"counter in this order, has {self._c_sensors.signal_names}")
+        for cc in (self._c_cmd_p, self._c_cmd_n):
+            if cc.signal_names != ("voltage", "counter", "sample_counter", "safe"):
+                raise HalConfigError(f"{self.dbc_path}: {cc.name} must have signals voltage, counter, "
+                                     f"sample_counter, safe in this order, has {cc.signal_names}")
+        self._sensor_len = self._c_sensors.length
+        self._own_ids = frozenset((self.id_cmd_p, self.id_cmd_n, self.id_status))
+        self.bus: can.BusABC | None = None
+        self._reset_state()
+
+    # --- state ----------------------------------------------------------------
+    def _reset_state(self) -> None:
+        self._latest = None             # decoded (position, p_P, p_N, counter) of the newest sample
+        self._latest_data = b""
+        self._latest_ts = 0.0           # wall-clock receive time of the newest sensor frame
+        self._seq = 0                   # unwrapped sample sequence of the newest sample
+        self._read_seq = 0              # seq last returned by read()
+        self._read_counter = 0          # raw counter of the sample last returned by read()
+        self._cmd_counter = 0
+        self._cmd_counter_total = 0
+        self._last_tx_error: Exception | None = None
+        self._status_counter = 0
+        self._next_status = 0.0
+        self._tx_streak = 0
+        self._pending: HalOperationError | None = None
+        self._bad_times: collections.deque[float] = collections.deque()
+        self._safe = False
+        self._fault_kind = "none"
+        self._state = can_codec.STATE_INIT
+        self._stats = dict.fromkeys((
+            "rx_frames", "sensor_frames", "foreign_ids", "own_frames", "command_conflicts",
+            "bad_length", "counter_jumps", "lost_samples", "duplicate_samples", "error_frames",
+            "bus_off", "rx_errors", "tx_frames", "tx_failures", "tx_queue_full", "tx_errors",
+            "tx_streak_max", "status_frames", "stale_reads", "drain_limit_hits", "bad_commands",
+            "faults"), 0)
+        self._stats["max_age_ms"] = 0.0
+
+    def stats(self) -> dict:
+        return dict(self._stats)
+
+    @property
+    def fault_kind(self) -> str:
+        """The last fault raised (``"none"`` if none)."""
+        return self._fault_kind
+
+    def _fault(self, kind: str, message: str) -> None:
+        """Record a fault to raise at the next call (the most severe one wins)."""
+        self._stats["faults"] += 1
+        err = HalOperationError(f"{self.channel}: {message}", kind=kind)
+        if self._pending is None or _PRECEDENCE.index(kind) < _PRECEDENCE.index(self._pending.kind):
+            self._pending = err
+
+    def _raise_pending(self) -> None:
+        err, self._pending = self._pending, None
+        if err is not None:
+            self._fault_kind = err.kind
+            raise err
+
+    # --- lifecycle ---------------------------------------------------------------
+    def open(self) -> None:
+        if self.bus is not None:
+            return
+        self._reset_state()
+        kwargs = dict(self.bus_options)
+        if self.interface not in ("socketcan", "virtual", "udp_multicast"):
+            kwargs.setdefault("bitrate", self.bitrate)
+        try:
+            self.bus = can.Bus(interface=self.interface, channel=self.channel,
+                               receive_own_messages=self.receive_own_messages, **kwargs)
+        except (can.CanInterfaceNotImplementedError, ValueError, TypeError) as exc:
+            raise HalConfigError(f"can.interface {self.interface!r}, channel {self.channel!r}: {exc}") from None
+        except (can.CanError, OSError) as exc:
+            raise HalOperationError(f"cannot open CAN {self.interface} {self.channel}: {exc}",
+                                    kind="can_open") from None
+        if self.interface == "socketcan" and self.kernel_filters:
+            self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False}
+                                  for i in (self.id_sensors, self.id_cmd_p, self.id_cmd_n)])
+        log.info("opened %s (%s), DBC %s, sensors %#x, commands %#x/%#x, status %#x",
+                 self.channel, self.bus.channel_info, self.dbc_path, self.id_sensors, self.id_cmd_p,
+                 self.id_cmd_n, self.id_status)
+        self._send_commands(self.safe_voltage, self.safe_voltage, safe=1)
+        self._send_status(time.monotonic())
+        self._pending = None  # a failed initial safe frame shows again at the first write()
+        # Wait for the first sample. Error frames now (a node alone on a bus sees ACK errors
+        # until the others are up) are counted and logged; only bus-off fails open().
+        deadline = time.monotonic() + self.open_timeout_s
+        while self._latest is None and self.open_timeout_s > 0:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            msg = self._recv(remaining)
+            if msg is not None:
+                self._handle(msg)
+            err, self._pending = self._pending, None
+            if err is not None:
+                if err.kind == "bus_off":
+                    self._fault_kind = err.kind
+                    self._shutdown_bus()
+                    raise err
+                log.warning("while opening: %s", err)
+        if self._latest is None and self.open_timeout_s > 0:
+            self._shutdown_bus()
+            self._fault_kind = "no_sensor"
+            raise HalOperationError(f"{self.channel}: no sensor frame (ID {self.id_sensors:#x}) within "
+                                    f"{self.open_timeout_s:g} s", kind="no_sensor")
+        self._state = can_codec.STATE_RUNNING
+
+    def close(self) -> None:
+        if self.bus is None:
+            return
+        self.safe_state()
+        self._shutdown_bus()
+
+    def _shutdown_bus(self) -> None:
+        bus, self.bus = self.bus, None
+        try:
+            bus.shutdown()
+        except Exception:  # noqa: BLE001 - closing must not fail
+            log.exception("shutting down %s", self.channel)
+
+    def safe_state(self) -> None:
+        """Both commands to ``safety.safe_voltage`` with the safe flag; status SAFE/FAULTED."""
+        if self.bus is None:
+            return
+        self._safe = True
+        self._state = can_codec.STATE_FAULTED if self._fault_kind != "none" else can_codec.STATE_SAFE
+        try:
+            self._send_commands(self.safe_voltage, self.safe_voltage, safe=1)
+            self._send_status(time.monotonic())
+        except Exception:  # noqa: BLE001 - must not raise
+            log.exception("safe_state on %s", self.channel)
+        self._pending = None if self._pending and self._pending.kind.startswith("tx") else self._pending
+
+    # --- receive --------------------------------------------------------------------
+    def _handle(self, msg: can.Message) -> bool:
+        """Account for one received frame; True if it carried a new sample."""
+        st = self._stats
+        st["rx_frames"] += 1
+        if msg.is_error_frame:
+            st["error_frames"] += 1
+            classes = error_classes(msg.arbitration_id)
+            if msg.arbitration_id & CAN_ERR_BUSOFF:
+                st["bus_off"] += 1
+                self._fault("bus_off", f"bus-off (error frame {msg.arbitration_id:#x}, data {msg.data.hex()})")
+            else:
+                self._fault("can_error", f"CAN error frame: {', '.join(classes)} "
+                                         f"(id {msg.arbitration_id:#x}, data {msg.data.hex()})")
+            return False
+        aid = msg.arbitration_id
+        if aid != self.id_sensors or msg.is_extended_id or msg.is_remote_frame:
+            if not msg.is_rx:
+                st["own_frames"] += 1
+            elif aid in self._own_ids and not msg.is_extended_id:
+                st["command_conflicts"] += 1
+                st["foreign_ids"] += 1
+            else:
+                st["foreign_ids"] += 1
+            return False
+        data = msg.data
+        if len(data) != self._sensor_len:
+            st["bad_length"] += 1
+            self._bad_frame(f"sensor frame of {len(data)} bytes, expected {self._sensor_len}")
+            return False
+        st["sensor_frames"] += 1
+        ts = msg.timestamp or time.time()
+        values = self._c_sensors.decode(data)
+        counter = values[3]
+        if self._latest is not None:
+            d = (counter - self._latest[3]) & 0xFF
+            if d == 0:
+                if bytes(data) == self._latest_data:
+                    st["duplicate_samples"] += 1
+                    self._latest_ts = ts
+                    return False
+                st["counter_jumps"] += 1
+                self._bad_frame(f"sensor counter repeated ({counter}) with a different payload")
+                d = 1
+            elif d != 1:
+                st["counter_jumps"] += 1
+                st["lost_samples"] += d - 1
+                self._bad_frame(f"sensor counter jumped {self._latest[3]} -> {counter}")
+            self._seq += d
+        else:
+            self._seq += 1
+        self._latest = values
+        self._latest_data = bytes(data)
+        self._latest_ts = ts
+        return True
+
+    def _bad_frame(self, what: str) -> None:
+        now = time.monotonic()
+        q = self._bad_times
+        q.append(now)
+        horizon = now - self.bad_frames_window_s
+        while q and q[0] < horizon:
+            q.popleft()
+        if len(q) > self._bad_limit:
+            self._fault("bad_frames", f"{len(q)} bad sensor frames within {self.bad_frames_window_s:g} s "
+                                      f"(limit {self.max_bad_frames_per_s:g}/s); last: {what}")
+
+    def _recv(self, timeout: float):
+        try:
+            return self.bus.recv(timeout)
+        except (can.CanError, OSError) as exc:
+            self._stats["rx_errors"] += 1
+            self._fault("rx_error", f"receive failed: {exc}")
+            return None
+
+    def _drain(self) -> None:
+        recv = self._recv
+        handle = self._handle
+        for _ in range(MAX_DRAIN):
+            msg = recv(0.0)
+            if msg is None:
+                return
+            handle(msg)
+        self._stats["drain_limit_hits"] += 1
+
+    def wait_for_sample(self, timeout: float) -> bool:
+        if self.bus is None:
+            raise HalOperationError("backend is not open", kind="hal_operation")
+        if self._seq > self._read_seq or self._pending is not None:
+            return True
+        deadline = time.monotonic() + max(0.0, timeout)
+        while True:
+            msg = self._recv(max(0.0, deadline - time.monotonic()))
+            if msg is not None and self._handle(msg):
+                return True
+            if self._pending is not None:
+                return True
+            if msg is None and time.monotonic() >= deadline:
+                return False
+
+    def read(self, now: float) -> Measurement:
+        if self.bus is None:
+            raise HalOperationError("backend is not open", kind="hal_operation")
+        self._drain()
+        self._raise_pending()
+        if self._latest is None:
+            self._fault_kind = "no_sensor"
+            raise HalOperationError(f"{self.channel}: no sensor frame yet", kind="no_sensor")
+        age = time.time() - self._latest_ts
+        if age < 0.0:
+            age = 0.0
+        if age > self.stale_after_s:
+            self._stats["stale_reads"] += 1
+            self._stats["faults"] += 1
+            self._fault_kind = "stale"
+            raise HalOperationError(f"{self.channel}: newest sensor frame is {age * 1e3:.1f} ms old "
+                                    f"(can.stale_after_s = {self.stale_after_s * 1e3:g} ms)", kind="stale")
+        if age * 1e3 > self._stats["max_age_ms"]:
+            self._stats["max_age_ms"] = age * 1e3
+        position, p_P, p_N, counter = self._latest
+        self._read_seq = self._seq
+        self._read_counter = counter
+        return Measurement(t=now - age, seq=self._seq, position=position, p_P=float(p_P), p_N=float(p_N))
+
+    # --- transmit -------------------------------------------------------------------
+    def _send(self, arbitration_id: int, data: bytes) -> int:
+        """0 sent, 1 queue full, 2 other error (counted; never raises)."""
+        try:
+            self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False),
+                          timeout=self.tx_timeout_s)
+        except (can.CanError, OSError) as exc:
+            self._stats["tx_failures"] += 1
+            if isinstance(exc, can.CanError) and _is_queue_full(exc):
+                self._stats["tx_queue_full"] += 1
+                return 1
+            self._stats["tx_errors"] += 1
+            self._last_tx_error = exc
+            return 2
+        self._stats["tx_frames"] += 1
+        return 0
+
+    def _send_commands(self, u_P: float, u_N: float, safe: int) -> None:
+        c = self._cmd_counter = (self._cmd_counter + 1) & 0xFF
+        echo = self._read_counter
+        try:
+            d_p = self._c_cmd_p.encode(u_P, c, echo, safe)
+            d_n = self._c_cmd_n.encode(u_N, c, echo, safe)
+        except (ValueError, OverflowError, TypeError):
+            self._stats["bad_commands"] += 1
+            self._fault_kind = "bad_command"
+            if not safe:
+                self.safe_state()
+            raise HalOperationError(f"non-finite command u_P={u_P!r}, u_N={u_N!r}", kind="bad_command") from None
+        r = self._send(self.id_cmd_p, d_p) | self._send(self.id_cmd_n, d_n)
+        if r == 0:
+            self._tx_streak = 0
+            return
+        if r & 2:
+            self._fault("tx_error", f"transmit failed: {self._last_tx_error}")
+        self._tx_streak += 1
+        if self._tx_streak > self._stats["tx_streak_max"]:
+            self._stats["tx_streak_max"] = self._tx_streak
+        if self._tx_streak >= self.max_tx_failures:
+            self._fault("tx_queue_full", f"{self._tx_streak} writes in a row lost a command frame "
+                                         f"(transmit queue full; can.max_tx_failures = {self.max_tx_failures})")
+
+    def _send_status(self, mono: float) -> None:
+        st = self._stats
+        self._status_counter = (self._status_counter + 1) & 0xFF
+        data = self._c_status.encode(
+            self._state, self._status_counter,
+            can_codec.FAULT_CODES.get(self._fault_kind, can_codec.FAULT_OTHER),
+            min(st["tx_failures"], 255), min(st["bad_length"] + st["counter_jumps"], 255),
+            min(st["error_frames"], 255), self._cmd_counter_total & 0xFFFF)
+        if self._send(self.id_status, data) == 0:
+            st["status_frames"] += 1
+        self._next_status = mono + self.status_period_s
+
+    def write(self, u_P: float, u_N: float, now: float) -> None:
+        if self.bus is None:
+            raise HalOperationError("backend is not open", kind="hal_operation")
+        self._cmd_counter_total += 1
+        self._send_commands(u_P, u_N, 1 if self._safe else 0)
+        if self.status_period_s > 0:
+            mono = time.monotonic()
+            if mono >= self._next_status:
+                self._send_status(mono)
+        self._raise_pending()
+
+
+__all__ = ["SocketCanBackend", "error_classes", "resolve_dbc"]
