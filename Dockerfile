@@ -26,4 +26,5 @@ VOLUME ["/var/lib/epneu-rt"]
 # SIGTERM -> safe voltage, STOPPING, recording closed (docker stop waits 10 s, then SIGKILL).
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["/opt/epneu-rt/.venv/bin/epneu-run"]
-CMD ["--config", "/etc/epneu-rt/bench.yaml"]
+# --duration 0: run until stopped (loop.duration defaults to 10 s).
+CMD ["--config", "/etc/epneu-rt/bench.yaml", "--duration", "0"]

@@ -182,7 +182,7 @@ def test_entry_point_is_epneu_run(docker, pyproject):
         if k == "RUN" and pip_installs(v):
             break
     assert argv[0] == f"{workdirs_before_install[-1].rstrip('/')}/.venv/bin/epneu-run", argv
-    assert argv[1:] == ["--config", "/etc/epneu-rt/bench.yaml"]
+    assert argv[1:] == ["--config", "/etc/epneu-rt/bench.yaml", "--duration", "0"]
 
 
 def test_python_matches_the_project(docker, pyproject):

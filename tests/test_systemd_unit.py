@@ -91,6 +91,16 @@ def test_execstart_runs_the_entry_point_with_the_system_config(unit):
     assert not argv[0].startswith(("-", "@", "+", "!")), "main process must run sandboxed, unprefixed"
     assert os.path.isabs(argv[0])
     assert argv[1:3] == ["--config", "/etc/epneu-rt/bench.yaml"]
+    # a service runs until stopped: --duration 0 overrides loop.duration (default 10 s)
+    assert "--duration" in argv and float(argv[argv.index("--duration") + 1]) == 0
+
+
+def test_restart_policy_matches_the_exit_codes(unit):
+    from epneu_rt import cli
+    s = "Service"
+    assert last(unit, s, "Restart") == "on-abnormal"  # signals, watchdog, timeouts
+    assert words(unit, s, "RestartForceExitStatus") == [str(cli.EXIT_ERROR)]
+    assert set(words(unit, s, "RestartPreventExitStatus")) == {str(cli.EXIT_CONFIG), str(cli.EXIT_FAULT)}
 
 
 def test_real_time_limits(unit):
