@@ -55,12 +55,22 @@ schemas, channels and all metadata. :func:`read_cycles` given the first file (or
 stitches the set; it only takes siblings carrying the same ``run_id`` (stale files of an
 earlier run are ignored).
 
-Measured (reference machine: 2-core Xeon VM at 2.1 GHz, Python 3.11; see
-``tests/test_recording.py::test_measure_figures`` which prints them)
-----------------------------------------------------------------------
-* ``record()``: p50 ~1.3 us, p99 ~2.5 us (including the timer read).
-* writer throughput: ~75-90 k rows/s sustained (21-field rows, one core), ~10-13 us per row.
-* SIGKILL of the whole process group at 2 kHz logging: lost ~0.1-0.25 s of data (the unfinished chunk).
+Measured (reference machine: 2-vCPU Xeon VM at 2.1 GHz, Python 3.11; where repr(float)
+costs ~1 us. ``tests/test_recording.py`` prints the figures on every run)
+-----------------------------------------------------------------------------------------
+* ``record()``: p50 0.9-1.5 us, p99 3-4.7 us (timer read included). It allocates only the
+  call's argument tuple and small ints (no strings, no buffers).
+* writer throughput: ~94 k rows/s draining a pre-filled ring alone; 30-90 k rows/s (typically
+  ~60 k) while the producer saturates the other core. Per row: ~6.5 us ``%.12g`` formatting,
+  ~1.8 us zstd, ~1.5 us framing/indexing. (Full ``repr`` precision would cost ~2x.)
+* chunk end + flush: every 64 KiB of JSON (~155 rows, ~0.16 s at 1 kHz) or 0.25 s, whichever
+  first.
+* SIGKILL of the whole process group (writer included): 0.03-0.13 s of data lost at ~1 kHz
+  (50-120 rows), ~0.01 s at 15 kHz.
+
+Memory ordering: the ring relies on the producer's slot store being visible before its
+head store (x86-64 TSO). On weakly ordered CPUs (ARM) a torn row is possible in principle.
+The ring lives in memory: ``queue_size * 8 * len(FIELD_NAMES)`` bytes (168 B per row).
 """
 from __future__ import annotations
 
