@@ -135,12 +135,12 @@ def run(cfg: dict, summary_path: str | None = None) -> int:
     log.info("armed: tF=%.3g s x0=%s delta0=%s predicted max|u|=%.3g V", design["tf"],
              [round(v, 6) for v in design["x0"]], [round(v, 4) for v in design["delta0"]], pred["max_abs_u"])
 
+    notifier = Notifier(unset_environment=True)  # before the recorder: its process must not inherit it
+    runtime.notifier = notifier
     recorder = None
     if cfg["record"]["enabled"]:
         recorder = _start_recorder(cfg, design, pred)
         runtime.rec = recorder
-    notifier = Notifier(unset_environment=True)
-    runtime.notifier = notifier
     runtime.install_signal_handlers()
     notifier.ready(status=f"armed, tF={design['tf']:g} s")
 
@@ -170,9 +170,6 @@ def _start_recorder(cfg, design, pred):
     path = r["path"]
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     queue = r["queue_size"]
-    if cfg["loop"]["mode"] == "fast" and cfg["loop"]["duration"] > 0:
-        # simulated time outruns any writer: buffer the whole run rather than drop
-        queue = max(queue, int(cfg["loop"]["duration"] * cfg["loop"]["rate_hz"]) + 64)
     meta = {
         "config": {k: v for k, v in cfg.items() if not k.startswith("_")},
         "config_yaml": {"yaml": config_mod.dump(cfg)},
@@ -181,7 +178,9 @@ def _start_recorder(cfg, design, pred):
         "run": {"version": __version__, "backend": cfg["hal"]["backend"], "mode": cfg["loop"]["mode"]},
     }
     rec = Recorder(path, metadata=meta, queue_size=queue, chunk_size=r["chunk_size"],
-                   rotate_mb=r["rotate_mb"], rotate_s=r["rotate_s"])
+                   rotate_mb=r["rotate_mb"], rotate_s=r["rotate_s"],
+                   # simulated time outruns any writer: wait for it rather than drop
+                   block_when_full=cfg["loop"]["mode"] == "fast")
     rec.start()
     return rec
 

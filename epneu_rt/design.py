@@ -57,7 +57,12 @@ def riccati(q) -> np.ndarray:
         M = solve_continuous_are(A, B, Q, np.eye(1))
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise DesignError(f"Riccati equation has no stabilising solution for Q={Q.tolist()}: {exc}") from None
-    return 0.5 * (M + M.T)
+    M = 0.5 * (M + M.T)
+    if np.linalg.eigvals(A - B @ B.T @ M).real.max() >= 0.0:
+        # e.g. Q = 0: (Q, A) not detectable, the returned M does not stabilise the chain
+        raise DesignError(f"Riccati equation has no stabilising solution for Q={Q.tolist()} "
+                          "(the position must be weighted: (Q, A) detectable)")
+    return M
 
 
 def lqr_gain(q) -> np.ndarray:

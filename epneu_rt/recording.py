@@ -177,7 +177,10 @@ class Recorder:
     """Records cycle rows to MCAP through a writer process. See the module docstring."""
 
     def __init__(self, path: str, *, metadata: dict[str, dict], queue_size: int = 8192,
-                 chunk_size: int = 65536, rotate_mb: float = 0.0, rotate_s: float = 0.0):
+                 chunk_size: int = 65536, rotate_mb: float = 0.0, rotate_s: float = 0.0,
+                 block_when_full: bool = False):
+        """``block_when_full``: for simulated time only - record() waits for the writer
+        instead of dropping (the 1 kHz realtime loop must never use it)."""
         if queue_size < 1:
             raise ValueError("queue_size must be >= 1")
         for name, value in (metadata or {}).items():
@@ -189,6 +192,7 @@ class Recorder:
         self.chunk_size = int(chunk_size)
         self.rotate_mb = float(rotate_mb)
         self.rotate_s = float(rotate_s)
+        self.block_when_full = bool(block_when_full)
         self.nfields = len(FIELD_NAMES)
         self._row = struct.Struct("<%dd" % self.nfields)
         self._proc: subprocess.Popen | None = None
@@ -307,7 +311,23 @@ class Recorder:
         def get_dropped():
             return dropped
 
-        self.record = record          # instance attribute: no bound-method creation per call
+        if self.block_when_full:
+            proc = self._proc
+            sleep = time.sleep
+
+            def record_blocking(row):
+                # simulated time (fast mode): wait for the writer instead of dropping
+                nonlocal tail
+                while head - tail >= q:
+                    tail = unpack_u64(mm, _TAIL)[0]
+                    if head - tail < q or proc.poll() is not None:
+                        break
+                    sleep(0.0005)
+                record(row)
+
+            self.record = record_blocking
+        else:
+            self.record = record          # instance attribute: no bound-method creation per call
         self._dropped = get_dropped
 
     def record(self, row: tuple) -> None:

@@ -1,0 +1,93 @@
+"""End to end through the installed `epneu-run` console script."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from mcap.reader import make_reader
+
+from conftest import BIN, ROOT, epneu_run
+from epneu_rt import config
+from epneu_rt.fields import CYCLE_TOPIC, FIELD_NAMES
+from epneu_rt.recording import read_cycles
+from epneu_rt.simulate import simulate
+
+
+def test_fast_10s_run_writes_10000_messages_and_matches_simulation(tmp_path):
+    out, summ = tmp_path / "run.mcap", tmp_path / "s.json"
+    r = epneu_run("--config", "configs/sim.yaml", "--fast", "--duration", "10",
+                  "--output", str(out), "--summary", str(summ))
+    assert r.returncode == 0, r.stderr
+    assert "tracking:" in r.stdout
+    s = json.loads(summ.read_text())
+    # the mcap reader reads it back: exactly one cycle message per cycle, every schema field
+    with open(out, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        schemas = {c.schema_id: summary.schemas[c.schema_id] for c in summary.channels.values()
+                   if c.topic == CYCLE_TOPIC}
+        msgs = [json.loads(m.data) for _, ch, m in reader.iter_messages(topics=[CYCLE_TOPIC])]
+    assert len(msgs) == 10000
+    (schema,) = schemas.values()
+    assert schema.encoding == "jsonschema"
+    assert set(json.loads(schema.data)["properties"]) == set(FIELD_NAMES)
+    assert set(msgs[0]) == set(FIELD_NAMES)
+    assert s["record"]["messages"] == 10000 and s["timing"]["cycles"] == 10000
+    # the summary's tracking figures are the control core's simulation's for the same config
+    ref = simulate(config.load("configs/sim.yaml"), duration=10.0)
+    for k in ("sigma_at_tf", "sigma_at_half_tf", "max_abs_sigma_after_tf", "rms_sigma_after_tf"):
+        assert s["tracking"][k] == pytest.approx(ref.tracking[k], rel=1e-9), k
+    assert s["control"]["total_variation_u"] == pytest.approx(ref.control["total_variation_u"], rel=1e-9)
+    # design stored in the summary and the file
+    assert [round(v, 4) for v in s["design"]["delta0"]] == [0.9079, 0.8989, 0.2791]
+    log = read_cycles(str(out))
+    assert log.metadata["design"]["tf"] == 2.0
+    assert log.metadata["config"]["controller"]["tf"] == 2.0
+    assert not log.truncated
+    assert len(log) == 10000
+
+
+def test_set_changes_take_effect(tmp_path):
+    summ = tmp_path / "s.json"
+    r = epneu_run("--fast", "--duration", "1", "--no-record", "--summary", str(summ),
+                  "--set", "controller.tf=3", "--set", "reference={kind: constant, value: 0.04}")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(summ.read_text())
+    assert s["design"]["tf"] == 3.0
+    assert s["design"]["x0"] == [-0.04, 0.0, 0.0]
+    assert s["timing"]["cycles"] == 1000
+
+
+def test_sigterm_during_realtime_run_leaves_readable_file(tmp_path):
+    out, summ = tmp_path / "rt.mcap", tmp_path / "s.json"
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--duration", "30", "--output", str(out),
+                          "--summary", str(summ)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    # wait until it is armed and cycling
+    deadline = time.time() + 30
+    while time.time() < deadline and not (out.exists() and out.stat().st_size > 2000):
+        time.sleep(0.1)
+    time.sleep(1.0)
+    p.send_signal(signal.SIGTERM)
+    stdout, stderr = p.communicate(timeout=30)
+    assert p.returncode == 0, stderr
+    s = json.loads(summ.read_text())
+    assert s["stop_reason"] == "SIGTERM"
+    assert s["timing"]["mode"] == "realtime" and s["timing"]["cycles"] > 500
+    log = read_cycles(str(out))
+    assert not log.truncated
+    assert len(log) == s["record"]["messages"] == s["timing"]["cycles"]
+    # the last command written was the safe state? the loop's finally puts outputs to 0 V;
+    # the last recorded cycle is a normal one, and no fault was raised
+    assert s["faults"] == []
+
+
+def test_print_config_round_trips():
+    r = epneu_run("--print-config", "--set", "controller.tf=4")
+    assert r.returncode == 0
+    data = config.yaml_load(r.stdout)
+    assert data["controller"]["tf"] == 4.0
+    assert config.build(data)["controller"]["tf"] == 4.0
