@@ -59,7 +59,7 @@ DEFAULTS: dict[str, Any] = {
         "mode": "realtime",          # realtime | fast
         "duration": 10.0,            # s; 0 = until signalled
         "trigger": "timer",          # timer | sensor_frame
-        "overrun_policy": "count",   # count | fault
+        "overrun_policy": "fault",   # fault | count (count only: never latch on overruns)
         "overrun_fault_streak": 10,  # consecutive overruns that fault under policy "fault"
         "priority": 80,              # SCHED_FIFO priority when permitted; 0 = do not ask
         "cpu": None,                 # CPU affinity (int) or null
