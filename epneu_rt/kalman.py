@@ -1,0 +1,352 @@
+"""Model-based state estimator: a Kalman filter on (y, v, F_ext) driven by the measured pressures.
+
+Same interface as the estimators in :mod:`epneu_rt.estimators`::
+
+    est.reset(m)               # at arming
+    y, v, a = est.step(m, dt)  # every cycle
+
+Model (the mechanical line of eq. (1), with the external force as a random walk)::
+
+    dy/dt = v
+    dv/dt = (S (p_P - p_N) - b_v v - F) / M
+    dF/dt = w,            E[w(t) w(s)] = q_force_rate * delta(t - s)   (N^2/s)
+
+The pressure difference is an *input* (measured, noise ``r_pressure`` Pa standard
+deviation on each sensor, held over the sample), the position the measurement
+(``r_position`` m standard deviation; for a 1 um quantiser the honest value is
+0.29 um, a larger one makes the filter smoother and slower). The system is linear
+time-invariant in (y, v, F) with that input, so the filter uses the steady-state
+gain, computed once from the discrete algebraic Riccati equation: a step is a
+3-state predict/correct in plain floats (a few microseconds; ``bench()`` measures it).
+
+The acceleration returned is rebuilt from the pressures,
+a = (S (p_P - p_N) - b_v v_hat - F_hat) / M: it follows the pneumatic force without
+the lag of a differentiator, and the only slow part is F_hat. ``pressure_tau``
+(s, constructor argument; 0 = raw samples) optionally low-passes the pressure
+difference used in that acceleration (not the one driving the filter).
+
+The parameters (M, b_v, S) are the controller's model (``plant`` with
+``controller.model`` overrides), so mass/friction mismatch reaches the filter too.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from scipy.linalg import expm, solve_discrete_are
+
+from .config import controller_plant
+from .errors import DesignError
+
+
+def _discretise(M, bv, S, dt, q_force_rate, r_pressure, force_states=1):
+    """Exact ZOH discretisation (Ad, Bd) and process-noise covariance Qd (Van Loan).
+
+    force_states 1: state (y, v, F), dF/dt = w. 2: state (y, v, F, dF/dt), d2F/dt2 = w.
+    """
+    n = 2 + force_states
+    A = np.zeros((n, n))
+    A[0, 1] = 1.0
+    A[1, 1] = -bv / M
+    A[1, 2] = -1.0 / M
+    if force_states == 2:
+        A[2, 3] = 1.0
+    B = np.zeros((n, 1))
+    B[1, 0] = S / M
+    # (Ad, Bd) from the augmented exponential
+    aug = np.zeros((n + 1, n + 1))
+    aug[:n, :n] = A
+    aug[:n, n:] = B
+    E = expm(aug * dt)
+    Ad, Bd = E[:n, :n], E[:n, n:]
+    # force random walk: Van Loan
+    Qc = np.zeros((n, n))
+    Qc[n - 1, n - 1] = q_force_rate
+    vl = np.zeros((2 * n, 2 * n))
+    vl[:n, :n] = -A
+    vl[:n, n:] = Qc
+    vl[n:, n:] = A.T
+    F = expm(vl * dt)
+    Qd = F[n:, n:].T @ F[:n, n:]
+    # pressure noise: white per sample, held over the interval, two independent sensors
+    Qd = Qd + (Bd @ Bd.T) * (2.0 * r_pressure ** 2)
+    Qd = 0.5 * (Qd + Qd.T)
+    return Ad, Bd, Qd
+
+
+class KalmanEstimator:
+    """Steady-state Kalman filter on (y, v, P, dP/dt, F, dF/dt), measuring y and P = S (p_P - p_N).
+
+    ``controller.estimator: kalman``. P (the pneumatic force) and F (the external force)
+    are integrated random walks: d2P/dt2 and d2F/dt2 are white with intensities
+    ``q_pneumatic`` and ``q_force_rate`` (N^2/s^3). Measurement noise: ``r_position`` (m)
+    on y, ``r_pressure`` (Pa) on each pressure sensor, so S sqrt(2) r_pressure on P.
+    Returns the filtered y, v and a = (P - b_v v - F)/M.
+    """
+
+    name = "kalman"
+
+    def __init__(self, cfg: dict | None = None, *, mass=None, friction=None, area=None, period=None,
+                 q_force_rate=None, q_pneumatic=None, r_position=None, r_pressure=None):
+        if cfg is not None:
+            plant = controller_plant(cfg)
+            k = cfg["controller"]["kalman"]
+            mass = plant["mass"] if mass is None else mass
+            friction = plant["friction"] if friction is None else friction
+            area = plant["area"] if area is None else area
+            period = 1.0 / cfg["loop"]["rate_hz"] if period is None else period
+            q_force_rate = k["q_force_rate"] if q_force_rate is None else q_force_rate
+            q_pneumatic = k.get("q_pneumatic", DEFAULT_Q_PNEUMATIC) if q_pneumatic is None else q_pneumatic
+            r_position = k["r_position"] if r_position is None else r_position
+            r_pressure = k["r_pressure"] if r_pressure is None else r_pressure
+        if q_pneumatic is None:
+            q_pneumatic = DEFAULT_Q_PNEUMATIC
+        vals = {"mass": mass, "friction": friction, "area": area, "period": period,
+                "q_force_rate": q_force_rate, "q_pneumatic": q_pneumatic, "r_position": r_position,
+                "r_pressure": r_pressure}
+        _check(vals, positive=("mass", "area", "period", "q_force_rate", "q_pneumatic", "r_position",
+                               "r_pressure"), nonneg=("friction",))
+        self.M, self.bv, self.S = float(mass), float(friction), float(area)
+        self.period = float(period)
+        self.q_f, self.q_p = float(q_force_rate), float(q_pneumatic)
+        self.r_y, self.r_p = float(r_position), float(r_pressure)
+        self._cache: dict = {}
+        self._use(self.period)
+        self.x = [0.0] * 6
+        self.force = 0.0
+
+    def _gains(self, dt):
+        key = round(dt, 9)
+        got = self._cache.get(key)
+        if got is not None:
+            return got
+        M, bv, S = self.M, self.bv, self.S
+        n = 6
+        A = np.zeros((n, n))
+        A[0, 1] = 1.0
+        A[1, 1], A[1, 2], A[1, 4] = -bv / M, 1.0 / M, -1.0 / M
+        A[2, 3] = 1.0
+        A[4, 5] = 1.0
+        Qc = np.zeros((n, n))
+        Qc[3, 3], Qc[5, 5] = self.q_p, self.q_f
+        vl = np.zeros((2 * n, 2 * n))
+        vl[:n, :n] = -A
+        vl[:n, n:] = Qc
+        vl[n:, n:] = A.T
+        E = expm(vl * dt)
+        Ad = E[n:, n:].T
+        Qd = Ad @ E[:n, n:]
+        Qd = 0.5 * (Qd + Qd.T)
+        C = np.zeros((2, n))
+        C[0, 0] = 1.0
+        C[1, 2] = 1.0
+        R = np.diag([self.r_y ** 2, 2.0 * (S * self.r_p) ** 2])
+        try:
+            P = solve_discrete_are(Ad.T, C.T, Qd, R)
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            raise DesignError(f"kalman estimator: no steady-state solution ({exc})") from None
+        if not np.all(np.isfinite(P)):
+            raise DesignError("kalman estimator: no finite steady-state covariance")
+        K = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
+        got = ([list(map(float, r)) for r in Ad], [(float(a), float(b)) for a, b in K], P)
+        if len(self._cache) < 8:
+            self._cache[key] = got
+        return got
+
+    def _use(self, dt):
+        self._Ad, self._K, self.P_prior = self._gains(dt)
+        self._dt_used = dt
+
+    @property
+    def gain(self):
+        """Steady-state correction gain, 6 rows (y, v, P, dP, F, dF) x (position, P) columns."""
+        return tuple(self._gains(self.period)[1])
+
+    def reset(self, m) -> None:
+        """Start at the measured position, at rest, with F balancing the measured pneumatic force."""
+        dp = m.p_P - m.p_N
+        if not (math.isfinite(m.position) and math.isfinite(dp)):
+            raise DesignError("kalman estimator needs finite position and pressures at arming")
+        v = 0.0 if math.isnan(m.velocity) else m.velocity
+        a0 = 0.0 if math.isnan(m.acceleration) else m.acceleration
+        P = self.S * dp
+        self.x = [m.position, v, P, 0.0, P - self.bv * v - self.M * a0, 0.0]
+        self.force = self.x[4]
+        self._use(self.period)
+
+    def step(self, m, dt):
+        """Correct with this sample (y, pressures), return (y, v, a) at t_k, predict to t_k + dt."""
+        if abs(dt - self._dt_used) > 0.05 * self._dt_used:
+            self._use(dt if dt > 0.0 else self.period)
+        x = self.x
+        e0 = m.position - x[0]
+        e1 = self.S * (m.p_P - m.p_N) - x[2]
+        K = self._K
+        y = x[0] + K[0][0] * e0 + K[0][1] * e1
+        v = x[1] + K[1][0] * e0 + K[1][1] * e1
+        P = x[2] + K[2][0] * e0 + K[2][1] * e1
+        dP = x[3] + K[3][0] * e0 + K[3][1] * e1
+        F = x[4] + K[4][0] * e0 + K[4][1] * e1
+        dF = x[5] + K[5][0] * e0 + K[5][1] * e1
+        A = self._Ad
+        a0, a1 = A[0], A[1]
+        # block structure: rows 0, 1 couple everything; P and F blocks are [[1, dt], [0, 1]]
+        self.x = [a0[0] * y + a0[1] * v + a0[2] * P + a0[3] * dP + a0[4] * F + a0[5] * dF,
+                  a1[0] * y + a1[1] * v + a1[2] * P + a1[3] * dP + a1[4] * F + a1[5] * dF,
+                  P + A[2][3] * dP, dP, F + A[4][5] * dF, dF]
+        self.force = F
+        return y, v, (P - self.bv * v - F) / self.M
+
+
+DEFAULT_Q_PNEUMATIC = 1.0e5   # N^2/s^3; config key controller.kalman.q_pneumatic (lead to add)
+
+
+def _check(vals, positive=(), nonneg=()):
+    for name, v in vals.items():
+        if v is None:
+            raise DesignError(f"kalman estimator: {name} is required")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise DesignError(f"kalman estimator: {name} must be a finite number, got {v!r}")
+    for name in positive:
+        if not vals[name] > 0.0:
+            raise DesignError(f"kalman estimator: {name} must be > 0, got {vals[name]!r}")
+    for name in nonneg:
+        if vals[name] < 0.0:
+            raise DesignError(f"kalman estimator: {name} must be >= 0, got {vals[name]!r}")
+
+
+class InputKalman:
+    """Kalman filter on (y, v, F[, dF/dt]) with the pressure difference as an *input* (studied, not the default).
+
+    ``force_states``: 1 = the force is a random walk (``q_force_rate`` is the intensity of
+    dF/dt, N^2/s); 2 = the force rate is a random walk (``q_force_rate`` is then the
+    intensity of d2F/dt2, N^2/s^3), which removes the estimate's lag on a ramp-like force.
+    """
+
+    name = "kalman_input"
+
+    def __init__(self, cfg: dict | None = None, *, mass=None, friction=None, area=None, period=None,
+                 q_force_rate=None, r_position=None, r_pressure=None, pressure_tau: float = 0.0,
+                 force_states: int = 1):
+        if cfg is not None:
+            plant = controller_plant(cfg)
+            k = cfg["controller"]["kalman"]
+            mass = plant["mass"] if mass is None else mass
+            friction = plant["friction"] if friction is None else friction
+            area = plant["area"] if area is None else area
+            period = 1.0 / cfg["loop"]["rate_hz"] if period is None else period
+            q_force_rate = k["q_force_rate"] if q_force_rate is None else q_force_rate
+            r_position = k["r_position"] if r_position is None else r_position
+            r_pressure = k["r_pressure"] if r_pressure is None else r_pressure
+            force_states = int(k.get("force_states", force_states))
+            pressure_tau = float(k.get("pressure_tau", pressure_tau))
+        vals = {"mass": mass, "friction": friction, "area": area, "period": period,
+                "q_force_rate": q_force_rate, "r_position": r_position, "r_pressure": r_pressure,
+                "pressure_tau": pressure_tau}
+        for name, v in vals.items():
+            if v is None:
+                raise DesignError(f"kalman estimator: {name} is required")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise DesignError(f"kalman estimator: {name} must be a finite number, got {v!r}")
+        for name in ("mass", "area", "period", "r_position", "r_pressure", "q_force_rate"):
+            if not vals[name] > 0.0:
+                raise DesignError(f"kalman estimator: {name} must be > 0, got {vals[name]!r}")
+        for name in ("friction", "pressure_tau"):
+            if vals[name] < 0.0:
+                raise DesignError(f"kalman estimator: {name} must be >= 0, got {vals[name]!r}")
+        if force_states not in (1, 2):
+            raise DesignError(f"kalman estimator: force_states must be 1 or 2, got {force_states!r}")
+        self.M, self.bv, self.S = float(mass), float(friction), float(area)
+        self.period = float(period)
+        self.q, self.r_y, self.r_p = float(q_force_rate), float(r_position), float(r_pressure)
+        self.tau_p = float(pressure_tau)
+        self.nf = int(force_states)
+        self._cache: dict = {}
+        self._use(self.period)
+        self.x = [0.0] * (2 + self.nf)
+        self.dp_f = 0.0
+        self.force = 0.0
+
+    # --- design ---------------------------------------------------------------
+    def _gains(self, dt):
+        key = round(dt, 9)
+        got = self._cache.get(key)
+        if got is not None:
+            return got
+        Ad, Bd, Qd = _discretise(self.M, self.bv, self.S, dt, self.q, self.r_p, self.nf)
+        n = Ad.shape[0]
+        C = np.zeros((1, n))
+        C[0, 0] = 1.0
+        R = np.array([[self.r_y ** 2]])
+        try:
+            P = solve_discrete_are(Ad.T, C.T, Qd, R)  # a-priori covariance
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            raise DesignError(f"kalman estimator: no steady-state solution ({exc})") from None
+        if not np.all(np.isfinite(P)):
+            raise DesignError("kalman estimator: no finite steady-state covariance")
+        K = (P @ C.T / (C @ P @ C.T + R)[0, 0]).ravel()  # correction gain
+        got = ([list(map(float, r)) for r in Ad], [float(b) for b in Bd.ravel()], [float(k) for k in K], P)
+        if len(self._cache) < 8:
+            self._cache[key] = got
+        return got
+
+    def _use(self, dt):
+        self._Ad, self._Bd, self._K, self.P_prior = self._gains(dt)
+        self._dt_used = dt
+
+    @property
+    def gain(self):
+        """The steady-state correction gain (on y, v, F[, dF/dt]) at the nominal period."""
+        return tuple(self._gains(self.period)[2])
+
+    # --- interface --------------------------------------------------------------
+    def reset(self, m) -> None:
+        """Start at the measured position, at rest, with the force that balances the pressures."""
+        dp = m.p_P - m.p_N
+        if not (math.isfinite(m.position) and math.isfinite(dp)):
+            raise DesignError("kalman estimator needs finite position and pressures at arming")
+        v = 0.0 if math.isnan(m.velocity) else m.velocity
+        a0 = 0.0 if math.isnan(m.acceleration) else m.acceleration
+        self.x = [m.position, v, self.S * dp - self.bv * v - self.M * a0] + [0.0] * (self.nf - 1)
+        self.dp_f = dp
+        self.force = self.x[2]
+        self._use(self.period)
+
+    def step(self, m, dt):
+        """Correct with this sample's position, return (y, v, a) at t_k, predict to t_k + dt."""
+        if abs(dt - self._dt_used) > 0.05 * self._dt_used:
+            self._use(dt if dt > 0.0 else self.period)
+        K = self._K
+        x = self.x
+        e = m.position - x[0]
+        xc = [xi + ki * e for xi, ki in zip(x, K)]
+        dp = m.p_P - m.p_N
+        if self.tau_p > 0.0:
+            self.dp_f += (dp - self.dp_f) * (dt / (self.tau_p + dt))
+            dpa = self.dp_f
+        else:
+            dpa = dp
+        y, v, F = xc[0], xc[1], xc[2]
+        a = (self.S * dpa - self.bv * v - F) / self.M
+        Bd = self._Bd
+        self.x = [sum(r * c for r, c in zip(row, xc)) + b * dp for row, b in zip(self._Ad, Bd)]
+        self.force = F
+        return y, v, a
+
+
+def bench(est=None, n: int = 20000) -> float:
+    """Mean cost of one :meth:`KalmanEstimator.step` in microseconds (this machine)."""
+    from hal.base import Measurement
+
+    if est is None:
+        est = KalmanEstimator(mass=3.4, friction=50.0, area=0.0045, period=1e-3,
+                              q_force_rate=1e6, r_position=1e-6, r_pressure=300.0)
+    m = Measurement(0.0, 0, 0.0, 5.0e5, 5.0e5)
+    est.reset(m)
+    dt = est.period
+    t0 = time.perf_counter()
+    for k in range(n):
+        m.position = 1e-6 * (k % 7)
+        est.step(m, dt)
+    return (time.perf_counter() - t0) / n * 1e6
