@@ -281,6 +281,9 @@ class Runtime:
         except HalError as exc:
             m = None
             self._fault(t, exc.kind, error=str(exc))
+        except Exception as exc:  # a backend bug must not take the daemon down with valves open
+            m = None
+            self._fault(t, "backend_error", error=f"{type(exc).__name__}: {exc}")
         if not sup.faulted and m is not None and sup.check_measurement(t, m) is not None:
             self._on_new_fault()
         if not sup.faulted:
@@ -300,8 +303,9 @@ class Runtime:
             u_P, u_N = u, -u
         try:
             hal.write(u_P, u_N, t)
-        except HalError as exc:
-            self._fault(t, exc.kind, error=str(exc))
+        except Exception as exc:
+            kind = exc.kind if isinstance(exc, HalError) else "backend_error"
+            self._fault(t, kind, error=f"{type(exc).__name__}: {exc}")
             hal.safe_state()
         compute_us = (time.perf_counter() - t0) * 1e6
         self.compute.add(compute_us)

@@ -9,7 +9,9 @@ RK stage. The mechanical mode of the bench (pneumatic spring, about 145 rad/s)
 is the fastest dynamics; at 1 ms / 4 sub-steps omega*h = 0.036 and RK4's
 error is far below the 1 um position quantum (tests/test_plant.py measures it
 against 64 sub-steps). Hard end stops at +-plant.stroke: position clamped,
-velocity into the stop zeroed.
+velocity into the stop zeroed. Chamber pressures are kept between
+plant.exhaust_pressure and plant.supply_pressure, where the flow polynomials
+hold (outside, a 5th-order fit extrapolates to nonsense).
 """
 from __future__ import annotations
 
@@ -26,14 +28,34 @@ class Disturbance:
 
     Kinds: ``sine`` (amplitude, omega, phase), ``step`` (amplitude, at; the
     rate's impulse at the step is not represented), ``constant`` (amplitude).
+
+    ``force`` is specialised at construction for the common shapes (nothing, a
+    constant, one sine plus a constant): the same floating-point operations in
+    the same order as the general sum, without its loops.
     """
 
     def __init__(self, terms: list[dict]):
         self.sines = [(t["amplitude"], t["omega"], t["phase"]) for t in terms if t["kind"] == "sine"]
         self.steps = [(t["amplitude"], t["at"]) for t in terms if t["kind"] == "step"]
         self.const = sum(t["amplitude"] for t in terms if t["kind"] == "constant")
+        self.force = self._compile()
 
-    def force(self, t: float) -> float:
+    def _compile(self):
+        const = self.const
+        if self.steps or len(self.sines) > 1:
+            return self._force_general
+        if not self.sines:
+            def force(t):
+                return const
+            return force
+        (a, w, ph), = self.sines
+        sin = math.sin
+
+        def force(t):
+            return const + a * sin(w * t + ph)
+        return force
+
+    def _force_general(self, t: float) -> float:
         f = self.const
         for a, w, ph in self.sines:
             f += a * math.sin(w * t + ph)
@@ -41,6 +63,9 @@ class Disturbance:
             if t >= at:
                 f += a
         return f
+
+    def force(self, t: float) -> float:  # replaced per instance by the specialised closure
+        return self._force_general(t)
 
     def rate(self, t: float) -> float:
         r = 0.0
@@ -57,6 +82,16 @@ class Plant:
         self.disturbance = disturbance
         self.substeps = int(substeps)
         self.stroke = params.stroke
+        self.p_supply = params.supply_pressure
+        self.p_exhaust = params.exhaust_pressure
+        m = self.model
+        p = params
+        # eq. (1)'s constants and polynomial coefficients, in the order advance() unpacks them
+        self._c = (m.V0, m.S, m.krT, m.S_over_rT, m.bv, m.M, *map(float, p.phi))
+        self._psi_pos = (*map(float, p.psi_plus), *map(float, p.psi_minus))   # u >= 0: psi+(p_P), psi-(p_N)
+        self._psi_neg = (*map(float, p.psi_minus), *map(float, p.psi_plus))   # u < 0:  psi-(p_P), psi+(p_N)
+        self._F_t = None      # F_ext at the end of the last sub-step, reused at the next start
+        self._F_val = 0.0
         self.reset()
 
     def reset(self, y: float = 0.0, v: float = 0.0, p_P: float | None = None, p_N: float | None = None) -> None:
@@ -69,39 +104,107 @@ class Plant:
         self.at_stop = False
 
     def acceleration(self) -> float:
-        return self.model.acceleration(self.v, self.p_P, self.p_N, self.disturbance.force(self.t))
+        return self.model.acceleration(self.v, self.p_P, self.p_N, self.force_now())
 
     def advance(self, duration: float, u: float) -> None:
-        """Integrate over ``duration`` seconds with u held constant (ZOH)."""
+        """Integrate over ``duration`` seconds with u held constant (ZOH).
+
+        Hot path: eq. (1) (``BenchModel.derivatives``) and the Horner
+        polynomials are written out here, with the same floating-point
+        operations in the same order as the model's methods, so the result is
+        bit-identical to RK4 over ``BenchModel.derivatives``; F_ext at the end
+        of a sub-step is reused at the start of the next one (same t).
+        """
         if duration <= 0.0:
             return
         n = self.substeps
         h = duration / n
-        f = self.model.derivatives
+        hh = 0.5 * h
+        h6 = h / 6.0
         F = self.disturbance.force
+        (V0, S, krT, SrT, bv, M, a0, a1, a2, a3, a4, a5) = self._c
+        # psi(p_P, sign u) and psi(p_N, -sign u): fixed over the interval (ZOH)
+        b0, b1, b2, b3, b4, b5, c0, c1, c2, c3, c4, c5 = self._psi_pos if u >= 0.0 else self._psi_neg
         y, v, pP, pN, t = self.y, self.v, self.p_P, self.p_N, self.t
         stroke = self.stroke
+        Fa = self._F_val if t == self._F_t else F(t)
         for _ in range(n):
-            Fa = F(t)
-            Fm = F(t + 0.5 * h)
+            Fm = F(t + hh)
             Fb = F(t + h)
-            k1 = f(y, v, pP, pN, u, Fa)
-            k2 = f(y + 0.5 * h * k1[0], v + 0.5 * h * k1[1], pP + 0.5 * h * k1[2], pN + 0.5 * h * k1[3], u, Fm)
-            k3 = f(y + 0.5 * h * k2[0], v + 0.5 * h * k2[1], pP + 0.5 * h * k2[2], pN + 0.5 * h * k2[3], u, Fm)
-            k4 = f(y + h * k3[0], v + h * k3[1], pP + h * k3[2], pN + h * k3[3], u, Fb)
-            h6 = h / 6.0
-            y += h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
-            v += h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
-            pP += h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
-            pN += h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
+            # k1 at (y, v, pP, pN)
+            V_P = V0 + S * y
+            V_N = V0 - S * y
+            k1y = v
+            k1P = krT / V_P * (((((a0 * pP + a1) * pP + a2) * pP + a3) * pP + a4) * pP + a5
+                               + (((((b0 * pP + b1) * pP + b2) * pP + b3) * pP + b4) * pP + b5) * u
+                               - SrT * pP * v)
+            k1N = krT / V_N * (((((a0 * pN + a1) * pN + a2) * pN + a3) * pN + a4) * pN + a5
+                               - (((((c0 * pN + c1) * pN + c2) * pN + c3) * pN + c4) * pN + c5) * u
+                               + SrT * pN * v)
+            k1v = (S * (pP - pN) - bv * v - Fa) / M
+            # k2 at the midpoint with k1
+            y2 = y + hh * k1y
+            v2 = v + hh * k1v
+            P2 = pP + hh * k1P
+            N2 = pN + hh * k1N
+            V_P = V0 + S * y2
+            V_N = V0 - S * y2
+            k2y = v2
+            k2P = krT / V_P * (((((a0 * P2 + a1) * P2 + a2) * P2 + a3) * P2 + a4) * P2 + a5
+                               + (((((b0 * P2 + b1) * P2 + b2) * P2 + b3) * P2 + b4) * P2 + b5) * u
+                               - SrT * P2 * v2)
+            k2N = krT / V_N * (((((a0 * N2 + a1) * N2 + a2) * N2 + a3) * N2 + a4) * N2 + a5
+                               - (((((c0 * N2 + c1) * N2 + c2) * N2 + c3) * N2 + c4) * N2 + c5) * u
+                               + SrT * N2 * v2)
+            k2v = (S * (P2 - N2) - bv * v2 - Fm) / M
+            # k3 at the midpoint with k2
+            y3 = y + hh * k2y
+            v3 = v + hh * k2v
+            P3 = pP + hh * k2P
+            N3 = pN + hh * k2N
+            V_P = V0 + S * y3
+            V_N = V0 - S * y3
+            k3y = v3
+            k3P = krT / V_P * (((((a0 * P3 + a1) * P3 + a2) * P3 + a3) * P3 + a4) * P3 + a5
+                               + (((((b0 * P3 + b1) * P3 + b2) * P3 + b3) * P3 + b4) * P3 + b5) * u
+                               - SrT * P3 * v3)
+            k3N = krT / V_N * (((((a0 * N3 + a1) * N3 + a2) * N3 + a3) * N3 + a4) * N3 + a5
+                               - (((((c0 * N3 + c1) * N3 + c2) * N3 + c3) * N3 + c4) * N3 + c5) * u
+                               + SrT * N3 * v3)
+            k3v = (S * (P3 - N3) - bv * v3 - Fm) / M
+            # k4 at the end with k3
+            y4 = y + h * k3y
+            v4 = v + h * k3v
+            P4 = pP + h * k3P
+            N4 = pN + h * k3N
+            V_P = V0 + S * y4
+            V_N = V0 - S * y4
+            k4P = krT / V_P * (((((a0 * P4 + a1) * P4 + a2) * P4 + a3) * P4 + a4) * P4 + a5
+                               + (((((b0 * P4 + b1) * P4 + b2) * P4 + b3) * P4 + b4) * P4 + b5) * u
+                               - SrT * P4 * v4)
+            k4N = krT / V_N * (((((a0 * N4 + a1) * N4 + a2) * N4 + a3) * N4 + a4) * N4 + a5
+                               - (((((c0 * N4 + c1) * N4 + c2) * N4 + c3) * N4 + c4) * N4 + c5) * u
+                               + SrT * N4 * v4)
+            k4v = (S * (P4 - N4) - bv * v4 - Fb) / M
+            y += h6 * (k1y + 2.0 * (k2y + k3y) + v4)
+            v += h6 * (k1v + 2.0 * (k2v + k3v) + k4v)
+            pP += h6 * (k1P + 2.0 * (k2P + k3P) + k4P)
+            pN += h6 * (k1N + 2.0 * (k2N + k3N) + k4N)
             t += h
+            Fa = Fb
             if y > stroke:
                 y, v = stroke, min(v, 0.0)
                 self.at_stop = True
             elif y < -stroke:
                 y, v = -stroke, max(v, 0.0)
                 self.at_stop = True
+        self._F_t, self._F_val = t, Fa
         self.y, self.v, self.p_P, self.p_N, self.t = y, v, pP, pN, t
+
+    def force_now(self) -> float:
+        """F_ext at the plant's time (cached from the last sub-step when it ended there)."""
+        t = self.t
+        return self._F_val if t == self._F_t else self.disturbance.force(t)
 
 
 class SensorModel:
@@ -124,7 +227,7 @@ class SensorModel:
         if self.ideal:
             return Measurement(plant.t, seq, y, plant.p_P, plant.p_N, plant.v, plant.acceleration(), y)
         res = self.res
-        yq = round(y / res) * res if res > 0.0 else y
+        yq = round(y / res) * res if res > 0.0 and y == y else y
         g = self.rng.gauss
         s = self.noise
         pP = plant.p_P + g(0.0, s) if s > 0.0 else plant.p_P
