@@ -93,6 +93,10 @@ def main(argv=None) -> int:
     except ArmingError as exc:
         print(f"epneu-run: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    except Exception as exc:  # never die silently: traceback to the log, one line to the operator
+        log.exception("unexpected error")
+        print(f"epneu-run: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_ERROR
 
 
 def run(cfg: dict, summary_path: str | None = None) -> int:
