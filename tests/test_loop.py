@@ -1,0 +1,84 @@
+"""The loop itself: histogram percentiles, fast/realtime/sensor-frame modes, overrun accounting."""
+import pytest
+
+from epneu_rt import config
+from epneu_rt.controller import build_controller
+from epneu_rt.loop import Histogram, Runtime
+from hal.sim import SimBackend
+
+
+def _runtime(**over):
+    cfg = config.build(config.merge({"loop": {"duration": 0.5}}, over))
+    return Runtime(cfg, SimBackend(cfg), build_controller(cfg))
+
+
+def test_histogram_percentiles():
+    h = Histogram()
+    for v in range(1, 1001):
+        h.add(float(v))
+    s = h.summary()
+    assert s["p50"] == pytest.approx(500, abs=1)
+    assert s["p99"] == pytest.approx(990, abs=1)
+    assert s["max"] == 1000.0
+    h.add(1e9)   # beyond the last bin: max is kept exactly
+    assert h.summary()["max"] == 1e9
+    assert Histogram().summary()["p50"] is None
+
+
+def test_fast_mode_runs_exact_cycle_count():
+    rt = _runtime(loop={"mode": "fast"})
+    rt.arm()
+    rt.run()
+    assert rt.cycles == 500 and rt.overruns == 0 and rt.stop_reason == "duration"
+    assert rt.timing()["wakeup_latency_us"]["max"] == 0.0
+
+
+def test_realtime_mode_keeps_time_and_measures_latency():
+    import time
+    rt = _runtime(loop={"mode": "realtime", "duration": 0.3})
+    rt.arm()
+    t0 = time.monotonic()
+    rt.run()
+    wall = time.monotonic() - t0
+    assert 0.29 <= wall < 1.0
+    tm = rt.timing()
+    assert tm["cycles"] + tm["overruns"] == 300
+    assert tm["wakeup_latency_us"]["p50"] is not None and tm["compute_us"]["max"] > 0
+
+
+def test_sensor_frame_trigger_runs_one_cycle_per_sample():
+    rt = _runtime(loop={"mode": "realtime", "trigger": "sensor_frame", "duration": 0.2})
+    rt.arm()
+    rt.run()
+    assert rt.cycles == 200 and rt.timing()["trigger"] == "sensor_frame"
+
+
+def test_request_stop_ends_the_run_safely():
+    rt = _runtime(loop={"mode": "fast", "duration": 0})   # until stopped
+    rt.arm()
+    calls = {"n": 0}
+    orig = rt.hal.read
+
+    def read(now):
+        calls["n"] += 1
+        if calls["n"] == 50:
+            rt.request_stop("test")
+        return orig(now)
+
+    rt.hal.read = read
+    rt.run()
+    assert rt.stop_reason == "test" and rt.cycles == 50   # the cycle in progress completes
+    assert rt.hal._u == 0.0   # outputs left at the safe value
+
+
+def test_controller_exception_latches_internal_error():
+    rt = _runtime(loop={"mode": "fast", "duration": 0.05})
+    rt.arm()
+
+    def boom(t, m):
+        raise ZeroDivisionError("division by zero")
+
+    rt.ctl.step = boom
+    rt.run()
+    assert rt.sup.fault[1] == "internal_error"
+    assert rt.cycles == 50
