@@ -184,9 +184,18 @@ def _start_recorder(cfg, design, pred):
     rec = Recorder(path, metadata=meta, queue_size=queue, chunk_size=r["chunk_size"],
                    rotate_mb=r["rotate_mb"], rotate_s=r["rotate_s"],
                    # simulated time outruns any writer: wait for it rather than drop
-                   block_when_full=cfg["loop"]["mode"] == "fast")
+                   block_when_full=cfg["loop"]["mode"] == "fast",
+                   writer_priority=_writer_priority(cfg))
     rec.start()
     return rec
+
+
+def _writer_priority(cfg) -> int:
+    """FIFO priority for the MCAP writer: realtime runs only, always below the loop's."""
+    lc = cfg["loop"]
+    if lc["mode"] != "realtime" or lc["priority"] <= 1:
+        return 0
+    return min(cfg["record"]["writer_priority"], lc["priority"] - 1)
 
 
 def build_summary(cfg, runtime, design, pred, wall, rec_stats, backend_stats) -> dict:

@@ -103,6 +103,7 @@ DEFAULTS: dict[str, Any] = {
         "chunk_size": 65536,         # bytes per MCAP chunk
         "rotate_mb": 0.0,            # 0 = never rotate by size
         "rotate_s": 0.0,             # 0 = never rotate by time
+        "writer_priority": 10,       # SCHED_FIFO priority of the writer process in realtime runs; 0 = SCHED_OTHER
     },
     "can": {
         "interface": "socketcan",
@@ -302,7 +303,8 @@ SPEC: dict[str, Any] = {
     "plant": PLANT_SPEC,
     "sim": {"substeps": Num(lo=1, hi=1000, integer=True), "faults": FAULT_SPEC},
     "record": {"path": Str(), "enabled": Bool(), "queue_size": Num(lo=16, integer=True),
-               "chunk_size": Num(lo=1024, integer=True), "rotate_mb": Num(lo=0.0), "rotate_s": Num(lo=0.0)},
+               "chunk_size": Num(lo=1024, integer=True), "rotate_mb": Num(lo=0.0), "rotate_s": Num(lo=0.0),
+               "writer_priority": Num(lo=0, hi=98, integer=True)},
     "can": {
         "interface": Str(), "channel": Str(), "dbc": Str(), "bitrate": Num(lo=1, integer=True),
         "ids": {k: Num(lo=0, hi=0x7FF, integer=True) for k in ("command_p", "command_n", "sensors", "status")},

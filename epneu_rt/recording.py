@@ -15,7 +15,8 @@ Design
   ``Metadata`` ...). The file is a standard chunked, zstd-compressed, fully indexed MCAP
   (summary with schemas, channels, statistics, chunk and metadata indexes); ``mcap`` 's own
   ``make_reader`` / ``StreamReader`` read it (tests check both).
-* The writer resets itself to ``SCHED_OTHER`` and, when the loop is pinned to a CPU subset,
+* The writer runs ``SCHED_OTHER`` (or ``SCHED_FIFO`` at ``writer_priority``, below the
+  loop's, in realtime runs: a starved writer loses data on SIGKILL) and, when the loop is pinned to a CPU subset,
   moves to the other CPUs. It ignores SIGINT/SIGTERM (a Ctrl-C or a systemd stop reaches the
   whole process group; the loop decides when to close). It finishes the file properly when
   the loop calls :meth:`Recorder.close` **or when the loop process dies** (EOF on its stdin
@@ -178,9 +179,12 @@ class Recorder:
 
     def __init__(self, path: str, *, metadata: dict[str, dict], queue_size: int = 8192,
                  chunk_size: int = 65536, rotate_mb: float = 0.0, rotate_s: float = 0.0,
-                 block_when_full: bool = False):
+                 block_when_full: bool = False, writer_priority: int = 0):
         """``block_when_full``: for simulated time only - record() waits for the writer
-        instead of dropping (the 1 kHz realtime loop must never use it)."""
+        instead of dropping (the 1 kHz realtime loop must never use it).
+        ``writer_priority``: > 0 runs the writer SCHED_FIFO at that priority (below the
+        loop's): on a loaded machine a SCHED_OTHER writer can starve for seconds, and
+        what it has not written is lost on SIGKILL. 0 = SCHED_OTHER."""
         if queue_size < 1:
             raise ValueError("queue_size must be >= 1")
         for name, value in (metadata or {}).items():
@@ -193,6 +197,7 @@ class Recorder:
         self.rotate_mb = float(rotate_mb)
         self.rotate_s = float(rotate_s)
         self.block_when_full = bool(block_when_full)
+        self.writer_priority = int(writer_priority)
         self.nfields = len(FIELD_NAMES)
         self._row = struct.Struct("<%dd" % self.nfields)
         self._proc: subprocess.Popen | None = None
@@ -232,7 +237,7 @@ class Recorder:
                 "queue_size": self.queue_size, "chunk_size": self.chunk_size,
                 "rotate_mb": self.rotate_mb, "rotate_s": self.rotate_s,
                 "fields": [list(f) for f in CYCLE_FIELDS], "ppid": os.getpid(),
-                "parent_cpus": parent_cpus,
+                "parent_cpus": parent_cpus, "writer_priority": self.writer_priority,
                 "metadata": {name: {str(k): json.dumps(_jsonable(v)) for k, v in value.items()}
                              for name, value in self.metadata.items()},
                 "recording": {"run_id": uuid.uuid4().hex, "start_unix_ns": time.time_ns(),
@@ -779,7 +784,11 @@ def _writer_main() -> None:  # pragma: no cover - runs in the writer process (te
     cfg = json.loads(buf[8:8 + n])
     buf = buf[8 + n:]
     try:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        prio = int(cfg.get("writer_priority", 0))
+        if prio > 0:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        else:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (AttributeError, OSError):
         pass
     try:

@@ -58,26 +58,22 @@ def test_notify_ready_watchdog_and_stop_on_stall(tmp_path):
 def test_sigkill_loses_at_most_a_second_and_report_reads_it(tmp_path):
     out = tmp_path / "killed.mcap"
     p = _popen(["--duration", "30", "--output", str(out)])
-    t0 = None
     deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        if out.exists() and out.stat().st_size > 5000:
-            t0 = time.monotonic()
-            break
+    while time.monotonic() < deadline and not (out.exists() and out.stat().st_size > 5000):
         time.sleep(0.05)
-    assert t0 is not None, "the daemon did not start recording"
+    assert out.exists(), "the daemon did not start recording"
     time.sleep(2.0)
     os.killpg(p.pid, signal.SIGKILL)   # the loop and its writer process
-    t_kill = time.monotonic()
+    kill_ns = time.time_ns()
     p.communicate(timeout=10)
     log = read_cycles(str(out))
-    assert log.truncated or len(log) > 0
+    assert log.truncated and len(log) > 0
     t = log.column("t")
-    # loop time advanced about as much as wall time since recording began; compare the last
-    # recorded cycle with the cycles the loop ran: at most 1 s lost
-    ran = (t_kill - t0)          # lower bound of loop time run after the file existed
-    assert t[-1] >= ran - 1.0, f"last recorded t = {t[-1]:.3f} s, loop ran >= {ran:.3f} s"
     assert np.all(np.diff(t) > 0)
+    # loop time at the kill, from the wall clock of t = 0 stored in the file
+    loop_t = (kill_ns - int(log.metadata["clock"]["t0_unix_ns"])) / 1e9
+    assert loop_t > 1.0
+    assert loop_t - t[-1] <= 1.0, f"lost {loop_t - t[-1]:.3f} s (last t {t[-1]:.3f} s, killed at {loop_t:.3f} s)"
     rep = subprocess.run([os.path.join(BIN, "epneu-report"), str(out), "--out", str(tmp_path / "rep")],
                          capture_output=True, text=True, timeout=120)
     assert rep.returncode == 0, rep.stderr
