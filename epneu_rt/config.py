@@ -74,7 +74,8 @@ DEFAULTS: dict[str, Any] = {
         "psi_form": "estimated_acceleration",  # printed | estimated_acceleration (see docs/control.md)
         "estimator": "auto",         # auto | exact | levant
         "differentiator": {"L": 10.0},
-        "kalman": {"q_force_rate": 1.0e6, "r_position": 1.0e-6, "r_pressure": 300.0},  # see epneu_rt/kalman.py
+        # see epneu_rt/kalman.py and docs/output_feedback.md
+        "kalman": {"q_force_rate": 1.0e6, "r_position": 1.0e-6, "r_pressure": 300.0, "q_pneumatic": 1.0e5},
         "observer": {
             "k1": 100.0,
             "k2": 100.0,
@@ -287,8 +288,9 @@ SPEC: dict[str, Any] = {
         "q": Vec(3, lo=0.0),
         "tracking_q": Vec(3, lo=0.0, nullable=True),
         "psi_form": Choice("printed", "estimated_acceleration"),
-        "estimator": Choice("auto", "exact", "levant", "kalman"),
-        "kalman": {"q_force_rate": Num(lo=0.0), "r_position": Num(**_POS), "r_pressure": Num(**_POS)},
+        "estimator": Choice("auto", "exact", "levant", "levant_filtering", "kalman"),
+        "kalman": {"q_force_rate": Num(lo=0.0), "r_position": Num(**_POS), "r_pressure": Num(**_POS),
+                   "q_pneumatic": Num(**_POS)},
         "differentiator": {"L": Num(**_POS)},
         "observer": {"k1": Num(lo=0.0), "k2": Num(lo=0.0), "G": Vec(3), "rho": Num(lo=0.0),
                      "discretisation": Choice("implicit", "explicit")},

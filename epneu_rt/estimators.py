@@ -22,6 +22,8 @@ import warnings
 
 from .errors import DesignError
 
+_sqrt = math.sqrt
+
 
 class ExactStates:
     """y, v, a straight from the measurement (``sensors.ideal: true`` in simulation)."""
@@ -92,6 +94,10 @@ def make_estimator(kind: str, cfg: dict):
         kind = "exact" if cfg["sensors"]["ideal"] else "levant"
     if kind == "exact":
         return ExactStates()
+    if kind == "levant_filtering":
+        from .estimators_model import FilteringDifferentiator  # Levant & Livne 2020, n=2, n_f=1
+
+        return FilteringDifferentiator(c["differentiator"]["L"])
     if kind == "kalman":
         from .kalman import KalmanEstimator  # model-based, uses y, p_P, p_N
 
@@ -164,26 +170,33 @@ class SuperTwistingObserver:
 
         Returns Delta_hat = z_k / (G B), in m/s^3.
         """
-        g, ga, xp = self.G, self.GA, self._x_prev
-        s = g[0] * x[0] + g[1] * x[1] + g[2] * x[2]
-        gax = 0.5 * (ga[1] * (x[1] + xp[1]) + ga[2] * (x[2] + xp[2]))  # trapezoid over the interval
-        self._x_prev = (x[0], x[1], x[2])
+        x0, x1, x2 = x
+        g0, g1, g2 = self.G
+        _, ga1, ga2 = self.GA
+        _, xp1, xp2 = self._x_prev
+        s = g0 * x0 + g1 * x1 + g2 * x2
+        gax = 0.5 * (ga1 * (x1 + xp1) + ga2 * (x2 + xp2))  # trapezoid over the interval
+        self._x_prev = (x0, x1, x2)
         k1, k2 = self.k1, self.k2
         if self.implicit:
-            xi = s - (self.s_hat + dt * (gax + self.GB * ubar_applied + self.nu1))
+            nu1 = self.nu1
+            xi = s - (self.s_hat + dt * (gax + self.GB * ubar_applied + nu1))
             lim = dt * dt * k2
-            if abs(xi) <= lim:
+            axi = abs(xi)
+            if axi <= lim:
                 e = 0.0
                 sgn = xi / lim if lim > 0.0 else 0.0
                 root = 0.0
             else:
                 a = dt * k1
-                root = 0.5 * (-a + math.sqrt(a * a + 4.0 * (abs(xi) - lim)))
+                root = 0.5 * (-a + _sqrt(a * a + 4.0 * (axi - lim)))
                 sgn = 1.0 if xi > 0.0 else -1.0
                 e = sgn * root * root
-            self.nu1 += dt * k2 * sgn
-            self.z = k1 * root * sgn + self.nu1
+            nu1 += dt * k2 * sgn
+            self.nu1 = nu1
+            z = self.z = k1 * root * sgn + nu1
             self.s_hat = s - e
+            return z / self.GB
         else:
             self.s_hat += dt * (gax + self.GB * ubar_applied + self.z)
             e = s - self.s_hat
