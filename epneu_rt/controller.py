@@ -93,9 +93,14 @@ class _Base:
 
     # --- per cycle ----------------------------------------------------------
     def step(self, t: float, m) -> float:
-        """One control cycle at loop time t with measurement m; returns saturated u (V)."""
+        """One control cycle at loop time t with measurement m; returns saturated u (V).
+
+        Hot path: the nominal trajectory's ``values()`` is written out here (same
+        operations in the same order).
+        """
         tr = t - self.t0
-        dt = self.period if self.t_prev is None else t - self.t_prev
+        t_prev = self.t_prev
+        dt = self.period if t_prev is None else t - t_prev
         self.t_prev = t
         # reference and state estimate
         y_r, yd_r, ydd_r, yddd_r = self.reference.at(tr)
@@ -109,16 +114,22 @@ class _Base:
         k = int(tr / self.period + 0.5)
         while traj.k < k:
             traj.advance()
-        xs1, xs2, xs3, us = traj.values()
-        self.sigma_star = xs1
-        self.after_tf = traj.k > traj._n_tf
+        after_tf = self.after_tf = traj.k > traj._n_tf
         K = self.K
+        if after_tf:  # traj.values() past tF
+            xs1 = xs2 = xs3 = us = 0.0
+        else:
+            st = traj.state
+            xs1, xs2, xs3 = st[0], st[1], st[2]
+            m3 = traj._m3
+            us = -(m3[0] * xs1 + m3[1] * xs2 + m3[2] * xs3) + st[5]
+        self.sigma_star = xs1
         if K is not None:
             u_n = us - (K[0] * (x1 - xs1) + K[1] * (x2 - xs2) + K[2] * (x3 - xs3))
         else:
             mm = self._m
             u_n = -(mm[0] * x1 + mm[1] * x2 + mm[2] * x3)
-            if not self.after_tf:
+            if not after_tf:
                 u_n += traj.state[5]  # B' delta(t)
         self.u_n = u_n
 

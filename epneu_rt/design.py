@@ -118,7 +118,9 @@ class NominalTrajectory:
     Step k gives the values at t = k*period. For t > tF: delta is switched
     off (eq. 14) and x* = 0, u* = 0 (x*(tF) = 0 by construction).
     Plain floats per step (a 6x6 matrix-vector product unrolled by hand is
-    cheaper than numpy for one vector).
+    cheaper than numpy for one vector, and ~5x cheaper than the same sums as
+    generator expressions; the additions run in the same order, left to right,
+    so the values are the same).
     """
 
     def __init__(self, M, tf: float, x0, period: float):
@@ -130,6 +132,7 @@ class NominalTrajectory:
         self.x0 = np.array(x0, dtype=float).reshape(3)
         self.delta0 = initial_costate(self.M, self.tf, self.x0)
         self._E = [list(map(float, row)) for row in _block(self.M, self.period)]
+        self._Ef = tuple(e for row in self._E for e in row)  # row-major, for advance()
         self._m3 = [float(v) for v in self.M[2]]  # B'M
         self.reset()
 
@@ -149,8 +152,16 @@ class NominalTrajectory:
 
     def advance(self) -> None:
         if self.k <= self._n_tf:  # past tF nothing moves (and delta would grow unboundedly)
-            s = self.state
-            self.state = [sum(e * x for e, x in zip(row, s)) for row in self._E]
+            s0, s1, s2, s3, s4, s5 = self.state
+            (e00, e01, e02, e03, e04, e05, e10, e11, e12, e13, e14, e15,
+             e20, e21, e22, e23, e24, e25, e30, e31, e32, e33, e34, e35,
+             e40, e41, e42, e43, e44, e45, e50, e51, e52, e53, e54, e55) = self._Ef
+            self.state = [e00 * s0 + e01 * s1 + e02 * s2 + e03 * s3 + e04 * s4 + e05 * s5,
+                          e10 * s0 + e11 * s1 + e12 * s2 + e13 * s3 + e14 * s4 + e15 * s5,
+                          e20 * s0 + e21 * s1 + e22 * s2 + e23 * s3 + e24 * s4 + e25 * s5,
+                          e30 * s0 + e31 * s1 + e32 * s2 + e33 * s3 + e34 * s4 + e35 * s5,
+                          e40 * s0 + e41 * s1 + e42 * s2 + e43 * s3 + e44 * s4 + e45 * s5,
+                          e50 * s0 + e51 * s1 + e52 * s2 + e53 * s3 + e54 * s4 + e55 * s5]
         self.k += 1
 
     def sample(self, n: int) -> np.ndarray:

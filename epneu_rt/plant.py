@@ -22,6 +22,9 @@ from hal.base import Measurement
 
 from .model import BenchModel, BenchParams
 
+_TWOPI = 2.0 * math.pi  # as random.TWOPI
+_sqrt, _log, _cos, _sin, _NAN = math.sqrt, math.log, math.cos, math.sin, math.nan
+
 
 class Disturbance:
     """Sum of external-force terms F_ext(t) (N) and their rate (N/s).
@@ -127,6 +130,7 @@ class Plant:
         b0, b1, b2, b3, b4, b5, c0, c1, c2, c3, c4, c5 = self._psi_pos if u >= 0.0 else self._psi_neg
         y, v, pP, pN, t = self.y, self.v, self.p_P, self.p_N, self.t
         stroke = self.stroke
+        p_lo, p_hi = self.p_exhaust, self.p_supply
         Fa = self._F_val if t == self._F_t else F(t)
         for _ in range(n):
             Fm = F(t + hh)
@@ -198,6 +202,15 @@ class Plant:
             elif y < -stroke:
                 y, v = -stroke, max(v, 0.0)
                 self.at_stop = True
+            # the chambers cannot leave [exhaust, supply] (the flow polynomials hold only there)
+            if pP > p_hi:
+                pP = p_hi
+            elif pP < p_lo:
+                pP = p_lo
+            if pN > p_hi:
+                pN = p_hi
+            elif pN < p_lo:
+                pN = p_lo
         self._F_t, self._F_val = t, Fa
         self.y, self.v, self.p_P, self.p_N, self.t = y, v, pP, pN, t
 
@@ -221,6 +234,7 @@ class SensorModel:
         self.res = float(section["position_resolution"])
         self.noise = float(section["pressure_noise"])
         self.rng = random.Random(section["seed"])
+        self._random = self.rng.random
 
     def sample(self, plant: Plant, seq: int) -> Measurement:
         y = plant.y
@@ -228,11 +242,24 @@ class SensorModel:
             return Measurement(plant.t, seq, y, plant.p_P, plant.p_N, plant.v, plant.acceleration(), y)
         res = self.res
         yq = round(y / res) * res if res > 0.0 and y == y else y
-        g = self.rng.gauss
         s = self.noise
-        pP = plant.p_P + g(0.0, s) if s > 0.0 else plant.p_P
-        pN = plant.p_N + g(0.0, s) if s > 0.0 else plant.p_N
-        return Measurement(plant.t, seq, yq, pP, pN, math.nan, math.nan, y)
+        if s > 0.0:
+            rng = self.rng
+            if rng.gauss_next is None:
+                # the two rng.gauss(0.0, s) draws written out: random.Random.gauss makes both
+                # numbers of one Box-Muller pair from two random() calls; same operations
+                # (mu + z*sigma with mu = 0.0 adds nothing to a pressure), same sequence
+                rnd = self._random
+                x2pi = rnd() * _TWOPI
+                g2rad = _sqrt(-2.0 * _log(1.0 - rnd()))
+                pP = plant.p_P + _cos(x2pi) * g2rad * s
+                pN = plant.p_N + _sin(x2pi) * g2rad * s
+            else:  # someone drew an odd number of values from rng: keep its pairing
+                pP = plant.p_P + rng.gauss(0.0, s)
+                pN = plant.p_N + rng.gauss(0.0, s)
+        else:
+            pP, pN = plant.p_P, plant.p_N
+        return Measurement(plant.t, seq, yq, pP, pN, _NAN, _NAN, y)
 
 
 def plant_from_config(cfg: dict) -> Plant:

@@ -70,6 +70,15 @@ class SimBackend(BenchBackend):
         self._opened = True
 
     def read(self, now: float) -> Measurement:
+        if not self.faults:  # hot path: no fault injection configured
+            plant = self.plant
+            plant.advance(now - plant.t, self._u)
+            seq = self._seq + 1
+            m = self.sensors.sample(plant, seq)
+            self._seq = seq
+            self.samples += 1
+            self._last = m
+            return m
         plant = self.plant
         u = self._u
         for f in self.faults:
