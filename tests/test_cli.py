@@ -91,3 +91,15 @@ def test_print_config_round_trips():
     data = config.yaml_load(r.stdout)
     assert data["controller"]["tf"] == 4.0
     assert config.build(data)["controller"]["tf"] == 4.0
+
+
+def test_rotation_by_time_through_the_cli(tmp_path):
+    out = tmp_path / "rot.mcap"
+    r = epneu_run("--fast", "--duration", "3", "--output", str(out), "--set", "record.rotate_s=1")
+    assert r.returncode == 0, r.stderr
+    files = sorted(p.name for p in tmp_path.glob("rot*.mcap"))
+    assert files == ["rot.001.mcap", "rot.002.mcap", "rot.mcap"]
+    log = read_cycles(str(out))
+    assert len(log) == 3000 and len(log.files) == 3
+    t = log.column("t")
+    assert t[0] == 0.0 and abs(t[-1] - 2.999) < 1e-9
