@@ -49,6 +49,10 @@ class SimBackend(BenchBackend):
         except (KeyError, ValueError) as exc:
             raise HalConfigError(f"sim backend: {exc}") from None
         self.sensors_cfg = cfg["sensors"]
+        # a read after a stall (an overrun in realtime mode) integrates the gap in pieces of
+        # at most one loop period, so that the RK4 sub-step stays what sim.substeps promises
+        self._period = 1.0 / float(cfg.get("loop", {}).get("rate_hz", 1000.0))
+        self._max_gap = 1.5 * self._period
         self.faults = [dict(f, value=f["value"] if f["value"] is not None else _DEFAULT_VALUE.get(f["kind"]))
                        for f in cfg["sim"]["faults"]]
         self._stalled = set()
@@ -72,7 +76,11 @@ class SimBackend(BenchBackend):
     def read(self, now: float) -> Measurement:
         if not self.faults:  # hot path: no fault injection configured
             plant = self.plant
-            plant.advance(now - plant.t, self._u)
+            gap = now - plant.t
+            if gap > self._max_gap:
+                self._advance_long(gap, self._u)
+            else:
+                plant.advance(gap, self._u)
             seq = self._seq + 1
             m = self.sensors.sample(plant, seq)
             self._seq = seq
@@ -84,7 +92,11 @@ class SimBackend(BenchBackend):
         for f in self.faults:
             if f["kind"] == "valve_stuck" and self._active(f, plant.t):
                 u = f["value"]
-        plant.advance(now - plant.t, u)
+        gap = now - plant.t
+        if gap > self._max_gap:
+            self._advance_long(gap, u)
+        else:
+            plant.advance(gap, u)
         t = plant.t
         for i, f in enumerate(self.faults):
             if f["kind"] == "stall" and i not in self._stalled and self._active(f, t):
@@ -132,6 +144,16 @@ class SimBackend(BenchBackend):
         return {"samples": self.samples, "commands": self.commands, "end_stop_hit": self.plant.at_stop}
 
     # --- helpers ------------------------------------------------------------
+    def _advance_long(self, gap: float, u: float) -> None:
+        """Integrate a gap longer than 1.5 periods in equal pieces of at most one period."""
+        plant = self.plant
+        n = int(math.ceil(gap / self._period))
+        end = plant.t + gap
+        piece = gap / n
+        for _ in range(n - 1):
+            plant.advance(piece, u)
+        plant.advance(end - plant.t, u)
+
     @staticmethod
     def _active(f, t) -> bool:
         return f["start"] <= t + 1e-12 < f["start"] + f["duration"]
