@@ -41,10 +41,14 @@ non-finite command       safe state, fault                            ``bad_comm
 =======================  ==========================================  ====================
 
 The age of a sample is the wall clock now minus the frame's receive
-timestamp (kernel timestamp on SocketCAN); ``Measurement.t`` is ``now - age``
-on the loop's clock. Measurement.seq is the sensor frame's 8-bit rolling
-counter unwrapped (it advances by the counter difference, so lost samples
-show as a jump in ``seq``).
+timestamp (kernel timestamp on SocketCAN); staleness is judged on it.
+``Measurement.seq`` is the sensor frame's 8-bit rolling counter unwrapped (it
+advances by the counter difference, so lost samples show as a jump in
+``seq``). ``Measurement.t`` is the sample's time on the sensor node's clock,
+mapped onto the loop's: ``now - age`` at the first read, then one period
+(``1 / loop.rate_hz``) per ``seq`` -- exact sample spacing, so that rates
+computed from it do not pick up the host's scheduling jitter, in wall-clock
+and in lockstep runs alike.
 
 With ``interface: socketcan`` and ``kernel_filters`` (default), the kernel
 passes only the sensor ID and the two command IDs (a second node commanding
@@ -92,8 +96,9 @@ ERROR_CLASS_NAMES = {CAN_ERR_TX_TIMEOUT: "tx_timeout", CAN_ERR_LOSTARB: "lost_ar
 #: fault kinds in order of precedence when several happen in one drain
 _PRECEDENCE = ("bus_off", "can_error", "rx_error", "tx_error", "tx_queue_full", "bad_frames", "stale")
 
-#: frames drained per read() at most (a flood must not hold the loop)
-MAX_DRAIN = 256
+#: frames drained per read() at most: bounds one read under a flood (a 1 Mbit/s bus carries
+#: < 9000 frames/s), yet clears the backlog left by a slow start in one go
+MAX_DRAIN = 4096
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -151,6 +156,8 @@ class SocketCanBackend(BenchBackend):
         self.tx_timeout_s = float(c.get("tx_timeout_s", 0.0))
         self.bus_options = dict(c.get("bus_options", {}) or {})
         self.safe_voltage = float(cfg.get("safety", {}).get("safe_voltage", 0.0))
+        # the sensor node samples at the loop's rate (one frame per period)
+        self._sample_period = 1.0 / float(cfg.get("loop", {}).get("rate_hz", 1000.0))
         used = [self.id_cmd_p, self.id_cmd_n, self.id_sensors, self.id_status]
         if len(set(used)) != len(used):
             raise HalConfigError(f"can.ids: the four IDs must differ, got {[hex(i) for i in used]}")
@@ -189,11 +196,16 @@ class SocketCanBackend(BenchBackend):
         self._latest_data = b""
         self._latest_ts = 0.0           # wall-clock receive time of the newest sensor frame
         self._seq = 0                   # unwrapped sample sequence of the newest sample
+        self._t_anchor = None           # Measurement.t of the first sample read, on the loop's clock
+        self._seq_anchor = 0
         self._read_seq = 0              # seq last returned by read()
         self._read_counter = 0          # raw counter of the sample last returned by read()
+        self._answered = True           # a command was sent since the last read()
+        self._last_cmd = (self.safe_voltage, self.safe_voltage, 1)
         self._cmd_counter = 0
         self._cmd_counter_total = 0
         self._last_tx_error: Exception | None = None
+        self._sent_last: dict[int, bytes] = {}
         self._status_counter = 0
         self._next_status = 0.0
         self._tx_streak = 0
@@ -207,7 +219,7 @@ class SocketCanBackend(BenchBackend):
             "bad_length", "counter_jumps", "lost_samples", "duplicate_samples", "error_frames",
             "bus_off", "rx_errors", "tx_frames", "tx_failures", "tx_queue_full", "tx_errors",
             "tx_streak_max", "status_frames", "stale_reads", "drain_limit_hits", "bad_commands",
-            "faults"), 0)
+            "unanswered_samples", "faults"), 0)
         self._stats["max_age_ms"] = 0.0
 
     def stats(self) -> dict:
@@ -323,8 +335,10 @@ class SocketCanBackend(BenchBackend):
             return False
         aid = msg.arbitration_id
         if aid != self.id_sensors or msg.is_extended_id or msg.is_remote_frame:
-            if not msg.is_rx:
-                st["own_frames"] += 1
+            # (python-can's is_rx is False for every frame sent on this host, not only ours:
+            # on vcan that is all of them, so own frames are told by their content)
+            if aid in self._own_ids and not msg.is_extended_id and self._sent_last.get(aid) == msg.data:
+                st["own_frames"] += 1       # own frame looped back (udp_multicast always does)
             elif aid in self._own_ids and not msg.is_extended_id:
                 st["command_conflicts"] += 1
                 st["foreign_ids"] += 1
@@ -396,6 +410,11 @@ class SocketCanBackend(BenchBackend):
             raise HalOperationError("backend is not open", kind="hal_operation")
         if self._seq > self._read_seq or self._pending is not None:
             return True
+        if not self._answered:
+            # The sample last read has had no command yet (the loop reads once when arming):
+            # answer it with the last command, so that a node in lockstep sends the next one.
+            self._stats["unanswered_samples"] += 1
+            self._send_commands(*self._last_cmd)
         deadline = time.monotonic() + max(0.0, timeout)
         while True:
             msg = self._recv(max(0.0, deadline - time.monotonic()))
@@ -426,9 +445,14 @@ class SocketCanBackend(BenchBackend):
         if age * 1e3 > self._stats["max_age_ms"]:
             self._stats["max_age_ms"] = age * 1e3
         position, p_P, p_N, counter = self._latest
+        if self._t_anchor is None:
+            self._t_anchor = now - age
+            self._seq_anchor = self._seq
+        t = self._t_anchor + (self._seq - self._seq_anchor) * self._sample_period
         self._read_seq = self._seq
         self._read_counter = counter
-        return Measurement(t=now - age, seq=self._seq, position=position, p_P=float(p_P), p_N=float(p_N))
+        self._answered = False
+        return Measurement(t=t, seq=self._seq, position=position, p_P=float(p_P), p_N=float(p_N))
 
     # --- transmit -------------------------------------------------------------------
     def _send(self, arbitration_id: int, data: bytes) -> int:
@@ -445,6 +469,7 @@ class SocketCanBackend(BenchBackend):
             self._last_tx_error = exc
             return 2
         self._stats["tx_frames"] += 1
+        self._sent_last[arbitration_id] = data
         return 0
 
     def _send_commands(self, u_P: float, u_N: float, safe: int) -> None:
@@ -459,6 +484,8 @@ class SocketCanBackend(BenchBackend):
             if not safe:
                 self.safe_state()
             raise HalOperationError(f"non-finite command u_P={u_P!r}, u_N={u_N!r}", kind="bad_command") from None
+        self._answered = True
+        self._last_cmd = (u_P, u_N, safe)
         r = self._send(self.id_cmd_p, d_p) | self._send(self.id_cmd_n, d_n)
         if r == 0:
             self._tx_streak = 0
@@ -485,14 +512,27 @@ class SocketCanBackend(BenchBackend):
         self._next_status = mono + self.status_period_s
 
     def write(self, u_P: float, u_N: float, now: float) -> None:
+        """Send the command pair (and the heartbeat when due).
+
+        After :meth:`safe_state`, commands equal to the safe value keep the safe flag
+        (the loop holds the safe value after a fault); the first other command
+        leaves the safe state (status RUNNING).
+        """
         if self.bus is None:
             raise HalOperationError("backend is not open", kind="hal_operation")
         self._cmd_counter_total += 1
-        self._send_commands(u_P, u_N, 1 if self._safe else 0)
-        if self.status_period_s > 0:
-            mono = time.monotonic()
-            if mono >= self._next_status:
-                self._send_status(mono)
+        mono = time.monotonic()
+        safe = 0
+        if self._safe:
+            if u_P == self.safe_voltage and u_N == self.safe_voltage:
+                safe = 1
+            else:
+                self._safe = False
+                self._state = can_codec.STATE_RUNNING
+                self._next_status = mono  # state change: heartbeat now
+        self._send_commands(u_P, u_N, safe)
+        if self.status_period_s > 0 and mono >= self._next_status:
+            self._send_status(mono)
         self._raise_pending()
 
 

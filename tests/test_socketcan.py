@@ -209,6 +209,25 @@ def test_foreign_ids_are_ignored_and_counted(rig):
     assert st["faults"] == 0 and st["bad_length"] == 0
 
 
+def test_own_frames_looped_back_are_not_conflicts():
+    """receive_own_messages (and udp_multicast, which always loops back): own frames are told apart."""
+    cfg = make_cfg(open_timeout_s=0.0, receive_own_messages=True, status_period_s=0.0)
+    peer = Peer(cfg)
+    be = SocketCanBackend(cfg)
+    be.open()
+    try:
+        peer.sensor()
+        be.wait_for_sample(1.0)
+        be.read(0.0)
+        be.write(1.0, -1.0, 0.0)
+        be.read(0.001)
+        st = be.stats()
+        assert st["own_frames"] >= 2 and st["command_conflicts"] == 0 and st["foreign_ids"] == 0
+    finally:
+        be.close()
+        peer.close()
+
+
 # --- bad frames -------------------------------------------------------------------------------
 def test_wrong_length_counted_then_fault_above_rate(rig):
     be, peer = rig(max_bad_frames_per_s=10.0)
@@ -239,8 +258,9 @@ def test_counter_jumps_counted_then_fault_above_rate(rig):
     assert ei.value.kind == "bad_frames" and "jumped" in str(ei.value)
 
 
-def test_counter_wraps_without_counting(rig):
+def test_counter_wraps_without_counting(rig, monkeypatch):
     be, peer = rig()
+    monkeypatch.setattr("hal.socketcan.MAX_DRAIN", 256)
     for i in range(600):
         peer.sensor()
         if i % 100 == 99:
@@ -286,7 +306,9 @@ def test_stale_from_frame_timestamps(rig):
     assert be.stats()["stale_reads"] == 1
     peer.sensor()
     m = be.read(0.09)                   # recovers with a fresh frame
-    assert 0.09 - 0.05 < m.t <= 0.09
+    assert m.seq == 3
+    # Measurement.t: the first read's now - age, then one period per sample
+    assert m.t == pytest.approx(be._t_anchor + 2 * 1e-3)
 
 
 # --- transmit failures ----------------------------------------------------------------------------
@@ -372,9 +394,23 @@ def test_bus_off_faults_and_safe_state_reports_it(rig):
     st = [STATUS.decode_dict(f.data) for f in frames if f.arbitration_id == be.id_status]
     assert p[-1][0] == 0.0 and p[-1][3] == 1
     assert st[-1]["state"] == can_codec.STATE_FAULTED and st[-1]["fault"] == can_codec.FAULT_CODES["bus_off"]
-    be.write(0.0, 0.0, 0.01)            # later commands keep the safe flag
+    be.write(0.0, 0.0, 0.01)            # the loop holds the safe value: the flag stays
     p = [CMD_P.decode(f.data) for f in peer.received() if f.arbitration_id == be.id_cmd_p]
     assert p[-1][3] == 1
+
+
+def test_safe_state_then_commands_leave_it(rig):
+    """The loop calls safe_state() when arming; the first real command leaves the safe state."""
+    be, peer = rig(status_period_s=10.0)
+    be.safe_state()
+    peer.received()
+    be.write(0.0, 0.0, 0.0)
+    be.write(1.5, -1.5, 0.001)
+    frames = peer.received()
+    p = [CMD_P.decode(f.data) for f in frames if f.arbitration_id == be.id_cmd_p]
+    st = [STATUS.decode_dict(f.data) for f in frames if f.arbitration_id == be.id_status]
+    assert [x[3] for x in p] == [1, 0]
+    assert st and st[-1]["state"] == can_codec.STATE_RUNNING   # sent at once on the change
 
 
 def test_error_frame_faults(rig):
@@ -465,7 +501,8 @@ def test_lockstep_with_emulator(plant):
     th.start()
     be = SocketCanBackend(cfg)
     be.open()
-    seqs = []
+    be.safe_state()       # as the loop arms: safe state, one read, then cycles on samples
+    seqs = [be.read(0.0).seq]
     try:
         while be.wait_for_sample(0.5):
             m = be.read(len(seqs) * 1e-3)

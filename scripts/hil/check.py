@@ -1,0 +1,197 @@
+#!/usr/bin/env python3
+"""Check a HIL run's results (the folder scripts/hil/inner filled) and print its figures.
+
+Checks the daemon's summary (cycles, no faults, tracking within bounds, backend counters
+for the injected frames), the MCAP file (readable, one message per cycle), and the wire:
+every frame candump saw is decoded with cantools against the DBC, independently of the
+daemon's own codec -- command pairs consistent (u_N = -u_P, |u| <= 10 V), status frames
+valid, and the command voltages on the wire equal the u_P the daemon recorded.
+
+    scripts/hil/check.py OUT [--duration S] [--max-sigma-after-tf M] [--json]
+Exit 0 if every check passed; writes OUT/hil-result.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, ROOT)
+
+
+def parse_candump(path):
+    """``(ts) iface ID#DATA`` lines -> list of (ts, id, extended, remote, data bytes)."""
+    frames = []
+    with open(path, encoding="ascii", errors="replace") as fh:
+        for line in fh:
+            parts = line.split()
+            if len(parts) != 3 or "#" not in parts[2]:
+                continue
+            ident, _, data = parts[2].partition("#")
+            ts = float(parts[0].strip("()"))
+            remote = data.startswith("R")
+            frames.append((ts, int(ident, 16), len(ident) == 8, remote,
+                           b"" if remote else bytes.fromhex(data)))
+    return frames
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("out")
+    ap.add_argument("--duration", type=float, default=float(os.environ.get("HIL_DURATION", 4)))
+    ap.add_argument("--max-sigma-at-tf", type=float, default=1.0e-3, help="m")
+    ap.add_argument("--max-sigma-after-tf", type=float, default=2.0e-3, help="m")
+    ap.add_argument("--dbc", default=os.path.join(ROOT, "configs", "epneu.dbc"))
+    args = ap.parse_args(argv)
+    out = args.out
+
+    import cantools
+    import yaml
+
+    checks: list[tuple[str, bool, str]] = []
+
+    def check(name, ok, detail=""):
+        checks.append((name, bool(ok), str(detail)))
+
+    result: dict = {"out": out}
+    bench = yaml.safe_load(open(os.path.join(ROOT, "configs", "bench.yaml"), encoding="utf-8"))
+    ids = bench["can"]["ids"]
+    rate = float(bench["loop"]["rate_hz"])
+    expected_cycles = int(round(args.duration * rate))
+
+    # --- the daemon's summary ------------------------------------------------------
+    try:
+        summary = json.load(open(os.path.join(out, "summary.json"), encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        check("summary.json readable", False, exc)
+        summary = None
+    rc = open(os.path.join(out, "inner.rc")).read().strip() if os.path.exists(os.path.join(out, "inner.rc")) else "?"
+    check("epneu-run exit code 0", rc == "0", f"exit {rc}")
+    cycles = None
+    if summary is not None:
+        t, tr, be = summary["timing"], summary["tracking"], summary.get("backend", {})
+        cycles = t["cycles"]
+        result["daemon"] = {"cycles": cycles, "trigger": t.get("trigger"), "wall_s": t.get("wall_s"),
+                            "realtime_factor": t.get("realtime_factor"), "faults": summary["faults"],
+                            "sigma_at_tf_mm": None if tr["sigma_at_tf"] is None else tr["sigma_at_tf"] * 1e3,
+                            "max_abs_sigma_after_tf_mm": None if tr["max_abs_sigma_after_tf"] is None
+                            else tr["max_abs_sigma_after_tf"] * 1e3,
+                            "compute_us": t.get("compute_us"), "record_messages": summary["record"].get("messages"),
+                            "backend": be}
+        check("cycles", cycles == expected_cycles, f"{cycles} of {expected_cycles}")
+        check("no faults", not summary["faults"], summary["faults"])
+        s_tf = tr["sigma_at_tf"]
+        check("tracking |sigma(tF)|", s_tf is not None and abs(s_tf) <= args.max_sigma_at_tf,
+              f"{s_tf!r} m (bound {args.max_sigma_at_tf} m)")
+        s_after = tr["max_abs_sigma_after_tf"]
+        check("tracking sup |sigma| after tF", s_after is not None and s_after <= args.max_sigma_after_tf,
+              f"{s_after!r} m (bound {args.max_sigma_after_tf} m)")
+        check("record messages = cycles", summary["record"].get("messages") == cycles,
+              summary["record"].get("messages"))
+        check("malformed frame counted (bad_length 1)", be.get("bad_length") == 1, be.get("bad_length"))
+        # The kernel filter (can.kernel_filters, default on with socketcan) passes the sensor ID in
+        # standard format only; of the injected frames only the remote frame on 0x201 reaches the
+        # daemon, where it is ignored and counted. Without the filter all three would be counted.
+        filtered = bench["can"].get("kernel_filters", True)
+        want = 1 if filtered else 3
+        check(f"foreign frames ignored and counted (foreign_ids = {want})", be.get("foreign_ids") == want,
+              be.get("foreign_ids"))
+        for k in ("error_frames", "tx_failures", "counter_jumps", "rx_errors"):
+            check(f"backend {k} = 0", be.get(k) == 0, be.get(k))
+
+    # --- the MCAP file ------------------------------------------------------------------
+    mcap_path = os.path.join(out, "hil.mcap")
+    try:
+        from mcap.reader import make_reader
+
+        from epneu_rt.fields import CYCLE_TOPIC
+        from epneu_rt.recording import read_cycles
+
+        with open(mcap_path, "rb") as fh:
+            n = sum(1 for _s, ch, _m in make_reader(fh).iter_messages() if ch.topic == CYCLE_TOPIC)
+        log = read_cycles(mcap_path)
+        u_P_rec = [float(x) for x in log.column("u_P")]
+        check("MCAP readable, one cycle message per cycle", n == cycles and len(log) == n and not log.truncated,
+              f"{n} messages, truncated={log.truncated}")
+        result["mcap"] = {"path": mcap_path, "size_bytes": os.path.getsize(mcap_path), "cycle_messages": n}
+    except Exception as exc:  # noqa: BLE001 - report, do not crash the checker
+        check("MCAP readable", False, f"{type(exc).__name__}: {exc}")
+        u_P_rec = None
+
+    # --- the wire, decoded by cantools ---------------------------------------------------
+    db = cantools.database.load_file(args.dbc)
+    frames = parse_candump(os.path.join(out, "candump.log"))
+    by_id: dict[int, int] = {}
+    decoded = {ids["command_p"]: [], ids["command_n"]: [], ids["sensors"]: [], ids["status"]: []}
+    undecodable = []
+    for ts, fid, ext, rtr, data in frames:
+        by_id[fid] = by_id.get(fid, 0) + 1
+        if ext or rtr or fid not in decoded:
+            continue
+        try:
+            decoded[fid].append(db.decode_message(fid, data, decode_choices=True))
+        except Exception as exc:  # noqa: BLE001
+            undecodable.append((hex(fid), data.hex(), str(exc)))
+    cmd_p, cmd_n = decoded[ids["command_p"]], decoded[ids["command_n"]]
+    status, sensors = decoded[ids["status"]], decoded[ids["sensors"]]
+    result["wire"] = {"frames": len(frames), "by_id": {f"{k:#x}": v for k, v in sorted(by_id.items())},
+                      "undecodable": undecodable}
+    check("candump saw the daemon's frames", len(cmd_p) >= (cycles or 1) and len(cmd_n) == len(cmd_p) and status,
+          f"{len(cmd_p)} P, {len(cmd_n)} N, {len(status)} status, {len(sensors)} sensor")
+    check("only the injected malformed frame is undecodable",
+          len(undecodable) == 1 and undecodable[0][1] == "0102", undecodable)
+    injected = {(0x201, False, False, b"\x01\x02"), (0x123, False, False, bytes.fromhex("DEADBEEF")),
+                (0x201, True, False, bytes.fromhex("0011223344556677")), (0x201, False, True, b"")}
+    seen = {(f[1], f[2], f[3], f[4]) for f in frames}
+    check("injected frames on the wire", injected <= seen, sorted(injected - seen))
+    pairs = list(zip(cmd_p, cmd_n))
+    bad_pairs = [(p, n) for p, n in pairs if p["counter"] != n["counter"] or abs(p["voltage"] + n["voltage"]) > 1e-9
+                 or p["sample_counter"] != n["sample_counter"]]
+    check("command pairs: u_N = -u_P, same counters", not bad_pairs, bad_pairs[:3])
+    check("|u| <= 10 V on the wire", all(abs(p["voltage"]) <= 10.0 for p in cmd_p))
+    jumps = sum(1 for a, b in zip(cmd_p, cmd_p[1:]) if (b["counter"] - a["counter"]) % 256 != 1)
+    check("command counter +1 per frame", jumps == 0, f"{jumps} jumps")
+    states = sorted({str(s["state"]) for s in status})
+    faults = sorted({str(s["fault"]) for s in status})
+    check("status frames: states INIT/RUNNING/SAFE, fault NONE",
+          set(states) <= {"INIT", "RUNNING", "SAFE"} and "RUNNING" in states and faults == ["NONE"],
+          f"states {states}, faults {faults}")
+    if u_P_rec is not None:
+        wire_u = [round(p["voltage"], 3) for p in cmd_p if not p["safe"]]
+        rec_u = [round(u, 3) for u in u_P_rec]
+        # the recorded command of every cycle is on the wire, in order
+        it = iter(wire_u)
+        matched = sum(1 for u in rec_u if any(abs(u - w) <= 0.0011 for w in it))
+        check("wire voltages = recorded u_P (cantools vs MCAP)", matched == len(rec_u) and len(rec_u) > 0,
+              f"{matched} of {len(rec_u)} recorded cycles found in order among {len(wire_u)} wire commands")
+        result["wire"]["max_abs_u_V"] = max((abs(u) for u in wire_u), default=None)
+    # --- the emulator -----------------------------------------------------------------------
+    try:
+        emu = json.load(open(os.path.join(out, "emulator.json"), encoding="utf-8"))
+        result["emulator"] = {k: emu.get(k) for k in ("mode", "samples", "command_pairs", "resends", "out_of_step",
+                                                       "bad_commands", "foreign_frames", "status_frames",
+                                                       "plant_time", "last_status")}
+        check("emulator: no bad command frames", emu.get("bad_commands") == 0, emu.get("bad_commands"))
+    except (OSError, ValueError) as exc:
+        check("emulator stats", False, exc)
+
+    result["checks"] = [{"check": n, "ok": ok, "detail": d} for n, ok, d in checks]
+    result["passed"] = all(ok for _n, ok, _d in checks)
+    with open(os.path.join(out, "hil-result.json"), "w", encoding="utf-8") as fh:
+        json.dump(result, fh, indent=1, default=str)
+        fh.write("\n")
+    for n, ok, d in checks:
+        print(f"  [{'ok' if ok else 'FAIL'}] {n}" + (f": {d}" if d else ""))
+    d = result.get("daemon", {})
+    if d:
+        print(f"  figures: {d['cycles']} cycles ({d['trigger']}), wall {d['wall_s']:.1f} s, "
+              f"|sigma(tF)| = {d['sigma_at_tf_mm']} mm, sup after tF = {d['max_abs_sigma_after_tf_mm']} mm, "
+              f"wire frames {result['wire']['frames']} {result['wire']['by_id']}")
+    print(f"hil: {'PASSED' if result['passed'] else 'FAILED'} ({sum(ok for _n, ok, _d in checks)}/{len(checks)} checks)")
+    return 0 if result["passed"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
