@@ -56,8 +56,9 @@ class BenchEmulator:
 
     def __init__(self, cfg: dict, *, lockstep: bool = False, rate_hz: float | None = None,
                  resend_s: float = 0.02, plant=None, interface: str | None = None,
-                 channel: str | None = None):
+                 channel: str | None = None, bus_options: dict | None = None):
         c = cfg["can"]
+        self.bus_options = dict(c.get("bus_options", {}) or {}) if bus_options is None else dict(bus_options)
         self.interface = interface or c["interface"]
         self.channel = channel or c["channel"]
         self.id_cmd_p, self.id_cmd_n = c["ids"]["command_p"], c["ids"]["command_n"]
@@ -90,7 +91,8 @@ class BenchEmulator:
 
     # --- bus ---------------------------------------------------------------------
     def open(self) -> None:
-        self.bus = can.Bus(interface=self.interface, channel=self.channel, receive_own_messages=False)
+        self.bus = can.Bus(interface=self.interface, channel=self.channel, receive_own_messages=False,
+                           **self.bus_options)
         self.plant.open()
         self.k = 0
         self.t = 0.0
@@ -240,7 +242,9 @@ class BenchEmulator:
                     self.stats["command_pairs"] += 1
                     u_P, u_N = pair
                 else:
-                    self.stats["late_commands"] += self.first_command_wall is not None
+                    # late: a period without a fresh pair while the daemon is sending
+                    if self.last_command_wall is not None and time.monotonic() - self.last_command_wall < 10 * self.dt:
+                        self.stats["late_commands"] += 1
                     p, n = self._got.get(self.id_cmd_p), self._got.get(self.id_cmd_n)
                     u_P = p[0] if p else self.u[0]
                     u_N = n[0] if n else self.u[1]
@@ -284,6 +288,8 @@ def main(argv=None) -> int:
     ap.add_argument("--resend", type=float, default=0.02, help="lockstep retransmit period, s")
     ap.add_argument("--interface", help="python-can interface (default can.interface)")
     ap.add_argument("--channel", help="channel (default can.channel)")
+    ap.add_argument("--bus-option", action="append", default=[], metavar="KEY=VALUE",
+                    help="extra keyword argument for can.Bus (value parsed as YAML), e.g. port=43114")
     ap.add_argument("--stats", help="write the final stats as JSON here")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
@@ -297,8 +303,14 @@ def main(argv=None) -> int:
     stopping = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stopping.append(1))
+    import yaml
+
+    opts = dict(cfg["can"].get("bus_options", {}) or {})
+    for item in args.bus_option:
+        key, _, value = item.partition("=")
+        opts[key.strip()] = yaml.safe_load(value)
     emu = BenchEmulator(cfg, lockstep=args.lockstep, rate_hz=args.rate, resend_s=args.resend,
-                        interface=args.interface, channel=args.channel)
+                        interface=args.interface, channel=args.channel, bus_options=opts)
     try:
         emu.open()
     except (can.CanError, OSError, ValueError) as exc:

@@ -547,3 +547,74 @@ def test_free_running_emulator_and_timer_reads():
         emu.close()
     assert last > 100 and be.stats()["faults"] == 0
     assert emu.summary()["command_pairs"] > 50
+
+
+def _cli_cfg(can_section, trigger, duration=2.5):
+    return config.build({"hal": {"backend": "socketcan"}, "can": can_section,
+                         "loop": {"trigger": trigger, "duration": duration, "priority": 0, "lock_memory": False,
+                                  "overrun_policy": "count"},
+                         "record": {"enabled": False}})
+
+
+def _check_run(rc, path, lost_ok=0):
+    import json
+    s = json.loads(path.read_text())
+    assert rc == 0 and s["faults"] == []
+    assert s["timing"]["cycles"] + s["timing"]["overruns"] >= 2495   # the timer skips overrun cycles
+    assert s["tracking"]["max_abs_sigma_after_tf"] < 2e-3
+    be = s["backend"]
+    assert be["counter_jumps"] <= lost_ok and be["bad_length"] == 0 and be["tx_failures"] == 0
+    return s
+
+
+def test_epneu_run_lockstep_over_the_virtual_bus(tmp_path):
+    """The whole daemon (cli.run: arm, loop, supervisor, summary) on this backend, one cycle per
+    sensor frame, against the emulator in lockstep (same process, python-can's virtual bus)."""
+    from epneu_rt import cli
+
+    base = make_cfg()["can"]
+    cfg = _cli_cfg({k: base[k] for k in ("interface", "channel")} | {"stale_after_s": 0.5}, "sensor_frame")
+    emu = BenchEmulator(cfg, lockstep=True)
+    emu.open()
+    stop = []
+    th = threading.Thread(target=emu.run, kwargs={"stop": lambda: bool(stop)}, daemon=True)
+    th.start()
+    try:
+        rc = cli.run(cfg, str(tmp_path / "summary.json"))
+    finally:
+        stop.append(1)
+        th.join(5)
+        emu.close()
+    _check_run(rc, tmp_path / "summary.json")
+
+
+def test_epneu_run_timer_against_free_running_emulator_process(tmp_path):
+    """The bench's configuration (timer trigger) against the emulator free-running at 1 kHz in
+    another process, over python-can's udp_multicast bus (a private port: no cross-talk)."""
+    import random
+    import subprocess
+    import sys
+
+    from epneu_rt import cli
+
+    port = random.randint(20000, 60000)
+    group = "239.74.163.%d" % random.randint(10, 250)
+    try:
+        probe = can.Bus(interface="udp_multicast", channel=group, port=port)
+        probe.shutdown()
+    except Exception as exc:  # noqa: BLE001
+        pytest.skip(f"udp_multicast unavailable here: {exc}")
+    cfg = _cli_cfg({"interface": "udp_multicast", "channel": group, "stale_after_s": 0.2}, "timer")
+    cfg["can"]["bus_options"] = {"port": port}
+    cfg["can"]["open_timeout_s"] = 20.0
+    emu = subprocess.Popen([sys.executable, "-m", "epneu_rt.emulator", "--set", "can.interface=udp_multicast",
+                            "--set", f"can.channel={group}", "--bus-option", f"port={port}", "--idle-exit", "2",
+                            "--stats", str(tmp_path / "emu.json")],
+                           cwd=os.path.join(os.path.dirname(__file__), ".."), stderr=subprocess.PIPE, text=True)
+    try:
+        rc = cli.run(cfg, str(tmp_path / "summary.json"))
+    finally:
+        emu.terminate()
+        err = emu.communicate(timeout=20)[1]
+    s = _check_run(rc, tmp_path / "summary.json", lost_ok=10)   # UDP may drop a datagram under load
+    assert s["backend"]["own_frames"] > 0 and s["backend"]["command_conflicts"] == 0, err
