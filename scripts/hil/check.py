@@ -122,7 +122,11 @@ def main(argv=None) -> int:
 
     # --- the wire, decoded by cantools ---------------------------------------------------
     db = cantools.database.load_file(args.dbc)
-    frames = parse_candump(os.path.join(out, "candump.log"))
+    try:
+        frames = parse_candump(os.path.join(out, "candump.log"))
+    except OSError as exc:
+        check("candump.log readable", False, exc)
+        frames = []
     by_id: dict[int, int] = {}
     decoded = {ids["command_p"]: [], ids["command_n"]: [], ids["sensors"]: [], ids["status"]: []}
     undecodable = []
