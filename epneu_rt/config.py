@@ -458,13 +458,17 @@ def _check_tree(value: Any, spec: Any, key: str, partial: bool) -> Any:
     return out
 
 
+PROJECT_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
 def resolve_path(cfg: dict, path: str) -> str:
-    """A path from the configuration, relative to the config file's folder, else the cwd."""
+    """A file named in the configuration: absolute; else the first that exists of next to the
+    config file, the working directory, the project root; else ``path`` unchanged."""
     if os.path.isabs(path):
         return path
-    cand = os.path.join(cfg.get("_base_dir", os.getcwd()), path)
-    if os.path.exists(cand) or not os.path.exists(path):
-        return cand if os.path.exists(cand) else path
+    for base in (cfg.get("_base_dir"), os.getcwd(), PROJECT_ROOT):
+        if base and os.path.exists(os.path.join(base, path)):
+            return os.path.join(base, path)
     return path
 
 
