@@ -22,6 +22,10 @@ Two modes:
   ``duplicate_samples``, not as faults), which also covers a daemon that
   starts after the emulator.
 
+``--delay N`` adds a transport delay of N periods between a command's arrival
+and the valves acting on it (lockstep or free-running), to measure how much
+sensor-to-actuation delay the controller tolerates.
+
 Limits: one bus, one plant; ``dropout`` faults of the sim leave a gap in the
 counter (the node stays silent), in lockstep the plant then runs on without
 waiting; status frames from the daemon are only counted and remembered.
@@ -56,8 +60,10 @@ class BenchEmulator:
 
     def __init__(self, cfg: dict, *, lockstep: bool = False, rate_hz: float | None = None,
                  resend_s: float = 0.02, plant=None, interface: str | None = None,
-                 channel: str | None = None, bus_options: dict | None = None):
+                 channel: str | None = None, bus_options: dict | None = None, delay: int = 0):
         c = cfg["can"]
+        self.delay = int(delay)
+        self._delayed = [(0.0, 0.0)] * self.delay
         self.bus_options = dict(c.get("bus_options", {}) or {}) if bus_options is None else dict(bus_options)
         self.interface = interface or c["interface"]
         self.channel = channel or c["channel"]
@@ -178,7 +184,13 @@ class BenchEmulator:
         return p[0], n[0]
 
     def advance(self, u_P: float, u_N: float) -> None:
-        """Apply (u_P, u_N) from sample k on, step the plant one period, take sample k+1."""
+        """Apply (u_P, u_N) from sample k on, step the plant one period, take sample k+1.
+
+        With ``delay`` > 0 the valves act on the command received ``delay`` periods earlier
+        (a transport delay, to measure the controller's margin)."""
+        if self.delay:
+            self._delayed.append((u_P, u_N))
+            u_P, u_N = self._delayed.pop(0)
         self.plant.write(u_P, u_N, self.t)
         self.u = [u_P, u_N]
         self.k += 1
@@ -286,6 +298,8 @@ def main(argv=None) -> int:
                     help="exit after this many s without commands once commands came (0 = never)")
     ap.add_argument("--rate", type=float, default=None, help="sample rate, Hz (default loop.rate_hz)")
     ap.add_argument("--resend", type=float, default=0.02, help="lockstep retransmit period, s")
+    ap.add_argument("--delay", type=int, default=0,
+                    help="transport delay: the valves act on the command of N periods earlier")
     ap.add_argument("--interface", help="python-can interface (default can.interface)")
     ap.add_argument("--channel", help="channel (default can.channel)")
     ap.add_argument("--bus-option", action="append", default=[], metavar="KEY=VALUE",
@@ -310,7 +324,8 @@ def main(argv=None) -> int:
         key, _, value = item.partition("=")
         opts[key.strip()] = yaml.safe_load(value)
     emu = BenchEmulator(cfg, lockstep=args.lockstep, rate_hz=args.rate, resend_s=args.resend,
-                        interface=args.interface, channel=args.channel, bus_options=opts)
+                        interface=args.interface, channel=args.channel, bus_options=opts,
+                        delay=args.delay)
     try:
         emu.open()
     except (can.CanError, OSError, ValueError) as exc:

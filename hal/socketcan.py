@@ -205,7 +205,7 @@ class SocketCanBackend(BenchBackend):
         self._cmd_counter = 0
         self._cmd_counter_total = 0
         self._last_tx_error: Exception | None = None
-        self._sent_last: dict[int, bytes] = {}
+        self._sent_last: dict[int, collections.deque] = {}   # last payloads sent per ID
         self._status_counter = 0
         self._next_status = 0.0
         self._tx_streak = 0
@@ -337,7 +337,8 @@ class SocketCanBackend(BenchBackend):
         if aid != self.id_sensors or msg.is_extended_id or msg.is_remote_frame:
             # (python-can's is_rx is False for every frame sent on this host, not only ours:
             # on vcan that is all of them, so own frames are told by their content)
-            if aid in self._own_ids and not msg.is_extended_id and self._sent_last.get(aid) == msg.data:
+            recent = self._sent_last.get(aid)
+            if recent is not None and not msg.is_extended_id and bytes(msg.data) in recent:
                 st["own_frames"] += 1       # own frame looped back (udp_multicast always does)
             elif aid in self._own_ids and not msg.is_extended_id:
                 st["command_conflicts"] += 1
@@ -469,7 +470,10 @@ class SocketCanBackend(BenchBackend):
             self._last_tx_error = exc
             return 2
         self._stats["tx_frames"] += 1
-        self._sent_last[arbitration_id] = data
+        recent = self._sent_last.get(arbitration_id)
+        if recent is None:
+            recent = self._sent_last[arbitration_id] = collections.deque(maxlen=16)
+        recent.append(data)
         return 0
 
     def _send_commands(self, u_P: float, u_N: float, safe: int) -> None:
