@@ -24,9 +24,8 @@ transmit queue full      frame dropped, counted; fault when           ``tx_queue
 other transmit error     counted, fault at once                       ``tx_error``
 bus-off error frame      counted, fault at once                       ``bus_off``
 other error frame        counted, fault at once                       ``can_error``
-foreign ID / RTR /       ignored, counted (``foreign_ids``)           none
-extended / error-free
-  frames not ours
+foreign frame (other ID, ignored, counted (``foreign_ids``; own      none
+  extended or remote)    frames looped back: ``own_frames``)
 wrong length (sensors)   dropped, counted (``bad_length``)            ``bad_frames`` above
 counter jump / changed   sample used, counted (``counter_jumps``)     ``can.max_bad_frames_per_s``
   repeat                                                              over ``bad_frames_window_s``
