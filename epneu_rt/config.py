@@ -115,7 +115,13 @@ DEFAULTS: dict[str, Any] = {
         "stale_after_s": 0.005,
         "max_tx_failures": 5,
         "max_bad_frames_per_s": 10.0,
+        "bad_frames_window_s": 1.0,  # window over which the bad-frame rate is measured
         "receive_own_messages": False,
+        "open_timeout_s": 1.0,       # open() waits this long for the first sensor frame
+        "status_period_s": 0.01,     # heartbeat (EPNEU_STATUS) period; 0 = off
+        "kernel_filters": True,      # let the kernel drop IDs we do not use
+        "tx_timeout_s": 0.0,         # send() timeout; 0 = never block the loop
+        "bus_options": {},           # extra keyword arguments for can.Bus (interface-specific)
     },
     "safety": {
         "stroke_limit": 0.072,
@@ -231,6 +237,20 @@ class Kinded(_S):
         return out
 
 
+class Mapping(_S):
+    """A free-form mapping of names to scalars (passed through to a library)."""
+
+    def check(self, v, key):
+        if v is None:
+            return {}
+        if not isinstance(v, dict):
+            raise ConfigError(key, f"expected a mapping, got {_show(v)}")
+        for k, x in v.items():
+            if not isinstance(k, str) or isinstance(x, (dict, list)):
+                raise ConfigError(f"{key}.{k}", f"expected a scalar value, got {_show(x)}")
+        return dict(v)
+
+
 class ListOf(_S):
     def __init__(self, item: _S):
         self.item = item
@@ -311,7 +331,9 @@ SPEC: dict[str, Any] = {
         "interface": Str(), "channel": Str(), "dbc": Str(), "bitrate": Num(lo=1, integer=True),
         "ids": {k: Num(lo=0, hi=0x7FF, integer=True) for k in ("command_p", "command_n", "sensors", "status")},
         "stale_after_s": Num(**_POS), "max_tx_failures": Num(lo=1, integer=True),
-        "max_bad_frames_per_s": Num(lo=0.0), "receive_own_messages": Bool(),
+        "max_bad_frames_per_s": Num(lo=0.0), "bad_frames_window_s": Num(**_POS),
+        "receive_own_messages": Bool(), "open_timeout_s": Num(lo=0.0), "status_period_s": Num(lo=0.0),
+        "kernel_filters": Bool(), "tx_timeout_s": Num(lo=0.0), "bus_options": Mapping(),
     },
     "safety": {
         "stroke_limit": Num(**_POS), "stroke_margin": Num(lo=0.0), "v_max": Num(**_POS),
