@@ -59,6 +59,7 @@ DEFAULTS: dict[str, Any] = {
         "mode": "realtime",          # realtime | fast
         "duration": 10.0,            # s; 0 = until signalled
         "trigger": "timer",          # timer | sensor_frame
+        "trigger_timeout_s": 0.1,    # sensor_frame: no frame for this long -> sensor_stale fault
         "overrun_policy": "fault",   # fault | count (count only: never latch on overruns)
         "overrun_fault_streak": 10,  # consecutive overruns that fault under policy "fault"
         "priority": 80,              # SCHED_FIFO priority when permitted; 0 = do not ask
@@ -298,6 +299,7 @@ SPEC: dict[str, Any] = {
     "loop": {
         "rate_hz": Num(lo=1.0, hi=20000.0), "mode": Choice("realtime", "fast"),
         "duration": Num(lo=0.0), "trigger": Choice("timer", "sensor_frame"),
+        "trigger_timeout_s": Num(**_POS),
         "overrun_policy": Choice("count", "fault"), "overrun_fault_streak": Num(lo=1, integer=True),
         "priority": Num(lo=0, hi=99, integer=True), "cpu": Num(lo=0, integer=True, nullable=True),
         "lock_memory": Bool(), "busy_wait_us": Num(lo=0.0, hi=1000.0),

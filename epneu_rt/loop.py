@@ -255,7 +255,7 @@ class Runtime:
         period = self.period
         perf = time.perf_counter
         k = 0
-        timeout = max(0.1, 20 * period)
+        timeout = self.cfg["loop"]["trigger_timeout_s"]
         while not self._stop and (n_max is None or k < n_max):
             try:
                 got = self.hal.wait_for_sample(timeout)
