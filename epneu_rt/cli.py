@@ -62,6 +62,10 @@ def cross_check(cfg: dict) -> None:
         raise ConfigError("loop.mode", "fast (simulated time) needs hal.backend: sim")
     if cfg["plant"]["exhaust_pressure"] >= cfg["plant"]["supply_pressure"]:
         raise ConfigError("plant.exhaust_pressure", "must be below plant.supply_pressure")
+    lc = cfg["loop"]
+    if lc["busy_wait_us"] * 1e-6 >= 0.5 / lc["rate_hz"]:
+        raise ConfigError("loop.busy_wait_us", "must be below half the period (RT throttling stops a "
+                          "SCHED_FIFO task that spins most of the time)")
     s = cfg["safety"]
     if s["stroke_margin"] >= s["stroke_limit"]:
         raise ConfigError("safety.stroke_margin", "must be smaller than safety.stroke_limit")
@@ -139,6 +143,11 @@ def run(cfg: dict, summary_path: str | None = None) -> int:
     log.info("armed: tF=%.3g s x0=%s delta0=%s predicted max|u|=%.3g V", design["tf"],
              [round(v, 6) for v in design["x0"]], [round(v, 4) for v in design["delta0"]], pred["max_abs_u"])
 
+    if cfg["loop"]["mode"] != "fast" and cfg["loop"]["cpu"] is not None:
+        try:  # pin before the recorder starts: its writer moves to the CPUs the loop does not use
+            os.sched_setaffinity(0, {cfg["loop"]["cpu"]})
+        except (OSError, AttributeError):
+            pass  # RealtimeSetup.apply() warns
     notifier = Notifier(unset_environment=True)  # before the recorder: its process must not inherit it
     runtime.notifier = notifier
     recorder = None

@@ -39,6 +39,7 @@ class _Base:
     def __init__(self, cfg: dict):
         c = cfg["controller"]
         self.period = 1.0 / cfg["loop"]["rate_hz"]
+        self._dt_max = 5.0 * self.period
         self.tf = float(c["tf"])
         if not self.tf > 0:
             raise DesignError(f"controller.tf must be > 0, got {self.tf}")
@@ -101,6 +102,11 @@ class _Base:
         tr = t - self.t0
         t_prev = self.t_prev
         dt = self.period if t_prev is None else t - t_prev
+        if dt > self._dt_max:
+            # after a gap (stall, skipped cycles) the discrete estimators are not valid over
+            # the whole interval: dt of 0.1 s destabilises them. The supervisor's overrun
+            # fault is the real answer; this only keeps the numbers sane.
+            dt = self._dt_max
         self.t_prev = t
         # reference and state estimate
         y_r, yd_r, ydd_r, yddd_r = self.reference.at(tr)

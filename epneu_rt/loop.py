@@ -238,6 +238,10 @@ class Runtime:
             late = woke - deadline
             if late >= period:
                 missed = int(late / period)
+                if n_max is not None and k + missed >= n_max:
+                    missed = n_max - k   # the run's time is up: count what was missed, stop
+                    self.overruns += missed
+                    break
                 self.overruns += missed
                 streak += missed
                 k += missed

@@ -75,6 +75,7 @@ The ring lives in memory: ``queue_size * 8 * len(FIELD_NAMES)`` bytes (168 B per
 """
 from __future__ import annotations
 
+import array
 import dataclasses
 import json
 import math
@@ -435,7 +436,8 @@ class _McapFile:
         self.pos = 0
         self.schemas: list = []
         self.channels: list = []
-        self.chunk_indexes: list = []
+        self.chunk_indexes = array.array("Q")  # packed, see end_chunk()
+        self.chunk_count = 0
         self.metadata_indexes: list = []
         self.channel_counts: dict[int, int] = {}
         self.message_count = 0
@@ -528,16 +530,30 @@ class _McapFile:
             o += len(rec)
             pieces.append(rec)
         self._write(b"".join(pieces))
-        self.chunk_indexes.append(R.ChunkIndex(
-            message_start_time=self.cstart, message_end_time=self.cend, chunk_start_offset=start,
-            chunk_length=len(crec), message_index_offsets=mi_offsets,
-            message_index_length=o - mi_start, compression=self._compression,
-            compressed_size=len(comp), uncompressed_size=len(raw)))
+        # kept as packed integers (~100 bytes a chunk, not ~1.2 kB of ChunkIndex objects):
+        # a daemon writes 4 chunks a second for hours; the records are built in finish()
+        ci = self.chunk_indexes
+        ci.extend((self.cstart, self.cend, start, len(crec), o - mi_start, len(comp), len(raw),
+                   len(mi_offsets)))
+        for cid, off in mi_offsets.items():
+            ci.extend((cid, off))
+        self.chunk_count += 1
         self.parts = []
         self.csize = 0
         self.cindex = {}
         self.cstart = None
         self.cend = 0
+
+    def _chunk_index_records(self):
+        ci, i, R = self.chunk_indexes, 0, self.R
+        while i < len(ci):
+            cstart, cend, start, clen, milen, csize, usize, n = ci[i:i + 8]
+            i += 8
+            offsets = {int(ci[i + 2 * j]): int(ci[i + 2 * j + 1]) for j in range(n)}
+            i += 2 * n
+            yield R.ChunkIndex(message_start_time=cstart, message_end_time=cend, chunk_start_offset=start,
+                               chunk_length=clen, message_index_offsets=offsets, message_index_length=milen,
+                               compression=self._compression, compressed_size=csize, uncompressed_size=usize)
 
     def flush(self) -> None:
         self.end_chunk()
@@ -563,11 +579,11 @@ class _McapFile:
         group(Op.CHANNEL, self.channels)
         stats = R.Statistics(message_count=self.message_count, schema_count=len(self.schemas),
                              channel_count=len(self.channels), attachment_count=0,
-                             metadata_count=self.metadata_count, chunk_count=len(self.chunk_indexes),
+                             metadata_count=self.metadata_count, chunk_count=self.chunk_count,
                              message_start_time=self.start_time or 0, message_end_time=self.end_time,
                              channel_message_counts=dict(self.channel_counts))
         group(Op.STATISTICS, [stats])
-        group(Op.CHUNK_INDEX, self.chunk_indexes)
+        group(Op.CHUNK_INDEX, self._chunk_index_records())
         group(Op.METADATA_INDEX, self.metadata_indexes)
         summary_offset_start = summary_start + b.count
         for o in offsets:

@@ -37,6 +37,7 @@ CASES = [
     ({"file": "loop:\n  rate_hz: 0\n"}, "loop.rate_hz"),
     ({"file": "loop:\n  mode: turbo\n"}, "loop.mode"),
     ({"file": "loop:\n  priority: 120\n"}, "loop.priority"),
+    ({"file": "loop:\n  busy_wait_us: 600\n"}, "loop.busy_wait_us"),                # >= half the period
     ({"file": "hal:\n  backend: ethercat\n"}, "hal.backend"),
     ({"file": "hal: {backend: socketcan}\nloop: {mode: fast}\n"}, "loop.mode"),   # fast needs sim
     ({"file": "hal: {backend: socketcan}\ncan: {dbc: /nonexistent/epneu.dbc}\n"}, "can.dbc"),
