@@ -9,17 +9,12 @@ studied in docs/output_feedback.md.
   rebuilt from the measured pressures, a = (S (p_P - p_N) - b_v v - F_hat)/M, with a slow
   estimate F_hat of the external force (first-order filter of the force balance, fed by
   the differentiator's acceleration).
-* :class:`PneumaticForceKalman` - Kalman filter with the pneumatic force P = S (p_P - p_N)
-  as a *state* (measured through the pressures) next to y, v and the external force F;
-  P and F are each an integrated random walk. Unlike :class:`epneu_rt.kalman.KalmanEstimator`
-  (pressures as an input) it smooths the pressure noise with the position's help.
+The model-based estimator chosen for use (the pneumatic force as a Kalman state) is
+:class:`epneu_rt.kalman.KalmanEstimator` (``controller.estimator: kalman``).
 """
 from __future__ import annotations
 
 import math
-
-import numpy as np
-from scipy.linalg import expm, solve_discrete_are
 
 from .config import controller_plant
 from .errors import DesignError
@@ -106,66 +101,3 @@ class PressureAcceleration:
         self.F += (S * dp - bv * v - M * a_lev - self.F) * (dt / (self.force_tau + dt))
         self.force = self.F
         return y, v, (S * dp - bv * v - self.F) / M
-
-
-class PneumaticForceKalman:
-    """Steady-state Kalman filter, state (y, v, P, dP/dt, F, dF/dt), measurements y and
-    P_meas = S (p_P - p_N).
-
-    dv/dt = (P - b_v v - F)/M; P and F integrated random walks with intensities ``q_p``
-    and ``q_f`` (N^2/s^3). Returns the filtered y, v and a = (P - b_v v - F)/M.
-    """
-
-    name = "pneumatic_force_kalman"
-
-    def __init__(self, cfg: dict, q_p: float = 1e10, q_f: float = 1e6, r_position: float | None = None,
-                 r_pressure: float | None = None):
-        plant = controller_plant(cfg)
-        k = cfg["controller"]["kalman"]
-        M, bv, S = plant["mass"], plant["friction"], plant["area"]
-        r_y = k["r_position"] if r_position is None else r_position
-        r_p = k["r_pressure"] if r_pressure is None else r_pressure
-        dt = 1.0 / cfg["loop"]["rate_hz"]
-        if not (q_p > 0 and q_f > 0 and r_y > 0 and r_p > 0):
-            raise DesignError("PneumaticForceKalman: q_p, q_f, r_position, r_pressure must be > 0")
-        self.M, self.bv, self.S = M, bv, S
-        A = np.zeros((6, 6))
-        A[0, 1] = 1.0
-        A[1, 1], A[1, 2], A[1, 4] = -bv / M, 1.0 / M, -1.0 / M
-        A[2, 3] = 1.0
-        A[4, 5] = 1.0
-        Qc = np.zeros((6, 6))
-        Qc[3, 3], Qc[5, 5] = q_p, q_f
-        n = 6
-        vl = np.zeros((2 * n, 2 * n))
-        vl[:n, :n] = -A
-        vl[:n, n:] = Qc
-        vl[n:, n:] = A.T
-        E = expm(vl * dt)
-        Ad = E[n:, n:].T
-        Qd = Ad @ E[:n, n:]
-        Qd = 0.5 * (Qd + Qd.T)
-        C = np.zeros((2, 6))
-        C[0, 0] = 1.0
-        C[1, 2] = 1.0
-        R = np.diag([r_y ** 2, 2.0 * (S * r_p) ** 2])
-        P = solve_discrete_are(Ad.T, C.T, Qd, R)
-        K = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
-        self._Ad = [list(map(float, r)) for r in Ad]
-        self._K = [list(map(float, r)) for r in K]
-        self.x = [0.0] * 6
-        self.force = 0.0
-
-    def reset(self, m) -> None:
-        Pm = self.S * (m.p_P - m.p_N)
-        self.x = [m.position, 0.0, Pm, 0.0, Pm, 0.0]
-        self.force = Pm
-
-    def step(self, m, dt):
-        x, K = self.x, self._K
-        e0 = m.position - x[0]
-        e1 = self.S * (m.p_P - m.p_N) - x[2]
-        xc = [xi + k[0] * e0 + k[1] * e1 for xi, k in zip(x, K)]
-        self.x = [sum(r * c for r, c in zip(row, xc)) for row in self._Ad]
-        self.force = xc[4]
-        return xc[0], xc[1], (xc[2] - self.bv * xc[1] - xc[4]) / self.M

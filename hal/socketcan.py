@@ -99,7 +99,6 @@ _PRECEDENCE = ("bus_off", "can_error", "rx_error", "tx_error", "tx_queue_full", 
 #: < 9000 frames/s), yet clears the backlog left by a slow start in one go
 MAX_DRAIN = 4096
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def error_classes(error_id: int) -> list[str]:
@@ -118,12 +117,9 @@ def _is_queue_full(exc: can.CanError) -> bool:
 
 def resolve_dbc(cfg: dict, path: str) -> str:
     """The DBC path: absolute; else next to the config file; else cwd; else the project root."""
-    if os.path.isabs(path):
-        return path
-    for base in (cfg.get("_base_dir"), os.getcwd(), _ROOT):
-        if base and os.path.exists(os.path.join(base, path)):
-            return os.path.join(base, path)
-    return path
+    from epneu_rt.config import resolve_path  # configuration, not control code
+
+    return resolve_path(cfg, path)
 
 
 class SocketCanBackend(BenchBackend):

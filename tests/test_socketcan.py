@@ -627,8 +627,11 @@ def test_epneu_run_timer_against_free_running_emulator_process(tmp_path):
     if kinds:
         # Two processes on a loaded host: the emulated plant pauses when its process is not scheduled
         # (a real plant does not), which acts as a transport delay; the controller tolerates 5 ms
-        # but not 10 ms (emulator --delay, lockstep). The CAN path is what this test is about.
-        pytest.skip(f"host too loaded for closed-loop timing: {sorted(kinds)}")
+        # but not 10 ms (emulator --delay, lockstep). The CAN path is what this test is about: then
+        # the faults must be the timing ones, and handled (latched, exit 3), never a HAL fault.
+        assert kinds <= {"sensor_stale", "overrun", "stroke_limit", "position_jump", "speed_limit"}, kinds
+        assert rc == 3
+        return
     assert rc == 0 and s["tracking"]["max_abs_sigma_after_tf"] < 2e-3
 
 
