@@ -32,8 +32,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from scipy.optimize import brentq
-
 
 def _horner(c):
     """A fast closure for a degree-5 polynomial, coefficients highest power first."""
@@ -187,6 +185,8 @@ class BenchModel:
         lo, hi = self.params.exhaust_pressure, self.params.supply_pressure
         if self.phi(lo) * self.phi(hi) > 0:
             raise ValueError("plant.phi has no root between exhaust_pressure and supply_pressure")
+        from scipy.optimize import brentq  # lazily: scipy.optimize costs ~0.6 s to import
+
         return brentq(self.phi, lo, hi, xtol=1e-6)
 
 
