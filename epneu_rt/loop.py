@@ -3,7 +3,7 @@
 One cycle, top to bottom in :meth:`Runtime._cycle`::
 
     wait for the deadline (or the sensor frame) -> read -> supervise -> estimate+control
-    -> saturate -> write -> record -> watchdog
+    -> saturate -> write -> record -> watchdog -> backend's after-cycle work
 
 Timing: absolute deadlines t_k = t_start + k/rate on CLOCK_MONOTONIC
 (``time.sleep`` is clock_nanosleep on the monotonic clock in CPython >= 3.11),
@@ -333,6 +333,12 @@ class Runtime:
                              ctl.sigma_star, flags, compute_us, wake_us))
         if self.notifier is not None and not (flags & F.FLAG_OVERRUN):
             self.notifier.watchdog()
+        try:
+            hal.after_cycle(t)
+        except Exception as exc:
+            if not sup.faulted:
+                kind = exc.kind if isinstance(exc, HalError) else "backend_error"
+                self._fault(t, kind, error=f"{type(exc).__name__}: {exc}")
         if sup.faulted and self.exit_on_fault:
             self.request_stop("fault")
 

@@ -8,6 +8,8 @@ nothing of control. The loop calls, in this order and from one thread::
     every cycle:  m = hal.read(now)      # latest sample (never blocks longer than a cycle)
                   ...estimate, control...
                   hal.write(u_P, u_N, now)
+                  ...record...
+                  hal.after_cycle(now)   # optional background work (the sim's plant)
     on a fault:   hal.safe_state()       # both outputs to the safe value, idempotent
     hal.close()                          # idempotent; implies safe_state()
 
@@ -98,6 +100,12 @@ class BenchBackend(ABC):
     @abstractmethod
     def close(self) -> None:
         """Release the device; idempotent; leaves outputs safe."""
+
+    def after_cycle(self, now: float) -> None:
+        """Work the backend may do once the cycle's command is out (the loop calls it after
+        recording, outside the measured read-to-write time). Default: nothing. The sim
+        backend integrates its plant over the coming period here: that cost belongs to the
+        simulated world, which a real bench does not charge to the daemon."""
 
     def wait_for_sample(self, timeout: float) -> bool:
         """Block until a new sample arrives (``loop.trigger: sensor_frame``).

@@ -73,14 +73,29 @@ class SimBackend(BenchBackend):
         self._stalled.clear()
         self._opened = True
 
+    def _advance_to(self, target: float) -> None:
+        """Integrate the plant to ``target`` with the command held (ZOH)."""
+        plant = self.plant
+        gap = target - plant.t
+        if gap < 1e-9:  # already there (after_cycle did it); float residue is not a step
+            return
+        u = self._u
+        for f in self.faults:
+            if f["kind"] == "valve_stuck" and self._active(f, plant.t):
+                u = f["value"]
+        if gap > self._max_gap:
+            self._advance_long(gap, u)
+        else:
+            plant.advance(gap, u)
+
+    def after_cycle(self, now: float) -> None:
+        # the command written at `now` holds over the coming period
+        self._advance_to(now + self._period)
+
     def read(self, now: float) -> Measurement:
         if not self.faults:  # hot path: no fault injection configured
             plant = self.plant
-            gap = now - plant.t
-            if gap > self._max_gap:
-                self._advance_long(gap, self._u)
-            else:
-                plant.advance(gap, self._u)
+            self._advance_to(now)
             seq = self._seq + 1
             m = self.sensors.sample(plant, seq)
             self._seq = seq
@@ -88,15 +103,7 @@ class SimBackend(BenchBackend):
             self._last = m
             return m
         plant = self.plant
-        u = self._u
-        for f in self.faults:
-            if f["kind"] == "valve_stuck" and self._active(f, plant.t):
-                u = f["value"]
-        gap = now - plant.t
-        if gap > self._max_gap:
-            self._advance_long(gap, u)
-        else:
-            plant.advance(gap, u)
+        self._advance_to(now)
         t = plant.t
         for i, f in enumerate(self.faults):
             if f["kind"] == "stall" and i not in self._stalled and self._active(f, t):
