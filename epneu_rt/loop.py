@@ -269,8 +269,12 @@ class Runtime:
             if not got:
                 if not self.sup.faulted:
                     self._fault(k * period, "sensor_stale", waited_s=timeout)
+                # a cycle without a new sample: writes the safe value and logs the event
+                self._cycle(k * period, k, perf(), 0.0, F.FLAG_STALE)
                 if self.exit_on_fault:
                     break
+                # no frames, no cycles: let the waited time count towards the run's duration
+                k += max(1, int(round(timeout / period)))
                 continue
             self._cycle(k * period, k, perf(), 0.0)
             k += 1
