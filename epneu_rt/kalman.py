@@ -40,6 +40,29 @@ from .config import controller_plant
 from .errors import DesignError
 
 
+def _van_loan(A, Qc, dt):
+    """(Ad, Qd): exact discretisation of dx = A x dt + dw, E[dw dw'] = Qc dt (Van Loan 1978)."""
+    n = A.shape[0]
+    vl = np.zeros((2 * n, 2 * n))
+    vl[:n, :n] = -A
+    vl[:n, n:] = Qc
+    vl[n:, n:] = A.T
+    E = expm(vl * dt)
+    Ad = E[n:, n:].T
+    return Ad, Ad @ E[:n, n:]
+
+
+def _steady_state(Ad, C, Qd, R):
+    """(P, K): a-priori steady-state covariance and correction gain, or DesignError."""
+    try:
+        P = solve_discrete_are(Ad.T, C.T, Qd, R)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise DesignError(f"kalman estimator: no steady-state solution ({exc})") from None
+    if not np.all(np.isfinite(P)):
+        raise DesignError("kalman estimator: no finite steady-state covariance")
+    return P, P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
+
+
 def _discretise(M, bv, S, dt, q_force_rate, r_pressure, force_states=1):
     """Exact ZOH discretisation (Ad, Bd) and process-noise covariance Qd (Van Loan).
 
@@ -63,12 +86,7 @@ def _discretise(M, bv, S, dt, q_force_rate, r_pressure, force_states=1):
     # force random walk: Van Loan
     Qc = np.zeros((n, n))
     Qc[n - 1, n - 1] = q_force_rate
-    vl = np.zeros((2 * n, 2 * n))
-    vl[:n, :n] = -A
-    vl[:n, n:] = Qc
-    vl[n:, n:] = A.T
-    F = expm(vl * dt)
-    Qd = F[n:, n:].T @ F[:n, n:]
+    _, Qd = _van_loan(A, Qc, dt)
     # pressure noise: white per sample, held over the interval, two independent sensors
     Qd = Qd + (Bd @ Bd.T) * (2.0 * r_pressure ** 2)
     Qd = 0.5 * (Qd + Qd.T)
@@ -130,25 +148,13 @@ class KalmanEstimator:
         A[4, 5] = 1.0
         Qc = np.zeros((n, n))
         Qc[3, 3], Qc[5, 5] = self.q_p, self.q_f
-        vl = np.zeros((2 * n, 2 * n))
-        vl[:n, :n] = -A
-        vl[:n, n:] = Qc
-        vl[n:, n:] = A.T
-        E = expm(vl * dt)
-        Ad = E[n:, n:].T
-        Qd = Ad @ E[:n, n:]
+        Ad, Qd = _van_loan(A, Qc, dt)
         Qd = 0.5 * (Qd + Qd.T)
         C = np.zeros((2, n))
         C[0, 0] = 1.0
         C[1, 2] = 1.0
         R = np.diag([self.r_y ** 2, 2.0 * (S * self.r_p) ** 2])
-        try:
-            P = solve_discrete_are(Ad.T, C.T, Qd, R)
-        except (np.linalg.LinAlgError, ValueError) as exc:
-            raise DesignError(f"kalman estimator: no steady-state solution ({exc})") from None
-        if not np.all(np.isfinite(P)):
-            raise DesignError("kalman estimator: no finite steady-state covariance")
-        K = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
+        P, K = _steady_state(Ad, C, Qd, R)
         got = ([list(map(float, r)) for r in Ad], [(float(a), float(b)) for a, b in K], P)
         if len(self._cache) < 8:
             self._cache[key] = got
@@ -279,13 +285,8 @@ class InputKalman:
         C = np.zeros((1, n))
         C[0, 0] = 1.0
         R = np.array([[self.r_y ** 2]])
-        try:
-            P = solve_discrete_are(Ad.T, C.T, Qd, R)  # a-priori covariance
-        except (np.linalg.LinAlgError, ValueError) as exc:
-            raise DesignError(f"kalman estimator: no steady-state solution ({exc})") from None
-        if not np.all(np.isfinite(P)):
-            raise DesignError("kalman estimator: no finite steady-state covariance")
-        K = (P @ C.T / (C @ P @ C.T + R)[0, 0]).ravel()  # correction gain
+        P, K = _steady_state(Ad, C, Qd, R)  # a-priori covariance, correction gain
+        K = K.ravel()
         got = ([list(map(float, r)) for r in Ad], [float(b) for b in Bd.ravel()], [float(k) for k in K], P)
         if len(self._cache) < 8:
             self._cache[key] = got

@@ -70,6 +70,36 @@ CASES = {  # name -> (injector, expected fault kinds)
 }
 
 
+def _run_daemon(cfg, emu, tmp_path, inject):
+    """cli.run against the emulator (lockstep, own thread); ``inject()`` runs once the emulator
+    has answered INJECT_AFTER command pairs. Returns (exit code, summary, frames seen on the bus)."""
+    wire = can.Bus(interface="virtual", channel=cfg["can"]["channel"])   # candump's view
+    stop = []
+
+    def injector():
+        while not stop and emu.stats["command_pairs"] < INJECT_AFTER:
+            time.sleep(0.002)
+        if not stop and inject is not None:
+            inject()
+
+    th = threading.Thread(target=emu.run, kwargs={"stop": lambda: bool(stop)}, daemon=True)
+    ti = threading.Thread(target=injector, daemon=True)
+    th.start()
+    ti.start()
+    try:
+        rc = cli.run(cfg, str(tmp_path / "s.json"))
+    finally:
+        stop.append(1)
+        th.join(5)
+        ti.join(5)
+        emu.close()
+    frames = []
+    while (m := wire.recv(0.0)) is not None:
+        frames.append(m)
+    wire.shutdown()
+    return rc, json.loads((tmp_path / "s.json").read_text()), frames
+
+
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_can_fault_reaction_through_the_daemon(tmp_path, name, monkeypatch):
     inject, expected = CASES[name]
@@ -104,36 +134,11 @@ def test_can_fault_reaction_through_the_daemon(tmp_path, name, monkeypatch):
             self.bus.send = send
         monkeypatch.setattr(SocketCanBackend, "open", open_)
 
-    wire = can.Bus(interface="virtual", channel=cfg["can"]["channel"])   # candump's view
     peer = can.Bus(interface="virtual", channel=cfg["can"]["channel"])
-    stop = []
-    injected = {}
-
-    def injector():
-        while not stop and emu.stats["command_pairs"] < INJECT_AFTER:
-            time.sleep(0.002)
-        if not stop and inject is not None:
-            injected["t"] = time.monotonic()
-            inject(peer, cfg, emu)
-
-    th = threading.Thread(target=emu.run, kwargs={"stop": lambda: bool(stop)}, daemon=True)
-    ti = threading.Thread(target=injector, daemon=True)
-    th.start()
-    ti.start()
     try:
-        rc = cli.run(cfg, str(tmp_path / "s.json"))
+        rc, s, frames = _run_daemon(cfg, emu, tmp_path, inject and (lambda: inject(peer, cfg, emu)))
     finally:
-        stop.append(1)
-        th.join(5)
-        ti.join(5)
-        emu.close()
         peer.shutdown()
-    frames = []
-    while (m := wire.recv(0.0)) is not None:
-        frames.append(m)
-    wire.shutdown()
-
-    s = json.loads((tmp_path / "s.json").read_text())
     kinds = [f["kind"] for f in s["faults"]]
     assert rc == 3 and kinds and kinds[0] in expected, (kinds, s["backend"])
     log = read_cycles(str(tmp_path / "run.mcap"))
@@ -166,26 +171,14 @@ def test_foreign_ids_are_ignored_by_the_daemon(tmp_path):
     emu = BenchEmulator(cfg, lockstep=True)
     emu.open()
     peer = can.Bus(interface="virtual", channel=cfg["can"]["channel"])
-    stop = []
 
-    def injector():
-        while not stop and emu.stats["command_pairs"] < INJECT_AFTER:
-            time.sleep(0.002)
+    def inject():
         for i in range(20):
             peer.send(can.Message(arbitration_id=0x123 + i, data=b"\xde\xad\xbe\xef", is_extended_id=False))
 
-    th = threading.Thread(target=emu.run, kwargs={"stop": lambda: bool(stop)}, daemon=True)
-    ti = threading.Thread(target=injector, daemon=True)
-    th.start()
-    ti.start()
     try:
-        rc = cli.run(cfg, str(tmp_path / "s.json"))
+        rc, s, _ = _run_daemon(cfg, emu, tmp_path, inject)
     finally:
-        stop.append(1)
-        th.join(5)
-        ti.join(5)
-        emu.close()
         peer.shutdown()
-    s = json.loads((tmp_path / "s.json").read_text())
     assert rc == 0 and s["faults"] == []
     assert s["backend"]["foreign_ids"] == 20
