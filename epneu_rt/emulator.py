@@ -77,6 +77,7 @@ class BenchEmulator:
         self.dt = 1.0 / self.rate_hz
         self.lockstep = lockstep
         self.resend_s = float(resend_s)
+        self._last_send = 0.0
         if plant is None:
             from hal.sim import SimBackend
             plant = SimBackend(cfg)
@@ -119,6 +120,7 @@ class BenchEmulator:
         return False
 
     def _send_frame(self, data: bytes) -> None:
+        self._last_send = time.monotonic()
         try:
             self.bus.send(can.Message(arbitration_id=self.id_sensors, data=data, is_extended_id=False), timeout=0.01)
         except can.CanError as exc:
@@ -203,7 +205,6 @@ class BenchEmulator:
     def step_lockstep(self, timeout: float) -> bool:
         """Wait up to ``timeout`` for the answer to sample k; on it, send sample k+1. True if advanced."""
         deadline = time.monotonic() + timeout
-        next_resend = time.monotonic() + self.resend_s
         while True:
             pair = self._pair_for(self.k)
             if pair is not None:
@@ -215,12 +216,16 @@ class BenchEmulator:
                 self.send_sample()
                 return True
             now = time.monotonic()
-            if now >= deadline:
-                return False
+            # resend on the node's own clock (the last send), not per call: with resend_s >= the
+            # call's timeout a per-call timer never fired and the sample went stale while the
+            # daemon was still arming
+            next_resend = self._last_send + self.resend_s
             if now >= next_resend:
                 self.resend()
                 next_resend = now + self.resend_s
-            self.poll(min(deadline, next_resend) - now)
+            if now >= deadline:
+                return False
+            self.poll(max(0.0, min(deadline, next_resend) - now))
             for aid in [a for a, v in self._got.items() if v[1] != (self.k & 0xFF)]:
                 del self._got[aid]            # answers another sample: not ours, drop
                 self.stats["out_of_step"] += 1
