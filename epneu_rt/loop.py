@@ -347,11 +347,19 @@ class Runtime:
             self.request_stop("fault")
 
     _last_seq = None
+    _last_fault = (None, -1e9)
+    repeated_faults = 0
 
     def _fault(self, t, kind, **detail):
         first = not self.sup.faulted
-        self.sup.latch(t, kind, **detail)
         self.hal.safe_state()
+        if not first and kind == self._last_fault[0] and t - self._last_fault[1] < 1.0:
+            # the same fault again while latched (e.g. a stale bus every cycle): count it, but
+            # log and record it at most once a second - no string formatting per cycle, no growth
+            self.repeated_faults += 1
+            return
+        self._last_fault = (kind, t)
+        self.sup.latch(t, kind, **detail)
         self._report_fault(self.sup.faults[-1], first)
 
     def _on_new_fault(self):
@@ -368,7 +376,7 @@ class Runtime:
     def timing(self) -> dict:
         return {"mode": self.mode, "trigger": self.trigger, "rate_hz": 1.0 / self.period,
                 "cycles": self.cycles, "overruns": self.overruns,
-                "max_overrun_streak": self.max_overrun_streak,
+                "max_overrun_streak": self.max_overrun_streak, "repeated_faults": self.repeated_faults,
                 "compute_us": self.compute.summary(), "wakeup_latency_us": self.wakeup.summary(),
                 "realtime": dict(self.rt.granted), "realtime_warnings": list(self.rt.warnings)}
 

@@ -82,3 +82,20 @@ def test_controller_exception_latches_internal_error():
     rt.run()
     assert rt.sup.fault[1] == "internal_error"
     assert rt.cycles == 50
+
+
+def test_a_fault_repeating_every_cycle_is_logged_once_a_second():
+    from hal.base import HalOperationError
+    rt = _runtime(loop={"mode": "fast", "duration": 3.0})
+    rt.arm()
+
+    def read(now):
+        raise HalOperationError("newest sensor frame is old", kind="stale")
+
+    rt.hal.read = read
+    rt.run()
+    assert rt.cycles == 3000
+    assert [f[1] for f in rt.sup.faults] == ["stale"] * len(rt.sup.faults)
+    assert 3 <= len(rt.sup.faults) <= 4          # at most once a second, not 3000 times
+    assert rt.repeated_faults == 3000 - len(rt.sup.faults)
+    assert rt.hal._u == 0.0
