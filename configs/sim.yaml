@@ -6,6 +6,10 @@ loop:
   rate_hz: 1000
   mode: realtime          # `--fast` runs it in simulated time
   duration: 10.0
+  # The simulated plant cannot be hurt by a late cycle, and this kind of VM stalls for 10-20 ms
+  # now and then: count overruns here instead of latching a fault (the default, and
+  # configs/bench.yaml, keep `fault`).
+  overrun_policy: count
 controller:
   kind: ismc
   tf: 2.0
