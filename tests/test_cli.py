@@ -63,7 +63,9 @@ def test_set_changes_take_effect(tmp_path):
 
 def test_sigterm_during_realtime_run_leaves_readable_file(tmp_path):
     out, summ = tmp_path / "rt.mcap", tmp_path / "s.json"
-    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--duration", "30", "--output", str(out),
+    # the main job's configuration (overruns counted: this VM stalls 10-20 ms now and then)
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml",
+                          "--duration", "30", "--output", str(out),
                           "--summary", str(summ)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True)
     # wait until it is armed and cycling

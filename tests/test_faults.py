@@ -70,7 +70,10 @@ def test_on_fault_exit_stops_the_run(tmp_path):
 def test_stall_is_detected_as_overrun_in_realtime(tmp_path):
     out, summ = tmp_path / "stall.mcap", tmp_path / "stall.json"
     r = epneu_run("--duration", "1.5", "--output", str(out), "--summary", str(summ),
-                  "--set", "sim.faults=[{kind: stall, start: 0.5, duration: 0.1}]", timeout=60)
+                  "--set", "sim.faults=[{kind: stall, start: 0.5, duration: 0.1}]",
+                  # this VM stalls 10-20 ms by itself now and then: a streak of 50 separates the
+                  # injected 100 ms stall from that noise
+                  "--set", "loop.overrun_fault_streak=50", timeout=60)
     assert r.returncode == 3, r.stderr
     s = json.loads(summ.read_text())
     assert s["faults"][0]["kind"] == "overrun"
