@@ -5,3 +5,5 @@ predefined convergence time: application to an electropneumatic actuator",
 with the errata documented in ``docs/control.md``.
 """
 __version__ = "0.1.0"
+
+from . import _build  # noqa: F401,E402  compiled or pure hot-path modules (setup.py): chosen first

@@ -16,7 +16,7 @@ import sys
 import time
 import warnings
 
-from . import __version__
+from . import __version__, _build
 from . import config as config_mod
 from .errors import ArmingError, ConfigError, DesignError
 
@@ -140,6 +140,7 @@ def run(cfg: dict, summary_path: str | None = None) -> int:
     except ArmingError:
         backend.close()
         raise
+    log.info("%s", _build.summary())
     log.info("armed: tF=%.3g s x0=%s delta0=%s predicted max|u|=%.3g V", design["tf"],
              [round(v, 6) for v in design["x0"]], [round(v, 4) for v in design["delta0"]], pred["max_abs_u"])
 
@@ -188,7 +189,8 @@ def _start_recorder(cfg, design, pred):
         "config_yaml": {"yaml": config_mod.dump(cfg)},
         "design": design,
         "arming": pred,
-        "run": {"version": __version__, "backend": cfg["hal"]["backend"], "mode": cfg["loop"]["mode"]},
+        "run": {"version": __version__, "backend": cfg["hal"]["backend"], "mode": cfg["loop"]["mode"],
+                "build": "compiled" if _build.compiled() else "pure"},
     }
     rec = Recorder(path, metadata=meta, queue_size=queue, chunk_size=r["chunk_size"],
                    rotate_mb=r["rotate_mb"], rotate_s=r["rotate_s"],
@@ -211,8 +213,9 @@ def build_summary(cfg, runtime, design, pred, wall, rec_stats, backend_stats) ->
     timing = runtime.timing()
     sim_time = runtime.cycles * runtime.period
     timing["wall_s"] = wall
+    timing["loop_wall_s"] = loop_wall = runtime.loop_wall_s   # the cycles only (no gc.collect, set-up)
     timing["loop_time_s"] = sim_time
-    timing["realtime_factor"] = sim_time / wall if wall > 0 else None
+    timing["realtime_factor"] = sim_time / loop_wall if loop_wall > 0 else None
     return {
         "design": {"tf": design["tf"], "x0": design["x0"], "M": design["M"], "delta0": design["delta0"],
                    "kind": design["kind"], "tracking_K": design["tracking_K"]},
@@ -224,6 +227,7 @@ def build_summary(cfg, runtime, design, pred, wall, rec_stats, backend_stats) ->
         "record": rec_stats,
         "backend": backend_stats,
         "stop_reason": runtime.stop_reason,
+        "build": _build.status(),
     }
 
 
@@ -250,6 +254,7 @@ def print_summary(s: dict) -> None:
         f"rms after tF = {fmt(tr['rms_sigma_after_tf'], 1e3)} mm",
         f"  control: max |u| = {fmt(c['max_abs_u'])} V, total variation = {fmt(c['total_variation_u'])} V, "
         f"saturated {fmt(c['saturated_fraction'], 100)} %",
+        f"  build: {'compiled (Cython)' if s['build']['compiled'] else 'pure Python: ' + str(s['build']['reason'])}",
         f"  timing: compute p50/p99/max = {fmt(t['compute_us']['p50'])}/{fmt(t['compute_us']['p99'])}/"
         f"{fmt(t['compute_us']['max'])} us, wake-up p50/p99/max = {fmt(t['wakeup_latency_us']['p50'])}/"
         f"{fmt(t['wakeup_latency_us']['p99'])}/{fmt(t['wakeup_latency_us']['max'])} us, overruns {t['overruns']}",

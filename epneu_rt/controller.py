@@ -93,7 +93,7 @@ class _Base:
         pass
 
     # --- per cycle ----------------------------------------------------------
-    def step(self, t: float, m) -> float:
+    def step(self, t, m):
         """One control cycle at loop time t with measurement m; returns saturated u (V).
 
         Hot path: the nominal trajectory's ``values()`` is written out here (same
@@ -158,12 +158,12 @@ class _Base:
         self.applied(u)
         return u
 
-    def applied(self, u: float) -> None:
+    def applied(self, u):
         """Tell the controller what was really applied over the coming interval (anti-windup)."""
         self.u = u
         self._ubar_applied = self.psi + (self.phi_pos if u >= 0.0 else self.phi_neg) * u
 
-    def _robust_term(self, x1, x2, x3, dt) -> float:
+    def _robust_term(self, x1, x2, x3, dt):
         raise NotImplementedError
 
 

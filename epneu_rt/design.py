@@ -150,7 +150,7 @@ class NominalTrajectory:
         u = -(m[0] * s[0] + m[1] * s[1] + m[2] * s[2]) + s[5]
         return s[0], s[1], s[2], u
 
-    def advance(self) -> None:
+    def advance(self):
         if self.k <= self._n_tf:  # past tF nothing moves (and delta would grow unboundedly)
             s0, s1, s2, s3, s4, s5 = self.state
             (e00, e01, e02, e03, e04, e05, e10, e11, e12, e13, e14, e15,

@@ -20,9 +20,14 @@ from __future__ import annotations
 import math
 import warnings
 
+import cython
+
 from .errors import DesignError
 
-_sqrt = math.sqrt
+if cython.compiled:  # C's libm sqrt, the function Python's math.sqrt calls
+    from cython.cimports.libc.math import sqrt as _sqrt
+else:
+    from math import sqrt as _sqrt
 
 
 class ExactStates:
@@ -165,7 +170,7 @@ class SuperTwistingObserver:
         self.z = 0.0
         self._x_prev = tuple(x0)
 
-    def step(self, x, ubar_applied: float, dt: float) -> float:
+    def step(self, x, ubar_applied, dt):
         """Advance one sample with the state x_k and the u_bar applied over the last interval.
 
         Returns Delta_hat = z_k / (G B), in m/s^3.
@@ -202,5 +207,5 @@ class SuperTwistingObserver:
             e = s - self.s_hat
             sgn = 1.0 if e > 0.0 else (-1.0 if e < 0.0 else 0.0)
             self.nu1 += dt * k2 * sgn
-            self.z = k1 * math.sqrt(abs(e)) * sgn + self.nu1
+            self.z = k1 * _sqrt(abs(e)) * sgn + self.nu1
         return self.z / self.GB

@@ -55,7 +55,7 @@ class Histogram:
         self.max = 0.0
         self.total = 0.0
 
-    def add(self, us: float) -> None:
+    def add(self, us):
         i = int(us)
         if i < 0:
             i = 0
@@ -155,6 +155,11 @@ class Runtime:
         self.stop_reason = None
         self._stop = False
         self.design = None
+        self.m0 = None
+        self.loop_wall_s = 0.0          # wall time of the last run()'s cycles
+        self._last_seq = None           # seq of the last sample (a repeat is flagged stale)
+        self._last_fault = (None, -1e9)  # (kind, t) of the last fault logged
+        self.repeated_faults = 0        # faults repeated while latched, counted but not logged
         self.rt = RealtimeSetup(lc)
         # tracking figures in constant memory (true position where the backend knows it)
         self.stats = OnlineStats(controller.tf, self.period, cfg["limits"]["u_max"])
@@ -194,6 +199,8 @@ class Runtime:
             self.rt.apply()
         gc.collect()
         gc.disable()  # no collector pauses inside the loop; the cycle allocates no reference cycles
+        self.loop_wall_s = 0.0
+        t_start = time.perf_counter()
         try:
             if fast:
                 self._run_fast(n_max)
@@ -202,6 +209,7 @@ class Runtime:
             else:
                 self._run_timer(n_max)
         finally:
+            self.loop_wall_s = time.perf_counter() - t_start   # the cycles only, not the set-up
             gc.enable()
             self.hal.safe_state()
             if not fast:
@@ -345,10 +353,6 @@ class Runtime:
                 self._fault(t, kind, error=f"{type(exc).__name__}: {exc}")
         if sup.faulted and self.exit_on_fault:
             self.request_stop("fault")
-
-    _last_seq = None
-    _last_fault = (None, -1e9)
-    repeated_faults = 0
 
     def _fault(self, t, kind, **detail):
         first = not self.sup.faulted

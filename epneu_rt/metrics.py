@@ -77,7 +77,7 @@ class OnlineStats:
         self.n_sat = 0
         self._u_prev = None
 
-    def add(self, k: int, t: float, sigma: float, u: float) -> None:
+    def add(self, k, t, sigma, u):
         a = abs(sigma)
         if k == self.k_tf:
             self.sigma_at_tf = a

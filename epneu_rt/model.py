@@ -91,35 +91,43 @@ class BenchModel:
         self._S2k_M = p.area * p.area * p.polytropic / p.mass
         self._bv_M = p.friction / p.mass
         self._bv_M2 = p.friction / (p.mass * p.mass)
-        self.psi_phi = self._compile_psi_phi()  # per-cycle hot path: constants in closure cells
+        # the polynomials' coefficients, unpacked by psi_phi() every cycle
+        self._pa = tuple(float(x) for x in p.phi)
+        self._pb = tuple(float(x) for x in p.psi_plus)
+        self._pc = tuple(float(x) for x in p.psi_minus)
 
-    def _compile_psi_phi(self):
-        """:meth:`psi_phi` with the polynomials written out (same operations, same order)."""
+    def psi_phi(self, y, v, p_P, p_N, jerk_ref, accel=None):
+        """Return (Psi, Phi for u >= 0, Phi for u < 0), eq. (3) corrected.
+
+        With ``accel`` None, Psi is eq. (3) as printed (corrected for y_ref''').
+        With ``accel`` given (an estimate of dv/dt), the friction term
+        -b_v/M^2 [S(p_P - p_N) - b_v v] is replaced by -b_v/M * accel: it then
+        no longer hides b_v F/M^2 inside Delta, which becomes -dF/dt / M only
+        (docs/control.md, "Psi with the estimated acceleration").
+
+        Hot path: :meth:`psi_phi_reference` with the polynomials written out
+        (same operations, same order: bit-identical; tests/test_model.py).
+        """
         S, V0, c, S2k_M, bv_M2, bv, bv_M = self.S, self.V0, self._SkrT_M, self._S2k_M, self._bv_M2, self.bv, self._bv_M
-        a0, a1, a2, a3, a4, a5 = (float(x) for x in self.params.phi)
-        b0, b1, b2, b3, b4, b5 = (float(x) for x in self.params.psi_plus)
-        c0, c1, c2, c3, c4, c5 = (float(x) for x in self.params.psi_minus)
-
-        def psi_phi(y, v, p_P, p_N, jerk_ref, accel=None):
-            V_P = V0 + S * y
-            V_N = V0 - S * y
-            inv_P = 1.0 / V_P
-            inv_N = 1.0 / V_N
-            psi = (c * ((((((a0 * p_P + a1) * p_P + a2) * p_P + a3) * p_P + a4) * p_P + a5) * inv_P
-                        - (((((a0 * p_N + a1) * p_N + a2) * p_N + a3) * p_N + a4) * p_N + a5) * inv_N)
-                   - S2k_M * v * (p_P * inv_P + p_N * inv_N) - jerk_ref)
-            if accel is None:
-                psi -= bv_M2 * (S * (p_P - p_N) - bv * v)
-            else:
-                psi -= bv_M * accel
-            pp = ((((b0 * p_P + b1) * p_P + b2) * p_P + b3) * p_P + b4) * p_P + b5   # psi+(p_P)
-            mp = ((((c0 * p_P + c1) * p_P + c2) * p_P + c3) * p_P + c4) * p_P + c5   # psi-(p_P)
-            pn = ((((b0 * p_N + b1) * p_N + b2) * p_N + b3) * p_N + b4) * p_N + b5   # psi+(p_N)
-            mn = ((((c0 * p_N + c1) * p_N + c2) * p_N + c3) * p_N + c4) * p_N + c5   # psi-(p_N)
-            return psi, c * (pp * inv_P + mn * inv_N), c * (mp * inv_P + pn * inv_N)
-
-        psi_phi.__doc__ = BenchModel.psi_phi.__doc__
-        return psi_phi
+        a0, a1, a2, a3, a4, a5 = self._pa
+        b0, b1, b2, b3, b4, b5 = self._pb
+        c0, c1, c2, c3, c4, c5 = self._pc
+        V_P = V0 + S * y
+        V_N = V0 - S * y
+        inv_P = 1.0 / V_P
+        inv_N = 1.0 / V_N
+        psi = (c * ((((((a0 * p_P + a1) * p_P + a2) * p_P + a3) * p_P + a4) * p_P + a5) * inv_P
+                    - (((((a0 * p_N + a1) * p_N + a2) * p_N + a3) * p_N + a4) * p_N + a5) * inv_N)
+               - S2k_M * v * (p_P * inv_P + p_N * inv_N) - jerk_ref)
+        if accel is None:
+            psi -= bv_M2 * (S * (p_P - p_N) - bv * v)
+        else:
+            psi -= bv_M * accel
+        pp = ((((b0 * p_P + b1) * p_P + b2) * p_P + b3) * p_P + b4) * p_P + b5   # psi+(p_P)
+        mp = ((((c0 * p_P + c1) * p_P + c2) * p_P + c3) * p_P + c4) * p_P + c5   # psi-(p_P)
+        pn = ((((b0 * p_N + b1) * p_N + b2) * p_N + b3) * p_N + b4) * p_N + b5   # psi+(p_N)
+        mn = ((((c0 * p_N + c1) * p_N + c2) * p_N + c3) * p_N + c4) * p_N + c5   # psi-(p_N)
+        return psi, c * (pp * inv_P + mn * inv_N), c * (mp * inv_P + pn * inv_N)
 
     # --- eq. (1) ------------------------------------------------------------
     def derivatives(self, y, v, p_P, p_N, u, force):
@@ -143,18 +151,9 @@ class BenchModel:
         return (self.S * (p_P - p_N) - self.bv * v - force) / self.M
 
     # --- eq. (3), corrected -------------------------------------------------
-    def psi_phi(self, y, v, p_P, p_N, jerk_ref, accel=None):
-        """Return (Psi, Phi for u >= 0, Phi for u < 0).
-
-        With ``accel`` None, Psi is eq. (3) as printed (corrected for y_ref''').
-        With ``accel`` given (an estimate of dv/dt), the friction term
-        -b_v/M^2 [S(p_P - p_N) - b_v v] is replaced by -b_v/M * accel: it then
-        no longer hides b_v F/M^2 inside Delta, which becomes -dF/dt / M only
-        (docs/control.md, "Psi with the estimated acceleration").
-
-        This is the reference form; each instance calls the equivalent closure
-        built by ``_compile_psi_phi`` (bit-identical results, ~2x faster).
-        """
+    def psi_phi_reference(self, y, v, p_P, p_N, jerk_ref, accel=None):
+        """:meth:`psi_phi` in its readable form (the polynomials as methods): the reference
+        the hot-path form is tested against."""
         S = self.S
         V_P = self.V0 + S * y
         V_N = self.V0 - S * y
@@ -190,7 +189,7 @@ class BenchModel:
         return brentq(self.phi, lo, hi, xtol=1e-6)
 
 
-def solve_input(psi: float, phi_pos: float, phi_neg: float, ubar: float) -> float:
+def solve_input(psi, phi_pos, phi_neg, ubar):
     """Solve Psi + Phi(sign u) u = ubar for u consistently with the sign (erratum 3).
 
     Try u >= 0 with Phi(+); if that yields u < 0 try Phi(-); if neither is

@@ -18,12 +18,19 @@ from __future__ import annotations
 import math
 import random
 
+import cython
+
 from hal.base import Measurement
+
+if cython.compiled:  # C's libm, the same functions Python's math module calls
+    from cython.cimports.libc.math import cos as _cos, log as _log, sin as _sin, sqrt as _sqrt
+else:
+    from math import cos as _cos, log as _log, sin as _sin, sqrt as _sqrt
 
 from .model import BenchModel, BenchParams
 
 _TWOPI = 2.0 * math.pi  # as random.TWOPI
-_sqrt, _log, _cos, _sin, _NAN = math.sqrt, math.log, math.cos, math.sin, math.nan
+_NAN = math.nan
 
 
 class Disturbance:
@@ -32,33 +39,26 @@ class Disturbance:
     Kinds: ``sine`` (amplitude, omega, phase), ``step`` (amplitude, at; the
     rate's impulse at the step is not represented), ``constant`` (amplitude).
 
-    ``force`` is specialised at construction for the common shapes (nothing, a
-    constant, one sine plus a constant): the same floating-point operations in
-    the same order as the general sum, without its loops.
+    ``force`` takes a short path for the common shapes (nothing, a constant, one
+    sine plus a constant): the same floating-point operations in the same order as
+    the general sum, without its loops.
     """
 
     def __init__(self, terms: list[dict]):
         self.sines = [(t["amplitude"], t["omega"], t["phase"]) for t in terms if t["kind"] == "sine"]
         self.steps = [(t["amplitude"], t["at"]) for t in terms if t["kind"] == "step"]
-        self.const = sum(t["amplitude"] for t in terms if t["kind"] == "constant")
-        self.force = self._compile()
+        self.const = float(sum(t["amplitude"] for t in terms if t["kind"] == "constant"))
+        # 0: constant only; 1: one sine plus the constant; 2: the general sum
+        self._shape = 2 if self.steps or len(self.sines) > 1 else len(self.sines)
+        a, w, ph = self.sines[0] if self._shape == 1 else (0.0, 0.0, 0.0)
+        self._a, self._w, self._ph = float(a), float(w), float(ph)
 
-    def _compile(self):
-        const = self.const
-        if self.steps or len(self.sines) > 1:
-            return self._force_general
-        if not self.sines:
-            def force(t):
-                return const
-            return force
-        (a, w, ph), = self.sines
-        sin = math.sin
-
-        def force(t):
-            return const + a * sin(w * t + ph)
-        return force
-
-    def _force_general(self, t: float) -> float:
+    def force(self, t):
+        shape = self._shape
+        if shape == 0:
+            return self.const
+        if shape == 1:
+            return self.const + self._a * _sin(self._w * t + self._ph)
         f = self.const
         for a, w, ph in self.sines:
             f += a * math.sin(w * t + ph)
@@ -67,10 +67,7 @@ class Disturbance:
                 f += a
         return f
 
-    def force(self, t: float) -> float:  # replaced per instance by the specialised closure
-        return self._force_general(t)
-
-    def rate(self, t: float) -> float:
+    def rate(self, t):
         r = 0.0
         for a, w, ph in self.sines:
             r += a * w * math.cos(w * t + ph)
@@ -93,7 +90,7 @@ class Plant:
         self._c = (m.V0, m.S, m.krT, m.S_over_rT, m.bv, m.M, *map(float, p.phi))
         self._psi_pos = (*map(float, p.psi_plus), *map(float, p.psi_minus))   # u >= 0: psi+(p_P), psi-(p_N)
         self._psi_neg = (*map(float, p.psi_minus), *map(float, p.psi_plus))   # u < 0:  psi-(p_P), psi+(p_N)
-        self._F_t = None      # F_ext at the end of the last sub-step, reused at the next start
+        self._F_t = _NAN      # F_ext at the end of the last sub-step, reused at the next start
         self._F_val = 0.0
         self.reset()
 
@@ -109,7 +106,7 @@ class Plant:
     def acceleration(self) -> float:
         return self.model.acceleration(self.v, self.p_P, self.p_N, self.force_now())
 
-    def advance(self, duration: float, u: float) -> None:
+    def advance(self, duration, u):
         """Integrate over ``duration`` seconds with u held constant (ZOH).
 
         Hot path: eq. (1) (``BenchModel.derivatives``) and the Horner
@@ -124,17 +121,17 @@ class Plant:
         h = duration / n
         hh = 0.5 * h
         h6 = h / 6.0
-        F = self.disturbance.force
+        dist = self.disturbance
         (V0, S, krT, SrT, bv, M, a0, a1, a2, a3, a4, a5) = self._c
         # psi(p_P, sign u) and psi(p_N, -sign u): fixed over the interval (ZOH)
         b0, b1, b2, b3, b4, b5, c0, c1, c2, c3, c4, c5 = self._psi_pos if u >= 0.0 else self._psi_neg
         y, v, pP, pN, t = self.y, self.v, self.p_P, self.p_N, self.t
         stroke = self.stroke
         p_lo, p_hi = self.p_exhaust, self.p_supply
-        Fa = self._F_val if t == self._F_t else F(t)
+        Fa = self._F_val if t == self._F_t else dist.force(t)
         for _ in range(n):
-            Fm = F(t + hh)
-            Fb = F(t + h)
+            Fm = dist.force(t + hh)
+            Fb = dist.force(t + h)
             # k1 at (y, v, pP, pN)
             V_P = V0 + S * y
             V_N = V0 - S * y
@@ -214,7 +211,7 @@ class Plant:
         self._F_t, self._F_val = t, Fa
         self.y, self.v, self.p_P, self.p_N, self.t = y, v, pP, pN, t
 
-    def force_now(self) -> float:
+    def force_now(self):
         """F_ext at the plant's time (cached from the last sub-step when it ended there)."""
         t = self.t
         return self._F_val if t == self._F_t else self.disturbance.force(t)
@@ -236,7 +233,7 @@ class SensorModel:
         self.rng = random.Random(section["seed"])
         self._random = self.rng.random
 
-    def sample(self, plant: Plant, seq: int) -> Measurement:
+    def sample(self, plant, seq):
         y = plant.y
         if self.ideal:
             return Measurement(plant.t, seq, y, plant.p_P, plant.p_N, plant.v, plant.acceleration(), y)

@@ -27,6 +27,13 @@ from __future__ import annotations
 
 import math
 
+import cython
+
+if cython.compiled:  # C's isfinite: no Python call per value
+    from cython.cimports.libc.math import isfinite
+else:
+    from math import isfinite
+
 
 class Supervisor:
     def __init__(self, cfg: dict):
@@ -66,7 +73,7 @@ class Supervisor:
         if not self.enabled:
             return None
         y, pP, pN = m.position, m.p_P, m.p_N
-        if not (math.isfinite(y) and math.isfinite(pP) and math.isfinite(pN)):
+        if not (isfinite(y) and isfinite(pP) and isfinite(pN)):
             return self.latch(t, "non_finite", position=y, p_P=pP, p_N=pN)
         if m.seq == self._seq:
             self._same_seq += 1
@@ -98,8 +105,8 @@ class Supervisor:
         if not self.enabled:
             return None
         v = ctl.v_hat
-        if not (math.isfinite(u) and math.isfinite(v) and math.isfinite(ctl.sigma_ddot)
-                and math.isfinite(ctl.delta_hat)):
+        if not (isfinite(u) and isfinite(v) and isfinite(ctl.sigma_ddot)
+                and isfinite(ctl.delta_hat)):
             return self.latch(t, "non_finite", u=u, v_hat=v, sigma_ddot=ctl.sigma_ddot, delta_hat=ctl.delta_hat)
         if abs(v) > self.v_max:
             return self.latch(t, "speed_limit", v_hat=v, limit=self.v_max)

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import importlib
 
+import epneu_rt._build  # noqa: F401  compiled or pure hal.sim (setup.py): chosen before it is imported
+
 from .base import BenchBackend, HalConfigError, HalError, HalOperationError, Measurement
 
 #: name -> (module, class)

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
 
 NAN = math.nan
 
@@ -49,7 +48,6 @@ class HalOperationError(HalError):
     kind = "hal_operation"
 
 
-@dataclass(slots=True)
 class Measurement:
     """One sensor sample.
 
@@ -58,19 +56,41 @@ class Measurement:
     staleness). ``velocity``/``acceleration`` are NaN when the bench does not
     measure them (the normal case); a simulated ideal sensor fills them.
     ``seq`` increases by one per new sample; a repeated ``seq`` means no new
-    sample arrived since the last read.
+    sample arrived since the last read. ``true_position`` is the simulated
+    plant's true position (NaN on hardware): for metrics only, never used by the
+    controller.
+
+    A plain record with fixed fields (compiled, a C struct: hal/base.pxd).
     """
 
-    t: float
-    seq: int
-    position: float
-    p_P: float
-    p_N: float
-    velocity: float = NAN
-    acceleration: float = NAN
-    # The simulated plant's true position (NaN on hardware): for metrics only,
-    # never used by the controller.
-    true_position: float = NAN
+    __slots__ = ("t", "seq", "position", "p_P", "p_N", "velocity", "acceleration", "true_position")
+
+    def __init__(self, t: float, seq: int, position: float, p_P: float, p_N: float,
+                 velocity: float = NAN, acceleration: float = NAN, true_position: float = NAN):
+        self.t = t
+        self.seq = seq
+        self.position = position
+        self.p_P = p_P
+        self.p_N = p_N
+        self.velocity = velocity
+        self.acceleration = acceleration
+        self.true_position = true_position
+
+    def _fields(self) -> tuple:
+        return (self.t, self.seq, self.position, self.p_P, self.p_N, self.velocity, self.acceleration,
+                self.true_position)
+
+    def __repr__(self) -> str:
+        return ("Measurement(t=%r, seq=%r, position=%r, p_P=%r, p_N=%r, velocity=%r, acceleration=%r, "
+                "true_position=%r)" % self._fields())
+
+    def __eq__(self, other):
+        if type(other) is not type(self):
+            return NotImplemented
+        # field by field, NaN equal to NaN (an unmeasured velocity is the same in both)
+        return all(a == b or (a != a and b != b) for a, b in zip(self._fields(), other._fields()))
+
+    __hash__ = None
 
 
 class BenchBackend(ABC):

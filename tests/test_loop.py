@@ -72,13 +72,15 @@ def test_request_stop_ends_the_run_safely():
 
 
 def test_controller_exception_latches_internal_error():
+    from epneu_rt.controller import ISMC
+
+    class Boom(ISMC):  # a controller whose step fails (a bug, a math domain error)
+        def step(self, t, m):
+            raise ZeroDivisionError("division by zero")
+
     rt = _runtime(loop={"mode": "fast", "duration": 0.05})
+    rt.ctl = Boom(rt.cfg)
     rt.arm()
-
-    def boom(t, m):
-        raise ZeroDivisionError("division by zero")
-
-    rt.ctl.step = boom
     rt.run()
     assert rt.sup.fault[1] == "internal_error"
     assert rt.cycles == 50

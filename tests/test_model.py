@@ -97,3 +97,12 @@ def test_derivatives_match_eq1_by_hand(model):
                                             - p.area / (p.gas_constant * p.temperature) * pP * v))
     assert dpN == pytest.approx(krT / VN * (model.phi(pN) - model.psi_minus(pN) * u
                                             + p.area / (p.gas_constant * p.temperature) * pN * v))
+
+
+def test_psi_phi_hot_path_is_bit_identical_to_the_reference_form(model):
+    """psi_phi writes the polynomials out (the cycle's form); psi_phi_reference reads like eq. (3)."""
+    rng = random.Random(7)
+    for y, v, pP, pN, _, _ in _states(500, seed=3):
+        jerk_ref = rng.uniform(-0.05, 0.05)
+        for accel in (None, rng.uniform(-20.0, 20.0)):
+            assert model.psi_phi(y, v, pP, pN, jerk_ref, accel) == model.psi_phi_reference(y, v, pP, pN, jerk_ref, accel)

@@ -1,0 +1,39 @@
+# Types for the compiled build of controller.py (setup.py; the code is the .py's).
+import cython
+from hal.base cimport Measurement
+from epneu_rt.design cimport NominalTrajectory
+from epneu_rt.estimators cimport SuperTwistingObserver
+from epneu_rt.model cimport BenchModel, solve_input
+
+
+cdef class _Base:
+    cdef public double period, _dt_max, tf, u_max, t0
+    cdef public BenchModel model
+    cdef public object reference, estimator, M, K, t_prev, x0
+    cdef public bint use_accel, saturated, after_tf
+    cdef public list _m
+    cdef public NominalTrajectory traj
+    cdef public double sigma, sigma_dot, sigma_ddot, y_ref, y_hat, v_hat, u_n, u_d, delta_hat, sigma_star
+    cdef public double psi, phi_pos, phi_neg, u_unsat, u, _ubar_applied
+
+    @cython.locals(tr=double, dt=double, y_r=double, yd_r=double, ydd_r=double, yddd_r=double,
+                   y=double, v=double, a=double, x1=double, x2=double, x3=double, k=long,
+                   traj=NominalTrajectory, xs1=double, xs2=double, xs3=double, us=double, u_n=double,
+                   u_d=double, ubar=double, psi=double, phi_p=double, phi_n=double, u=double, lim=double,
+                   after_tf=bint, st=list, m3=list, mm=list)
+    cpdef double step(self, double t, Measurement m) except? -1.0
+    cpdef applied(self, double u)
+    cpdef double _robust_term(self, double x1, double x2, double x3, double dt) except? -1.0
+
+
+cdef class ISMC(_Base):
+    cdef public SuperTwistingObserver observer
+
+    cpdef double _robust_term(self, double x1, double x2, double x3, double dt) except? -1.0
+
+
+cdef class ISMSign(_Base):
+    cdef public double gain, _x3_0, _int_un, _un_prev
+
+    @cython.locals(s=double)
+    cpdef double _robust_term(self, double x1, double x2, double x3, double dt) except? -1.0

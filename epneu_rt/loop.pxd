@@ -1,0 +1,31 @@
+# Types for the compiled build of loop.py (setup.py; the code is the .py's).
+import cython
+from epneu_rt.controller cimport _Base
+from epneu_rt.metrics cimport OnlineStats
+from epneu_rt.supervisor cimport Supervisor
+
+
+cdef class Histogram:
+    cdef public list bins
+    cdef public long long n
+    cdef public double max, total
+
+    @cython.locals(i=long)
+    cpdef add(self, double us)
+
+
+cdef class Runtime:
+    cdef public _Base ctl
+    cdef public object cfg, hal, rec, notifier, mode, trigger, stop_reason, design, rt, m0
+    cdef public object _last_seq, _last_fault
+    cdef public double period, duration, busy_wait, safe_v, loop_wall_s
+    cdef public bint overrun_fault, exit_on_fault, _stop
+    cdef public long overrun_streak_limit
+    cdef public Supervisor sup
+    cdef public Histogram compute, wakeup
+    cdef public OnlineStats stats
+    cdef public long long cycles, overruns, max_overrun_streak, repeated_faults
+
+    @cython.locals(safe=double, u=double, u_P=double, u_N=double, compute_us=double, y=double, y_true=double,
+                   pP=double, pN=double, sup=Supervisor, ctl=_Base)
+    cpdef _cycle(self, double t, long long k, double t0, double wake_us, long flags=*)

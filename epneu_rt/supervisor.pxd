@@ -1,0 +1,19 @@
+# Types for the compiled build of supervisor.py (setup.py; the code is the .py's).
+import cython
+from hal.base cimport Measurement
+from epneu_rt.controller cimport _Base
+
+
+cdef class Supervisor:
+    cdef public bint enabled
+    cdef public double y_lim, v_max, p_min, p_max, max_obs, jump_slack
+    cdef public long stale_cycles, max_sat_cycles
+    cdef public object fault, _seq, _last
+    cdef public list faults
+    cdef public long _same_seq, _same_val, _sat
+
+    @cython.locals(y=double, pP=double, pN=double, dt=double, last=tuple)
+    cpdef check_measurement(self, double t, Measurement m)
+
+    @cython.locals(v=double)
+    cpdef check_control(self, double t, _Base ctl, double u)

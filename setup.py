@@ -1,0 +1,100 @@
+"""Build hook: compile the 1 kHz hot path with Cython (optional).
+
+The modules below stay plain Python: the ``.py`` file is the source of truth and
+runs as is. When Cython and a C compiler are present at install time, each is
+also compiled to an extension module of the same name, typed by the ``.pxd``
+file beside it (Cython's "augmenting .pxd": the types live there, the code in
+the ``.py``). The results are the same floating-point operations in the same
+order (tests/test_compiled.py checks a closed loop bit for bit against the pure
+source); the compiled cycle is several times cheaper (docs/benchmarks.md).
+
+No compiler, no Cython, or a compile error: the install goes on with pure Python
+(``Extension(optional=True)``), and ``epneu-run`` says which one it runs.
+``EPNEU_PURE_PYTHON=1`` runs the pure source even where the extensions exist;
+an extension older than its source is never used (see epneu_rt/_build.py).
+"""
+import hashlib
+import json
+import os
+
+from setuptools import Extension, setup
+from setuptools.command.build_ext import build_ext as _build_ext
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+# The modules of the cycle: read (hal.sim, plant) -> supervise -> estimate, control
+# (estimators, controller, model, design, reference) -> loop bookkeeping (loop, metrics).
+HOT_MODULES = [
+    "hal.base",
+    "epneu_rt.plant",
+    "hal.sim",
+    "epneu_rt.supervisor",
+    "epneu_rt.estimators",
+    "epneu_rt.controller",
+    "epneu_rt.model",
+    "epneu_rt.design",
+    "epneu_rt.reference",
+    "epneu_rt.metrics",
+    "epneu_rt.loop",
+]
+
+
+def source_of(mod):
+    return os.path.join(*mod.split(".")) + ".py"
+
+
+def source_hash(mod, root=HERE):
+    """sha256 of the module's .py and .pxd, as epneu_rt/_build.py computes it at import."""
+    h = hashlib.sha256()
+    py = os.path.join(root, source_of(mod))
+    for path in (py, py[:-3] + ".pxd"):
+        if os.path.exists(path):
+            with open(path, "rb") as fh:
+                h.update(fh.read())
+    return h.hexdigest()
+
+
+class build_ext(_build_ext):
+    """Records each extension that really built (or was up to date) in epneu_rt/_compiled.json.
+
+    A module whose optional build failed is left out, so that an old extension
+    file beside it is never taken for the current source."""
+
+    def run(self):
+        self._built = {}
+        super().run()
+        text = json.dumps(dict(sorted(self._built.items())), indent=1) + "\n"
+        targets = [os.path.join(HERE, "epneu_rt")]
+        if not self.inplace:
+            targets.append(os.path.join(self.build_lib, "epneu_rt"))
+        for d in targets:
+            os.makedirs(d, exist_ok=True)
+            with open(os.path.join(d, "_compiled.json"), "w", encoding="utf-8") as fh:
+                fh.write(text)
+
+    def build_extension(self, ext):
+        super().build_extension(ext)     # raises on failure (setuptools then skips an optional one)
+        self._built[ext.name] = source_hash(ext.name)
+
+
+def extensions():
+    if os.environ.get("EPNEU_NO_COMPILE"):
+        return []
+    try:
+        from Cython.Build import cythonize
+    except ImportError:
+        return []
+    exts = [Extension(mod, [source_of(mod)], optional=True) for mod in HOT_MODULES]
+    try:
+        # cpow: double ** double is C's pow(), the function Python's float ** calls (Cython's
+        # default evaluates it in complex arithmetic, which differs in the last bits; every base
+        # raised to a fraction here is >= 0: |e| in the differentiator, L > 0)
+        return cythonize(exts, nthreads=os.cpu_count() or 1, quiet=True,
+                         compiler_directives={"language_level": 3, "embedsignature": True, "cpow": True})
+    except Exception as exc:  # a Cython error must not stop the install: pure Python runs
+        print(f"epneu-rt: not compiling the hot path ({exc}); pure Python", flush=True)
+        return []
+
+
+setup(ext_modules=extensions(), cmdclass={"build_ext": build_ext},
+      options={"build_ext": {"parallel": os.cpu_count() or 1}})

@@ -1,0 +1,156 @@
+"""The compiled hot path (setup.py, Cython) against its pure-Python source.
+
+The ``.py`` files are the source of truth; the extensions are the same code typed
+by the ``.pxd`` files beside them. These tests hold the two to the same numbers,
+bit for bit, on whole closed-loop runs through ``epneu-run``, and check that an
+extension older than its source is never run.
+"""
+from __future__ import annotations
+
+import importlib.machinery
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from epneu_rt import _build
+
+ROOT = Path(__file__).resolve().parents[1]
+HOT = ["hal.base", "hal.sim", "epneu_rt.plant", "epneu_rt.supervisor", "epneu_rt.estimators",
+       "epneu_rt.controller", "epneu_rt.model", "epneu_rt.design", "epneu_rt.reference",
+       "epneu_rt.metrics", "epneu_rt.loop"]
+TIMING_FIELDS = {"compute_us", "wakeup_us"}   # wall-clock figures: differ between any two runs
+
+
+def _pure_requested() -> bool:
+    return os.environ.get(_build.PURE_ENV, "").strip() not in ("", "0")
+
+
+def test_setup_compiles_the_modules_these_tests_cover():
+    import re
+
+    src = (ROOT / "setup.py").read_text()
+    listed = re.search(r"HOT_MODULES = \[(.*?)\]", src, re.S).group(1)
+    assert sorted(re.findall(r'"([\w.]+)"', listed)) == sorted(HOT)
+
+
+@pytest.mark.skipif(_pure_requested(), reason="EPNEU_PURE_PYTHON set: the pure source is under test")
+def test_the_installed_hot_path_is_compiled():
+    """The README's install compiles the hot path; a failed build shows here, with why."""
+    import importlib
+
+    for mod in HOT:
+        importlib.import_module(mod)
+    st = _build.status()
+    assert st["compiled"], f"hot path not compiled: {st['reason']}"
+    for mod in HOT:
+        f = sys.modules[mod].__file__
+        assert f.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES)), (mod, f)
+        assert st["modules"][mod] == "compiled"
+
+
+def _run(tmp: Path, name: str, pure: bool, sets: list[str]) -> tuple[dict, list[dict]]:
+    env = dict(os.environ)
+    env.pop(_build.PURE_ENV, None)
+    if pure:
+        env[_build.PURE_ENV] = "1"
+    out = tmp / f"{name}-{'pure' if pure else 'compiled'}"
+    cmd = [sys.executable, "-m", "epneu_rt.cli", "--config", str(ROOT / "configs/sim.yaml"), "--fast",
+           "--duration", "3", "--quiet", "--output", f"{out}.mcap", "--summary", f"{out}.json"]
+    for s in sets:
+        cmd += ["--set", s]
+    p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=120)
+    assert p.returncode in (0, 3), p.stderr[-2000:]
+    summary = json.loads(Path(f"{out}.json").read_text())
+    with open(f"{out}.mcap", "rb") as fh:
+        rows = [json.loads(m.data) for _, ch, m in make_reader(fh).iter_messages() if ch.topic == "/epneu/cycle"]
+    return summary, rows
+
+
+CASES = {
+    # the main job: bench sensors, Levant differentiator, ISMC with the 2-DOF gain
+    "default": [],
+    # [18]'s controller, a smooth step, ideal sensors (exact states)
+    "ism_sign": ["controller.kind=ism_sign", "sensors.ideal=true",
+                 "reference={kind: smooth_step, start_value: 0.0, end_value: 0.03, start: 0.2, duration: 1.5}"],
+    # a pure-Python estimator (Kalman) inside the compiled controller; the paper's Psi form
+    "kalman": ["controller.estimator=kalman"],
+    # a fault mid-run: the supervisor's path and the safe state
+    "fault": ["sim.faults=[{kind: spike, start: 1.5, duration: 0.01, value: 0.01}]"],
+}
+
+
+@pytest.mark.skipif(_pure_requested(), reason="EPNEU_PURE_PYTHON set: nothing compiled to compare")
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_compiled_and_pure_runs_are_bit_identical(tmp_path, case):
+    if not _build.compiled():
+        pytest.fail(f"hot path not compiled ({_build.status()['reason']}): nothing to compare")
+    s_c, rows_c = _run(tmp_path, case, False, CASES[case])
+    s_p, rows_p = _run(tmp_path, case, True, CASES[case])
+    assert s_c["build"]["compiled"] and not s_p["build"]["compiled"]
+    assert len(rows_c) == len(rows_p) == 3000
+    for rc, rp in zip(rows_c, rows_p):
+        for k in rc:
+            if k not in TIMING_FIELDS:
+                assert rc[k] == rp[k], (case, rc["t"], k, rc[k], rp[k])
+    assert s_c["tracking"] == s_p["tracking"]
+    assert s_c["control"] == s_p["control"]
+    assert [(f["t"], f["kind"]) for f in s_c["faults"]] == [(f["t"], f["kind"]) for f in s_p["faults"]]
+    if case == "fault":
+        assert s_c["faults"] and s_c["faults"][0]["kind"] == "position_jump"
+
+
+def _copy_tree(dst: Path) -> None:
+    for pkg in ("epneu_rt", "hal"):
+        shutil.copytree(ROOT / pkg, dst / pkg, ignore=shutil.ignore_patterns("__pycache__", "*.c"))
+
+
+def _status_in(tree: Path, extra_env: dict | None = None) -> dict:
+    code = ("import json, sys, epneu_rt.controller, hal.sim, epneu_rt._build as b; "
+            "print(json.dumps({'status': b.status(), 'files': {m: sys.modules[m].__file__ "
+            "for m in ('epneu_rt.controller', 'epneu_rt.plant', 'hal.base')}}))")
+    env = {k: v for k, v in os.environ.items() if k != _build.PURE_ENV}
+    env["PYTHONPATH"] = str(tree)
+    env.update(extra_env or {})
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tree, env=env, timeout=60)
+    assert p.returncode == 0, p.stderr[-2000:]
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.skipif(_pure_requested(), reason="EPNEU_PURE_PYTHON set")
+def test_an_extension_older_than_its_source_is_never_run(tmp_path):
+    if not _build.compiled():
+        pytest.fail(f"hot path not compiled ({_build.status()['reason']})")
+    _copy_tree(tmp_path)
+    fresh = _status_in(tmp_path)
+    assert fresh["status"]["compiled"], fresh
+    assert all(str(tmp_path) in f and not f.endswith(".py") for f in fresh["files"].values()), fresh
+
+    # asked for: every hot module from its source
+    asked = _status_in(tmp_path, {_build.PURE_ENV: "1"})
+    assert not asked["status"]["compiled"] and _build.PURE_ENV in asked["status"]["reason"]
+    assert all(f.endswith(".py") for f in asked["files"].values()), asked
+
+    # one source edited after the build: all of them run pure (they share C types), with the reason
+    ctl = tmp_path / "epneu_rt" / "controller.py"
+    ctl.write_text(ctl.read_text() + "\n# edited after the build\n")
+    stale = _status_in(tmp_path)
+    assert not stale["status"]["compiled"]
+    assert "epneu_rt.controller" in stale["status"]["reason"] and "changed" in stale["status"]["reason"]
+    assert all(f.endswith(".py") for f in stale["files"].values()), stale
+    assert stale["status"]["modules"]["epneu_rt.plant"] == "pure"
+
+
+def test_pure_source_runs_without_the_extensions(tmp_path):
+    """The fallback of an install without a compiler: the .py alone, no manifest."""
+    for pkg in ("epneu_rt", "hal"):
+        shutil.copytree(ROOT / pkg, tmp_path / pkg,
+                        ignore=shutil.ignore_patterns("__pycache__", "*.c", "*.so", "*.pyd", "_compiled.json"))
+    st = _status_in(tmp_path)
+    assert not st["status"]["compiled"] and "no compiled build" in st["status"]["reason"]
+    assert all(f.endswith(".py") for f in st["files"].values())
