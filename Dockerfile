@@ -11,8 +11,14 @@ ENV PYTHONUNBUFFERED=1 \
 
 WORKDIR /opt/epneu-rt
 COPY . .
-# The README's install, unchanged (tests/test_dockerfile.py keeps the two in step).
-RUN python3 -m venv .venv && .venv/bin/pip install -e '.[test]'
+# The README's install, unchanged (tests/test_dockerfile.py keeps the two in step), with a C
+# compiler for its build step: setup.py compiles the hot path with Cython (without gcc the
+# install still succeeds and runs the pure-Python source, ~7x slower per cycle). The compiler
+# is removed again; the extensions it built stay.
+RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
+ && python3 -m venv .venv && .venv/bin/pip install -e '.[test]' \
+ && .venv/bin/python -c "import epneu_rt._build as b, epneu_rt.loop; assert b.compiled(), b.status()" \
+ && apt-get purge -y --auto-remove gcc libc6-dev && rm -rf /var/lib/apt/lists/*
 
 # Unprivileged at run time; a fixed uid so a host volume can be chown'ed to it.
 RUN useradd --system --user-group --uid 10001 --no-create-home --home-dir /var/lib/epneu-rt \

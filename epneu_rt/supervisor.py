@@ -25,8 +25,6 @@ float comparisons; a fault's detail dict is built only when one trips.
 """
 from __future__ import annotations
 
-import math
-
 import cython
 
 if cython.compiled:  # C's isfinite: no Python call per value

@@ -3,9 +3,12 @@
 Integrates eq. (1) of the paper with the bench's flow polynomials between
 cycles (zero-order hold on u; RK4 with ``sim.substeps`` sub-steps, see
 :mod:`epneu_rt.plant`), applies the configured external force, models the
-sensors (``sensors.*``) and the hard end stops. Time is the loop's: ``read(now)``
-first advances the plant to ``now`` with the last command, then samples it, so
-the backend runs unchanged in wall-clock and in simulated time.
+sensors (``sensors.*``) and the hard end stops. Time is the loop's: the plant is
+advanced to ``now`` with the last command before it is sampled, so the backend runs
+unchanged in wall-clock and in simulated time. ``after_cycle(now)`` integrates the coming
+period and takes the next sample (a real bench's sensor node has its frame ready before the
+deadline), so ``read`` only hands it over; a read at another time (arming, a late cycle)
+advances and samples on the spot. With fault injection configured, ``read`` samples itself.
 
 Fault injection (``sim.faults``: list of {kind, start, duration, value}),
 active for start <= t < start + duration:
@@ -70,6 +73,7 @@ class SimBackend(BenchBackend):
         self._u = 0.0
         self._seq = 0
         self._last = None
+        self._next = None   # the sample for the next read, taken after the last cycle
         self._stalled.clear()
         self._opened = True
 
@@ -89,16 +93,22 @@ class SimBackend(BenchBackend):
             plant.advance(gap, u)
 
     def after_cycle(self, now: float) -> None:
-        # the command written at `now` holds over the coming period
+        # the command written at `now` holds over the coming period; the world, not the loop,
+        # integrates it, and the sensors sample the result (as a bench's sensor node has its
+        # frame ready before the deadline: read() only hands it over)
         self._advance_to(now + self._period)
+        if not self.faults:
+            self._next = self.sensors.sample(self.plant, self._seq + 1)
 
     def read(self, now: float) -> Measurement:
         if not self.faults:  # hot path: no fault injection configured
             plant = self.plant
-            self._advance_to(now)
-            seq = self._seq + 1
-            m = self.sensors.sample(plant, seq)
-            self._seq = seq
+            m = self._next
+            self._next = None
+            if m is None or now - plant.t > 1e-9:   # no sample ready for `now` (arming, a late cycle)
+                self._advance_to(now)
+                m = self.sensors.sample(plant, self._seq + 1)
+            self._seq = m.seq
             self.samples += 1
             self._last = m
             return m

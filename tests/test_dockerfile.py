@@ -229,7 +229,8 @@ def test_dockerignore_keeps_what_the_install_needs_and_drops_host_builds(pyproje
     for path in needed:
         assert not _ignored(path, patterns), f"{path} is excluded from the build context"
     for path in (".venv/bin/python", ".git/HEAD", "epneu_rt/__pycache__/x.pyc", "runs/run.mcap",
-                 "epneu_rt.egg-info/PKG-INFO", "x.mcap"):
+                 "epneu_rt.egg-info/PKG-INFO", "x.mcap", "epneu_rt/plant.cpython-311-x86_64-linux-gnu.so",
+                 "epneu_rt/plant.c", "epneu_rt/_compiled.json"):
         assert _ignored(path, patterns), f"{path} would be copied into the image"
     assert not _ignored("tests/data/small.mcap", patterns)
 
