@@ -33,7 +33,7 @@ import os
 import signal
 import time
 
-from hal.base import HalError
+from hal.base import HalError, Measurement
 
 from . import fields as F
 from .metrics import OnlineStats
@@ -294,6 +294,8 @@ class Runtime:
         u = 0.0
         try:
             m = hal.read(t)
+            if not isinstance(m, Measurement):  # the contract; the compiled stages take nothing else
+                raise TypeError(f"read() returned {type(m).__name__}, not hal.base.Measurement")
         except HalError as exc:
             m = None
             self._fault(t, exc.kind, error=str(exc))

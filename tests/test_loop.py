@@ -101,3 +101,21 @@ def test_a_fault_repeating_every_cycle_is_logged_once_a_second():
     assert 3 <= len(rt.sup.faults) <= 4          # at most once a second, not 3000 times
     assert rt.repeated_faults == 3000 - len(rt.sup.faults)
     assert rt.hal._u == 0.0
+
+
+def test_a_backend_returning_something_else_than_a_measurement_is_a_fault_not_a_crash():
+    """The compiled stages take hal.base.Measurement only: anything else is a backend error."""
+    rt = _runtime(loop={"mode": "fast", "duration": 0.05})
+    rt.arm()
+    orig = rt.hal.read
+
+    def read(now):
+        m = orig(now)
+        return (m.t, m.seq, m.position, m.p_P, m.p_N) if now >= 0.02 else m
+
+    rt.hal.read = read
+    rt.run()
+    assert rt.cycles == 50
+    assert rt.sup.fault[1] == "backend_error" and "not hal.base.Measurement" in rt.sup.fault[2]["error"]
+    assert rt.sup.fault[0] == pytest.approx(0.02)
+    assert rt.hal._u == 0.0
