@@ -13,7 +13,8 @@ No compiler, no Cython, or a compile error: the install goes on with pure Python
 ``EPNEU_PURE_PYTHON=1`` runs the pure source even where the extensions exist;
 an extension older than its source is never used (see epneu_rt/_build.py).
 """
-import hashlib
+import functools
+import importlib.util
 import json
 import os
 
@@ -43,15 +44,18 @@ def source_of(mod):
     return os.path.join(*mod.split(".")) + ".py"
 
 
-def source_hash(mod, root=HERE):
-    """sha256 of the module's .py and .pxd, as epneu_rt/_build.py computes it at import."""
-    h = hashlib.sha256()
-    py = os.path.join(root, source_of(mod))
-    for path in (py, py[:-3] + ".pxd"):
-        if os.path.exists(path):
-            with open(path, "rb") as fh:
-                h.update(fh.read())
-    return h.hexdigest()
+@functools.lru_cache(maxsize=None)
+def _load_build_module():
+    """epneu_rt/_build.py by path (not the package: nothing else of it is needed here)."""
+    spec = importlib.util.spec_from_file_location("_epneu_build", os.path.join(HERE, "epneu_rt", "_build.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def source_hash(mod):
+    """The hash epneu_rt/_build.py checks at import: one definition, used on both sides."""
+    return _load_build_module().source_hash(os.path.join(HERE, source_of(mod)))
 
 
 class build_ext(_build_ext):

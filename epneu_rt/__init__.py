@@ -6,4 +6,6 @@ with the errata documented in ``docs/control.md``.
 """
 __version__ = "0.1.0"
 
-from . import _build  # noqa: F401,E402  compiled or pure hot-path modules (setup.py): chosen first
+from . import _build  # noqa: E402
+
+_build.install()  # compiled or pure hot-path modules (setup.py): chosen before any is imported

@@ -11,8 +11,9 @@ module is imported from its ``.py`` and :func:`status` says why. A stale
 extension is never run, and the pure source is always a valid fallback (the
 same numbers, bit for bit: tests/test_compiled.py; slower).
 
-Installed by ``epneu_rt/__init__.py`` and ``hal/__init__.py`` before anything
-else of either package is imported.
+:func:`install` is called by ``epneu_rt/__init__.py`` and ``hal/__init__.py`` before
+anything else of either package is imported. ``setup.py`` loads this file for
+:func:`source_hash` alone, so that both sides hash the same way.
 """
 from __future__ import annotations
 
@@ -27,6 +28,7 @@ _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _PACKAGES = ("epneu_rt.", "hal.")
 _MANIFEST = os.path.join(_ROOT, "epneu_rt", "_compiled.json")
 PURE_ENV = "EPNEU_PURE_PYTHON"
+_OFF = ("", "0", "false", "no", "off")
 
 
 def _paths(fullname: str) -> tuple[str, str | None]:
@@ -36,7 +38,13 @@ def _paths(fullname: str) -> tuple[str, str | None]:
     return base + ".py", ext
 
 
-def _source_hash(py_path: str) -> str:
+def pure_requested() -> bool:
+    """``EPNEU_PURE_PYTHON`` set to anything but empty, 0, false, no, off."""
+    return os.environ.get(PURE_ENV, "").strip().lower() not in _OFF
+
+
+def source_hash(py_path: str) -> str:
+    """sha256 of a module's .py and the .pxd beside it (what the manifest records)."""
     h = hashlib.sha256()
     for path in (py_path, py_path[:-3] + ".pxd"):
         if os.path.exists(path):
@@ -60,7 +68,7 @@ class _Selector:
         self.modules: dict[str, str] = {}   # hot module imported -> "compiled" | "pure"
 
     def _why_not_compiled(self) -> str | None:
-        if os.environ.get(PURE_ENV, "").strip() not in ("", "0"):
+        if pure_requested():
             return f"{PURE_ENV} is set"
         if not self.manifest:
             return "no compiled build (installed without Cython or a C compiler?)"
@@ -68,7 +76,7 @@ class _Selector:
             py, ext = _paths(name)
             if ext is None:
                 return f"{name}: no extension file"
-            if _source_hash(py) != digest:
+            if source_hash(py) != digest:
                 return f"{name}: source changed since it was compiled (reinstall to rebuild)"
         return None
 
@@ -85,10 +93,16 @@ class _Selector:
         return importlib.util.spec_from_file_location(fullname, py)
 
 
-_selector = next((f for f in sys.meta_path if type(f).__name__ == "_Selector"), None)
-if _selector is None:
-    _selector = _Selector()
-    sys.meta_path.insert(0, _selector)
+_selector: _Selector | None = None
+
+
+def install() -> None:
+    """Put the selector first on sys.meta_path (once per process)."""
+    global _selector
+    if _selector is None:
+        _selector = next((f for f in sys.meta_path if type(f).__name__ == "_Selector"), None) or _Selector()
+        if _selector not in sys.meta_path:
+            sys.meta_path.insert(0, _selector)
 
 
 def compiled() -> bool:

@@ -199,7 +199,6 @@ class Runtime:
             self.rt.apply()
         gc.collect()
         gc.disable()  # no collector pauses inside the loop; the cycle allocates no reference cycles
-        self.loop_wall_s = 0.0
         t_start = time.perf_counter()
         try:
             if fast:

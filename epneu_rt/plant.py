@@ -61,7 +61,7 @@ class Disturbance:
             return self.const + self._a * _sin(self._w * t + self._ph)
         f = self.const
         for a, w, ph in self.sines:
-            f += a * math.sin(w * t + ph)
+            f += a * _sin(w * t + ph)
         for a, at in self.steps:
             if t >= at:
                 f += a
@@ -70,7 +70,7 @@ class Disturbance:
     def rate(self, t):
         r = 0.0
         for a, w, ph in self.sines:
-            r += a * w * math.cos(w * t + ph)
+            r += a * w * _cos(w * t + ph)
         return r
 
 

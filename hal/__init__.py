@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import importlib
 
-import epneu_rt._build  # noqa: F401  compiled or pure hal.sim (setup.py): chosen before it is imported
+import epneu_rt  # noqa: F401  installs the compiled-or-pure selector (epneu_rt/_build.py) first
 
 from .base import BenchBackend, HalConfigError, HalError, HalOperationError, Measurement
 

@@ -27,10 +27,6 @@ HOT = ["hal.base", "hal.sim", "epneu_rt.plant", "epneu_rt.supervisor", "epneu_rt
 TIMING_FIELDS = {"compute_us", "wakeup_us"}   # wall-clock figures: differ between any two runs
 
 
-def _pure_requested() -> bool:
-    return os.environ.get(_build.PURE_ENV, "").strip() not in ("", "0")
-
-
 def test_setup_compiles_the_modules_these_tests_cover():
     import re
 
@@ -39,7 +35,7 @@ def test_setup_compiles_the_modules_these_tests_cover():
     assert sorted(re.findall(r'"([\w.]+)"', listed)) == sorted(HOT)
 
 
-@pytest.mark.skipif(_pure_requested(), reason="EPNEU_PURE_PYTHON set: the pure source is under test")
+@pytest.mark.skipif(_build.pure_requested(), reason="EPNEU_PURE_PYTHON set: the pure source is under test")
 def test_the_installed_hot_path_is_compiled():
     """The README's install compiles the hot path; a failed build shows here, with why."""
     import importlib
@@ -85,7 +81,7 @@ CASES = {
 }
 
 
-@pytest.mark.skipif(_pure_requested(), reason="EPNEU_PURE_PYTHON set: nothing compiled to compare")
+@pytest.mark.skipif(_build.pure_requested(), reason="EPNEU_PURE_PYTHON set: nothing compiled to compare")
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_compiled_and_pure_runs_are_bit_identical(tmp_path, case):
     if not _build.compiled():
@@ -122,7 +118,7 @@ def _status_in(tree: Path, extra_env: dict | None = None) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.skipif(_pure_requested(), reason="EPNEU_PURE_PYTHON set")
+@pytest.mark.skipif(_build.pure_requested(), reason="EPNEU_PURE_PYTHON set")
 def test_an_extension_older_than_its_source_is_never_run(tmp_path):
     if not _build.compiled():
         pytest.fail(f"hot path not compiled ({_build.status()['reason']})")
@@ -130,6 +126,9 @@ def test_an_extension_older_than_its_source_is_never_run(tmp_path):
     fresh = _status_in(tmp_path)
     assert fresh["status"]["compiled"], fresh
     assert all(str(tmp_path) in f and not f.endswith(".py") for f in fresh["files"].values()), fresh
+
+    # "off" spelled out is not a request
+    assert _status_in(tmp_path, {_build.PURE_ENV: "false"})["status"]["compiled"]
 
     # asked for: every hot module from its source
     asked = _status_in(tmp_path, {_build.PURE_ENV: "1"})
