@@ -17,7 +17,7 @@ COPY . .
 # is removed again; the extensions it built stay.
 RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
  && python3 -m venv .venv && .venv/bin/pip install -e '.[test]' \
- && .venv/bin/python -c "import epneu_rt._build as b, epneu_rt.loop; assert b.compiled(), b.status()" \
+ && .venv/bin/python -c "import epneu_rt._build as b, epneu_rt.runtime.loop; assert b.compiled(), b.status()" \
  && apt-get purge -y --auto-remove gcc libc6-dev && rm -rf /var/lib/apt/lists/*
 
 # Unprivileged at run time; a fixed uid so a host volume can be chown'ed to it.

@@ -23,20 +23,21 @@ from setuptools.command.build_ext import build_ext as _build_ext
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
-# The modules of the cycle: read (hal.sim, plant) -> supervise -> estimate, control
+# The modules of the cycle: read (hal.sim, plant, sensors) -> supervise -> estimate, control
 # (estimators, controller, model, design, reference) -> loop bookkeeping (loop, metrics).
 HOT_MODULES = [
     "hal.base",
-    "epneu_rt.plant",
+    "epneu_rt.sim.plant",
+    "epneu_rt.sim.sensors",
     "hal.sim",
-    "epneu_rt.supervisor",
-    "epneu_rt.estimators",
-    "epneu_rt.controller",
-    "epneu_rt.model",
-    "epneu_rt.design",
-    "epneu_rt.reference",
-    "epneu_rt.metrics",
-    "epneu_rt.loop",
+    "epneu_rt.runtime.supervisor",
+    "epneu_rt.control.estimators",
+    "epneu_rt.control.controller",
+    "epneu_rt.control.model",
+    "epneu_rt.control.design",
+    "epneu_rt.control.reference",
+    "epneu_rt.runtime.metrics",
+    "epneu_rt.runtime.loop",
 ]
 
 

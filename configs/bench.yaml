@@ -11,9 +11,9 @@
 #     can.max_tx_failures writes in a row).
 #  3. `ip -details -statistics link show can0`: state ERROR-ACTIVE and no bus errors. The daemon
 #     treats every CAN error frame as a fault (bus-off included), so a noisy bus stops it at once.
-#  4. The frame layout (configs/epneu.dbc, IDs below) against the sensor node's and servo-distributors'
+#  4. The frame layout (hal/epneu.dbc, IDs below) against the sensor node's and servo-distributors'
 #     firmware: with the nodes on and the daemon off, `candump -L can0 | python -m cantools decode
-#     configs/epneu.dbc` must show plausible values: position in m with 0 at mid-stroke (0.1 um per bit),
+#     hal/epneu.dbc` must show plausible values: position in m with 0 at mid-stroke (0.1 um per bit),
 #     p_P / p_N ABSOLUTE pressures in Pa (20 Pa per bit; about 1.0e5 at rest without supply -- a gauge
 #     sensor would read 0 and the controller would be wrong), the sensor counter +1 per frame, one frame
 #     per millisecond (= loop.rate_hz; `candump -t d can0` shows the spacing).
@@ -43,7 +43,7 @@ loop:
 can:
   interface: socketcan
   channel: can0
-  dbc: epneu.dbc            # relative to this file's folder
+  dbc: epneu.dbc            # next to this file, else the copy shipped in the package (hal/epneu.dbc)
   bitrate: 1000000
   ids: {command_p: 0x101, command_n: 0x102, sensors: 0x201, status: 0x301}
   stale_after_s: 0.005      # newest sensor frame older than 5 periods: fault "stale"

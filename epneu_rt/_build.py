@@ -11,9 +11,14 @@ module is imported from its ``.py`` and :func:`status` says why. A stale
 extension is never run, and the pure source is always a valid fallback (the
 same numbers, bit for bit: tests/test_compiled.py; slower).
 
-:func:`install` is called by ``epneu_rt/__init__.py`` and ``hal/__init__.py`` before
-anything else of either package is imported. ``setup.py`` loads this file for
-:func:`source_hash` alone, so that both sides hash the same way.
+:func:`install` is called by ``epneu_rt/__init__.py`` (every entry point and test imports
+``epneu_rt`` first; ``hal`` imports nothing of ``epneu_rt``). The decision is lazy: the
+sources are hashed once, when the first hot module is imported, so a process that imports
+none (the MCAP writer) pays nothing. A hot module imported before the selector was put in
+place (``import hal.base`` before ``import epneu_rt``) is checked then, and a mismatch with
+the decision is refused with an ImportError rather than run mixed. ``setup.py`` loads this
+file for :func:`source_hash` alone, so that both sides hash the same way. Why this and not
+a build-time-only choice: docs/architecture.md.
 """
 from __future__ import annotations
 
@@ -63,9 +68,17 @@ class _Selector:
                 self.manifest = json.load(fh)
         except (OSError, ValueError):
             self.manifest = {}
-        self.reason = self._why_not_compiled()
-        self.compiled = self.reason is None
+        self._decided = False
+        self.reason: str | None = None
+        self.compiled = False
         self.modules: dict[str, str] = {}   # hot module imported -> "compiled" | "pure"
+
+    def decide(self) -> None:
+        """Hash the sources against the manifest, once per process."""
+        if not self._decided:
+            self.reason = self._why_not_compiled()
+            self.compiled = self.reason is None
+            self._decided = True
 
     def _why_not_compiled(self) -> str | None:
         if pure_requested():
@@ -83,6 +96,10 @@ class _Selector:
     def find_spec(self, fullname, path=None, target=None):
         if not fullname.startswith(_PACKAGES):
             return None
+        if not self._decided and (fullname in self.manifest or not self.manifest):
+            self.decide()
+        if not self._decided:
+            return None   # a plain module of ours, before any hot one: the normal import
         if fullname in self.manifest:
             self.modules[fullname] = "compiled" if self.compiled else "pure"
         if self.compiled:
@@ -103,21 +120,40 @@ def install() -> None:
         _selector = next((f for f in sys.meta_path if type(f).__name__ == "_Selector"), None) or _Selector()
         if _selector not in sys.meta_path:
             sys.meta_path.insert(0, _selector)
+        _check_already_imported(_selector)
+
+
+def _check_already_imported(sel: "_Selector") -> None:
+    """A hot module imported before the selector (``import hal`` first) must match its choice."""
+    early = [n for n in sel.manifest if n in sys.modules]
+    if not early:
+        return
+    sel.decide()
+    for name in early:
+        is_ext = str(getattr(sys.modules[name], "__file__", "")).endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES))
+        if is_ext != sel.compiled:
+            raise ImportError(f"{name} was imported ({'compiled' if is_ext else 'pure'}) before epneu_rt chose "
+                              f"the {'compiled' if sel.compiled else 'pure'} build ({sel.reason or 'valid build'}); "
+                              "import epneu_rt first")
+        sel.modules[name] = "compiled" if is_ext else "pure"
 
 
 def compiled() -> bool:
     """True if the hot path runs from the compiled extensions."""
+    _selector.decide()
     return _selector.compiled
 
 
 def status() -> dict:
     """For the run's summary: which build runs, why not compiled, the hot modules imported."""
+    _selector.decide()
     return {"compiled": _selector.compiled, "reason": _selector.reason,
             "modules": dict(sorted(_selector.modules.items()))}
 
 
 def summary() -> str:
     """One line for the log."""
+    _selector.decide()
     if _selector.compiled:
         return f"hot path: compiled ({len(_selector.manifest)} modules, Cython)"
     return f"hot path: pure Python ({_selector.reason}); slower, same results"

@@ -67,7 +67,7 @@ def initial_plant(cfg: dict, x0, p_mean: float) -> tuple:
     measured pressures as they are would turn sensor noise into a fictitious
     initial acceleration.
     """
-    from . import reference
+    from .control import reference
 
     p = controller_plant(cfg)
     yr, ydr, yddr, _ = reference.from_config(cfg["reference"]).at(0.0)

@@ -72,7 +72,7 @@ def cross_check(cfg: dict) -> None:
     if s["p_min"] >= s["p_max"]:
         raise ConfigError("safety.p_min", "must be below safety.p_max")
     if cfg["hal"]["backend"] == "socketcan":
-        dbc = config_mod.resolve_path(cfg, cfg["can"]["dbc"])
+        dbc = config_mod.dbc_path(cfg)
         if not os.path.isfile(dbc) or not os.access(dbc, os.R_OK):
             raise ConfigError("can.dbc", f"cannot read DBC file {dbc}")
 
@@ -105,17 +105,14 @@ def main(argv=None) -> int:
 
 def run(cfg: dict, summary_path: str | None = None) -> int:
     """Build everything from a validated configuration, run, report. Returns the exit code."""
-    from hal import HalConfigError, HalError, backend_class
+    from hal import HalError
 
     from . import arming
-    from .controller import build_controller
-    from .loop import Runtime
-    from .sdnotify import Notifier
+    from .assemble import build_backend, build_controller
+    from .runtime.loop import Runtime
+    from .runtime.sdnotify import Notifier
 
-    try:
-        backend = backend_class(cfg["hal"]["backend"])(cfg)
-    except HalConfigError as exc:
-        raise ConfigError("hal", str(exc)) from None
+    backend = build_backend(cfg)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
@@ -136,7 +133,7 @@ def run(cfg: dict, summary_path: str | None = None) -> int:
         backend.close()
         raise ConfigError("controller", str(exc)) from None
     try:
-        pred = arming.check_feasible(cfg, runtime.initial_plant_state())
+        pred = arming.check_feasible(cfg, arming.initial_plant(cfg, design["x0"], 0.5 * (runtime.m0.p_P + runtime.m0.p_N)))
     except ArmingError:
         backend.close()
         raise
@@ -178,7 +175,7 @@ def run(cfg: dict, summary_path: str | None = None) -> int:
 
 
 def _start_recorder(cfg, design, pred):
-    from .recording import Recorder
+    from .record.recording import Recorder
 
     r = cfg["record"]
     path = r["path"]
@@ -241,7 +238,7 @@ def _json_default(o):
 
 
 def print_summary(s: dict) -> None:
-    from .metrics import fmt
+    from .runtime.metrics import fmt
 
     tr, c, t = s["tracking"], s["control"], s["timing"]
     lines = [

@@ -19,6 +19,8 @@ from typing import Any
 
 import yaml
 
+from hal import locate_dbc
+
 from .errors import ConfigError
 
 # --- bench flow polynomials -------------------------------------------------
@@ -75,7 +77,7 @@ DEFAULTS: dict[str, Any] = {
         "psi_form": "estimated_acceleration",  # printed | estimated_acceleration (see docs/control.md)
         "estimator": "auto",         # auto | exact | levant
         "differentiator": {"L": 10.0},
-        # see epneu_rt/kalman.py and docs/output_feedback.md
+        # see epneu_rt/control/kalman.py and docs/output_feedback.md
         "kalman": {"q_force_rate": 1.0e6, "r_position": 1.0e-6, "r_pressure": 300.0, "q_pneumatic": 1.0e5},
         "observer": {
             "k1": 100.0,
@@ -110,7 +112,7 @@ DEFAULTS: dict[str, Any] = {
     "can": {
         "interface": "socketcan",
         "channel": "can0",
-        "dbc": "configs/epneu.dbc",
+        "dbc": "epneu.dbc",               # shipped with the package (hal/epneu.dbc); or a path
         "bitrate": 1000000,
         "ids": {"command_p": 0x101, "command_n": 0x102, "sensors": 0x201, "status": 0x301},
         "stale_after_s": 0.005,
@@ -482,23 +484,28 @@ def _check_tree(value: Any, spec: Any, key: str, partial: bool) -> Any:
     return out
 
 
-PROJECT_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
 def resolve_path(cfg: dict, path: str) -> str:
     """A file named in the configuration: absolute; else the first that exists of next to the
-    config file, the working directory, the project root; else ``path`` unchanged."""
+    config file, the working directory; else ``path`` unchanged."""
     if os.path.isabs(path):
         return path
-    for base in (cfg.get("_base_dir"), os.getcwd(), PROJECT_ROOT):
+    for base in (cfg.get("_base_dir"), os.getcwd()):
         if base and os.path.exists(os.path.join(base, path)):
             return os.path.join(base, path)
     return path
 
 
+def dbc_path(cfg: dict) -> str:
+    """``can.dbc`` resolved: as :func:`resolve_path`; a name not found there whose file name
+    is the shipped layout's (``epneu.dbc``) is the copy shipped inside the package."""
+    return locate_dbc(resolve_path(cfg, cfg["can"]["dbc"]))
+
+
 def controller_plant(cfg: dict) -> dict:
     """The plant parameters the controller's model uses (plant + controller.model overrides)."""
-    return {**cfg["plant"], **cfg["controller"]["model"]}
+    from .control.model import controller_model_section
+
+    return controller_model_section(cfg["plant"], cfg["controller"]["model"])
 
 
 def dump(cfg: dict) -> str:

@@ -1,6 +1,6 @@
 """``epneu-report RUN.mcap [--out DIR]``: figures and a summary of a recorded run.
 
-Reads the log with :func:`epneu_rt.recording.read_cycles` (a truncated log from a killed
+Reads the log with :func:`epneu_rt.record.recording.read_cycles` (a truncated log from a killed
 writer is fine; a rotated set is read from its first file) and writes into ``DIR`` (default:
 ``<log folder>/<stem>_report/``):
 
@@ -12,7 +12,7 @@ writer is fine; a rotated set is read from its first file) and writes into ``DIR
   (``metadata["design"]["tf"]``, else ``metadata["config"]["controller"]["tf"]``);
 * ``summary.json`` — the printed summary as JSON.
 
-The summary's figures are computed by :mod:`epneu_rt.metrics`, as in ``epneu-run``'s own
+The summary's figures are computed by :mod:`epneu_rt.runtime.metrics`, as in ``epneu-run``'s own
 summary: the tracking error is ``y_true - y_ref`` where ``y_true`` is known (simulation), else
 ``y - y_ref``; ``|sigma(tF)|`` is the sample nearest tF, the sup/rms are over ``t >= tF``.
 
@@ -28,7 +28,7 @@ import sys
 
 import numpy as np
 
-from .fields import FLAG_NAMES
+from .record.fields import FLAG_NAMES
 
 EXIT_OK = 0
 EXIT_UNREADABLE = 2
@@ -114,7 +114,7 @@ def summarize(log) -> dict:
         "tf": tf,
         "tf_source": tf_source,
     }
-    from . import metrics
+    from .runtime import metrics
 
     cfg = log.metadata.get("config") if isinstance(log.metadata.get("config"), dict) else {}
     u_max = _finite_or_none((cfg.get("limits") or {}).get("u_max")) or 10.0
@@ -254,7 +254,7 @@ def main(argv=None) -> int:
     ap.add_argument("log", help="RUN.mcap (the first file of a rotated set)")
     ap.add_argument("--out", help="output folder (default: <stem>_report/ next to the log)")
     args = ap.parse_args(argv)
-    from .recording import read_cycles
+    from .record.recording import read_cycles
 
     path = args.log
     try:

@@ -10,9 +10,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import metrics
-from .controller import build_controller
-from .plant import SensorModel, plant_from_config
+from .control.controller import build_controller
+from .runtime import metrics
+from .sim.sensors import SensorModel
+from .sim.world import plant_from_config
 
 COLUMNS = ("t", "y_true", "y", "y_ref", "sigma_true", "sigma", "sigma_dot", "sigma_ddot",
            "u", "u_n", "u_d", "delta_hat", "p_P", "p_N", "force")

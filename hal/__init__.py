@@ -1,13 +1,14 @@
 """Hardware abstraction layer: interface in :mod:`hal.base`, one module per backend.
 
 Backends are looked up by name (``hal.backend`` in the configuration) and
-imported lazily, like python-can's interface table.
+imported lazily, like python-can's interface table. This package imports
+nothing from ``epneu_rt``: the sim backend is handed its simulated world by
+whoever builds it (``epneu_rt.assemble``), the CAN backend its DBC path.
 """
 from __future__ import annotations
 
 import importlib
-
-import epneu_rt  # noqa: F401  installs the compiled-or-pure selector (epneu_rt/_build.py) first
+import os
 
 from .base import BenchBackend, HalConfigError, HalError, HalOperationError, Measurement
 
@@ -16,6 +17,18 @@ BACKENDS = {
     "sim": ("hal.sim", "SimBackend"),
     "socketcan": ("hal.socketcan", "SocketCanBackend"),
 }
+
+#: the bench's frame layout, shipped with the package (``can.dbc: epneu.dbc``)
+DEFAULT_DBC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "epneu.dbc")
+
+
+def locate_dbc(path: str) -> str:
+    """``path`` if it exists; else, for a relative path whose file name is the shipped layout's,
+    the shipped copy (an absolute path means that file and no other)."""
+    if (not os.path.isabs(path) and not os.path.exists(path)
+            and os.path.basename(path) == os.path.basename(DEFAULT_DBC)):
+        return DEFAULT_DBC
+    return path
 
 
 def backend_class(name: str) -> type[BenchBackend]:
@@ -26,5 +39,5 @@ def backend_class(name: str) -> type[BenchBackend]:
     return getattr(importlib.import_module(module_name), class_name)
 
 
-__all__ = ["BACKENDS", "BenchBackend", "HalConfigError", "HalError", "HalOperationError",
+__all__ = ["BACKENDS", "DEFAULT_DBC", "locate_dbc", "BenchBackend", "HalConfigError", "HalError", "HalOperationError",
            "Measurement", "backend_class"]

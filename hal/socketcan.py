@@ -73,6 +73,7 @@ import time
 import can
 
 from . import can_codec
+from . import locate_dbc
 from .base import BenchBackend, HalConfigError, HalOperationError, Measurement
 
 log = logging.getLogger("epneu.hal.socketcan")
@@ -115,26 +116,21 @@ def _is_queue_full(exc: can.CanError) -> bool:
     return code is None and ("buffer full" in text or "one or more recipients" in text)
 
 
-def resolve_dbc(cfg: dict, path: str) -> str:
-    """The DBC path: absolute; else next to the config file; else cwd; else the project root."""
-    from epneu_rt.config import resolve_path  # configuration, not control code
-
-    return resolve_path(cfg, path)
-
-
 class SocketCanBackend(BenchBackend):
-    """The bench over CAN. ``cfg`` is the whole validated configuration."""
+    """The bench over CAN. ``cfg`` is the whole validated configuration (a mapping: this
+    package does not import the configuration's code); ``dbc_path`` the frame layout, resolved
+    by the caller (default: ``can.dbc`` as given)."""
 
     name = "socketcan"
     supports_fast = False
 
-    def __init__(self, cfg: dict):
+    def __init__(self, cfg: dict, *, dbc_path: str | None = None):
         try:
             c = cfg["can"]
             ids = c["ids"]
             self.interface = str(c["interface"])
             self.channel = str(c["channel"])
-            self.dbc_path = resolve_dbc(cfg, str(c["dbc"]))
+            self.dbc_path = locate_dbc(str(c["dbc"])) if dbc_path is None else dbc_path
             self.bitrate = int(c["bitrate"])
             self.id_cmd_p, self.id_cmd_n = int(ids["command_p"]), int(ids["command_n"])
             self.id_sensors, self.id_status = int(ids["sensors"]), int(ids["status"])
@@ -535,4 +531,4 @@ class SocketCanBackend(BenchBackend):
         self._raise_pending()
 
 
-__all__ = ["SocketCanBackend", "error_classes", "resolve_dbc"]
+__all__ = ["SocketCanBackend", "error_classes"]

@@ -4,6 +4,8 @@ import sys
 
 import pytest
 
+import epneu_rt  # noqa: F401  chooses the compiled or pure build before any test imports hal
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.dirname(sys.executable)
 

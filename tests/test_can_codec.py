@@ -10,7 +10,7 @@ import pytest
 
 from hal import can_codec
 
-DBC = os.path.join(os.path.dirname(__file__), "..", "configs", "epneu.dbc")
+DBC = os.path.join(os.path.dirname(__file__), "..", "hal", "epneu.dbc")
 
 
 @pytest.fixture(scope="module")

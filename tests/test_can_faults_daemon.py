@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 
 from epneu_rt import cli, config
-from epneu_rt.emulator import BenchEmulator
-from epneu_rt.fields import FLAG_FAULTED
-from epneu_rt.recording import read_cycles
+from epneu_rt.sim.emulator import BenchEmulator
+from epneu_rt.record.fields import FLAG_FAULTED
+from epneu_rt.record.recording import read_cycles
 from hal import can_codec
 from hal.socketcan import CAN_ERR_BUSOFF, CAN_ERR_CRTL, SocketCanBackend
 
-LAYOUT = can_codec.load(os.path.join(os.path.dirname(__file__), "..", "configs", "epneu.dbc"))
+LAYOUT = can_codec.load(os.path.join(os.path.dirname(__file__), "..", "hal", "epneu.dbc"))
 CMD_P, SENS = LAYOUT[can_codec.CMD_P], LAYOUT[can_codec.SENSORS]
 _ch = itertools.count()
 INJECT_AFTER = 300   # command pairs the emulator has answered before the fault is injected

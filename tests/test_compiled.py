@@ -21,9 +21,9 @@ from mcap.reader import make_reader
 from epneu_rt import _build
 
 ROOT = Path(__file__).resolve().parents[1]
-HOT = ["hal.base", "hal.sim", "epneu_rt.plant", "epneu_rt.supervisor", "epneu_rt.estimators",
-       "epneu_rt.controller", "epneu_rt.model", "epneu_rt.design", "epneu_rt.reference",
-       "epneu_rt.metrics", "epneu_rt.loop"]
+HOT = ["hal.base", "hal.sim", "epneu_rt.sim.plant", "epneu_rt.sim.sensors", "epneu_rt.runtime.supervisor", "epneu_rt.control.estimators",
+       "epneu_rt.control.controller", "epneu_rt.control.model", "epneu_rt.control.design", "epneu_rt.control.reference",
+       "epneu_rt.runtime.metrics", "epneu_rt.runtime.loop"]
 TIMING_FIELDS = {"compute_us", "wakeup_us"}   # wall-clock figures: differ between any two runs
 
 
@@ -107,9 +107,9 @@ def _copy_tree(dst: Path) -> None:
 
 
 def _status_in(tree: Path, extra_env: dict | None = None) -> dict:
-    code = ("import json, sys, epneu_rt.controller, hal.sim, epneu_rt._build as b; "
+    code = ("import json, sys, epneu_rt.control.controller, epneu_rt.sim.world, hal.sim, epneu_rt._build as b; "
             "print(json.dumps({'status': b.status(), 'files': {m: sys.modules[m].__file__ "
-            "for m in ('epneu_rt.controller', 'epneu_rt.plant', 'hal.base')}}))")
+            "for m in ('epneu_rt.control.controller', 'epneu_rt.sim.plant', 'hal.base')}}))")
     env = {k: v for k, v in os.environ.items() if k != _build.PURE_ENV}
     env["PYTHONPATH"] = str(tree)
     env.update(extra_env or {})
@@ -136,13 +136,13 @@ def test_an_extension_older_than_its_source_is_never_run(tmp_path):
     assert all(f.endswith(".py") for f in asked["files"].values()), asked
 
     # one source edited after the build: all of them run pure (they share C types), with the reason
-    ctl = tmp_path / "epneu_rt" / "controller.py"
+    ctl = tmp_path / "epneu_rt" / "control" / "controller.py"
     ctl.write_text(ctl.read_text() + "\n# edited after the build\n")
     stale = _status_in(tmp_path)
     assert not stale["status"]["compiled"]
-    assert "epneu_rt.controller" in stale["status"]["reason"] and "changed" in stale["status"]["reason"]
+    assert "epneu_rt.control.controller" in stale["status"]["reason"] and "changed" in stale["status"]["reason"]
     assert all(f.endswith(".py") for f in stale["files"].values()), stale
-    assert stale["status"]["modules"]["epneu_rt.plant"] == "pure"
+    assert stale["status"]["modules"]["epneu_rt.sim.plant"] == "pure"
 
 
 def test_pure_source_runs_without_the_extensions(tmp_path):

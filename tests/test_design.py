@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from epneu_rt import design as dm
+from epneu_rt.control import design as dm
 from epneu_rt.errors import DesignError
 
 PAPER_M = np.array([[2.414, 2.414, 1.000], [2.414, 4.828, 2.414], [1.000, 2.414, 2.414]])

@@ -223,14 +223,15 @@ def test_dockerignore_keeps_what_the_install_needs_and_drops_host_builds(pyproje
     patterns = [l.strip() for l in (ROOT / ".dockerignore").read_text().splitlines()
                 if l.strip() and not l.lstrip().startswith("#")]
     needed = ["pyproject.toml", pyproject["project"].get("readme", "README.md")]
-    needed += [f"{p}/__init__.py" for p in pyproject["tool"]["setuptools"]["packages"]]
+    needed += [f"{p.rstrip('.*').replace('.', '/')}/__init__.py"
+               for p in pyproject["tool"]["setuptools"]["packages"]["find"]["include"]]
     for pkg, globs in pyproject["tool"]["setuptools"].get("package-data", {}).items():
-        needed += [f"{pkg}/{g}" for g in globs]
+        needed += [f"{'epneu_rt/control' if pkg == '*' else pkg}/{g}" for g in globs]
     for path in needed:
         assert not _ignored(path, patterns), f"{path} is excluded from the build context"
     for path in (".venv/bin/python", ".git/HEAD", "epneu_rt/__pycache__/x.pyc", "runs/run.mcap",
-                 "epneu_rt.egg-info/PKG-INFO", "x.mcap", "epneu_rt/plant.cpython-311-x86_64-linux-gnu.so",
-                 "epneu_rt/plant.c", "epneu_rt/_compiled.json"):
+                 "epneu_rt.egg-info/PKG-INFO", "x.mcap", "epneu_rt/sim/plant.cpython-311-x86_64-linux-gnu.so",
+                 "epneu_rt/sim/plant.c", "epneu_rt/_compiled.json"):
         assert _ignored(path, patterns), f"{path} would be copied into the image"
     assert not _ignored("tests/data/small.mcap", patterns)
 

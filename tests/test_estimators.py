@@ -5,7 +5,7 @@ import warnings
 import pytest
 
 from epneu_rt.errors import DesignError
-from epneu_rt.estimators import (ExactStates, GainConditionWarning, LevantDifferentiator,
+from epneu_rt.control.estimators import (ExactStates, GainConditionWarning, LevantDifferentiator,
                                  SuperTwistingObserver, gain_condition)
 from hal.base import Measurement
 

@@ -2,14 +2,13 @@
 import pytest
 
 from epneu_rt import config
-from epneu_rt.controller import build_controller
-from epneu_rt.loop import Histogram, Runtime
-from hal.sim import SimBackend
+from epneu_rt.assemble import build_backend, build_controller
+from epneu_rt.runtime.loop import Histogram, Runtime
 
 
 def _runtime(**over):
     cfg = config.build(config.merge({"loop": {"duration": 0.5}}, over))
-    return Runtime(cfg, SimBackend(cfg), build_controller(cfg))
+    return Runtime(cfg, build_backend(cfg), build_controller(cfg))
 
 
 def test_histogram_percentiles():
@@ -72,7 +71,7 @@ def test_request_stop_ends_the_run_safely():
 
 
 def test_controller_exception_latches_internal_error():
-    from epneu_rt.controller import ISMC
+    from epneu_rt.control.controller import ISMC
 
     class Boom(ISMC):  # a controller whose step fails (a bug, a math domain error)
         def step(self, t, m):

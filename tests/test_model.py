@@ -5,8 +5,8 @@ import random
 import pytest
 
 from epneu_rt import config
-from epneu_rt.model import BenchModel, BenchParams, solve_input
-from epneu_rt.plant import Disturbance
+from epneu_rt.control.model import BenchModel, BenchParams, solve_input
+from epneu_rt.sim.plant import Disturbance
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,9 @@ import pytest
 
 from epneu_rt import config
 from epneu_rt.errors import DesignError
-from epneu_rt.kalman import KalmanEstimator, bench
-from epneu_rt.plant import SensorModel, plant_from_config
+from epneu_rt.control.kalman import KalmanEstimator, bench
+from epneu_rt.sim.sensors import SensorModel
+from epneu_rt.sim.world import plant_from_config
 from hal.base import Measurement
 
 CONSTANT = "reference={kind: constant, value: 0.04}"

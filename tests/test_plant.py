@@ -5,8 +5,11 @@ import numpy as np
 import pytest
 
 from epneu_rt import config
-from epneu_rt.plant import Disturbance, SensorModel, plant_from_config
+from epneu_rt.sim.plant import Disturbance
+from epneu_rt.sim.sensors import SensorModel
+from epneu_rt.sim.world import plant_from_config
 from epneu_rt.simulate import simulate
+from epneu_rt.assemble import build_backend
 from hal import backend_class
 from hal.sim import SimBackend
 
@@ -79,7 +82,8 @@ def test_sensor_model_quantises_and_adds_seeded_noise():
 def test_sim_backend_contract():
     cfg = config.build()
     assert backend_class("sim") is SimBackend
-    with SimBackend(cfg) as b:
+    with build_backend(cfg) as b:
+        assert isinstance(b, SimBackend)
         m0 = b.read(0.0)
         b.write(0.1, -0.1, 0.0)
         m1 = b.read(0.001)
@@ -88,7 +92,7 @@ def test_sim_backend_contract():
         assert b._u == 0.0
         b.write(0.2, -0.2, 0.001)
         b.read(0.005)   # advances several periods with the held command (overrun case)
-        assert b.plant.t == pytest.approx(0.005)
+        assert b.world.t == pytest.approx(0.005)
     assert b.stats()["commands"] == 2
 
 

@@ -1,7 +1,7 @@
 """References: derivatives up to the third, checked by finite differences."""
 import pytest
 
-from epneu_rt import reference as ref
+from epneu_rt.control import reference as ref
 
 
 @pytest.mark.parametrize("r", [

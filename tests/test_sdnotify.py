@@ -9,7 +9,7 @@ import uuid
 
 import pytest
 
-from epneu_rt.sdnotify import Notifier
+from epneu_rt.runtime.sdnotify import Notifier
 
 
 class Manager:

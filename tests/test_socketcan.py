@@ -19,12 +19,12 @@ import pytest
 
 import hal
 from epneu_rt import config
-from epneu_rt.emulator import BenchEmulator
+from epneu_rt.sim.emulator import BenchEmulator
 from hal import can_codec
 from hal.base import HalConfigError, HalOperationError
 from hal.socketcan import CAN_ERR_BUSOFF, CAN_ERR_CRTL, SocketCanBackend
 
-DBC = os.path.join(os.path.dirname(__file__), "..", "configs", "epneu.dbc")
+DBC = os.path.join(os.path.dirname(__file__), "..", "hal", "epneu.dbc")
 LAYOUT = can_codec.load(DBC)
 SENS = LAYOUT[can_codec.SENSORS]
 CMD_P = LAYOUT[can_codec.CMD_P]
@@ -607,7 +607,7 @@ def test_epneu_run_timer_against_free_running_emulator_process(tmp_path):
     cfg = _cli_cfg({"interface": "udp_multicast", "channel": group, "stale_after_s": 0.2}, "timer")
     cfg["can"]["bus_options"] = {"port": port}
     cfg["can"]["open_timeout_s"] = 20.0
-    emu = subprocess.Popen([sys.executable, "-m", "epneu_rt.emulator", "--set", "can.interface=udp_multicast",
+    emu = subprocess.Popen([sys.executable, "-m", "epneu_rt.emulate", "--set", "can.interface=udp_multicast",
                             "--set", f"can.channel={group}", "--bus-option", f"port={port}", "--idle-exit", "2",
                             "--stats", str(tmp_path / "emu.json")],
                            cwd=os.path.join(os.path.dirname(__file__), ".."), stderr=subprocess.PIPE, text=True)

@@ -43,7 +43,7 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=float(os.environ.get("HIL_DURATION", 4)))
     ap.add_argument("--max-sigma-at-tf", type=float, default=1.0e-3, help="m")
     ap.add_argument("--max-sigma-after-tf", type=float, default=2.0e-3, help="m")
-    ap.add_argument("--dbc", default=os.path.join(ROOT, "configs", "epneu.dbc"))
+    ap.add_argument("--dbc", default=os.path.join(ROOT, "hal", "epneu.dbc"))
     args = ap.parse_args(argv)
     out = args.out
 
@@ -106,8 +106,8 @@ def main(argv=None) -> int:
     try:
         from mcap.reader import make_reader
 
-        from epneu_rt.fields import CYCLE_TOPIC
-        from epneu_rt.recording import read_cycles
+        from epneu_rt.record.fields import CYCLE_TOPIC
+        from epneu_rt.record.recording import read_cycles
 
         with open(mcap_path, "rb") as fh:
             n = sum(1 for _s, ch, _m in make_reader(fh).iter_messages() if ch.topic == CYCLE_TOPIC)

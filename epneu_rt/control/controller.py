@@ -27,10 +27,9 @@ import math
 
 from . import design as dm
 from . import reference as refmod
-from .config import controller_plant
-from .errors import DesignError
+from ..errors import DesignError
 from .estimators import SuperTwistingObserver, make_estimator
-from .model import BenchModel, BenchParams, solve_input
+from .model import BenchModel, BenchParams, controller_model_section, solve_input
 
 
 class _Base:
@@ -44,7 +43,7 @@ class _Base:
         if not self.tf > 0:
             raise DesignError(f"controller.tf must be > 0, got {self.tf}")
         self.u_max = float(cfg["limits"]["u_max"])
-        self.model = BenchModel(BenchParams.from_config(controller_plant(cfg)))
+        self.model = BenchModel(BenchParams.from_config(controller_model_section(cfg["plant"], cfg["controller"]["model"])))
         self.reference = refmod.from_config(cfg["reference"])
         self.estimator = make_estimator(c["estimator"], cfg)
         self.use_accel = c["psi_form"] == "estimated_acceleration"

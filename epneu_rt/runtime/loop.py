@@ -24,22 +24,20 @@ are formatted only when they happen.
 """
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import gc
 import logging
 import math
-import os
 import signal
 import time
 
 from hal.base import HalError, Measurement
 
-from . import fields as F
+from ..realtime import RealtimeSetup
+from ..record import fields as F
 from .metrics import OnlineStats
 from .supervisor import Supervisor
 
-log = logging.getLogger("epneu_rt.loop")
+log = logging.getLogger("epneu_rt.runtime.loop")
 
 HIST_BINS = 20000  # 1 us bins up to 20 ms; beyond goes into the last bin (max is kept exactly)
 
@@ -83,50 +81,6 @@ class Histogram:
                 "max": self.max if self.n else None, "mean": self.total / self.n if self.n else None}
 
 
-class RealtimeSetup:
-    """Ask for SCHED_FIFO, locked memory and CPU affinity; remember what was granted."""
-
-    def __init__(self, loop_cfg: dict):
-        self.cfg = loop_cfg
-        self.granted = {}
-        self.warnings = []
-
-    def apply(self) -> None:
-        c = self.cfg
-        if c["priority"] > 0:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(c["priority"]))
-                self.granted["sched_fifo"] = c["priority"]
-            except (OSError, AttributeError) as exc:
-                self._warn(f"SCHED_FIFO priority {c['priority']} not granted ({exc}); running SCHED_OTHER")
-        if c["lock_memory"]:
-            libc_name = ctypes.util.find_library("c")
-            try:
-                libc = ctypes.CDLL(libc_name, use_errno=True)
-                if libc.mlockall(3) != 0:  # MCL_CURRENT | MCL_FUTURE
-                    raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
-                self.granted["mlockall"] = True
-            except (OSError, AttributeError) as exc:
-                self._warn(f"mlockall not granted ({exc}); page faults may add latency")
-        if c["cpu"] is not None:
-            try:
-                os.sched_setaffinity(0, {c["cpu"]})
-                self.granted["cpu"] = c["cpu"]
-            except (OSError, AttributeError) as exc:
-                self._warn(f"CPU affinity {c['cpu']} not granted ({exc})")
-
-    def undo(self) -> None:
-        if "sched_fifo" in self.granted:
-            try:
-                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-            except OSError:
-                pass
-
-    def _warn(self, text):
-        self.warnings.append(text)
-        log.warning(text)
-
-
 class Runtime:
     """Runs one experiment: arm, cycle until the duration ends or a signal, stop safely."""
 
@@ -160,7 +114,7 @@ class Runtime:
         self._last_seq = None           # seq of the last sample (a repeat is flagged stale)
         self._last_fault = (None, -1e9)  # (kind, t) of the last fault logged
         self.repeated_faults = 0        # faults repeated while latched, counted but not logged
-        self.rt = RealtimeSetup(lc)
+        self.rt = RealtimeSetup.from_loop_section(lc)
         # tracking figures in constant memory (true position where the backend knows it)
         self.stats = OnlineStats(controller.tf, self.period, cfg["limits"]["u_max"])
 
@@ -184,12 +138,6 @@ class Runtime:
         self.m0 = m0
         self.design = self.ctl.arm(0.0, m0)
         return self.design
-
-    def initial_plant_state(self) -> tuple:
-        """(y, v, p_P, p_N) consistent with the design's x(0), for the arming prediction."""
-        from .arming import initial_plant
-
-        return initial_plant(self.cfg, self.design["x0"], 0.5 * (self.m0.p_P + self.m0.p_N))
 
     # --- the loop ---------------------------------------------------------------
     def run(self) -> None:

@@ -1,9 +1,9 @@
 # Types for the compiled build of controller.py (setup.py; the code is the .py's).
 import cython
 from hal.base cimport Measurement
-from epneu_rt.design cimport NominalTrajectory
-from epneu_rt.estimators cimport SuperTwistingObserver
-from epneu_rt.model cimport BenchModel, solve_input
+from epneu_rt.control.design cimport NominalTrajectory
+from epneu_rt.control.estimators cimport SuperTwistingObserver
+from epneu_rt.control.model cimport BenchModel, solve_input
 
 
 cdef class _Base:

@@ -1,8 +1,8 @@
 # Types for the compiled build of loop.py (setup.py; the code is the .py's).
 import cython
-from epneu_rt.controller cimport _Base
-from epneu_rt.metrics cimport OnlineStats
-from epneu_rt.supervisor cimport Supervisor
+from epneu_rt.control.controller cimport _Base
+from epneu_rt.runtime.metrics cimport OnlineStats
+from epneu_rt.runtime.supervisor cimport Supervisor
 
 
 cdef class Histogram:

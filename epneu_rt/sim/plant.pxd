@@ -1,6 +1,5 @@
 # Types for the compiled build of plant.py (setup.py; the code is the .py's).
 import cython
-from hal.base cimport Measurement
 
 
 cdef class Disturbance:
@@ -36,12 +35,3 @@ cdef class Plant:
     cpdef advance(self, double duration, double u)
 
     cpdef double force_now(self)
-
-
-cdef class SensorModel:
-    cdef public bint ideal
-    cdef public double res, noise
-    cdef public object rng, _random
-
-    @cython.locals(y=double, yq=double, res=double, s=double, x2pi=double, g2rad=double, pP=double, pN=double)
-    cpdef Measurement sample(self, Plant plant, seq)

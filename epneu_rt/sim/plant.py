@@ -1,7 +1,7 @@
-"""The simulated world: plant integration, external force, sensors.
+"""The simulated plant: eq. (1) integrated in simulated time, and the external force.
 
-Used by the ``sim`` HAL backend and by :func:`epneu_rt.simulate.simulate`, so
-that both produce the same numbers for the same configuration.
+Part of the simulated world (:mod:`epneu_rt.sim.world`) that the ``sim`` HAL backend,
+the bench emulator and :func:`epneu_rt.simulate.simulate` run.
 
 Integrator: classical RK4 on eq. (1) with ``sim.substeps`` equal sub-steps per
 loop period, zero-order hold on u and the external force evaluated at each
@@ -16,20 +16,17 @@ hold (outside, a 5th-order fit extrapolates to nonsense).
 from __future__ import annotations
 
 import math
-import random
 
 import cython
 
-from hal.base import Measurement
 
 if cython.compiled:  # C's libm, the same functions Python's math module calls
     from cython.cimports.libc.math import cos as _cos, log as _log, sin as _sin, sqrt as _sqrt
 else:
     from math import cos as _cos, log as _log, sin as _sin, sqrt as _sqrt
 
-from .model import BenchModel, BenchParams
+from ..control.model import BenchModel, BenchParams
 
-_TWOPI = 2.0 * math.pi  # as random.TWOPI
 _NAN = math.nan
 
 
@@ -215,49 +212,3 @@ class Plant:
         """F_ext at the plant's time (cached from the last sub-step when it ended there)."""
         t = self.t
         return self._F_val if t == self._F_t else self.disturbance.force(t)
-
-
-class SensorModel:
-    """Sensors of the bench, seen by the controller.
-
-    ``ideal``: exact y, v and acceleration, exact pressures. Otherwise the
-    bench's sensors: position quantised to ``position_resolution`` (m),
-    pressures with Gaussian noise of ``pressure_noise`` Pa standard deviation
-    (seeded), no velocity or acceleration.
-    """
-
-    def __init__(self, section: dict):
-        self.ideal = bool(section["ideal"])
-        self.res = float(section["position_resolution"])
-        self.noise = float(section["pressure_noise"])
-        self.rng = random.Random(section["seed"])
-        self._random = self.rng.random
-
-    def sample(self, plant, seq):
-        y = plant.y
-        if self.ideal:
-            return Measurement(plant.t, seq, y, plant.p_P, plant.p_N, plant.v, plant.acceleration(), y)
-        res = self.res
-        yq = round(y / res) * res if res > 0.0 and y == y else y
-        s = self.noise
-        if s > 0.0:
-            rng = self.rng
-            if rng.gauss_next is None:
-                # the two rng.gauss(0.0, s) draws written out: random.Random.gauss makes both
-                # numbers of one Box-Muller pair from two random() calls; same operations
-                # (mu + z*sigma with mu = 0.0 adds nothing to a pressure), same sequence
-                rnd = self._random
-                x2pi = rnd() * _TWOPI
-                g2rad = _sqrt(-2.0 * _log(1.0 - rnd()))
-                pP = plant.p_P + _cos(x2pi) * g2rad * s
-                pN = plant.p_N + _sin(x2pi) * g2rad * s
-            else:  # someone drew an odd number of values from rng: keep its pairing
-                pP = plant.p_P + rng.gauss(0.0, s)
-                pN = plant.p_N + rng.gauss(0.0, s)
-        else:
-            pP, pN = plant.p_P, plant.p_N
-        return Measurement(plant.t, seq, yq, pP, pN, _NAN, _NAN, y)
-
-
-def plant_from_config(cfg: dict) -> Plant:
-    return Plant(BenchParams.from_config(cfg["plant"]), Disturbance(cfg["disturbance"]), cfg["sim"]["substeps"])

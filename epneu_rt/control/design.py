@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import expm, solve_continuous_are
 
-from .errors import DesignError
+from ..errors import DesignError
 
 A = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0]])
 B = np.array([[0.0], [0.0], [1.0]])

@@ -30,23 +30,18 @@ Limits: one bus, one plant; ``dropout`` faults of the sim leave a gap in the
 counter (the node stays silent), in lockstep the plant then runs on without
 waiting; status frames from the daemon are only counted and remembered.
 
-    python -m epneu_rt.emulator --config configs/bench.yaml --set can.channel=vcan0 \\
+    epneu-emulator --config configs/bench.yaml --set can.channel=vcan0 \\
         [--lockstep] [--duration S] [--idle-exit S] [--stats FILE.json]
 """
 from __future__ import annotations
 
-import argparse
-import json
 import logging
 import math
-import signal
-import sys
 import time
 
 import can
 
-from hal import can_codec
-from hal.socketcan import resolve_dbc
+from hal import can_codec, locate_dbc
 
 log = logging.getLogger("epneu.emulator")
 
@@ -60,7 +55,8 @@ class BenchEmulator:
 
     def __init__(self, cfg: dict, *, lockstep: bool = False, rate_hz: float | None = None,
                  resend_s: float = 0.02, plant=None, interface: str | None = None,
-                 channel: str | None = None, bus_options: dict | None = None, delay: int = 0):
+                 channel: str | None = None, bus_options: dict | None = None, delay: int = 0,
+                 dbc_path: str | None = None):
         c = cfg["can"]
         self.delay = int(delay)
         self._delayed = [(0.0, 0.0)] * self.delay
@@ -69,7 +65,7 @@ class BenchEmulator:
         self.channel = channel or c["channel"]
         self.id_cmd_p, self.id_cmd_n = c["ids"]["command_p"], c["ids"]["command_n"]
         self.id_sensors, self.id_status = c["ids"]["sensors"], c["ids"]["status"]
-        self.layout = can_codec.load(resolve_dbc(cfg, c["dbc"]))
+        self.layout = can_codec.load(locate_dbc(c["dbc"]) if dbc_path is None else dbc_path)
         self.c_sensors = self.layout[can_codec.SENSORS]
         self.c_cmd = {self.id_cmd_p: self.layout[can_codec.CMD_P], self.id_cmd_n: self.layout[can_codec.CMD_N]}
         self.c_status = self.layout[can_codec.STATUS]
@@ -80,7 +76,9 @@ class BenchEmulator:
         self._last_send = 0.0
         if plant is None:
             from hal.sim import SimBackend
-            plant = SimBackend(cfg)
+
+            from .world import world_from_config
+            plant = SimBackend(world_from_config(cfg), self.dt)
         self.plant = plant
         self.bus: can.BusABC | None = None
         self.k = 0
@@ -288,69 +286,3 @@ class BenchEmulator:
         return {"mode": "lockstep" if self.lockstep else "free", "interface": self.interface,
                 "channel": self.channel, "samples": self.k + 1, "plant_time": self.t,
                 "last_u": list(self.u), "last_status": self.status, **self.stats}
-
-
-def main(argv=None) -> int:
-    from . import config as config_mod
-    from .errors import ConfigError
-
-    ap = argparse.ArgumentParser(prog="epneu-emulator", description=__doc__.splitlines()[0])
-    ap.add_argument("--config", help="YAML configuration (the daemon's; plant, sensors, can.*)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key")
-    ap.add_argument("--lockstep", action="store_true", help="wait for the command of cycle k before sample k+1")
-    ap.add_argument("--duration", type=float, default=0.0, help="plant time to run, s (0 = until stopped)")
-    ap.add_argument("--idle-exit", type=float, default=0.0,
-                    help="exit after this many s without commands once commands came (0 = never)")
-    ap.add_argument("--rate", type=float, default=None, help="sample rate, Hz (default loop.rate_hz)")
-    ap.add_argument("--resend", type=float, default=0.02, help="lockstep retransmit period, s")
-    ap.add_argument("--delay", type=int, default=0,
-                    help="transport delay: the valves act on the command of N periods earlier")
-    ap.add_argument("--interface", help="python-can interface (default can.interface)")
-    ap.add_argument("--channel", help="channel (default can.channel)")
-    ap.add_argument("--bus-option", action="append", default=[], metavar="KEY=VALUE",
-                    help="extra keyword argument for can.Bus (value parsed as YAML), e.g. port=43114")
-    ap.add_argument("--stats", help="write the final stats as JSON here")
-    ap.add_argument("-v", "--verbose", action="store_true")
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="emulator: %(levelname)s %(message)s")
-    try:
-        cfg = config_mod.load(args.config, args.set)
-    except ConfigError as exc:
-        print(f"epneu-emulator: {exc}", file=sys.stderr)
-        return 2
-    stopping = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stopping.append(1))
-    import yaml
-
-    opts = dict(cfg["can"].get("bus_options", {}) or {})
-    for item in args.bus_option:
-        key, _, value = item.partition("=")
-        opts[key.strip()] = yaml.safe_load(value)
-    emu = BenchEmulator(cfg, lockstep=args.lockstep, rate_hz=args.rate, resend_s=args.resend,
-                        interface=args.interface, channel=args.channel, bus_options=opts,
-                        delay=args.delay)
-    try:
-        emu.open()
-    except (can.CanError, OSError, ValueError) as exc:
-        print(f"epneu-emulator: cannot open {emu.interface} {emu.channel}: {exc}", file=sys.stderr)
-        return 1
-    log.info("%s on %s %s at %g Hz, DBC %s", "lockstep" if args.lockstep else "free-running",
-             emu.interface, emu.channel, emu.rate_hz, emu.layout.path)
-    try:
-        result = emu.run(args.duration, args.idle_exit, stop=lambda: bool(stopping))
-    finally:
-        emu.close()
-    text = json.dumps(result, indent=1, default=str)
-    if args.stats:
-        with open(args.stats, "w", encoding="utf-8") as fh:
-            fh.write(text + "\n")
-    log.info("done: %d samples, %d command pairs, %d resends, %d late, plant time %.3f s",
-             result["samples"], result["command_pairs"], result["resends"], result["late_commands"],
-             result["plant_time"])
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -69,6 +69,13 @@ class BenchParams:
         return cls(**kw)
 
 
+def controller_model_section(plant: dict, overrides: dict) -> dict:
+    """The plant parameters the controller's model uses: ``plant`` with ``controller.model``'s
+    overrides (a controller may be given another mass, friction or flow polynomials, for
+    mismatch studies)."""
+    return {**plant, **overrides}
+
+
 class BenchModel:
     """Eq. (1) and the jerk-channel decomposition, for one parameter set."""
 

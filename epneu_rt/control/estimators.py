@@ -22,7 +22,7 @@ import warnings
 
 import cython
 
-from .errors import DesignError
+from ..errors import DesignError
 
 if cython.compiled:  # C's libm sqrt, the function Python's math.sqrt calls
     from cython.cimports.libc.math import sqrt as _sqrt
@@ -100,7 +100,7 @@ def make_estimator(kind: str, cfg: dict):
     if kind == "exact":
         return ExactStates()
     if kind == "levant_filtering":
-        from .estimators_model import FilteringDifferentiator  # Levant & Livne 2020, n=2, n_f=1
+        from .filtering import FilteringDifferentiator  # Levant & Livne 2020, n=2, n_f=1
 
         return FilteringDifferentiator(c["differentiator"]["L"])
     if kind == "kalman":

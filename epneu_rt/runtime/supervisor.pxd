@@ -1,7 +1,7 @@
 # Types for the compiled build of supervisor.py (setup.py; the code is the .py's).
 import cython
 from hal.base cimport Measurement
-from epneu_rt.controller cimport _Base
+from epneu_rt.control.controller cimport _Base
 
 
 cdef class Supervisor:

@@ -92,7 +92,7 @@ import uuid
 import zlib
 from typing import Any, Iterable, Sequence
 
-from .errors import EpneuError
+from ..errors import EpneuError
 from .fields import CYCLE_FIELDS, CYCLE_TOPIC, FAULT_TOPIC, FIELD_NAMES
 
 __all__ = ["Recorder", "CycleLog", "read_cycles", "RecordingError", "rotated_name",
@@ -246,10 +246,10 @@ class Recorder:
                               "fields": list(FIELD_NAMES), "queue_size": self.queue_size,
                               "chunk_size": self.chunk_size, "rotate_mb": self.rotate_mb,
                               "rotate_s": self.rotate_s, "float_digits": FLOAT_DIGITS,
-                              "writer": "epneu_rt.recording"},
+                              "writer": "epneu_rt.record.recording"},
             }
             self._proc = subprocess.Popen(
-                [sys.executable, "-c", "from epneu_rt.recording import _writer_main; _writer_main()"],
+                [sys.executable, "-c", "from epneu_rt.record.recording import _writer_main; _writer_main()"],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, pass_fds=(fd,), env=env,
                 close_fds=True)
         finally:

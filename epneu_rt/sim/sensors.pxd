@@ -1,0 +1,13 @@
+# Types for the compiled build of sensors.py (setup.py; the code is the .py's).
+import cython
+from hal.base cimport Measurement
+from epneu_rt.sim.plant cimport Plant
+
+
+cdef class SensorModel:
+    cdef public bint ideal
+    cdef public double res, noise
+    cdef public object rng, _random
+
+    @cython.locals(y=double, yq=double, res=double, s=double, x2pi=double, g2rad=double, pP=double, pN=double)
+    cpdef Measurement sample(self, Plant plant, seq)

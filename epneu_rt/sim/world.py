@@ -1,0 +1,52 @@
+"""The simulated bench: plant, external force and sensors, behind the protocol the ``sim``
+HAL backend takes (:class:`hal.sim.World`).
+
+:func:`world_from_config` builds it from a validated configuration's sections (``plant``,
+``disturbance``, ``sensors``, ``sim``); the bench emulator and the closed-loop simulation
+use the same world, so all three give the same numbers for the same configuration.
+"""
+from __future__ import annotations
+
+from ..control.model import BenchParams
+from .faults import FaultyWorld
+from .plant import Disturbance, Plant
+from .sensors import SensorModel
+
+
+class SimWorld:
+    """Plant + sensors. ``sample_ahead``: the sample for the next cycle may be taken as soon
+    as the plant has been integrated (the sensors draw their noise in sample order)."""
+
+    sample_ahead = True
+
+    def __init__(self, plant: Plant, sensors: dict):
+        self.plant = plant
+        self.sensors_section = sensors
+        self.sensors = SensorModel(sensors)
+        self.advance = plant.advance    # the hot call, bound once
+
+    @property
+    def t(self) -> float:
+        return self.plant.t
+
+    def reset(self) -> None:
+        self.plant.reset()
+        self.sensors = SensorModel(self.sensors_section)
+
+    def sample(self, seq: int):
+        return self.sensors.sample(self.plant, seq)
+
+    def stats(self) -> dict:
+        return {"end_stop_hit": self.plant.at_stop}
+
+
+def plant_from_config(cfg: dict) -> Plant:
+    return Plant(BenchParams.from_config(cfg["plant"]), Disturbance(cfg["disturbance"]), cfg["sim"]["substeps"])
+
+
+def world_from_config(cfg: dict):
+    """The configured world: :class:`SimWorld`, wrapped in :class:`FaultyWorld` when
+    ``sim.faults`` is not empty."""
+    world = SimWorld(plant_from_config(cfg), cfg["sensors"])
+    faults = cfg["sim"]["faults"]
+    return FaultyWorld(world, faults) if faults else world
