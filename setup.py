@@ -37,6 +37,7 @@ HOT_MODULES = [
     "epneu_rt.control.design",
     "epneu_rt.control.reference",
     "epneu_rt.runtime.metrics",
+    "epneu_rt.runtime.clocks",
     "epneu_rt.runtime.loop",
 ]
 

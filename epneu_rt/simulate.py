@@ -1,22 +1,27 @@
-"""Closed-loop simulation: controller + plant model, zero-order hold, simulated time.
+"""Closed-loop simulation: the daemon's own :class:`~epneu_rt.runtime.loop.Runtime` on the
+sim backend in simulated time, its rows kept in memory.
 
-Pure: no I/O, no wall clock. The runtime's fast mode runs the same objects in
-the same order (read -> control -> write -> plant advances one period), so
-both give the same numbers for the same configuration.
+The same code path as ``epneu-run --fast`` (same backend, world, controller, loop body),
+without the supervisor (a study wants to see a divergence, not a safe stop) and without a
+log file: :class:`MemoryRecorder` keeps each cycle's row with the plant's true pressures
+and external force beside it.
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .control.controller import build_controller
+from .assemble import build_backend, build_controller
+from .record.fields import FIELD_INDEX
 from .runtime import metrics
-from .sim.sensors import SensorModel
-from .sim.world import plant_from_config
+from .runtime.loop import Runtime
 
 COLUMNS = ("t", "y_true", "y", "y_ref", "sigma_true", "sigma", "sigma_dot", "sigma_ddot",
-           "u", "u_n", "u_d", "delta_hat", "p_P", "p_N", "force")
+           "u", "u_n", "u_d", "delta_hat", "p_P", "p_N", "force", "a_true")
+_FROM_ROW = [FIELD_INDEX[n] for n in ("t", "y_true", "y", "y_ref", "sigma", "sigma_dot", "sigma_ddot",
+                                      "u", "u_n", "u_d", "delta_hat")]
 
 
 @dataclass
@@ -26,41 +31,65 @@ class SimResult:
     tracking: dict
     control: dict
     diverged: bool
+    faults: list = field(default_factory=list)
     columns: tuple = field(default=COLUMNS)
 
     def col(self, name: str) -> np.ndarray:
         return self.data[:, self.columns.index(name)]
 
 
-def simulate(cfg: dict, duration: float | None = None, initial: tuple | None = None) -> SimResult:
-    """Run the configured controller against the configured plant for ``duration`` s.
+class MemoryRecorder:
+    """A recorder for in-process runs: the cycle rows as a list, with the simulated plant's
+    true chamber pressures, external force and acceleration at the row's time (the loop
+    records before the world advances, so the plant is at t)."""
 
-    ``initial``: optional plant state (y, v, p_P, p_N); default rest at y = 0
-    with both pressures at the u = 0 equilibrium.
+    def __init__(self, plant):
+        self.plant = plant
+        self.rows: list = []
+        self.faults: list = []
+
+    def record(self, row) -> None:
+        p = self.plant
+        self.rows.append((row, p.p_P, p.p_N, p.force_now(), p.acceleration()))
+
+    def record_fault(self, t, kind, detail) -> None:
+        self.faults.append((t, kind, detail))
+
+    def table(self) -> np.ndarray:
+        out = np.empty((len(self.rows), len(COLUMNS)))
+        for i, (row, pP, pN, F, a) in enumerate(self.rows):
+            t, y_true, y, y_ref, s, sd, sdd, u, un, ud, dh = (row[j] for j in _FROM_ROW)
+            out[i] = (t, y_true, y, y_ref, y_true - y_ref, s, sd, sdd, u, un, ud, dh, pP, pN, F, a)
+        return out
+
+
+def simulate(cfg: dict, duration: float | None = None, initial: tuple | None = None,
+             controller=None) -> SimResult:
+    """Run the configured controller against the configured world for ``duration`` s.
+
+    ``initial``: optional plant state (y, v, p_P, p_N); default rest at y = 0 with both
+    pressures at the u = 0 equilibrium. ``controller``: a controller object to use instead
+    of the configured one (studies that swap an estimator).
     """
-    duration = cfg["loop"]["duration"] if duration is None else duration
-    period = 1.0 / cfg["loop"]["rate_hz"]
-    n = int(round(duration / period))
-    plant = plant_from_config(cfg)
+    c = copy.deepcopy(dict(cfg))
+    c["loop"] = dict(c["loop"], mode="fast", duration=cfg["loop"]["duration"] if duration is None else duration)
+    c["safety"] = dict(c["safety"], enabled=False)
+    c["hal"] = dict(c["hal"], backend="sim")
+    backend = build_backend(c)
+    world = backend.world
     if initial is not None:
-        plant.reset(*initial)
-    sensors = SensorModel(cfg["sensors"])
-    ctl = build_controller(cfg)
-    m = sensors.sample(plant, 0)
-    design = ctl.arm(0.0, m)
-    out = np.empty((n, len(COLUMNS)))
-    F = plant.disturbance.force
-    for k in range(n):
-        t = k * period
-        m = sensors.sample(plant, k)
-        u = ctl.step(t, m)
-        out[k] = (t, plant.y, m.position, ctl.y_ref, plant.y - ctl.y_ref, ctl.sigma, ctl.sigma_dot,
-                  ctl.sigma_ddot, u, ctl.u_n, ctl.u_d, ctl.delta_hat, plant.p_P, plant.p_N, F(t))
-        plant.advance(period, u)
-        if not (abs(plant.y) < 1.0 and abs(plant.v) < 100.0):  # numerically gone; stop early
-            out = out[: k + 1]
-            break
-    t, sig = out[:, 0], out[:, COLUMNS.index("sigma_true")]
-    return SimResult(out, design, metrics.tracking(t, sig, ctl.tf),
-                     metrics.control(out[:, COLUMNS.index("u")], ctl.u_max),
-                     metrics.diverged(sig) or len(out) < n)
+        world.initial = tuple(initial)
+    ctl = build_controller(c) if controller is None else controller
+    rec = MemoryRecorder(world.plant)
+    runtime = Runtime(c, backend, ctl, recorder=rec)
+    design = runtime.arm()
+    try:
+        runtime.run()
+    finally:
+        backend.close()
+    data = rec.table()
+    t, sig = data[:, 0], data[:, COLUMNS.index("sigma_true")]
+    n = int(round(c["loop"]["duration"] * c["loop"]["rate_hz"]))
+    return SimResult(data, design, metrics.tracking(t, sig, ctl.tf),
+                     metrics.control(data[:, COLUMNS.index("u")], ctl.u_max),
+                     metrics.diverged(sig) or len(data) < n, faults=rec.faults)

@@ -1,6 +1,7 @@
 # Types for the compiled build of loop.py (setup.py; the code is the .py's).
 import cython
 from epneu_rt.control.controller cimport _Base
+from epneu_rt.runtime.clocks cimport SimClock
 from epneu_rt.runtime.metrics cimport OnlineStats
 from epneu_rt.runtime.supervisor cimport Supervisor
 
@@ -18,7 +19,8 @@ cdef class Runtime:
     cdef public _Base ctl
     cdef public object cfg, hal, rec, notifier, mode, trigger, stop_reason, design, rt, m0
     cdef public object _last_seq, _last_fault
-    cdef public double period, duration, busy_wait, safe_v, loop_wall_s
+    cdef public double period, duration, busy_wait, safe_v, loop_wall_s, trigger_timeout
+    cdef public SimClock clock
     cdef public bint overrun_fault, exit_on_fault, _stop
     cdef public long overrun_streak_limit
     cdef public Supervisor sup
@@ -29,3 +31,6 @@ cdef class Runtime:
     @cython.locals(safe=double, u=double, u_P=double, u_N=double, compute_us=double, y=double, y_true=double,
                    pP=double, pN=double, sup=Supervisor, ctl=_Base)
     cpdef _cycle(self, double t, long long k, double t0, double wake_us, long flags=*)
+
+    @cython.locals(k="long long", t=double, t0=double, period=double, flags=long, sup=Supervisor)
+    cpdef _loop(self, SimClock clock)

@@ -1,26 +1,32 @@
-"""The 1 kHz control loop.
+"""The 1 kHz control loop: one loop body for every clock.
 
-One cycle, top to bottom in :meth:`Runtime._cycle`::
+The run, top to bottom in :meth:`Runtime.run`::
 
-    wait for the deadline (or the sensor frame) -> read -> supervise -> estimate+control
-    -> saturate -> write -> record -> watchdog -> backend's after-cycle work
+    clock.start()
+    while k := clock.next() >= 0:       # wait for cycle k (deadline, sensor frame, or none)
+        read -> supervise -> estimate+control -> saturate -> write -> record
+        -> watchdog -> backend's after-cycle work                      (Runtime._cycle)
 
-Timing: absolute deadlines t_k = t_start + k/rate on CLOCK_MONOTONIC
-(``time.sleep`` is clock_nanosleep on the monotonic clock in CPython >= 3.11),
-an optional busy-wait tail before each deadline (``loop.busy_wait_us``).
-Wake-up latency = wake time - deadline; compute time = read start -> write
-end. A wake-up later than a whole period counts the missed deadlines as
-overruns and skips them (the loop never runs cycles back to back to catch up);
-under ``loop.overrun_policy: fault`` a streak of ``loop.overrun_fault_streak``
-missed cycles latches a fault.
+The clock is a policy object (:mod:`epneu_rt.runtime.clocks`): ``TimerClock`` (absolute
+deadlines on CLOCK_MONOTONIC, an optional busy-wait tail ``loop.busy_wait_us``, missed
+deadlines skipped and counted as overruns), ``TriggerClock`` (one cycle per sensor frame,
+``loop.trigger: sensor_frame``) or ``SimClock`` (simulated time, ``loop.mode: fast``, sim
+backend only). Under ``loop.overrun_policy: fault`` a streak of ``loop.overrun_fault_streak``
+missed cycles latches a fault. Wake-up latency = wake time - deadline; compute time = read
+start -> write end.
 
-Modes: ``realtime`` (wall clock; SCHED_FIFO, mlockall and CPU affinity when
-permitted, warning when not) and ``fast`` (simulated time, sim backend only:
-no sleeping, the backend's plant advances one period per cycle).
+Faults: one place (:meth:`Runtime._fault_from`) maps an exception from the backend or the
+controller to a fault kind (a ``HalError``'s own ``kind``; ``backend_error`` or
+``internal_error`` otherwise), and one place (:meth:`Runtime._latch`) latches it, drives
+the outputs to the safe value the same cycle, logs and records it.
 
-The hot path does no file I/O and no string formatting: the recorder takes a
-tuple (its writer runs elsewhere), timing goes into fixed histograms, faults
-are formatted only when they happen.
+Modes: ``realtime`` (wall clock; SCHED_FIFO, mlockall and CPU affinity when permitted,
+warning when not) and ``fast`` (simulated time, sim backend only: no sleeping, the backend's
+world advances one period per cycle).
+
+The hot path does no file I/O and no string formatting: the recorder takes a tuple (its
+writer runs elsewhere), timing goes into fixed histograms, faults are formatted only when
+they happen.
 """
 from __future__ import annotations
 
@@ -34,6 +40,7 @@ from hal.base import HalError, Measurement
 
 from ..realtime import RealtimeSetup
 from ..record import fields as F
+from .clocks import SimClock, TimerClock, TriggerClock
 from .metrics import OnlineStats
 from .supervisor import Supervisor
 
@@ -96,6 +103,7 @@ class Runtime:
         self.duration = lc["duration"]
         self.trigger = lc["trigger"]
         self.busy_wait = lc["busy_wait_us"] * 1e-6
+        self.trigger_timeout = lc["trigger_timeout_s"]
         self.overrun_fault = lc["overrun_policy"] == "fault"
         self.overrun_streak_limit = lc["overrun_fault_streak"]
         self.safe_v = cfg["safety"]["safe_voltage"]
@@ -104,8 +112,9 @@ class Runtime:
         self.compute = Histogram()
         self.wakeup = Histogram()
         self.cycles = 0
-        self.overruns = 0
+        self.overruns = 0               # from the clock, after run()
         self.max_overrun_streak = 0
+        self.clock = None
         self.stop_reason = None
         self._stop = False
         self.design = None
@@ -133,106 +142,69 @@ class Runtime:
     def arm(self) -> dict:
         """Open the bench, read x(0), design the nominal trajectory. Outputs stay safe."""
         self.hal.open()
-        self.hal.safe_state()
+        self._safe()
         m0 = self.hal.read(0.0)
         self.m0 = m0
         self.design = self.ctl.arm(0.0, m0)
         return self.design
 
     # --- the loop ---------------------------------------------------------------
+    def make_clock(self, n_max=None) -> SimClock:
+        """The clock the configuration asks for (``loop.mode``, ``loop.trigger``)."""
+        if self.mode == "fast":
+            return SimClock(n_max)
+        if self.trigger == "sensor_frame":
+            return TriggerClock(self.hal, self.period, self.trigger_timeout, n_max)
+        return TimerClock(self.period, n_max, self.busy_wait)
+
     def run(self) -> None:
         fast = self.mode == "fast"
         n_max = int(round(self.duration / self.period)) if self.duration > 0 else None
+        clock = self.clock = self.make_clock(n_max)
         if not fast:
             self.rt.apply()
         gc.collect()
         gc.disable()  # no collector pauses inside the loop; the cycle allocates no reference cycles
         t_start = time.perf_counter()
         try:
-            if fast:
-                self._run_fast(n_max)
-            elif self.trigger == "sensor_frame":
-                self._run_triggered(n_max)
-            else:
-                self._run_timer(n_max)
+            self._loop(clock)
         finally:
             self.loop_wall_s = time.perf_counter() - t_start   # the cycles only, not the set-up
+            self.overruns = clock.overruns
+            self.max_overrun_streak = clock.max_streak
             gc.enable()
-            self.hal.safe_state()
+            self._safe()
             if not fast:
                 self.rt.undo()
         if self.stop_reason is None:
             self.stop_reason = "duration"
 
-    def _run_fast(self, n_max):
+    def _loop(self, clock):
+        """The one loop: the clock says when (and how) cycle k runs; the cycle does the rest."""
         period = self.period
         perf = time.perf_counter
-        k = 0
-        while not self._stop and (n_max is None or k < n_max):
+        sup = self.sup
+        clock.start()
+        while not self._stop:
+            k = clock.next()
+            if k < 0:
+                break
             t0 = perf()
-            self._cycle(k * period, k, t0, 0.0)
-            k += 1
-
-    def _run_timer(self, n_max):
-        period = self.period
-        clock = time.monotonic
-        perf = time.perf_counter
-        busy = self.busy_wait
-        start = clock() + 2 * period
-        k = 0
-        streak = 0
-        while not self._stop and (n_max is None or k < n_max):
-            deadline = start + k * period
-            now = clock()
-            if deadline - now > busy:
-                time.sleep(deadline - now - busy)
-            while clock() < deadline:
-                pass
-            woke = clock()
-            t0 = perf()
-            late = woke - deadline
-            if late >= period:
-                missed = int(late / period)
-                if n_max is not None and k + missed >= n_max:
-                    missed = n_max - k   # the run's time is up: count what was missed, stop
-                    self.overruns += missed
-                    break
-                self.overruns += missed
-                streak += missed
-                k += missed
-                if streak > self.max_overrun_streak:
-                    self.max_overrun_streak = streak
-                if self.overrun_fault and streak >= self.overrun_streak_limit and not self.sup.faulted:
-                    self._fault(k * period, "overrun", missed_cycles=streak, late_s=late)
-            else:
-                streak = 0
-            self._cycle(k * period, k, t0, late * 1e6, F.FLAG_OVERRUN if streak else 0)
-            k += 1
-
-    def _run_triggered(self, n_max):
-        """One cycle per received sensor frame (lockstep with the sensor node / emulator)."""
-        period = self.period
-        perf = time.perf_counter
-        k = 0
-        timeout = self.cfg["loop"]["trigger_timeout_s"]
-        while not self._stop and (n_max is None or k < n_max):
-            try:
-                got = self.hal.wait_for_sample(timeout)
-            except HalError as exc:
-                self._fault(k * period, exc.kind, error=str(exc))
-                got = False
-            if not got:
-                if not self.sup.faulted:
-                    self._fault(k * period, "sensor_stale", waited_s=timeout)
-                # a cycle without a new sample: writes the safe value and logs the event
-                self._cycle(k * period, k, perf(), 0.0, F.FLAG_STALE)
-                if self.exit_on_fault:
-                    break
-                # no frames, no cycles: let the waited time count towards the run's duration
-                k += max(1, int(round(timeout / period)))
-                continue
-            self._cycle(k * period, k, perf(), 0.0)
-            k += 1
+            t = k * period
+            flags = 0
+            if clock.streak:
+                flags = F.FLAG_OVERRUN
+                if (clock.missed and self.overrun_fault and clock.streak >= self.overrun_streak_limit
+                        and not sup.faulted):
+                    self._latch(t, "overrun", missed_cycles=clock.streak, late_s=clock.late_s)
+            if not clock.fresh:
+                # no new sample: the cycle writes the safe value and logs the event
+                flags |= F.FLAG_STALE
+                if clock.error is not None:
+                    self._fault_from(t, clock.error)
+                if not sup.faulted:
+                    self._latch(t, "sensor_stale", waited_s=self.trigger_timeout)
+            self._cycle(t, k, t0, clock.late_s * 1e6, flags)
 
     def _cycle(self, t, k, t0, wake_us, flags=0):
         """read -> supervise -> control -> saturate -> write -> record. Never raises."""
@@ -243,22 +215,19 @@ class Runtime:
             m = hal.read(t)
             if not isinstance(m, Measurement):  # the contract; the compiled stages take nothing else
                 raise TypeError(f"read() returned {type(m).__name__}, not hal.base.Measurement")
-        except HalError as exc:
-            m = None
-            self._fault(t, exc.kind, error=str(exc))
         except Exception as exc:  # a backend bug must not take the daemon down with valves open
             m = None
-            self._fault(t, "backend_error", error=f"{type(exc).__name__}: {exc}")
+            self._fault_from(t, exc)
         if not sup.faulted and m is not None and sup.check_measurement(t, m) is not None:
-            self._on_new_fault()
+            self._latched_by_supervisor()
         if not sup.faulted:
             try:
                 u = ctl.step(t, m)
             except Exception as exc:  # a bug or a math domain error must not leave the valves open
-                self._fault(t, "internal_error", error=f"{type(exc).__name__}: {exc}")
+                self._fault_from(t, exc, "internal_error")
             else:
                 if sup.check_control(t, ctl, u) is not None:
-                    self._on_new_fault()
+                    self._latched_by_supervisor()
         if sup.faulted:
             u_P = u_N = safe
             u = 0.0
@@ -269,9 +238,7 @@ class Runtime:
         try:
             hal.write(u_P, u_N, t)
         except Exception as exc:
-            kind = exc.kind if isinstance(exc, HalError) else "backend_error"
-            self._fault(t, kind, error=f"{type(exc).__name__}: {exc}")
-            hal.safe_state()
+            self._fault_from(t, exc)
         compute_us = (time.perf_counter() - t0) * 1e6
         self.compute.add(compute_us)
         self.wakeup.add(wake_us)
@@ -298,14 +265,25 @@ class Runtime:
             hal.after_cycle(t)
         except Exception as exc:
             if not sup.faulted:
-                kind = exc.kind if isinstance(exc, HalError) else "backend_error"
-                self._fault(t, kind, error=f"{type(exc).__name__}: {exc}")
+                self._fault_from(t, exc)
         if sup.faulted and self.exit_on_fault:
             self.request_stop("fault")
 
-    def _fault(self, t, kind, **detail):
-        first = not self.sup.faulted
+    def _fault_from(self, t, exc, kind_if_not_hal="backend_error"):
+        """The one mapping from an exception to a fault: a HalError names its own kind."""
+        if isinstance(exc, HalError):
+            self._latch(t, exc.kind, error=str(exc))
+        else:
+            self._latch(t, kind_if_not_hal, error=f"{type(exc).__name__}: {exc}")
+
+    def _safe(self):
+        """Both outputs to the safe value (the backend's safe_state is idempotent)."""
         self.hal.safe_state()
+
+    def _latch(self, t, kind, **detail):
+        """Latch a fault the loop detected: safe outputs now, then log and record it."""
+        first = not self.sup.faulted
+        self._safe()
         if not first and kind == self._last_fault[0] and t - self._last_fault[1] < 1.0:
             # the same fault again while latched (e.g. a stale bus every cycle): count it, but
             # log and record it at most once a second - no string formatting per cycle, no growth
@@ -315,8 +293,8 @@ class Runtime:
         self.sup.latch(t, kind, **detail)
         self._report_fault(self.sup.faults[-1], first)
 
-    def _on_new_fault(self):
-        self.hal.safe_state()
+    def _latched_by_supervisor(self):
+        self._safe()
         self._report_fault(self.sup.faults[-1], True)
 
     def _report_fault(self, f, first):

@@ -137,12 +137,13 @@ class Notifier:
 
     # --- messages ----------------------------------------------------------
     def watchdog(self, now: float | None = None) -> bool:
-        """Ping the watchdog if one is due. Call from the loop thread once per healthy cycle.
+        """Ping the watchdog if one is due. The loop calls it after each cycle that was on time
+        (never from another thread, never during a stall: a stalled loop must let the
+        manager's watchdog expire).
 
-        ``now``: the loop's monotonic time in seconds (any monotonic origin, the
-        same clock on every call); read from ``clock`` when omitted. When no
-        ping is due, or no watchdog is set, this is one or two comparisons.
-        Returns True only when a ping was sent.
+        ``now``: monotonic time in seconds (the same clock on every call); read from the
+        constructor's ``clock`` when omitted, as the loop does. Without a watchdog this is
+        one comparison. Returns True only when a ping was sent.
         """
         nxt = self._wd_next
         if nxt is None:

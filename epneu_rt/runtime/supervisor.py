@@ -67,7 +67,10 @@ class Supervisor:
         return f
 
     def check_measurement(self, t, m):
-        """Checks that need only the sample. Returns a fault kind or None."""
+        """Checks that need only the sample: non-finite values, a stale or frozen sensor, an
+        impossible jump, the stroke and the pressure limits. The first that fails is latched
+        (:meth:`latch`) and returned as its ``(t, kind, detail)`` record; None when all pass
+        or the supervisor is disabled (``safety.enabled: false``)."""
         if not self.enabled:
             return None
         y, pP, pN = m.position, m.p_P, m.p_N

@@ -51,6 +51,14 @@ class FaultyWorld:
     def plant(self):
         return self.world.plant
 
+    @property
+    def initial(self):
+        return self.world.initial
+
+    @initial.setter
+    def initial(self, value):
+        self.world.initial = value
+
     def reset(self) -> None:
         self.world.reset()
         self._stalled.clear()

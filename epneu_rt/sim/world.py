@@ -19,8 +19,9 @@ class SimWorld:
 
     sample_ahead = True
 
-    def __init__(self, plant: Plant, sensors: dict):
+    def __init__(self, plant: Plant, sensors: dict, initial: tuple | None = None):
         self.plant = plant
+        self.initial = initial          # (y, v, p_P, p_N) at reset; None = at rest, equilibrium
         self.sensors_section = sensors
         self.sensors = SensorModel(sensors)
         self.advance = plant.advance    # the hot call, bound once
@@ -30,7 +31,10 @@ class SimWorld:
         return self.plant.t
 
     def reset(self) -> None:
-        self.plant.reset()
+        if self.initial is None:
+            self.plant.reset()
+        else:
+            self.plant.reset(*self.initial)
         self.sensors = SensorModel(self.sensors_section)
 
     def sample(self, seq: int):

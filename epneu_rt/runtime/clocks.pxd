@@ -1,0 +1,28 @@
+# Types for the compiled build of clocks.py (setup.py; the code is the .py's).
+import cython
+
+
+cdef class SimClock:
+    cdef public long long n_max, k, missed, streak, overruns, max_streak
+    cdef public double late_s
+    cdef public bint fresh
+    cdef public object error
+
+    cpdef long long next(self)
+
+
+cdef class TimerClock(SimClock):
+    cdef public double period, busy_wait, t_start
+
+    @cython.locals(k="long long", n_max="long long", missed="long long", period=double, deadline=double,
+                   wake_at=double, now=double, late=double)
+    cpdef long long next(self)
+
+
+cdef class TriggerClock(SimClock):
+    cdef public object backend
+    cdef public double period, timeout
+    cdef public long long skip
+
+    @cython.locals(k="long long")
+    cpdef long long next(self)
