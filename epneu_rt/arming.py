@@ -1,16 +1,21 @@
-"""Arming: refuse a design the bench cannot follow.
+"""Arming: refuse a run the bench cannot follow.
 
-Before READY the daemon predicts the nominal motion from the measured x(0):
-the controller's own model of the bench (``plant`` + ``controller.model``),
-no disturbance, exact states, the configured controller and tF, run through
-:func:`epneu_rt.simulate.simulate` for tF + 0.5 s. It refuses to arm if the
-prediction breaks |u| <= limits.u_max, the stroke (safety.stroke_limit -
-stroke_margin) or the speed limit, or if it leaves the numerically sane range;
-it then names the smallest tF of a scan that would be feasible.
+Before READY the daemon checks the whole run (:func:`horizon`: the run's duration, or, when
+the reference settles into a repeating or constant motion, up to one period of it after tF):
+
+1. the reference itself against the stroke (safety.stroke_limit - stroke_margin) and the
+   speed limit (safety.v_max), sampled every loop period; no tF can mend that;
+2. the nominal motion predicted from the measured x(0) on the controller's own model of the
+   bench (``plant`` + ``controller.model``), no disturbance, exact states, the configured
+   controller and tF, run by :func:`epneu_rt.simulate.simulate` (the daemon's own loop) over
+   the horizon, against |u| <= limits.u_max, the stroke and the speed limit, and the
+   numerically sane range; if it fails, the smallest tF of a scan that would be feasible is
+   named.
 """
 from __future__ import annotations
 
 import copy
+import math
 
 import numpy as np
 
@@ -31,15 +36,60 @@ def _prediction_cfg(cfg: dict, tf: float) -> dict:
     return c
 
 
+def horizon(cfg: dict, tf: float) -> float:
+    """How long the prediction runs (s): the run's duration (``loop.duration``), cut short where
+    the rest only repeats: one period of a sine reference after tF, 0.5 s after tF (and after
+    a smooth step's end) for references that come to rest. ``loop.duration: 0`` (until
+    signalled) takes that settled horizon."""
+    ref = cfg["reference"]
+    if ref["kind"] == "sine" and ref["omega"] > 0.0:
+        settled = tf + 2.0 * math.pi / ref["omega"]
+    elif ref["kind"] == "smooth_step":
+        settled = max(tf, ref["start"] + ref["duration"]) + 0.5
+    else:
+        settled = tf + 0.5
+    duration = cfg["loop"]["duration"]
+    return min(duration, settled) if duration > 0.0 else settled
+
+
+def reference_violations(cfg: dict, duration: float) -> list[str]:
+    """The reference itself against the stroke and the speed limit over ``duration``."""
+    from .control import reference
+
+    s = cfg["safety"]
+    y_lim = s["stroke_limit"] - s["stroke_margin"]
+    ref = reference.from_config(cfg["reference"])
+    period = 1.0 / cfg["loop"]["rate_hz"]
+    y_max = v_max = 0.0
+    t_y = t_v = 0.0
+    for k in range(int(duration / period) + 1):
+        t = k * period
+        y, v, _, _ = ref.at(t)
+        if abs(y) > y_max:
+            y_max, t_y = abs(y), t
+        if abs(v) > v_max:
+            v_max, t_v = abs(v), t
+    out = []
+    if y_max > y_lim:
+        out.append(f"the reference reaches |y_ref| = {y_max * 1e3:.1f} mm at t = {t_y:.3f} s "
+                   f"> {y_lim * 1e3:.1f} mm (safety.stroke_limit - stroke_margin)")
+    if v_max > s["v_max"]:
+        out.append(f"the reference moves at |dy_ref/dt| = {v_max:.3g} m/s at t = {t_v:.3f} s "
+                   f"> safety.v_max = {s['v_max']:g} m/s")
+    return out
+
+
 def predict(cfg: dict, initial: tuple, tf: float | None = None) -> dict:
-    """Predicted peaks of the nominal motion: max |u|, |y|, |v| (v from the plant)."""
+    """Predicted peaks of the nominal motion over :func:`horizon`: max |u|, |y|, |v| (v from
+    the plant)."""
     tf = cfg["controller"]["tf"] if tf is None else tf
     c = _prediction_cfg(cfg, tf)
-    res = simulate(c, duration=tf + 0.5, initial=initial)
+    duration = horizon(cfg, tf)
+    res = simulate(c, duration=duration, initial=initial)
     col = res.data
     y = col[:, COLUMNS.index("y_true")]
     v = np.gradient(y, 1.0 / cfg["loop"]["rate_hz"]) if len(y) > 1 else np.zeros(1)
-    return {"tf": tf, "max_abs_u": float(np.max(np.abs(col[:, COLUMNS.index("u")]))),
+    return {"tf": tf, "horizon_s": duration, "max_abs_u": float(np.max(np.abs(col[:, COLUMNS.index("u")]))),
             "max_abs_y": float(np.max(np.abs(y))), "max_abs_v": float(np.max(np.abs(v))),
             "diverged": res.diverged}
 
@@ -77,10 +127,13 @@ def initial_plant(cfg: dict, x0, p_mean: float) -> tuple:
 
 
 def check_feasible(cfg: dict, initial: tuple) -> dict:
-    """Raise ArmingError (one line) if the configured design is infeasible; else return the prediction.
+    """Raise ArmingError (one line) if the configured run is infeasible; else return the prediction.
 
     ``initial``: plant state (y, v, p_P, p_N) to predict from (see :func:`initial_plant`).
     """
+    ref_bad = reference_violations(cfg, horizon(cfg, cfg["controller"]["tf"]))
+    if ref_bad:
+        raise ArmingError("refusing to arm: " + "; ".join(ref_bad) + " (reference.*: no tF can follow it)")
     try:
         pred = predict(cfg, initial)
     except DesignError as exc:

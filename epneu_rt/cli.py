@@ -138,8 +138,9 @@ def run(cfg: dict, summary_path: str | None = None) -> int:
         backend.close()
         raise
     log.info("%s", _build.summary())
-    log.info("armed: tF=%.3g s x0=%s delta0=%s predicted max|u|=%.3g V", design["tf"],
-             [round(v, 6) for v in design["x0"]], [round(v, 4) for v in design["delta0"]], pred["max_abs_u"])
+    log.info("armed: tF=%.3g s x0=%s delta0=%s predicted over %.3g s: max|u|=%.3g V", design["tf"],
+             [round(v, 6) for v in design["x0"]], [round(v, 4) for v in design["delta0"]], pred["horizon_s"],
+             pred["max_abs_u"])
 
     if cfg["loop"]["mode"] != "fast" and cfg["loop"]["cpu"] is not None:
         try:  # pin before the recorder starts: its writer moves to the CPUs the loop does not use

@@ -629,7 +629,8 @@ def test_epneu_run_timer_against_free_running_emulator_process(tmp_path):
         # (a real plant does not), which acts as a transport delay; the controller tolerates 5 ms
         # but not 10 ms (emulator --delay, lockstep). The CAN path is what this test is about: then
         # the faults must be the timing ones, and handled (latched, exit 3), never a HAL fault.
-        assert kinds <= {"sensor_stale", "overrun", "stroke_limit", "position_jump", "speed_limit"}, kinds
+        assert kinds <= {"sensor_stale", "overrun", "stroke_limit", "position_jump", "speed_limit",
+                         "tracking_divergence"}, kinds
         assert rc == 3
         return
     assert rc == 0 and s["tracking"]["max_abs_sigma_after_tf"] < 2e-3

@@ -10,10 +10,14 @@ cdef class Supervisor:
     cdef public long stale_cycles, max_sat_cycles
     cdef public object fault, _seq, _last
     cdef public list faults
-    cdef public long _same_seq, _same_val, _sat
+    cdef public long _same_seq, _same_val, _sat, _growing
+    cdef public double _win_end, _win_peak, _prev_peak
 
     @cython.locals(y=double, pP=double, pN=double, dt=double, last=tuple)
     cpdef check_measurement(self, double t, Measurement m)
 
     @cython.locals(v=double)
     cpdef check_control(self, double t, _Base ctl, double u)
+
+    @cython.locals(e=double, room=double, envelope=double, peak=double, prev=double)
+    cpdef _check_divergence(self, double t, _Base ctl)

@@ -17,6 +17,12 @@ speed_limit          |v_hat| > v_max
 pressure_limit       p_P or p_N outside [p_min, p_max]
 estimator_divergence |Delta_hat| > max_observer_output
 saturation_held      |u| at limits.u_max for longer than max_saturated_s
+tracking_divergence  the divergence watchdog: the tracking error against the nominal
+                     trajectory, e = sigma - sigma*, leaves its envelope (half the room
+                     left between the reference and the stroke limit, at least 2 mm), or
+                     its peak grows by more than half in each of 3 consecutive 0.5 s
+                     windows while above 1 mm (a growing oscillation, caught long before
+                     the stroke limit)
 ===================  ====================================================================
 
 Overrun streaks and bus errors are detected by the loop and the backend and
@@ -31,6 +37,14 @@ if cython.compiled:  # C's isfinite: no Python call per value
     from cython.cimports.libc.math import isfinite
 else:
     from math import isfinite
+
+
+#: the divergence watchdog (see the table above)
+DIVERGENCE_WINDOW_S = 0.5
+DIVERGENCE_GROWTH = 1.5
+DIVERGENCE_WINDOWS = 3
+DIVERGENCE_MIN_PEAK = 1.0e-3     # m: below this an oscillation is tracking noise, not divergence
+ENVELOPE_MIN = 2.0e-3            # m
 
 
 class Supervisor:
@@ -54,6 +68,10 @@ class Supervisor:
         self._same_val = 0
         self._last = None          # (t, y, pP, pN)
         self._sat = 0
+        self._win_end = DIVERGENCE_WINDOW_S
+        self._win_peak = 0.0       # peak |sigma - sigma*| in the current window
+        self._prev_peak = -1.0     # in the last one (-1: none yet)
+        self._growing = 0          # consecutive windows whose peak grew by DIVERGENCE_GROWTH
 
     @property
     def faulted(self) -> bool:
@@ -119,4 +137,27 @@ class Supervisor:
                 return self.latch(t, "saturation_held", u=u, cycles=self._sat)
         else:
             self._sat = 0
+        return self._check_divergence(t, ctl)
+
+    def _check_divergence(self, t, ctl):
+        """The divergence watchdog on e = sigma - sigma* (see the module table)."""
+        e = abs(ctl.sigma - ctl.sigma_star)
+        room = self.y_lim - abs(ctl.y_ref)
+        envelope = 0.5 * room if 0.5 * room > ENVELOPE_MIN else ENVELOPE_MIN
+        if e > envelope:
+            return self.latch(t, "tracking_divergence", error=e, envelope=envelope, y_ref=ctl.y_ref)
+        if e > self._win_peak:
+            self._win_peak = e
+        if t >= self._win_end:
+            peak, prev = self._win_peak, self._prev_peak
+            if prev >= 0.0 and peak > DIVERGENCE_GROWTH * prev and peak > DIVERGENCE_MIN_PEAK:
+                self._growing += 1
+                if self._growing >= DIVERGENCE_WINDOWS:
+                    return self.latch(t, "tracking_divergence", error=e, peak=peak, previous_peak=prev,
+                                      windows=self._growing)
+            else:
+                self._growing = 0
+            self._prev_peak = peak
+            self._win_peak = 0.0
+            self._win_end = t + DIVERGENCE_WINDOW_S
         return None
