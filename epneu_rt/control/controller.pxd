@@ -15,21 +15,24 @@ cdef class _Base:
     cdef public NominalTrajectory traj
     cdef public double sigma, sigma_dot, sigma_ddot, y_ref, y_hat, v_hat, u_n, u_d, delta_hat, sigma_star
     cdef public double psi, phi_pos, phi_neg, u_unsat, u, _ubar_applied
+    cdef public long gaps
 
     @cython.locals(tr=double, dt=double, y_r=double, yd_r=double, ydd_r=double, yddd_r=double,
                    y=double, v=double, a=double, x1=double, x2=double, x3=double, k=long,
                    traj=NominalTrajectory, xs1=double, xs2=double, xs3=double, us=double, u_n=double,
                    u_d=double, ubar=double, psi=double, phi_p=double, phi_n=double, u=double, lim=double,
-                   after_tf=bint, st=list, m3=list, mm=list)
+                   after_tf=bint, gap=bint, st=list, m3=list, mm=list)
     cpdef double step(self, double t, Measurement m) except? -1.0
     cpdef applied(self, double u)
     cpdef double _robust_term(self, double x1, double x2, double x3, double dt) except? -1.0
+    cpdef _on_gap(self, double x1, double x2, double x3)
 
 
 cdef class ISMC(_Base):
     cdef public SuperTwistingObserver observer
 
     cpdef double _robust_term(self, double x1, double x2, double x3, double dt) except? -1.0
+    cpdef _on_gap(self, double x1, double x2, double x3)
 
 
 cdef class ISMSign(_Base):
@@ -37,3 +40,4 @@ cdef class ISMSign(_Base):
 
     @cython.locals(s=double)
     cpdef double _robust_term(self, double x1, double x2, double x3, double dt) except? -1.0
+    cpdef _on_gap(self, double x1, double x2, double x3)

@@ -67,6 +67,7 @@ class _Base:
         self.saturated = False
         self.after_tf = False
         self._ubar_applied = 0.0
+        self.gaps = 0
 
     # --- arming -------------------------------------------------------------
     def initial_state(self, t0: float, m0) -> list[float]:
@@ -101,16 +102,26 @@ class _Base:
         tr = t - self.t0
         t_prev = self.t_prev
         dt = self.period if t_prev is None else t - t_prev
-        if dt > self._dt_max:
-            # after a gap (stall, skipped cycles) the discrete estimators are not valid over
-            # the whole interval: dt of 0.1 s destabilises them. The supervisor's overrun
-            # fault is the real answer; this only keeps the numbers sane.
-            dt = self._dt_max
+        gap = dt > self._dt_max
+        if gap:
+            # a gap (a stall, skipped cycles): the discrete estimators are valid for a few
+            # periods, not for the whole interval (a step of 0.1 s winds the observer up and
+            # destabilises the differentiator). Re-synchronise them on this sample and go on
+            # with one period; the nominal trajectory keeps the real time (tF is absolute).
+            self.gaps += 1
+            resync = getattr(self.estimator, "resync", None)
+            if resync is None:
+                self.estimator.reset(m)
+            else:
+                resync(m)
+            dt = self.period
         self.t_prev = t
         # reference and state estimate
         y_r, yd_r, ydd_r, yddd_r = self.reference.at(tr)
         y, v, a = self.estimator.step(m, dt)
         x1, x2, x3 = y - y_r, v - yd_r, a - ydd_r
+        if gap:
+            self._on_gap(x1, x2, x3)
         self.y_ref, self.y_hat, self.v_hat = y_r, y, v
         self.sigma, self.sigma_dot, self.sigma_ddot = x1, x2, x3
 
@@ -165,6 +176,10 @@ class _Base:
     def _robust_term(self, x1, x2, x3, dt):
         raise NotImplementedError
 
+    def _on_gap(self, x1, x2, x3):
+        """After a gap in the samples: re-synchronise the robust term on the state x (held
+        disturbance estimate, no integration of a stale error)."""
+
 
 class ISMC(_Base):
     """The paper's controller: predefined-time nominal + super-twisting disturbance observer."""
@@ -183,6 +198,9 @@ class ISMC(_Base):
         self.delta_hat = self.observer.step((x1, x2, x3), self._ubar_applied, dt)
         return -self.delta_hat  # eq. (15)
 
+    def _on_gap(self, x1, x2, x3):
+        self.observer.resync((x1, x2, x3))
+
 
 class ISMSign(_Base):
     """[18]: the same nominal with a discontinuous integral sliding term u_1 = -G sign(s)."""
@@ -197,6 +215,10 @@ class ISMSign(_Base):
         self._x3_0 = x0[2]
         self._int_un = 0.0
         self._un_prev = 0.0
+
+    def _on_gap(self, x1, x2, x3):
+        # keep s where it was: its integral of u_n over the gap is not known
+        self._x3_0 = x3 - self._int_un - self.delta_hat
 
     def _robust_term(self, x1, x2, x3, dt):
         self._int_un += dt * self._un_prev

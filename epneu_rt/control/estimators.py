@@ -43,6 +43,9 @@ class ExactStates:
     def step(self, m, dt):
         return m.position, m.velocity, m.acceleration
 
+    def resync(self, m) -> None:
+        """After a gap in the samples: nothing to do (no memory)."""
+
 
 class LevantDifferentiator:
     """Second-order Levant differentiator on the position.
@@ -74,6 +77,11 @@ class LevantDifferentiator:
         self.z0 = m.position
         self.z1 = 0.0 if math.isnan(m.velocity) else m.velocity
         self.z2 = 0.0 if math.isnan(m.acceleration) else m.acceleration
+
+    def resync(self, m) -> None:
+        """After a gap in the samples: jump to the measured position, hold the derivatives
+        (integrating the whole gap in one step would throw them far off)."""
+        self.z0 = m.position
 
     def step(self, m, dt):
         """Return the estimates at this sample's time t_k and advance them to t_k + dt.
@@ -169,6 +177,13 @@ class SuperTwistingObserver:
         self.nu1 = 0.0
         self.z = 0.0
         self._x_prev = tuple(x0)
+
+    def resync(self, x) -> None:
+        """After a gap in the samples: s_hat = s (no stale prediction error), the disturbance
+        estimate (nu1, z) held."""
+        g = self.G
+        self.s_hat = g[0] * x[0] + g[1] * x[1] + g[2] * x[2]
+        self._x_prev = tuple(x)
 
     def step(self, x, ubar_applied, dt):
         """Advance one sample with the state x_k and the u_bar applied over the last interval.

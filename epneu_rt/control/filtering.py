@@ -44,6 +44,12 @@ class FilteringDifferentiator:
         self.z1 = 0.0 if math.isnan(m.velocity) else m.velocity
         self.z2 = 0.0 if math.isnan(m.acceleration) else m.acceleration
 
+    def resync(self, m) -> None:
+        """After a gap in the samples: restart the filtering state at the measured position,
+        hold the derivatives."""
+        self.w = 0.0
+        self.z0 = m.position
+
     def step(self, m, dt):
         w, z0, z1, z2 = self.w, self.z0, self.z1, self.z2
         aw = abs(w)

@@ -151,6 +151,19 @@ class KalmanEstimator:
         self.force = self.x[4]
         self._use(self.period)
 
+    def resync(self, m) -> None:
+        """After a gap in the samples: restart from the measured position and pneumatic force
+        with the velocity and the acceleration held (the external force moves with the
+        pneumatic force, so the acceleration estimate does not jump; the filter corrects it
+        from there). Its random-walk model cannot predict over a gap; the rates are dropped."""
+        x = self.x
+        P = self.S * (m.p_P - m.p_N)
+        x[0] = m.position
+        x[4] += P - x[2]
+        x[2] = P
+        x[3] = 0.0
+        x[5] = 0.0
+
     def step(self, m, dt):
         """Correct with this sample (y, pressures), return (y, v, a) at t_k, predict to t_k + dt."""
         if abs(dt - self._dt_used) > 0.05 * self._dt_used:

@@ -7,7 +7,9 @@ cdef class SimClock:
     cdef public double late_s
     cdef public bint fresh
     cdef public object error
+    cdef public list stalls, _pending
 
+    @cython.locals(k="long long", missed="long long")
     cpdef long long next(self)
 
 

@@ -13,7 +13,10 @@ before this cycle: overruns), ``streak`` (consecutive missed deadlines up to thi
 (a HAL error raised while waiting, or None). ``next()`` returns -1 when the run's duration
 (``n_max`` cycles, None = unlimited) is used up, skipped cycles included.
 
-* :class:`SimClock` - simulated time (``loop.mode: fast``): every cycle is due at once.
+* :class:`SimClock` - simulated time (``loop.mode: fast``): every cycle is due at once;
+  ``stalls`` (cycle index, cycles) inject a stall of the loop in simulated time: those
+  cycles are skipped as a late wake-up skips them in real time (``sim.faults`` kind
+  ``stall`` in fast mode), so a stall's effect on the control is reproducible.
 * :class:`TimerClock` - absolute deadlines t_k = t_start + k * period on CLOCK_MONOTONIC,
   an optional busy-wait tail (``loop.busy_wait_us``). A wake-up a whole period late or more
   skips the missed deadlines (counted in ``overruns``; the loop never runs cycles back to
@@ -40,10 +43,11 @@ _monotonic = time.monotonic
 
 
 class SimClock:
-    """Simulated time: no waiting."""
+    """Simulated time: no waiting. ``stalls``: [(k, n)], skip n cycles before cycle k."""
 
-    def __init__(self, n_max=None):
+    def __init__(self, n_max=None, stalls=()):
         self.n_max = -1 if n_max is None else int(n_max)
+        self.stalls = sorted((int(k), int(n)) for k, n in stalls if n > 0)
         self.k = 0
         self.late_s = 0.0
         self.missed = 0
@@ -55,11 +59,27 @@ class SimClock:
 
     def start(self) -> None:
         self.k = 0
+        self._pending = list(self.stalls)
 
     def next(self):
         k = self.k
         if self.n_max >= 0 and k >= self.n_max:
             return -1
+        self.missed = 0
+        if self._pending and k >= self._pending[0][0]:
+            missed = self._pending.pop(0)[1]
+            if self.n_max >= 0 and k + missed >= self.n_max:
+                self.overruns += self.n_max - k
+                self.k = self.n_max
+                return -1
+            self.missed = missed
+            self.overruns += missed
+            self.streak += missed
+            if self.streak > self.max_streak:
+                self.max_streak = self.streak
+            k += missed
+        else:
+            self.streak = 0
         self.k = k + 1
         return k
 
@@ -69,6 +89,7 @@ class TimerClock(SimClock):
 
     def __init__(self, period: float, n_max=None, busy_wait: float = 0.0):
         SimClock.__init__(self, n_max)
+        self._pending = []
         self.period = float(period)
         self.busy_wait = float(busy_wait)
         self.t_start = 0.0
@@ -120,6 +141,7 @@ class TriggerClock(SimClock):
 
     def __init__(self, backend, period: float, timeout: float, n_max=None):
         SimClock.__init__(self, n_max)
+        self._pending = []
         self.backend = backend
         self.period = float(period)
         self.timeout = float(timeout)

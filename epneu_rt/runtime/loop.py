@@ -152,7 +152,10 @@ class Runtime:
     def make_clock(self, n_max=None) -> SimClock:
         """The clock the configuration asks for (``loop.mode``, ``loop.trigger``)."""
         if self.mode == "fast":
-            return SimClock(n_max)
+            # an injected stall of the loop (sim.faults kind stall) in simulated time
+            stalls = [(int(round(f["start"] / self.period)), int(round(f["duration"] / self.period)))
+                      for f in self.cfg.get("sim", {}).get("faults", ()) if f["kind"] == "stall"]
+            return SimClock(n_max, stalls)
         if self.trigger == "sensor_frame":
             return TriggerClock(self.hal, self.period, self.trigger_timeout, n_max)
         return TimerClock(self.period, n_max, self.busy_wait)

@@ -11,12 +11,13 @@ spike          position reading offset by value                            m (0.
 nan            position reads NaN                                          -
 pressure_fail  p_P reads value (supply failure seen by the sensor)         Pa (0.2e5)
 valve_stuck    the valves ignore commands and hold value                   V (2.0)
-stall          sampling blocks the calling thread for ``duration`` (wall)  -
+stall          realtime: sampling blocks the calling thread for            -
+               ``duration`` (wall clock); fast mode: the loop's simulated
+               clock skips those cycles (epneu_rt.runtime.clocks.SimClock)
 =============  ==========================================================  ==================
 
 With faults configured the world samples at read time (``sample_ahead`` False), a sample
-every read, so that the sensors' noise sequence does not depend on the faults. The stall
-fault blocks in wall-clock time only (it is meant for realtime-mode tests).
+every read, so that the sensors' noise sequence does not depend on the faults.
 """
 from __future__ import annotations
 

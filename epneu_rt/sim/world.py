@@ -53,4 +53,6 @@ def world_from_config(cfg: dict):
     ``sim.faults`` is not empty."""
     world = SimWorld(plant_from_config(cfg), cfg["sensors"])
     faults = cfg["sim"]["faults"]
+    if cfg["loop"]["mode"] == "fast":   # a stall in simulated time is the loop clock's (SimClock)
+        faults = [f for f in faults if f["kind"] != "stall"]
     return FaultyWorld(world, faults) if faults else world

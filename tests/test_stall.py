@@ -1,0 +1,49 @@
+"""Timing gaps: a stall of the loop is integrated by the world with the command held (as the
+valves hold it), and the estimators and the observer re-synchronise on the first sample
+after it instead of integrating a stale error (issue 12, item 4).
+
+The stall is injected in simulated time (`sim.faults` kind `stall` in fast mode: the loop's
+clock skips those cycles), so these runs do not depend on this machine's speed.
+"""
+import json
+
+import numpy as np
+import pytest
+
+from conftest import epneu_run
+from epneu_rt.record.recording import read_cycles
+
+
+def _stall_run(tmp_path, duration_s, *extra):
+    out, summ = tmp_path / "stall.mcap", tmp_path / "s.json"
+    r = epneu_run("--config", "configs/sim.yaml", "--fast", "--quiet", "--output", str(out),
+                  "--summary", str(summ), "--set", f"sim.faults=[{{kind: stall, start: 3.0, duration: {duration_s}}}]",
+                  "--set", "loop.overrun_policy=count", *extra, timeout=300)
+    return r, json.loads(summ.read_text()), read_cycles(str(out))
+
+
+@pytest.mark.parametrize("estimator", ["levant", "kalman"])
+def test_a_100ms_stall_recovers_within_a_second(tmp_path, estimator):
+    r, s, log = _stall_run(tmp_path, 0.1, "--set", f"controller.estimator={estimator}")
+    assert r.returncode == 0 and s["faults"] == [], r.stderr
+    assert s["timing"]["overruns"] == 100
+    t, e = log.column("t"), np.abs(log.column("y_true") - log.column("y_ref"))
+    assert not ((t > 3.0) & (t < 3.1)).any()                # the stalled cycles did not run
+    # recovered within 1 s (before the gap handling: the observer wound up, Delta_hat -50 ->
+    # +338, and the piston reached the end stop 0.2 s later)
+    assert e[t > 4.1].max() <= 0.5e-3
+    # the default (Levant) never leaves 0.5 mm; the Kalman variant peaks at ~1 mm meanwhile
+    assert e[(t >= 3.1) & (t <= 4.1)].max() <= (0.5e-3 if estimator == "levant" else 2e-3)
+    assert np.abs(log.column("y_true")).max() < 0.045       # nowhere near the end stop
+    assert not s["backend"]["end_stop_hit"]
+
+
+def test_a_long_stall_goes_safe_on_the_first_cycle_after_it(tmp_path):
+    r, s, log = _stall_run(tmp_path, 2.0)
+    assert r.returncode == 3
+    first = s["faults"][0]
+    assert first["kind"] == "tracking_divergence" and first["t"] == pytest.approx(5.0)
+    t = log.column("t")
+    after = t >= 5.0
+    assert (log.column("u_P")[after] == 0.0).all()
+    assert np.abs(log.column("y_true")).max() < 0.070       # faulted before the stroke limit
