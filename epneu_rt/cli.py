@@ -19,6 +19,7 @@ import warnings
 from . import __version__, _build
 from . import config as config_mod
 from .errors import ArmingError, ConfigError, DesignError
+from .runtime.locks import InstanceLock, LockHeld, bench_lock_path, output_lock_path
 
 log = logging.getLogger("epneu_rt")
 
@@ -78,6 +79,20 @@ def cross_check(cfg: dict) -> None:
 
 
 def main(argv=None) -> int:
+    # first of all: a signal at any moment from here on leads to the stop path
+    from .runtime.signals import StopRequest
+
+    stop = StopRequest().install()
+    try:
+        return _main(argv, stop)
+    finally:
+        if argv is None:   # the process's entry point: it exits next
+            stop.ignore_further()
+        else:
+            stop.restore()
+
+
+def _main(argv, stop) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
@@ -90,11 +105,14 @@ def main(argv=None) -> int:
         print(config_mod.dump(cfg), end="")
         return EXIT_OK
     try:
-        return run(cfg, args.summary)
+        return run(cfg, args.summary, stop=stop)
     except ConfigError as exc:
         print(f"epneu-run: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     except ArmingError as exc:
+        print(f"epneu-run: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except LockHeld as exc:
         print(f"epneu-run: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     except Exception as exc:  # never die silently: traceback to the log, one line to the operator
@@ -103,8 +121,64 @@ def main(argv=None) -> int:
         return EXIT_ERROR
 
 
-def run(cfg: dict, summary_path: str | None = None) -> int:
-    """Build everything from a validated configuration, run, report. Returns the exit code."""
+def check_paths(cfg: dict, summary_path: str | None) -> None:
+    """Before anything moves: the log and the summary can be written where they are asked to
+    be (ConfigError naming ``record.path`` or ``--summary``)."""
+    targets = [("--summary", summary_path)] if summary_path else []
+    if cfg["record"]["enabled"]:
+        targets.insert(0, ("record.path", cfg["record"]["path"]))
+    for key, path in targets:
+        path = os.path.abspath(path)
+        if os.path.isdir(path):
+            raise ConfigError(key, f"{path} is a directory, not a file")
+        if os.path.exists(path) and not os.path.isfile(path):
+            raise ConfigError(key, f"{path} is not a regular file")
+        folder = os.path.dirname(path)
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(key, f"cannot create the folder {folder}: {exc.strerror or exc}") from None
+        if not os.access(folder, os.W_OK | os.X_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
+            raise ConfigError(key, f"cannot write {path} (permission denied or read-only file system)")
+
+
+def acquire_locks(cfg: dict) -> list:
+    """One bench, one daemon: lock the output file and the CAN bench (LockHeld names the PID)."""
+    locks = []
+    try:
+        if cfg["record"]["enabled"]:
+            locks.append(InstanceLock(output_lock_path(cfg["record"]["path"]),
+                                      f"the output {cfg['record']['path']}").acquire())
+        if cfg["hal"]["backend"] == "socketcan":
+            c = cfg["can"]
+            locks.append(InstanceLock(bench_lock_path(c["interface"], c["channel"]),
+                                      f"the bench on {c['interface']} {c['channel']}").acquire())
+    except BaseException:
+        for lock in locks:
+            lock.release()
+        raise
+    return locks
+
+
+def run(cfg: dict, summary_path: str | None = None, stop=None) -> int:
+    """Build everything from a validated configuration, run, report. Returns the exit code.
+
+    ``stop``: the process's :class:`~epneu_rt.runtime.signals.StopRequest` (``main`` installs
+    it first thing); a stop signal during set-up or arming ends the run at the next stage
+    boundary through the same stop path (outputs safe, log closed, summary written)."""
+    from .runtime.signals import StopRequest
+
+    stop = StopRequest() if stop is None else stop
+    check_paths(cfg, summary_path)
+    locks = acquire_locks(cfg)
+    try:
+        return _run(cfg, summary_path, stop)
+    finally:
+        for lock in locks:
+            lock.release()
+
+
+def _run(cfg: dict, summary_path: str | None, stop) -> int:
     from hal import HalError
 
     from . import arming
@@ -123,42 +197,41 @@ def run(cfg: dict, summary_path: str | None = None) -> int:
         log.warning("%s", w.message)
 
     runtime = Runtime(cfg, backend, controller)
-    try:
-        design = runtime.arm()
-    except HalError as exc:
-        print(f"epneu-run: cannot open the bench ({cfg['hal']['backend']}): {exc}", file=sys.stderr)
-        backend.close()
-        return EXIT_ERROR
-    except DesignError as exc:
-        backend.close()
-        raise ConfigError("controller", str(exc)) from None
-    try:
-        pred = arming.check_feasible(cfg, arming.initial_plant(cfg, design["x0"], 0.5 * (runtime.m0.p_P + runtime.m0.p_N)))
-    except ArmingError:
-        backend.close()
-        raise
-    log.info("%s", _build.summary())
-    log.info("armed: tF=%.3g s x0=%s delta0=%s predicted over %.3g s: max|u|=%.3g V", design["tf"],
-             [round(v, 6) for v in design["x0"]], [round(v, 4) for v in design["delta0"]], pred["horizon_s"],
-             pred["max_abs_u"])
-
-    if cfg["loop"]["mode"] != "fast" and cfg["loop"]["cpu"] is not None:
-        try:  # pin before the recorder starts: its writer moves to the CPUs the loop does not use
-            os.sched_setaffinity(0, {cfg["loop"]["cpu"]})
-        except (OSError, AttributeError):
-            pass  # RealtimeSetup.apply() warns
+    stop.attach(runtime)
+    design = pred = recorder = None
     notifier = Notifier(unset_environment=True)  # before the recorder: its process must not inherit it
     runtime.notifier = notifier
-    recorder = None
-    if cfg["record"]["enabled"]:
-        recorder = _start_recorder(cfg, design, pred)
-        runtime.rec = recorder
-    runtime.install_signal_handlers()
-    notifier.ready(status=f"armed, tF={design['tf']:g} s")
-
     wall0 = time.perf_counter()
     try:
-        runtime.run()
+        try:
+            design = runtime.arm()
+        except HalError as exc:
+            print(f"epneu-run: cannot open the bench ({cfg['hal']['backend']}): {exc}", file=sys.stderr)
+            return EXIT_ERROR
+        except DesignError as exc:
+            raise ConfigError("controller", str(exc)) from None
+        if not stop.requested:
+            pred = arming.check_feasible(cfg, arming.initial_plant(cfg, design["x0"],
+                                                                   0.5 * (runtime.m0.p_P + runtime.m0.p_N)))
+            log.info("%s", _build.summary())
+            log.info("armed: tF=%.3g s x0=%s delta0=%s predicted over %.3g s: max|u|=%.3g V", design["tf"],
+                     [round(v, 6) for v in design["x0"]], [round(v, 4) for v in design["delta0"]],
+                     pred["horizon_s"], pred["max_abs_u"])
+        if not stop.requested:
+            if cfg["loop"]["mode"] != "fast" and cfg["loop"]["cpu"] is not None:
+                try:  # pin before the recorder starts: its writer moves to the CPUs the loop does not use
+                    os.sched_setaffinity(0, {cfg["loop"]["cpu"]})
+                except (OSError, AttributeError):
+                    pass  # RealtimeSetup.apply() warns
+            if cfg["record"]["enabled"]:
+                recorder = _start_recorder(cfg, design, pred)
+                runtime.rec = recorder
+        if not stop.requested:
+            notifier.ready(status=f"armed, tF={design['tf']:g} s")
+            wall0 = time.perf_counter()
+            runtime.run()
+        else:
+            log.info("stop requested (%s) before the loop started: stopping safely", stop.reason)
     finally:
         wall = time.perf_counter() - wall0
         notifier.stopping()
@@ -168,7 +241,6 @@ def run(cfg: dict, summary_path: str | None = None) -> int:
     summary = build_summary(cfg, runtime, design, pred, wall, rec_stats, backend.stats())
     print_summary(summary)
     if summary_path:
-        os.makedirs(os.path.dirname(os.path.abspath(summary_path)), exist_ok=True)
         with open(summary_path, "w", encoding="utf-8") as fh:
             json.dump(summary, fh, indent=2, default=_json_default)
             fh.write("\n")
@@ -215,8 +287,9 @@ def build_summary(cfg, runtime, design, pred, wall, rec_stats, backend_stats) ->
     timing["loop_time_s"] = sim_time
     timing["realtime_factor"] = sim_time / loop_wall if loop_wall > 0 else None
     return {
-        "design": {"tf": design["tf"], "x0": design["x0"], "M": design["M"], "delta0": design["delta0"],
-                   "kind": design["kind"], "tracking_K": design["tracking_K"]},
+        "design": None if design is None else {
+            "tf": design["tf"], "x0": design["x0"], "M": design["M"], "delta0": design["delta0"],
+            "kind": design["kind"], "tracking_K": design["tracking_K"]},
         "arming": pred,
         "tracking": runtime.stats.tracking(),
         "control": runtime.stats.control(),
@@ -245,8 +318,9 @@ def print_summary(s: dict) -> None:
     lines = [
         f"epneu-run: {t['cycles']} cycles ({t['loop_time_s']:.3f} s loop time) in {t['wall_s']:.3f} s wall, "
         f"mode {t['mode']}, realtime factor {fmt(t['realtime_factor'])}, stop: {s['stop_reason']}",
-        f"  design: {s['design']['kind']} tF = {s['design']['tf']:g} s, delta0 = "
-        + "[" + ", ".join(f"{v:.4f}" for v in s["design"]["delta0"]) + "]",
+        ("  design: none (stopped before arming completed)" if s["design"] is None else
+         f"  design: {s['design']['kind']} tF = {s['design']['tf']:g} s, delta0 = "
+         + "[" + ", ".join(f"{v:.4f}" for v in s["design"]["delta0"]) + "]"),
         f"  tracking: |sigma(tF/2)| = {fmt(tr['sigma_at_half_tf'], 1e3)} mm, |sigma(tF)| = "
         f"{fmt(tr['sigma_at_tf'], 1e3)} mm, sup after tF = {fmt(tr['max_abs_sigma_after_tf'], 1e3)} mm, "
         f"rms after tF = {fmt(tr['rms_sigma_after_tf'], 1e3)} mm",

@@ -1,0 +1,65 @@
+"""Hostile but realistic use of the real CLI (issue 13): paths that cannot be written, two
+daemons on one output or one bench. Each must be refused before anything moves: exit 2 and
+one line naming the key (or the holder's PID)."""
+import os
+import subprocess
+import time
+
+import pytest
+
+from conftest import BIN, ROOT, epneu_run
+
+
+def _one_line(r):
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    return lines[0]
+
+
+@pytest.mark.parametrize("flag, key", [("--output", "record.path"), ("--summary", "--summary")])
+def test_a_directory_as_output_or_summary(tmp_path, flag, key):
+    args = ["--fast", "--duration", "0.1", "--quiet", flag, str(tmp_path)]
+    if flag == "--summary":
+        args += ["--no-record"]
+    r = epneu_run(*args)
+    assert r.returncode == 2
+    line = _one_line(r)
+    assert key in line and "directory" in line
+
+
+@pytest.mark.parametrize("flag, key", [("--output", "record.path"), ("--summary", "--summary")])
+def test_a_device_as_output_or_summary(flag, key):
+    args = ["--fast", "--duration", "0.1", "--quiet", flag, "/dev/full"]
+    if flag == "--summary":
+        args += ["--no-record"]
+    r = epneu_run(*args)
+    assert r.returncode == 2 and key in _one_line(r) and "not a regular file" in r.stderr
+
+
+def test_an_output_folder_that_cannot_be_created(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    r = epneu_run("--fast", "--duration", "0.1", "--quiet", "--output", str(blocker / "sub" / "run.mcap"))
+    assert r.returncode == 2 and "record.path" in _one_line(r)
+
+
+def test_a_second_daemon_on_the_same_output_is_refused_naming_the_holder(tmp_path):
+    out = tmp_path / "same.mcap"
+    first = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "30",
+                              "--output", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True)
+    try:
+        for line in first.stderr:          # the lock is taken before arming
+            if "armed:" in line:
+                break
+        r = epneu_run("--config", "configs/sim.yaml", "--fast", "--duration", "0.1", "--quiet", "--output", str(out))
+        assert r.returncode == 2
+        line = _one_line(r)
+        assert f"PID {first.pid}" in line and str(out) in line
+    finally:
+        first.terminate()
+        first.communicate(timeout=60)
+    assert first.returncode == 0
+    # the lock goes with its holder: the same output can be used again
+    r = epneu_run("--config", "configs/sim.yaml", "--fast", "--duration", "0.1", "--quiet", "--output", str(out))
+    assert r.returncode == 0, r.stderr

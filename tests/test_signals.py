@@ -1,0 +1,116 @@
+"""A stop signal at any moment (start-up and arming included) leads to the stop path: exit 0,
+no traceback, a summary, a readable log when one was started (issue 13, "Signals").
+
+The signal is sent when the daemon's own log says a stage was reached (not after a fixed
+time), so the test does not depend on this machine's speed."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import BIN, ROOT
+from epneu_rt.record.recording import read_cycles
+
+STAGES = ["hot path:", "armed:"]
+
+
+def _run_until(tmp_path, marker: str, sig: int, extra_delay: float = 0.0, *args):
+    out, summ = tmp_path / "r.mcap", tmp_path / "s.json"
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "30",
+                          "--output", str(out), "--summary", str(summ), *args],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = []
+    deadline = time.monotonic() + 120
+    for line in p.stderr:
+        seen.append(line)
+        if marker in line:
+            time.sleep(extra_delay)
+            p.send_signal(sig)
+            break
+        assert time.monotonic() < deadline, "".join(seen)
+    rest_out, rest_err = p.communicate(timeout=60)
+    return p.returncode, "".join(seen) + rest_err, summ, out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+@pytest.mark.parametrize("marker", STAGES)
+def test_stop_signal_at_each_stage(tmp_path, sig, marker):
+    rc, err, summ, out = _run_until(tmp_path, marker, sig)
+    assert rc == 0, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    s = json.loads(summ.read_text())
+    assert s["stop_reason"] == signal.Signals(sig).name
+    assert s["faults"] == []
+    if out.exists():      # a log that was started is a valid, complete MCAP
+        log = read_cycles(str(out))
+        assert not log.truncated and len(log) == s["timing"]["cycles"]
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.05, 0.2])
+def test_stop_signal_during_set_up(tmp_path, delay):
+    """Sent right after the process started (its entry point installs the handlers first
+    thing): during configuration, opening the bench, arming, the prediction."""
+    out, summ = tmp_path / "r.mcap", tmp_path / "s.json"
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "30",
+                          "--output", str(out), "--summary", str(summ)],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # the interpreter starts before the entry point can install anything (a signal then ends
+    # the process the default way, before anything was opened): wait until the kernel shows
+    # a handler for SIGHUP (SigCgt in /proc), i.e. the entry point's first statement ran
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        with open(f"/proc/{p.pid}/status") as fh:
+            caught = int(next(l for l in fh if l.startswith("SigCgt:")).split()[1], 16)
+        if caught & (1 << (signal.SIGHUP - 1)):
+            break
+        time.sleep(0.002)
+    time.sleep(delay)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 0, err
+    assert "Traceback" not in err
+    assert json.loads(summ.read_text())["stop_reason"] == "SIGTERM"
+
+
+@pytest.mark.parametrize("delay", [0.02, 0.1, 0.3])
+def test_stop_signal_while_the_recorder_starts(tmp_path, delay):
+    rc, err, summ, out = _run_until(tmp_path, "armed:", signal.SIGINT, delay)
+    assert rc == 0 and "Traceback" not in err, err
+    assert json.loads(summ.read_text())["stop_reason"] == "SIGINT"
+
+
+def test_a_second_signal_changes_nothing(tmp_path):
+    out, summ = tmp_path / "r.mcap", tmp_path / "s.json"
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "30",
+                          "--output", str(out), "--summary", str(summ)],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (out.exists() and out.stat().st_size > 0) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    p.send_signal(signal.SIGTERM)
+    time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 0 and "Traceback" not in err, err
+    assert json.loads(summ.read_text())["stop_reason"] == "SIGTERM"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGUSR1, signal.SIGUSR2])
+def test_user_signals_do_not_kill_the_daemon(tmp_path, sig):
+    out, summ = tmp_path / "r.mcap", tmp_path / "s.json"
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "2",
+                          "--output", str(out), "--summary", str(summ)],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in p.stderr:
+        if "armed:" in line:
+            break
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 0, err
+    assert json.loads(summ.read_text())["stop_reason"] == "duration"
+    assert f"{signal.Signals(sig).name} ignored" in err
