@@ -48,7 +48,9 @@ def load_config(args) -> dict:
         sets.append(f"loop.duration={args.duration!r}")
     if args.fast:
         sets.append("loop.mode=fast")
-    if args.output:
+    if args.output is not None:
+        if not args.output or args.output.endswith(os.sep):
+            raise ConfigError("--output", f"must name a file, got {args.output!r}")
         sets.append(f"record.path={json.dumps(args.output)}")
     if args.no_record:
         sets.append("record.enabled=false")
@@ -128,6 +130,8 @@ def check_paths(cfg: dict, summary_path: str | None) -> None:
     if cfg["record"]["enabled"]:
         targets.insert(0, ("record.path", cfg["record"]["path"]))
     for key, path in targets:
+        if not path or path.endswith(os.sep):
+            raise ConfigError(key, f"must name a file, got {path!r}")
         path = os.path.abspath(path)
         if os.path.isdir(path):
             raise ConfigError(key, f"{path} is a directory, not a file")
@@ -329,7 +333,8 @@ def print_summary(s: dict) -> None:
         f"  build: {'compiled (Cython)' if s['build']['compiled'] else 'pure Python: ' + str(s['build']['reason'])}",
         f"  timing: compute p50/p99/max = {fmt(t['compute_us']['p50'])}/{fmt(t['compute_us']['p99'])}/"
         f"{fmt(t['compute_us']['max'])} us, wake-up p50/p99/max = {fmt(t['wakeup_latency_us']['p50'])}/"
-        f"{fmt(t['wakeup_latency_us']['p99'])}/{fmt(t['wakeup_latency_us']['max'])} us, overruns {t['overruns']}",
+        f"{fmt(t['wakeup_latency_us']['p99'])}/{fmt(t['wakeup_latency_us']['max'])} us, overruns {t['overruns']}, "
+        f"first cycle {fmt(t.get('start_delay_s'))} s after arming",
         f"  record: {s['record'].get('path')} ({s['record'].get('messages', 0)} cycle messages"
         + (f", {s['record']['dropped']} dropped" if s["record"].get("dropped") else "") + ")",
     ]

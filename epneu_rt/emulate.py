@@ -20,6 +20,29 @@ from .sim.emulator import BenchEmulator
 log = logging.getLogger("epneu.emulator")
 
 
+def _check_args(args) -> str | None:
+    """One line naming the bad argument, or None (a negative, zero or non-finite rate used to
+    spin at full CPU for ever, or silently become 1000 Hz)."""
+    import math
+
+    def finite(v):
+        return v is not None and math.isfinite(v)
+
+    if args.rate is not None and not (finite(args.rate) and args.rate > 0):
+        return f"--rate: must be a positive number of Hz, got {args.rate!r}"
+    for name in ("duration", "idle_exit"):
+        v = getattr(args, name)
+        if not (finite(v) and v >= 0):
+            return f"--{name.replace('_', '-')}: must be a finite number >= 0 (0 = never), got {v!r}"
+    if not (finite(args.resend) and args.resend > 0):
+        return f"--resend: must be a positive number of seconds, got {args.resend!r}"
+    if args.delay < 0:
+        return f"--delay: must be >= 0 periods, got {args.delay}"
+    if args.stats is not None and (not args.stats or args.stats.endswith("/")):
+        return f"--stats: must name a file, got {args.stats!r}"
+    return None
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="epneu-emulator", description="Bench emulator: the sim plant behind the bench's CAN frames.")
     ap.add_argument("--config", help="YAML configuration (the daemon's; plant, sensors, can.*)")
@@ -39,6 +62,10 @@ def main(argv=None) -> int:
     ap.add_argument("--stats", help="write the final stats as JSON here")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
+    problem = _check_args(args)
+    if problem:
+        print(f"epneu-emulator: {problem}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="emulator: %(levelname)s %(message)s")
     try:
@@ -47,7 +74,7 @@ def main(argv=None) -> int:
         print(f"epneu-emulator: {exc}", file=sys.stderr)
         return 2
     stopping = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: stopping.append(1))
     import yaml
 

@@ -78,7 +78,9 @@ def test_sigterm_during_realtime_run_leaves_readable_file(tmp_path):
     assert p.returncode == 0, stderr
     s = json.loads(summ.read_text())
     assert s["stop_reason"] == "SIGTERM"
-    assert s["timing"]["mode"] == "realtime" and s["timing"]["cycles"] > 500
+    # it was cycling (how many cycles fit in that second depends on the machine's load: under
+    # a 2-core hog it was 275-300, so no count is asserted)
+    assert s["timing"]["mode"] == "realtime" and s["timing"]["cycles"] > 0
     log = read_cycles(str(out))
     assert not log.truncated
     assert len(log) == s["record"]["messages"] == s["timing"]["cycles"]

@@ -63,3 +63,45 @@ def test_a_second_daemon_on_the_same_output_is_refused_naming_the_holder(tmp_pat
     # the lock goes with its holder: the same output can be used again
     r = epneu_run("--config", "configs/sim.yaml", "--fast", "--duration", "0.1", "--quiet", "--output", str(out))
     assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.parametrize("value", ["", "somewhere/"])
+def test_an_output_that_names_no_file(value):
+    r = epneu_run("--fast", "--duration", "0.1", "--output", value)
+    assert r.returncode == 2 and "--output" in _one_line(r)
+
+
+@pytest.mark.parametrize("args, name", [(["--rate", "-5"], "--rate"), (["--rate", "nan"], "--rate"),
+                                        (["--rate", "inf"], "--rate"), (["--rate", "0"], "--rate"),
+                                        (["--duration", "nan"], "--duration"), (["--resend", "-1"], "--resend"),
+                                        (["--idle-exit", "inf"], "--idle-exit"), (["--stats", "dir/"], "--stats")])
+def test_the_emulator_refuses_bad_arguments_at_once(args, name):
+    # before: a negative or non-finite rate ran for ever at full CPU; 0 became 1000 Hz
+    r = subprocess.run([os.path.join(BIN, "epneu-emulator"), "--set", "can.interface=virtual", *args],
+                       capture_output=True, text=True, timeout=30, cwd=ROOT)
+    assert r.returncode == 2
+    assert _one_line(r).startswith(f"epneu-emulator: {name}:")
+
+
+def test_a_first_cycle_long_after_arming_is_a_fault(tmp_path):
+    """Between the design (arming's x(0)) and the first cycle the bench is left to itself; a
+    process held up there (here: stopped for 6 s, as a SCHED_FIFO hog on its CPU did for 10 s)
+    must not start controlling on that stale design as if nothing happened."""
+    import json
+    import signal as sig
+
+    summ = tmp_path / "s.json"
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "1",
+                          "--no-record", "--summary", str(summ)],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in p.stderr:
+        if "armed:" in line:
+            p.send_signal(sig.SIGSTOP)
+            time.sleep(6.0)
+            p.send_signal(sig.SIGCONT)
+            break
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 3, err
+    s = json.loads(summ.read_text())
+    assert s["faults"][0]["kind"] == "start_delay" and s["faults"][0]["t"] == 0.0
+    assert s["timing"]["start_delay_s"] > 5.0

@@ -46,6 +46,12 @@ from .supervisor import Supervisor
 
 log = logging.getLogger("epneu_rt.runtime.loop")
 
+#: seconds from the design (arming's measurement of x(0)) to the first cycle: over this, in a
+#: wall-clock run on the timer, the bench has been left to itself too long for that design
+#: and the first cycle latches ``start_delay`` (safe); over START_DELAY_WARN_S it is logged
+START_DELAY_LIMIT_S = 5.0
+START_DELAY_WARN_S = 1.0
+
 HIST_BINS = 20000  # 1 us bins up to 20 ms; beyond goes into the last bin (max is kept exactly)
 
 
@@ -115,6 +121,8 @@ class Runtime:
         self.overruns = 0               # from the clock, after run()
         self.max_overrun_streak = 0
         self.clock = None
+        self._armed_at = 0.0
+        self.start_delay_s = -1.0       # design -> first cycle, s (-1: no cycle ran)
         self.stop_reason = None
         self._stop = False
         self.design = None
@@ -146,6 +154,7 @@ class Runtime:
         m0 = self.hal.read(0.0)
         self.m0 = m0
         self.design = self.ctl.arm(0.0, m0)
+        self._armed_at = time.monotonic()
         return self.design
 
     # --- the loop ---------------------------------------------------------------
@@ -195,6 +204,8 @@ class Runtime:
             t0 = perf()
             t = k * period
             flags = 0
+            if self.start_delay_s < 0.0:
+                self._first_cycle(t)
             if clock.streak:
                 flags = F.FLAG_OVERRUN
                 if (clock.missed and self.overrun_fault and clock.streak >= self.overrun_streak_limit
@@ -272,6 +283,16 @@ class Runtime:
         if sup.faulted and self.exit_on_fault:
             self.request_stop("fault")
 
+    def _first_cycle(self, t):
+        """Measure (and bound) the delay between the design and the first cycle."""
+        delay = self.start_delay_s = time.monotonic() - self._armed_at
+        if self.mode == "fast":
+            return
+        if delay > START_DELAY_WARN_S:
+            log.warning("first cycle %.2f s after arming (prediction, recorder start, scheduling)", delay)
+        if delay > START_DELAY_LIMIT_S and self.trigger == "timer":
+            self._latch(t, "start_delay", delay_s=delay, limit_s=START_DELAY_LIMIT_S)
+
     def _fault_from(self, t, exc, kind_if_not_hal="backend_error"):
         """The one mapping from an exception to a fault: a HalError names its own kind."""
         if isinstance(exc, HalError):
@@ -310,6 +331,7 @@ class Runtime:
     def timing(self) -> dict:
         return {"mode": self.mode, "trigger": self.trigger, "rate_hz": 1.0 / self.period,
                 "cycles": self.cycles, "overruns": self.overruns,
+                "start_delay_s": self.start_delay_s if self.start_delay_s >= 0.0 else None,
                 "max_overrun_streak": self.max_overrun_streak, "repeated_faults": self.repeated_faults,
                 "compute_us": self.compute.summary(), "wakeup_latency_us": self.wakeup.summary(),
                 "realtime": dict(self.rt.granted), "realtime_warnings": list(self.rt.warnings)}
