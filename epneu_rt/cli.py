@@ -232,8 +232,13 @@ def _run(cfg: dict, summary_path: str | None, stop) -> int:
                 runtime.rec = recorder
         if not stop.requested:
             notifier.ready(status=f"armed, tF={design['tf']:g} s")
+            bar = _progress_bar(cfg, runtime)
             wall0 = time.perf_counter()
-            runtime.run()
+            try:
+                runtime.run()
+            finally:
+                if bar is not None:
+                    bar.close()
         else:
             log.info("stop requested (%s) before the loop started: stopping safely", stop.reason)
     finally:
@@ -249,6 +254,27 @@ def _run(cfg: dict, summary_path: str | None, stop) -> int:
             json.dump(summary, fh, indent=2, default=_json_default)
             fh.write("\n")
     return EXIT_FAULT if summary["faults"] else EXIT_OK
+
+
+PROGRESS_MIN_S = 30.0   # simulated seconds: shorter fast runs end before a bar is worth it
+
+
+def _progress_bar(cfg, runtime):
+    """A progress bar for long fast runs on a terminal (nothing when stdout is not one): the
+    loop calls it every ``progress_every`` cycles, a few microseconds per thousand cycles."""
+    lc = cfg["loop"]
+    if lc["mode"] != "fast" or not lc["duration"] >= PROGRESS_MIN_S or not (sys.stdout.isatty() and sys.stderr.isatty()):
+        return None
+    from tqdm import tqdm
+
+    n = int(round(lc["duration"] * lc["rate_hz"]))
+    bar = tqdm(total=n, unit="cycle", unit_scale=True, file=sys.stderr, desc="epneu-run --fast", leave=False)
+
+    def update(k):
+        bar.update(k + 1 - bar.n)   # tqdm limits its own redraws (mininterval)
+
+    runtime.progress = update
+    return bar
 
 
 def _start_recorder(cfg, design, pred):

@@ -123,6 +123,8 @@ class Runtime:
         self.clock = None
         self._armed_at = 0.0
         self.start_delay_s = -1.0       # design -> first cycle, s (-1: no cycle ran)
+        self.progress = None            # called with the cycle index every progress_every cycles
+        self.progress_every = 1000
         self.stop_reason = None
         self._stop = False
         self.design = None
@@ -219,6 +221,8 @@ class Runtime:
                 if not sup.faulted:
                     self._latch(t, "sensor_stale", waited_s=self.trigger_timeout)
             self._cycle(t, k, t0, clock.late_s * 1e6, flags)
+            if self.progress is not None and k % self.progress_every == 0:
+                self.progress(k)
 
     def _cycle(self, t, k, t0, wake_us, flags=0):
         """read -> supervise -> control -> saturate -> write -> record. Never raises."""
