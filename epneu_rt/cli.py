@@ -175,7 +175,7 @@ def run(cfg: dict, summary_path: str | None = None) -> int:
 
 
 def _start_recorder(cfg, design, pred):
-    from .record.recording import Recorder
+    from .record import Recorder
 
     r = cfg["record"]
     path = r["path"]

@@ -254,7 +254,7 @@ def main(argv=None) -> int:
     ap.add_argument("log", help="RUN.mcap (the first file of a rotated set)")
     ap.add_argument("--out", help="output folder (default: <stem>_report/ next to the log)")
     args = ap.parse_args(argv)
-    from .record.recording import read_cycles
+    from .record import read_cycles
 
     path = args.log
     try:

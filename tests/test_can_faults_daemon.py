@@ -16,7 +16,7 @@ import pytest
 from epneu_rt import cli, config
 from epneu_rt.sim.emulator import BenchEmulator
 from epneu_rt.record.fields import FLAG_FAULTED
-from epneu_rt.record.recording import read_cycles
+from epneu_rt.record import read_cycles
 from hal import can_codec
 from hal.socketcan import CAN_ERR_BUSOFF, CAN_ERR_CRTL, SocketCanBackend
 

@@ -12,7 +12,7 @@ from mcap.reader import make_reader
 from conftest import BIN, ROOT, epneu_run
 from epneu_rt import config
 from epneu_rt.record.fields import CYCLE_TOPIC, FIELD_NAMES
-from epneu_rt.record.recording import read_cycles
+from epneu_rt.record import read_cycles
 from epneu_rt.simulate import simulate
 
 

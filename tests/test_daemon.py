@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from conftest import BIN, ROOT
-from epneu_rt.record.recording import read_cycles
+from epneu_rt.record import read_cycles
 
 
 def _popen(args, env=None):

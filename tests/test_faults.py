@@ -7,7 +7,7 @@ import pytest
 
 from conftest import epneu_run
 from epneu_rt.record.fields import FLAG_FAULTED
-from epneu_rt.record.recording import read_cycles
+from epneu_rt.record import read_cycles
 
 T_FAULT = 3.0
 

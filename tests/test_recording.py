@@ -16,7 +16,7 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 
 from epneu_rt.record.fields import CYCLE_FIELDS, CYCLE_TOPIC, FAULT_TOPIC, FIELD_INDEX, FIELD_NAMES
-from epneu_rt.record.recording import Recorder, RecordingError, read_cycles, rotated_name
+from epneu_rt.record import Recorder, RecordingError, read_cycles, rotated_name
 
 N = len(FIELD_NAMES)
 
@@ -160,7 +160,7 @@ def test_rotation_by_time_and_size_stitched(tmp_path):
 
 CHILD = textwrap.dedent("""
     import math, sys, time
-    from epneu_rt.record.recording import Recorder
+    from epneu_rt.record import Recorder
     from epneu_rt.record.fields import FIELD_NAMES
     rec = Recorder(sys.argv[1], metadata={"design": {"tf": 1.0}}, queue_size=8192)
     rec.start()

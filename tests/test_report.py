@@ -8,7 +8,7 @@ import os
 import pytest
 
 from epneu_rt.record.fields import FIELD_INDEX, FIELD_NAMES, FLAG_AFTER_TF
-from epneu_rt.record.recording import Recorder, read_cycles
+from epneu_rt.record import Recorder, read_cycles
 from epneu_rt.report import main
 
 N = len(FIELD_NAMES)

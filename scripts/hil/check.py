@@ -107,7 +107,7 @@ def main(argv=None) -> int:
         from mcap.reader import make_reader
 
         from epneu_rt.record.fields import CYCLE_TOPIC
-        from epneu_rt.record.recording import read_cycles
+        from epneu_rt.record import read_cycles
 
         with open(mcap_path, "rb") as fh:
             n = sum(1 for _s, ch, _m in make_reader(fh).iter_messages() if ch.topic == CYCLE_TOPIC)

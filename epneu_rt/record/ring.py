@@ -1,0 +1,427 @@
+"""The loop side of the recording: a shared-memory ring, :class:`Recorder`, and the protocol
+between the loop's process and the MCAP writer process (:mod:`epneu_rt.record.writer`).
+
+Hot path
+--------
+:meth:`Recorder.record` ``struct.pack_into``-s one row (all fields as float64) into a fixed
+slot of a shared-memory ring (an anonymous ``memfd``/temporary-file ``mmap``) and bumps a head counter. It
+does no file I/O, formats no string, takes no lock and never blocks: when the ring is full the
+row is dropped and counted (``stats()["dropped"]``). Measured (2-vCPU Xeon VM, Python 3.11):
+p50 0.9-1.5 us, p99 3-4.7 us, timer read included (``tests/test_recording.py`` prints it).
+
+Ring layout
+-----------
+A 256-byte header of u64 counters (head and tail on separate cache lines: the loop writes
+only ``_HEAD`` and ``_T0``/``_T0SET``, the writer everything else), then ``queue_size`` slots
+of ``8 * len(FIELD_NAMES)`` bytes (168 B per row). The ring relies on the producer's slot
+store being visible before its head store (x86-64 TSO). On weakly ordered CPUs (ARM) a torn
+row is possible in principle.
+
+Process protocol
+----------------
+* The loop starts ``python -c "from epneu_rt.record.writer import main; main()"`` (not
+  ``fork``: safe with threads, no GIL shared with the loop), passing the ring's fd.
+* loop -> writer, on the writer's stdin: one config frame (u64 length + JSON, see
+  :meth:`Recorder.start`), then any number of fault frames (``b"F"`` + u64 log time ns + u64
+  length + JSON payload). EOF on stdin means: drain the ring and finish the files.
+* writer -> loop, on its stdout: ``READY`` or ``ERROR <text>`` once the first file is open;
+  at the end one JSON line (``messages``, ``fault_messages``, ``peak_queue``, ``files``,
+  ``error``).
+* Live counters go through the ring header (``_MSGS``, ``_PEAK``, ``_FAULTS``, ``_NFILES``,
+  ``_STATE``), so :meth:`Recorder.stats` never talks to the writer.
+"""
+from __future__ import annotations
+
+import json
+import math
+import mmap
+import os
+import select
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from typing import Any
+
+from ..errors import EpneuError
+from .fields import CYCLE_FIELDS, FIELD_NAMES
+
+__all__ = ["Recorder", "RecordingError", "rotated_name", "jsonable", "RingReader"]
+
+# --- shared ring layout ---------------------------------------------------------------
+_HEAD = 0            # u64 rows ever written by the loop (producer only)
+_TAIL = 64           # u64 rows consumed by the writer (consumer only)
+_MSGS = 128          # u64 cycle messages written
+_PEAK = 136          # u64 peak depth seen by the writer
+_FAULTS = 144        # u64 fault messages written
+_NFILES = 152        # u64 files opened
+_T0 = 160            # i64 unix ns of t = 0 (set by the loop at the first row; 0 = unset)
+_T0SET = 168         # u64 1 once _T0 is valid
+_STATE = 176         # u64 0 starting, 1 running, 2 finished, 3 error
+_SLOTS = 256
+
+STATE_RUNNING, STATE_FINISHED, STATE_ERROR = 1, 2, 3
+#: rows handed to the writer per batch
+MAX_BATCH = 2048
+
+_U64 = struct.Struct("<Q")
+_I64 = struct.Struct("<q")
+_FAULT_HDR = struct.Struct("<cQQ")     # b"F", log time ns, payload length
+
+WRITER_COMMAND = "from epneu_rt.record.writer import main; main()"
+
+
+class RecordingError(EpneuError, OSError):
+    """The recorder could not start or the writer process failed."""
+
+
+def rotated_name(path: str, index: int) -> str:
+    """Name of file ``index`` of a rotated set: 0 -> ``run.mcap``, 1 -> ``run.001.mcap``..."""
+    if index == 0:
+        return path
+    stem, ext = os.path.splitext(path)
+    return f"{stem}.{index:03d}{ext or '.mcap'}"
+
+
+def jsonable(obj: Any) -> Any:
+    """JSON-safe copy: NaN/inf -> None, tuples/sets -> lists, numpy -> Python, other -> str."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if obj is None or isinstance(obj, (bool, int, str)):
+        return obj
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, set, frozenset)):
+        return [jsonable(v) for v in obj]
+    if hasattr(obj, "tolist"):          # numpy arrays and scalars
+        return jsonable(obj.tolist())
+    return str(obj)
+
+
+# --- protocol frames --------------------------------------------------------------------
+def config_frame(cfg: dict) -> bytes:
+    blob = json.dumps(cfg).encode()
+    return _U64.pack(len(blob)) + blob
+
+
+def read_config_frame(fd: int) -> tuple[dict | None, bytes]:
+    """Writer side: block until the config frame is in; -> (config or None at EOF, rest)."""
+    buf = b""
+    while len(buf) < 8 or len(buf) < 8 + _U64.unpack_from(buf, 0)[0]:
+        chunk = os.read(fd, 1 << 16)
+        if not chunk:
+            return None, b""
+        buf += chunk
+    n = _U64.unpack_from(buf, 0)[0]
+    return json.loads(buf[8:8 + n]), buf[8 + n:]
+
+
+def fault_frame(ns: int, payload: bytes) -> bytes:
+    return _FAULT_HDR.pack(b"F", ns, len(payload)) + payload
+
+
+def split_fault_frames(buf: bytes) -> tuple[list[tuple[int, bytes]], bytes]:
+    """Writer side: the complete fault frames at the start of ``buf``; -> (frames, rest)."""
+    out = []
+    n = _FAULT_HDR.size
+    while len(buf) >= n and buf[:1] == b"F":
+        _, ns, ln = _FAULT_HDR.unpack_from(buf, 0)
+        if len(buf) < n + ln:
+            break
+        out.append((ns, buf[n:n + ln]))
+        buf = buf[n + ln:]
+    return out, buf
+
+
+# ======================================================================================
+# Loop side
+# ======================================================================================
+class Recorder:
+    """Records cycle rows to MCAP through a writer process. See the module docstring."""
+
+    def __init__(self, path: str, *, metadata: dict[str, dict], queue_size: int = 8192,
+                 chunk_size: int = 65536, rotate_mb: float = 0.0, rotate_s: float = 0.0,
+                 block_when_full: bool = False, writer_priority: int = 0):
+        """``block_when_full``: for simulated time only - record() waits for the writer
+        instead of dropping (the 1 kHz realtime loop must never use it).
+        ``writer_priority``: > 0 runs the writer SCHED_FIFO at that priority (below the
+        loop's): on a loaded machine a SCHED_OTHER writer can starve for seconds, and
+        what it has not written is lost on SIGKILL. 0 = SCHED_OTHER."""
+        if queue_size < 1:
+            raise ValueError("queue_size must be >= 1")
+        for name, value in (metadata or {}).items():
+            if not isinstance(value, dict):
+                raise TypeError(f"metadata[{name!r}] must be a dict, got {type(value).__name__}")
+        self.path = os.fspath(path)
+        self.metadata = metadata or {}
+        self.queue_size = int(queue_size)
+        self.chunk_size = int(chunk_size)
+        self.rotate_mb = float(rotate_mb)
+        self.rotate_s = float(rotate_s)
+        self.block_when_full = bool(block_when_full)
+        self.writer_priority = int(writer_priority)
+        self.nfields = len(FIELD_NAMES)
+        self._row = struct.Struct("<%dd" % self.nfields)
+        self._proc: subprocess.Popen | None = None
+        self._mm: mmap.mmap | None = None
+        self._closed = False
+        self._final: dict | None = None
+        self._dropped = lambda: 0
+        self.writer_pid: int | None = None
+
+    # -- lifecycle --------------------------------------------------------------------
+    def start(self) -> None:
+        """Start the writer process; returns once it has opened the file (raises otherwise)."""
+        if self._proc is not None:
+            raise RecordingError("recorder already started")
+        size = _SLOTS + self.queue_size * self._row.size
+        if hasattr(os, "memfd_create"):
+            fd = os.memfd_create("epneu-ring", 0)
+        else:  # pragma: no cover - non-Linux
+            tmpdir = "/dev/shm" if os.path.isdir("/dev/shm") else None
+            fh = tempfile.TemporaryFile(dir=tmpdir)
+            fd = os.dup(fh.fileno())
+            fh.close()
+        try:
+            os.ftruncate(fd, size)
+            self._mm = mmap.mmap(fd, size)
+            d = os.path.dirname(os.path.abspath(self.path))
+            os.makedirs(d, exist_ok=True)
+            # the writer imports this same source tree, installed or not
+            src_root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+            env = dict(os.environ)
+            env["PYTHONPATH"] = src_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+            try:
+                parent_cpus = sorted(os.sched_getaffinity(0))
+            except (AttributeError, OSError):  # pragma: no cover
+                parent_cpus = []
+            config = {
+                "fd": fd, "size": size, "path": os.path.abspath(self.path),
+                "queue_size": self.queue_size, "chunk_size": self.chunk_size,
+                "rotate_mb": self.rotate_mb, "rotate_s": self.rotate_s,
+                "fields": [list(f) for f in CYCLE_FIELDS], "ppid": os.getpid(),
+                "parent_cpus": parent_cpus, "writer_priority": self.writer_priority,
+                # encoded here, once: the writer stores the strings as they are
+                "metadata": {name: {str(k): json.dumps(jsonable(v)) for k, v in value.items()}
+                             for name, value in self.metadata.items()},
+                # the writer adds its own entries (float_digits, writer) and the segment number
+                "recording": {"run_id": uuid.uuid4().hex, "start_unix_ns": time.time_ns(),
+                              "first_file": os.path.basename(self.path),
+                              "fields": list(FIELD_NAMES), "queue_size": self.queue_size,
+                              "chunk_size": self.chunk_size, "rotate_mb": self.rotate_mb,
+                              "rotate_s": self.rotate_s},
+            }
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", WRITER_COMMAND],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, pass_fds=(fd,), env=env,
+                close_fds=True)
+        finally:
+            os.close(fd)
+        self.writer_pid = self._proc.pid
+        try:
+            self._proc.stdin.write(config_frame(config))
+            self._proc.stdin.flush()
+        except OSError:
+            pass
+        line = self._read_line(timeout=30.0)
+        if not line.startswith(b"READY"):
+            self._proc.kill()
+            self._proc.wait()
+            msg = line.decode(errors="replace").strip() or "writer process exited"
+            raise RecordingError(f"recorder: cannot record to {self.path}: {msg}")
+        self._install_hot_path()
+
+    def _read_line(self, timeout: float) -> bytes:
+        out = self._proc.stdout
+        end = time.monotonic() + timeout
+        buf = b""
+        fd = out.fileno()
+        while not buf.endswith(b"\n"):
+            left = end - time.monotonic()
+            if left <= 0:
+                break
+            r, _, _ = select.select([fd], [], [], left)
+            if not r:
+                break
+            chunk = os.read(fd, 4096)
+            if not chunk:
+                break
+            buf += chunk
+        return buf
+
+    def _install_hot_path(self) -> None:
+        mm = self._mm
+        pack_row = self._row.pack_into
+        pack_u64 = _U64.pack_into
+        pack_i64 = _I64.pack_into
+        unpack_u64 = _U64.unpack_from
+        q = self.queue_size
+        slot = self._row.size
+        time_ns = time.time_ns
+        head = 0
+        tail = 0
+        dropped = 0
+
+        def record(row):
+            nonlocal head, tail, dropped
+            if head - tail >= q:
+                tail = unpack_u64(mm, _TAIL)[0]
+                if head - tail >= q:
+                    dropped += 1
+                    return
+            pack_row(mm, _SLOTS + (head % q) * slot, *row)
+            if head == 0:
+                pack_i64(mm, _T0, time_ns() - int(row[0] * 1e9))
+                pack_u64(mm, _T0SET, 1)
+            head += 1
+            pack_u64(mm, _HEAD, head)
+
+        def get_dropped():
+            return dropped
+
+        if self.block_when_full:
+            proc = self._proc
+            sleep = time.sleep
+
+            def record_blocking(row):
+                # simulated time (fast mode): wait for the writer instead of dropping
+                nonlocal tail
+                while head - tail >= q:
+                    tail = unpack_u64(mm, _TAIL)[0]
+                    if head - tail < q or proc.poll() is not None:
+                        break
+                    sleep(0.0005)
+                record(row)
+
+            self.record = record_blocking
+        else:
+            self.record = record          # instance attribute: no bound-method creation per call
+        self._dropped = get_dropped
+
+    def record(self, row: tuple) -> None:
+        """HOT PATH: queue one row (``len(row) == len(FIELD_NAMES)``, numbers; NaN allowed).
+
+        Replaced by a closure in :meth:`start`; calling it before start is an error."""
+        raise RecordingError("Recorder.record() called before start()")
+
+    def record_fault(self, t: float, kind: str, detail: dict) -> None:
+        """Write one fault message on FAULT_TOPIC (rare; formats JSON in the caller)."""
+        if self._proc is None or self._closed:
+            return
+        payload = json.dumps(jsonable({"t": t, "kind": str(kind), "detail": detail or {}})).encode()
+        ns = max(0, int(round(t * 1e9))) if isinstance(t, (int, float)) and math.isfinite(t) else 0
+        try:
+            self._proc.stdin.write(fault_frame(ns, payload))
+            self._proc.stdin.flush()
+        except (OSError, ValueError):
+            pass
+
+    def close(self, timeout: float = 10.0) -> dict:
+        """Drain the ring, finish the file(s), stop the writer; returns :meth:`stats`. Idempotent."""
+        if self._final is not None:
+            return dict(self._final)
+        self._closed = True
+        extra: dict = {}
+        if self._proc is not None:
+            try:
+                self._proc.stdin.close()          # EOF = drain and finish
+            except OSError:
+                pass
+            line = b""
+            deadline = time.monotonic() + timeout
+            while True:
+                part = self._read_line(max(0.0, deadline - time.monotonic()))
+                line += part
+                if not part or line.endswith(b"\n"):
+                    break
+            try:
+                self._proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+                extra["error"] = f"writer did not finish within {timeout} s (killed)"
+            try:
+                extra.update(json.loads(line.decode().strip().splitlines()[-1]))
+            except (ValueError, IndexError):
+                extra.setdefault("error", f"writer exited with code {self._proc.returncode}")
+            self._proc.stdout.close()
+        self._final = self.stats()
+        self._final.update({k: v for k, v in extra.items() if k in ("files", "error")})
+        self._final.setdefault("error", None)
+        return dict(self._final)
+
+    def stats(self) -> dict:
+        """Counters so far (live while running)."""
+        if self._final is not None:
+            return dict(self._final)
+        mm = self._mm
+        dropped = self._dropped()
+        if mm is None:
+            return {"path": self.path, "files": [], "messages": 0, "dropped": dropped,
+                    "peak_queue": 0, "fault_messages": 0}
+        nfiles = _U64.unpack_from(mm, _NFILES)[0]
+        peak = _U64.unpack_from(mm, _PEAK)[0]
+        if dropped:
+            peak = self.queue_size
+        return {"path": self.path, "files": [rotated_name(self.path, i) for i in range(max(1, nfiles))],
+                "messages": _U64.unpack_from(mm, _MSGS)[0], "dropped": dropped,
+                "peak_queue": peak, "fault_messages": _U64.unpack_from(mm, _FAULTS)[0]}
+
+    def __enter__(self) -> "Recorder":
+        if self._proc is None:
+            self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ======================================================================================
+# Writer side of the ring
+# ======================================================================================
+class RingReader:
+    """The writer process's view of the ring: takes rows, publishes the live counters."""
+
+    def __init__(self, fd: int, size: int, queue_size: int, nfields: int):
+        self.mm = mmap.mmap(fd, size)
+        os.close(fd)
+        self.q = queue_size
+        self.row = struct.Struct("<%dd" % nfields)
+        self.tail = 0
+        self.peak = 0
+
+    def take(self) -> list[list[tuple]]:
+        """The rows queued so far, oldest first, in batches of at most :data:`MAX_BATCH`.
+        Each batch's slots are released (tail advanced) as soon as they are copied."""
+        mm, q, size = self.mm, self.q, self.row.size
+        head = _U64.unpack_from(mm, _HEAD)[0]
+        depth = head - self.tail
+        if depth <= 0:
+            return []
+        if depth > self.peak:
+            self.peak = depth
+            _U64.pack_into(mm, _PEAK, depth)
+        batches = []
+        while self.tail < head:
+            start = self.tail % q
+            k = min(head - self.tail, q - start, MAX_BATCH)
+            off = _SLOTS + start * size
+            blob = mm[off:off + k * size]
+            self.tail += k
+            _U64.pack_into(mm, _TAIL, self.tail)
+            batches.append(list(self.row.iter_unpack(blob)))
+        return batches
+
+    def t0_unix_ns(self) -> int | None:
+        """Wall-clock ns of loop time 0, once the loop has recorded its first row."""
+        if _U64.unpack_from(self.mm, _T0SET)[0]:
+            return _I64.unpack_from(self.mm, _T0)[0]
+        return None
+
+    def publish(self, *, messages: int | None = None, faults: int | None = None,
+                files: int | None = None, state: int | None = None) -> None:
+        for off, value in ((_MSGS, messages), (_FAULTS, faults), (_NFILES, files), (_STATE, state)):
+            if value is not None:
+                _U64.pack_into(self.mm, off, value)
