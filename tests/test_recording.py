@@ -271,3 +271,65 @@ def test_measure_figures(tmp_path, capsys):
               f"writer {n_rows / elapsed:.0f} rows/s (producer flat out on the other core)")
     assert p50 < 20
     assert n_rows / elapsed > 5000
+
+
+def test_public_names_and_jsonable():
+    import epneu_rt.record as record
+    for name in ("Recorder", "RecordingError", "read_cycles", "CycleLog", "rotated_name", "cycle_schema",
+                 "jsonable"):
+        assert name in record.__all__ and hasattr(record, name)
+    nan, inf = float("nan"), float("inf")
+    assert record.jsonable({"a": nan, "b": [1.5, -inf, (2, nan)], 3: {"c": (inf,)}, "d": None, "e": True}) == \
+        {"a": None, "b": [1.5, None, [2, None]], "3": {"c": [None]}, "d": None, "e": True}
+    assert record.jsonable(np.array([1.0, np.nan])) == [1.0, None]
+    assert json.loads(json.dumps(record.jsonable({"x": np.float64("nan")}), allow_nan=False)) == {"x": None}
+
+
+def test_file_is_written_by_mcap_writer_with_chunked_zstd(tmp_path):
+    """The file comes from mcap's own Writer: library, zstd chunks no larger than chunk_size
+    (plus one message), schemas and channels inside the data section and in the summary."""
+    path = tmp_path / "w.mcap"
+    st = write_rows(path, [make_row(i) for i in range(2000)], chunk_size=8192)
+    assert st["messages"] == 2000
+    with open(path, "rb") as fh:
+        records = list(StreamReader(fh, validate_crcs=True).records)
+    header = records[0]
+    assert type(header).__name__ == "Header" and header.library == "epneu-rt"
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary.statistics.chunk_count == len(summary.chunk_indexes) > 10
+    assert {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
+    assert max(ci.uncompressed_size for ci in summary.chunk_indexes) < 8192 + 1000
+    meta = read_cycles(path).metadata["recording"]
+    assert meta["writer"] == "epneu_rt.record.writer" and meta["segment"] == 0
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_writer_scheduling_through_realtime_setup(tmp_path):
+    """writer_priority > 0: SCHED_FIFO at it; a loop pinned to a CPU: the writer on the others."""
+    cpus = sorted(os.sched_getaffinity(0))
+    script = textwrap.dedent("""
+        import os, sys, json
+        from epneu_rt.record import Recorder
+        os.sched_setaffinity(0, {int(sys.argv[2])})
+        rec = Recorder(sys.argv[1], metadata={}, writer_priority=int(sys.argv[3]))
+        rec.start()
+        pid = rec.writer_pid
+        print(json.dumps({"policy": os.sched_getscheduler(pid), "prio": os.sched_getparam(pid).sched_priority,
+                          "cpus": sorted(os.sched_getaffinity(pid))}))
+        rec.close()
+    """)
+    prio = 5
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        prio = 0                    # no CAP_SYS_NICE here: only the affinity is checked
+    out = subprocess.run([sys.executable, "-c", script, str(tmp_path / "s.mcap"), str(cpus[0]), str(prio)],
+                         capture_output=True, text=True, timeout=60, check=True).stdout
+    got = json.loads(out.strip().splitlines()[-1])
+    assert got["cpus"] == cpus[1:]
+    if prio:
+        assert got["policy"] == os.SCHED_FIFO and got["prio"] == prio
+    else:
+        assert got["policy"] == os.SCHED_OTHER

@@ -7,7 +7,7 @@ Hot path
 slot of a shared-memory ring (an anonymous ``memfd``/temporary-file ``mmap``) and bumps a head counter. It
 does no file I/O, formats no string, takes no lock and never blocks: when the ring is full the
 row is dropped and counted (``stats()["dropped"]``). Measured (2-vCPU Xeon VM, Python 3.11):
-p50 0.9-1.5 us, p99 3-4.7 us, timer read included (``tests/test_recording.py`` prints it).
+p50 0.55-1.5 us, p99 2.3-4.7 us, timer read included (``tests/test_recording.py`` prints it).
 
 Ring layout
 -----------

@@ -36,7 +36,9 @@ recorder's ``metadata`` (e.g. ``"config"``, ``"design"``), every value JSON-enco
 the first row is recorded, ``"clock"`` with ``t0_unix_ns`` = wall-clock time of loop time
 ``t = 0``, so absolute time = ``t0_unix_ns + t*1e9``.
 
-Crash safety: a chunk ends when it exceeds ``chunk_size`` bytes (the ``Writer`` ends it) and
+Crash safety: the ``Writer`` puts the schemas and channels into the first chunk, so a file
+killed before its first chunk ended holds only the metadata. A chunk ends when it exceeds
+``chunk_size`` bytes (the ``Writer`` ends it; seen here as the file position moving) and
 in any case at least every :data:`FLUSH_PERIOD_S` (0.25 s) of wall time and every 0.25 s of
 log time (``Writer.flush()``); the file is flushed to the kernel at each chunk end. Fault
 messages end a chunk at once. After a SIGKILL of the whole process group the file holds
@@ -48,9 +50,13 @@ of log time, split exactly at ``t_first + k*rotate_s``) start a new file, ``run.
 ``run.001.mcap``, ... (:func:`~epneu_rt.record.ring.rotated_name`), each a complete MCAP file
 with the schemas, channels and all metadata.
 
-Measured (2-vCPU Xeon VM, Python 3.11, mcap 1.6, 64 KiB zstd chunks): ``Writer.add_message``
-p50 ~2.8 us (mean 5.7 us with the chunk ends), a chunk end 0.3-0.9 ms (zstd level 3 is
-~0.2 ms of it), per row ~6.5 us of ``%.12g`` formatting on top.
+Measured (2-vCPU Xeon VM shared with other jobs, load 4-6, Python 3.11, mcap 1.6, 64 KiB zstd
+chunks): ``Writer.add_message`` p50 2.8 us, mean 5.7 us with the chunk ends; a chunk end p50
+0.34 ms (max 2.3 ms), of which ~0.22 ms is zstd level 3 (``zstandard.compress``; the former
+hand-written writer used level 1, ~0.14 ms); ``%.12g`` formatting 6.5-11 us a row. Writer
+throughput 25-40 k rows/s with the producer flat out on the other core (the former writer:
+40-80 k rows/s on the same machine); at 1 kHz the writer uses ~5 % of a core (former: ~4 %).
+SIGKILL of the whole process group: 0.02-0.1 s of data lost at ~1 kHz, ~0.01 s at 15 kHz.
 """
 from __future__ import annotations
 
