@@ -17,7 +17,6 @@ import os
 from operator import itemgetter
 from typing import Any, Iterable
 
-import numpy as np
 from mcap.records import Channel, Footer, Message, Metadata
 from mcap.stream_reader import StreamReader
 
@@ -105,6 +104,7 @@ def read_cycles(path: "str | os.PathLike | Iterable[str]") -> CycleLog:
     Tolerant: a file cut short (killed writer) yields the messages of its complete chunks and
     ``truncated=True``. Raises ``FileNotFoundError`` for a missing file and ``ValueError``
     for a file that is not MCAP at all."""
+    import numpy as np  # here, not at the top: the writer process imports this package too
     if isinstance(path, (str, os.PathLike)):
         first = os.fspath(path)
         if not os.path.exists(first):
