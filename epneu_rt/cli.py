@@ -278,7 +278,7 @@ def _progress_bar(cfg, runtime):
 
 
 def _start_recorder(cfg, design, pred):
-    from .record.recording import Recorder
+    from .record import Recorder
 
     r = cfg["record"]
     path = r["path"]
