@@ -1,6 +1,6 @@
 """``epneu-report RUN.mcap [--out DIR]``: figures and a summary of a recorded run.
 
-Reads the log with :func:`epneu_rt.record.recording.read_cycles` (a truncated log from a killed
+Reads the log with :func:`epneu_rt.record.read_cycles` (a truncated log from a killed
 writer is fine; a rotated set is read from its first file) and writes into ``DIR`` (default:
 ``<log folder>/<stem>_report/``):
 

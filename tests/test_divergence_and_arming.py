@@ -9,7 +9,7 @@ import pytest
 from conftest import epneu_run
 from epneu_rt import arming, config
 from epneu_rt.record.fields import FLAG_FAULTED
-from epneu_rt.record.recording import read_cycles
+from epneu_rt.record import read_cycles
 
 
 def _run(tmp_path, *sets, record=False):

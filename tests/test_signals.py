@@ -13,7 +13,7 @@ import time
 import pytest
 
 from conftest import BIN, ROOT
-from epneu_rt.record.recording import read_cycles
+from epneu_rt.record import read_cycles
 
 STAGES = ["hot path:", "armed:"]
 

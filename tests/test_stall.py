@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import epneu_run
-from epneu_rt.record.recording import read_cycles
+from epneu_rt.record import read_cycles
 
 
 def _stall_run(tmp_path, duration_s, *extra):

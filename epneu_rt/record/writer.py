@@ -313,8 +313,10 @@ def _realtime(cfg: dict) -> None:
 
 
 def main() -> None:  # pragma: no cover - runs in the writer process (tested end to end)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # the daemon's stop signals are the daemon's (a terminal's Ctrl-C, Ctrl-\ and hang-up reach
+    # the whole process group): the writer ends when the daemon says so or its pipe closes
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT, signal.SIGUSR1, signal.SIGUSR2):
+        signal.signal(sig, signal.SIG_IGN)
     # RealtimeSetup's warnings (a refused SCHED_FIFO) reach the loop's stderr, named
     logging.basicConfig(format="epneu-rt record writer: %(message)s")
     stdin = sys.stdin.buffer.fileno()
