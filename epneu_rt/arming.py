@@ -22,13 +22,10 @@ TF_SCAN = (0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 7.5, 10.0)
 
 
 def _prediction_cfg(cfg: dict, tf: float) -> dict:
-    c = copy.deepcopy(cfg)
-    c["plant"] = controller_plant(cfg)
-    c["disturbance"] = []
-    c["sensors"] = dict(c["sensors"], ideal=True)
-    c["controller"] = dict(c["controller"], tf=tf, estimator="exact")
-    c["sim"] = dict(c["sim"], faults=[])
-    return c
+    from .config import replace as config_replace
+
+    return config_replace(cfg, {"plant": controller_plant(cfg), "disturbance": [], "sensors": {"ideal": True},
+                                "controller": {"tf": tf, "estimator": "exact"}, "sim": {"faults": []}})
 
 
 def predict(cfg: dict, initial: tuple, tf: float | None = None) -> dict:

@@ -51,30 +51,7 @@ def load_config(args) -> dict:
         sets.append(f"record.path={json.dumps(args.output)}")
     if args.no_record:
         sets.append("record.enabled=false")
-    cfg = config_mod.load(args.config, [*sets, *args.set])
-    cross_check(cfg)
-    return cfg
-
-
-def cross_check(cfg: dict) -> None:
-    """Checks that involve several keys."""
-    if cfg["loop"]["mode"] == "fast" and cfg["hal"]["backend"] != "sim":
-        raise ConfigError("loop.mode", "fast (simulated time) needs hal.backend: sim")
-    if cfg["plant"]["exhaust_pressure"] >= cfg["plant"]["supply_pressure"]:
-        raise ConfigError("plant.exhaust_pressure", "must be below plant.supply_pressure")
-    lc = cfg["loop"]
-    if lc["busy_wait_us"] * 1e-6 >= 0.5 / lc["rate_hz"]:
-        raise ConfigError("loop.busy_wait_us", "must be below half the period (RT throttling stops a "
-                          "SCHED_FIFO task that spins most of the time)")
-    s = cfg["safety"]
-    if s["stroke_margin"] >= s["stroke_limit"]:
-        raise ConfigError("safety.stroke_margin", "must be smaller than safety.stroke_limit")
-    if s["p_min"] >= s["p_max"]:
-        raise ConfigError("safety.p_min", "must be below safety.p_max")
-    if cfg["hal"]["backend"] == "socketcan":
-        dbc = config_mod.dbc_path(cfg)
-        if not os.path.isfile(dbc) or not os.access(dbc, os.R_OK):
-            raise ConfigError("can.dbc", f"cannot read DBC file {dbc}")
+    return config_mod.load(args.config, [*sets, *args.set])
 
 
 def main(argv=None) -> int:

@@ -1,23 +1,44 @@
-"""Configuration: defaults -> YAML file -> ``--set`` overrides -> validation.
+"""Configuration: defaults -> YAML file -> ``--set`` overrides -> validation -> frozen typed objects.
 
-Every key has a default here (the embedded default is ``configs/sim.yaml``'s
-content); a file only states what differs. Validation knows every key: an
-unknown key, a wrong type or an out-of-range value raises :class:`ConfigError`
-whose message names the dotted key and the problem, in one line.
+One schema (pydantic v2 models below) holds every key: its default, its bounds, its
+choices, which keys may be null, and the checks that involve several keys. A file only
+states what differs from the defaults (the embedded default is ``configs/sim.yaml``'s
+content). Validation collects *all* problems: :class:`ConfigError`'s ``str`` is one line
+per problem, ``config error: dotted.key: problem`` (list items as ``sim.faults[0].kind``).
 
-Merging rules: mappings merge key by key, except "kinded" sections (a mapping
-with a ``kind`` key, e.g. ``reference``) which a new value replaces whole when
-it names a different kind; lists and scalars replace. ``null`` is allowed only
-where the spec says so (``controller.tracking_q``).
+Merging rules (:func:`merge`): mappings merge key by key, except "kinded" sections (a
+mapping with a ``kind`` key, e.g. ``reference``) which a new value replaces whole when it
+names a different kind; lists and scalars replace. ``null`` is allowed only where the
+schema says so (``controller.tracking_q``, ``loop.cpu``, ``sim.faults[].value``; an
+empty list or mapping may be written as null).
+
+Results. ``typed=True`` (:func:`build`, :func:`load`, :func:`validate`) gives a
+:class:`Config`: immutable and typed (``cfg.loop.rate_hz``), and also a read-only mapping
+with the same values (``cfg["loop"]["rate_hz"]``, ``.get``, ``.keys``, ``.items``...) so
+code that indexes nested dicts - the HAL backends, which import nothing from here - runs
+on it unchanged. Its lists are :class:`FrozenList` (a ``list`` that refuses to change),
+free-form mappings :class:`FrozenDict`. The default (``typed=False``) is that config as
+plain nested dicts (:func:`as_dict`) plus ``_base_dir``: the compiled hot-path modules
+(Cython) annotate some constructor arguments ``dict``/``list`` and Cython then accepts
+exact dicts and lists only, not a mapping type nor a subclass (``sim.sensors.SensorModel``,
+``sim.plant.Disturbance``, ``runtime.supervisor.Supervisor``); once those annotations
+accept any mapping, the default can become typed. Either way, to change a value build a
+new config: :func:`replace` (re-validated; the result is of the kind given).
 """
 from __future__ import annotations
 
 import copy
 import math
 import os
-from typing import Any
+import re
+import types
+import typing
+from collections.abc import Mapping
+from typing import Annotated, Any, Literal, Optional, Union
 
 import yaml
+from pydantic import (AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, PrivateAttr,
+                      ValidationError, ValidationInfo, model_validator)
 
 from hal import locate_dbc
 
@@ -37,318 +58,522 @@ _PSI_PLUS_S = [-1.10088063828155e-27, 1.96424682992079e-21, -1.36184599900831e-1
                4.32959552123787e-10, -6.27567493976828e-5, 14.462054466034]
 _PSI_MINUS_S = [6.42465433109007e-28, -1.38377833290208e-21, 1.14855459001783e-15,
                 -4.59203872247267e-10, 1.05066798974752e-4, -6.59951125132568]
-
-PLANT_DEFAULTS = {
-    "mass": 3.4,                 # kg (Table I)
-    "friction": 50.0,            # b_v, N s/m
-    "area": 0.0045,              # S, m^2
-    "half_volume": 3.40e-4,      # V0, m^3 (Table I; the Siconos model used 3.742e-4)
-    "polytropic": 1.2,           # k
-    "gas_constant": 287.0,       # r, J/(kg K)
-    "temperature": 293.0,        # T, K
-    "supply_pressure": 7.0e5,    # Pa absolute
-    "exhaust_pressure": 1.0e5,   # Pa absolute
-    "stroke": 0.072,             # |y| end stops, m (hard stops in the simulation)
-    "phi": [c * _SCALE for c in _PHI_S],
-    "psi_plus": [c * _SCALE for c in _PSI_PLUS_S],
-    "psi_minus": [c * _SCALE for c in _PSI_MINUS_S],
-}
-
-DEFAULTS: dict[str, Any] = {
-    "hal": {"backend": "sim"},
-    "loop": {
-        "rate_hz": 1000.0,
-        "mode": "realtime",          # realtime | fast
-        "duration": 10.0,            # s; 0 = until signalled
-        "trigger": "timer",          # timer | sensor_frame
-        "trigger_timeout_s": 0.1,    # sensor_frame: no frame for this long -> sensor_stale fault
-        "overrun_policy": "fault",   # fault | count (count only: never latch on overruns)
-        "overrun_fault_streak": 10,  # consecutive overruns that fault under policy "fault"
-        "priority": 80,              # SCHED_FIFO priority when permitted; 0 = do not ask
-        "cpu": None,                 # CPU affinity (int) or null
-        "lock_memory": True,
-        "busy_wait_us": 0.0,         # spin this long before each deadline (trades CPU for latency)
-    },
-    "controller": {
-        "kind": "ismc",              # ismc | ism_sign
-        "tf": 2.0,                   # predefined convergence time, s
-        "q": [1.0, 1.0, 1.0],        # Riccati weight diag (R = 1); the paper's Q = I
-        "tracking_q": [1.0e6, 1.0e4, 1.0e2],  # LQ weight diag of the 2-DOF tracking gain, or null
-        "psi_form": "estimated_acceleration",  # printed | estimated_acceleration (see docs/control.md)
-        "estimator": "auto",         # auto | exact | levant
-        "differentiator": {"L": 10.0},
-        # see epneu_rt/control/kalman.py and docs/output_feedback.md
-        "kalman": {"q_force_rate": 1.0e6, "r_position": 1.0e-6, "r_pressure": 300.0, "q_pneumatic": 1.0e5},
-        "observer": {
-            "k1": 100.0,
-            "k2": 100.0,
-            "G": [0.0, 0.0, 1.0],
-            "rho": 40.0,             # declared bound on |G B dDelta/dt| for gain condition (13)
-            "discretisation": "implicit",  # implicit | explicit
-        },
-        "sign_gain": 150.0,          # ism_sign: gain of -G sign(s), m/s^3
-        "model": {},                 # overrides of plant parameters for the controller's model
-    },
-    "reference": {"kind": "sine", "amplitude": 0.04, "omega": 1.0, "offset": 0.0, "phase": 0.0},
-    "disturbance": [{"kind": "sine", "amplitude": 500.0, "omega": 0.5, "phase": 0.0}],
-    "sensors": {
-        "ideal": False,
-        "position_resolution": 1.0e-6,  # m
-        "pressure_noise": 300.0,        # Pa, standard deviation
-        "seed": 0,
-    },
-    "limits": {"u_max": 10.0},
-    "plant": copy.deepcopy(PLANT_DEFAULTS),
-    "sim": {"substeps": 4, "faults": []},
-    "record": {
-        "path": "runs/run.mcap",
-        "enabled": True,
-        "queue_size": 8192,          # cycles buffered between the loop and the writer thread
-        "chunk_size": 65536,         # bytes per MCAP chunk
-        "rotate_mb": 0.0,            # 0 = never rotate by size
-        "rotate_s": 0.0,             # 0 = never rotate by time
-        "writer_priority": 10,       # SCHED_FIFO priority of the writer process in realtime runs; 0 = SCHED_OTHER
-    },
-    "can": {
-        "interface": "socketcan",
-        "channel": "can0",
-        "dbc": "epneu.dbc",               # shipped with the package (hal/epneu.dbc); or a path
-        "bitrate": 1000000,
-        "ids": {"command_p": 0x101, "command_n": 0x102, "sensors": 0x201, "status": 0x301},
-        "stale_after_s": 0.005,
-        "max_tx_failures": 5,
-        "max_bad_frames_per_s": 10.0,
-        "bad_frames_window_s": 1.0,  # window over which the bad-frame rate is measured
-        "receive_own_messages": False,
-        "open_timeout_s": 1.0,       # open() waits this long for the first sensor frame
-        "status_period_s": 0.01,     # heartbeat (EPNEU_STATUS) period; 0 = off
-        "kernel_filters": True,      # let the kernel drop IDs we do not use
-        "tx_timeout_s": 0.0,         # send() timeout; 0 = never block the loop
-        "bus_options": {},           # extra keyword arguments for can.Bus (interface-specific)
-    },
-    "safety": {
-        "stroke_limit": 0.072,
-        "stroke_margin": 0.002,
-        "v_max": 1.0,
-        "p_min": 1.0e5,
-        "p_max": 7.0e5,
-        "stale_cycles": 5,
-        "max_saturated_s": 0.5,
-        "max_observer_output": 5000.0,
-        "safe_voltage": 0.0,
-        "on_fault": "stay",          # stay | exit
-        "enabled": True,
-    },
-}
+PHI = [c * _SCALE for c in _PHI_S]
+PSI_PLUS = [c * _SCALE for c in _PSI_PLUS_S]
+PSI_MINUS = [c * _SCALE for c in _PSI_MINUS_S]
 
 
-# --- spec --------------------------------------------------------------------
-class _S:
-    """A leaf of the spec: check(value, key) -> normalised value or raise."""
-
-    nullable = False
-
-    def check(self, v, key):
-        raise NotImplementedError
+# --- immutable containers ----------------------------------------------------
+def _refuse(self, *_a, **_k):
+    raise TypeError(f"{type(self).__name__} is read-only: build a new config with config.replace()")
 
 
-class Num(_S):
-    def __init__(self, lo=-math.inf, hi=math.inf, lo_open=False, integer=False, nullable=False):
-        self.lo, self.hi, self.lo_open, self.integer, self.nullable = lo, hi, lo_open, integer, nullable
+class FrozenList(list):
+    """A list that refuses to change (``==`` a list with the same items; JSON-able)."""
 
-    def check(self, v, key):
-        if v is None and self.nullable:
-            return None
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ConfigError(key, f"expected a {'whole ' if self.integer else ''}number, got {_show(v)}")
-        if self.integer and float(v) != int(v):
-            raise ConfigError(key, f"expected a whole number, got {v!r}")
-        if not math.isfinite(v):
-            raise ConfigError(key, f"must be finite, got {v!r}")
-        if (v <= self.lo if self.lo_open else v < self.lo) or v > self.hi:
-            lo = "(" if self.lo_open else "["
-            raise ConfigError(key, f"{v!r} is out of range {lo}{self.lo}, {self.hi}]")
-        return int(v) if self.integer else float(v)
+    __slots__ = ()
+    append = extend = insert = pop = remove = clear = sort = reverse = _refuse
+    __setitem__ = __delitem__ = __iadd__ = __imul__ = _refuse
 
+    def __hash__(self):
+        return hash(tuple(self))
 
-class Choice(_S):
-    def __init__(self, *options):
-        self.options = options
+    def __copy__(self):
+        return self
 
-    def check(self, v, key):
-        if v not in self.options:
-            raise ConfigError(key, f"expected one of {', '.join(map(str, self.options))}; got {_show(v)}")
-        return v
+    def __deepcopy__(self, memo):
+        return self
+
+    def __reduce__(self):
+        return (FrozenList, (list(self),))
 
 
-class Bool(_S):
-    def check(self, v, key):
-        if not isinstance(v, bool):
-            raise ConfigError(key, f"expected true or false, got {_show(v)}")
-        return v
+class FrozenDict(dict):
+    """A dict that refuses to change (free-form mappings such as ``can.bus_options``)."""
+
+    __slots__ = ()
+    __setitem__ = __delitem__ = clear = pop = popitem = setdefault = update = __ior__ = _refuse
+
+    def __hash__(self):
+        return hash(tuple(sorted(self.items(), key=repr)))
+
+    def __copy__(self):
+        return self
+
+    def __deepcopy__(self, memo):
+        return self
+
+    def __reduce__(self):
+        return (FrozenDict, (dict(self),))
 
 
-class Str(_S):
-    def __init__(self, nullable=False):
-        self.nullable = nullable
+class _Problems(ValueError):
+    """Raised by a model validator: [(key relative to the model, problem), ...]."""
 
-    def check(self, v, key):
-        if v is None and self.nullable:
-            return None
-        if not isinstance(v, str) or not v:
-            raise ConfigError(key, f"expected a non-empty string, got {_show(v)}")
-        return v
+    def __init__(self, problems: list[tuple[str, str]]):
+        self.problems = problems
+        super().__init__("; ".join(f"{k}: {p}" for k, p in problems))
 
 
-class Vec(_S):
-    def __init__(self, n, lo=-math.inf, nullable=False):
-        self.n, self.lo, self.nullable = n, lo, nullable
-
-    def check(self, v, key):
-        if v is None and self.nullable:
-            return None
-        if not isinstance(v, (list, tuple)) or len(v) != self.n:
-            raise ConfigError(key, f"expected a list of {self.n} numbers, got {_show(v)}")
-        return [Num(lo=self.lo).check(x, f"{key}[{i}]") for i, x in enumerate(v)]
+def _check(problems: list[tuple[str, str]]) -> None:
+    if problems:
+        raise _Problems(problems)
 
 
-class Kinded(_S):
-    """A mapping with a ``kind`` key choosing which other keys are allowed."""
+class _Section(BaseModel):
+    """A frozen, typed section that is also a read-only mapping of its keys."""
 
-    def __init__(self, kinds: dict[str, dict[str, tuple[_S, Any]]]):
-        self.kinds = kinds  # kind -> {field: (spec, default or REQUIRED)}
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False,
+                              validate_default=False, revalidate_instances="never")
 
-    def check(self, v, key):
-        if not isinstance(v, dict):
-            raise ConfigError(key, f"expected a mapping with a 'kind', got {_show(v)}")
-        kind = v.get("kind")
-        if kind not in self.kinds:
-            raise ConfigError(f"{key}.kind", f"expected one of {', '.join(self.kinds)}; got {_show(kind)}")
-        fields = self.kinds[kind]
-        out = {"kind": kind}
-        for name, value in v.items():
-            if name == "kind":
-                continue
-            if name not in fields:
-                raise ConfigError(f"{key}.{name}", f"unknown key for kind {kind!r} (allowed: {', '.join(fields) or 'none'})")
-            out[name] = fields[name][0].check(value, f"{key}.{name}")
-        for name, (spec, default) in fields.items():
-            if name not in out:
-                if default is REQUIRED:
-                    raise ConfigError(f"{key}.{name}", f"required for kind {kind!r}")
-                out[name] = default
-        return out
+    # --- read-only Mapping protocol ---------------------------------------------------
+    def _keys(self) -> list[str]:
+        return list(type(self).model_fields)
+
+    def __getitem__(self, key):
+        if isinstance(key, str) and key in type(self).model_fields and key in self._keys():
+            return getattr(self, key)
+        raise KeyError(key)
+
+    def get(self, key, default=None):
+        try:
+            return self[key]
+        except KeyError:
+            return default
+
+    def keys(self):
+        return self._keys()
+
+    def values(self):
+        return [getattr(self, k) for k in self._keys()]
+
+    def items(self):
+        return [(k, getattr(self, k)) for k in self._keys()]
+
+    def __iter__(self):
+        return iter(self._keys())
+
+    def __contains__(self, key):
+        return key in self._keys()
+
+    def __len__(self):
+        return len(self._keys())
+
+    def __eq__(self, other):
+        if isinstance(other, (_Section, Mapping)):
+            return as_dict(self) == as_dict(other)
+        return NotImplemented
+
+    def __hash__(self):
+        return hash(tuple(self.items()))
+
+    def tolist(self):
+        """Plain data (the protocol ``epneu_rt.record.recording._jsonable`` uses for
+        numpy values): the MCAP metadata of a section is its plain mapping."""
+        return as_dict(self)
 
 
-class Mapping(_S):
-    """A free-form mapping of names to scalars (passed through to a library)."""
+Mapping.register(_Section)
 
-    def check(self, v, key):
-        if v is None:
-            return {}
-        if not isinstance(v, dict):
-            raise ConfigError(key, f"expected a mapping, got {_show(v)}")
+
+# --- field types ---------------------------------------------------------------
+def _integral(v):
+    """Whole numbers given as floats (2.0) are ints; anything else is left to the int check."""
+    if isinstance(v, float) and math.isfinite(v) and v == int(v):
+        return int(v)
+    return v
+
+
+def _listish(v):
+    if isinstance(v, tuple):
+        return list(v)
+    return v
+
+
+def _none_is_empty_list(v):
+    return [] if v is None else _listish(v)
+
+
+def _scalars(v):
+    if v is None:
+        return {}
+    if isinstance(v, Mapping) and not isinstance(v, _Section):
+        problems = []
         for k, x in v.items():
-            if not isinstance(k, str) or isinstance(x, (dict, list)):
-                raise ConfigError(f"{key}.{k}", f"expected a scalar value, got {_show(x)}")
-        return dict(v)
+            if not isinstance(k, str) or isinstance(x, (dict, list, tuple, Mapping)):
+                problems.append((str(k), f"expected a scalar value, got {_show(x)}"))
+            elif isinstance(x, float) and not math.isfinite(x):
+                problems.append((str(k), f"must be finite, got {x!r}"))
+        _check(problems)
+        return FrozenDict(v)
+    return v
 
 
-class ListOf(_S):
-    def __init__(self, item: _S):
-        self.item = item
-
-    def check(self, v, key):
-        if v is None:
-            return []
-        if not isinstance(v, list):
-            raise ConfigError(key, f"expected a list, got {_show(v)}")
-        return [self.item.check(x, f"{key}[{i}]") for i, x in enumerate(v)]
+Num = float                                        # finite (allow_inf_nan=False), int accepted
+Pos = Annotated[float, Field(gt=0.0)]
+NonNeg = Annotated[float, Field(ge=0.0)]
+Bool = bool                                        # strict: true/false only
+Str = Annotated[str, Field(min_length=1)]
 
 
-REQUIRED = object()
-_POS = dict(lo=0.0, lo_open=True)
-POLY = Vec(6)
+def Int(**bounds):
+    return Annotated[int, BeforeValidator(_integral), Field(**bounds)]
 
-PLANT_SPEC = {
-    "mass": Num(**_POS), "friction": Num(lo=0.0), "area": Num(**_POS),
-    "half_volume": Num(**_POS), "polytropic": Num(lo=1.0, hi=1.67),
-    "gas_constant": Num(**_POS), "temperature": Num(**_POS),
-    "supply_pressure": Num(**_POS), "exhaust_pressure": Num(**_POS),
-    "stroke": Num(**_POS), "phi": POLY, "psi_plus": POLY, "psi_minus": POLY,
-}
 
-REFERENCE_SPEC = Kinded({
-    "sine": {"amplitude": (Num(), 0.04), "omega": (Num(lo=0.0), 1.0),
-             "offset": (Num(), 0.0), "phase": (Num(), 0.0)},
-    "constant": {"value": (Num(), 0.04)},
-    "smooth_step": {"start_value": (Num(), 0.0), "end_value": (Num(), 0.04),
-                    "start": (Num(lo=0.0), 0.0), "duration": (Num(**_POS), 2.0)},
-})
+def Vec(n: int, item=float):
+    return Annotated[list[item], BeforeValidator(_listish), Field(min_length=n, max_length=n),
+                     AfterValidator(FrozenList)]
 
-DISTURBANCE_SPEC = ListOf(Kinded({
-    "sine": {"amplitude": (Num(), REQUIRED), "omega": (Num(lo=0.0), REQUIRED), "phase": (Num(), 0.0)},
-    "step": {"amplitude": (Num(), REQUIRED), "at": (Num(lo=0.0), 0.0)},
-    "constant": {"amplitude": (Num(), REQUIRED)},
-}))
+
+def ListOf(item):
+    return Annotated[list[item], BeforeValidator(_none_is_empty_list), AfterValidator(FrozenList)]
+
+
+def Kinded(*models):
+    return Annotated[Union[models], Field(discriminator="kind")]
+
+
+ScalarMap = Annotated[dict[str, Any], BeforeValidator(_scalars), AfterValidator(FrozenDict)]
+Poly = Vec(6)
+
+
+def _sub(cls):
+    return Field(default_factory=cls)
+
+
+# --- the schema ----------------------------------------------------------------
+class HalSection(_Section):
+    backend: Literal["sim", "socketcan"] = "sim"
+
+
+class LoopSection(_Section):
+    rate_hz: Annotated[float, Field(ge=1.0, le=20000.0)] = 1000.0
+    mode: Literal["realtime", "fast"] = "realtime"
+    duration: NonNeg = 10.0                # s; 0 = until signalled
+    trigger: Literal["timer", "sensor_frame"] = "timer"
+    trigger_timeout_s: Pos = 0.1           # sensor_frame: no frame for this long -> sensor_stale fault
+    overrun_policy: Literal["count", "fault"] = "fault"  # count only: never latch on overruns
+    overrun_fault_streak: Int(ge=1) = 10   # consecutive overruns that fault under policy "fault"
+    priority: Int(ge=0, le=99) = 80        # SCHED_FIFO priority when permitted; 0 = do not ask
+    cpu: Optional[Int(ge=0)] = None        # CPU affinity or null
+    lock_memory: Bool = True
+    busy_wait_us: Annotated[float, Field(ge=0.0, le=1000.0)] = 0.0  # spin before each deadline
+
+    @model_validator(mode="after")
+    def _cross(self):
+        if self.busy_wait_us * 1e-6 >= 0.5 / self.rate_hz:
+            _check([("busy_wait_us", "must be below half the period (RT throttling stops a "
+                     "SCHED_FIFO task that spins most of the time)")])
+        return self
+
+
+class DifferentiatorSection(_Section):
+    L: Pos = 10.0
+
+
+class KalmanSection(_Section):
+    """See epneu_rt/control/kalman.py and docs/output_feedback.md."""
+
+    q_force_rate: NonNeg = 1.0e6
+    r_position: Pos = 1.0e-6
+    r_pressure: Pos = 300.0
+    q_pneumatic: Pos = 1.0e5
+
+
+class ObserverSection(_Section):
+    k1: NonNeg = 100.0
+    k2: NonNeg = 100.0
+    G: Vec(3) = Field(default_factory=lambda: FrozenList([0.0, 0.0, 1.0]))
+    rho: NonNeg = 40.0                     # declared bound on |G B dDelta/dt| for gain condition (13)
+    discretisation: Literal["implicit", "explicit"] = "implicit"
+
+
+class ModelOverrides(_Section):
+    """``controller.model``: overrides of plant parameters for the controller's model.
+    Partial: only the keys given are there (``keys()``, ``as_dict``)."""
+
+    mass: Optional[Pos] = None
+    friction: Optional[NonNeg] = None
+    area: Optional[Pos] = None
+    half_volume: Optional[Pos] = None
+    polytropic: Optional[Annotated[float, Field(ge=1.0, le=1.67)]] = None
+    gas_constant: Optional[Pos] = None
+    temperature: Optional[Pos] = None
+    supply_pressure: Optional[Pos] = None
+    exhaust_pressure: Optional[Pos] = None
+    stroke: Optional[Pos] = None
+    phi: Optional[Poly] = None
+    psi_plus: Optional[Poly] = None
+    psi_minus: Optional[Poly] = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_nulls(cls, data):
+        if isinstance(data, Mapping):
+            _check([(str(k), "must not be null (omit the key to keep the plant's value)")
+                    for k, v in data.items() if v is None and k in cls.model_fields])
+        return data
+
+    def _keys(self) -> list[str]:
+        return [k for k in type(self).model_fields if k in self.model_fields_set]
+
+
+class ControllerSection(_Section):
+    kind: Literal["ismc", "ism_sign"] = "ismc"
+    tf: Pos = 2.0                          # predefined convergence time, s
+    q: Vec(3, NonNeg) = Field(default_factory=lambda: FrozenList([1.0, 1.0, 1.0]))  # Riccati weight diag (R = 1)
+    # LQ weight diag of the 2-DOF tracking gain, or null
+    tracking_q: Optional[Vec(3, NonNeg)] = Field(default_factory=lambda: FrozenList([1.0e6, 1.0e4, 1.0e2]))
+    psi_form: Literal["printed", "estimated_acceleration"] = "estimated_acceleration"  # docs/control.md
+    estimator: Literal["auto", "exact", "levant", "levant_filtering", "kalman"] = "auto"
+    differentiator: DifferentiatorSection = _sub(DifferentiatorSection)
+    kalman: KalmanSection = _sub(KalmanSection)
+    observer: ObserverSection = _sub(ObserverSection)
+    sign_gain: NonNeg = 150.0              # ism_sign: gain of -G sign(s), m/s^3
+    model: ModelOverrides = _sub(ModelOverrides)
+
+
+class SineReference(_Section):
+    kind: Literal["sine"] = "sine"
+    amplitude: Num = 0.04
+    omega: NonNeg = 1.0
+    offset: Num = 0.0
+    phase: Num = 0.0
+
+
+class ConstantReference(_Section):
+    kind: Literal["constant"] = "constant"
+    value: Num = 0.04
+
+
+class SmoothStepReference(_Section):
+    kind: Literal["smooth_step"] = "smooth_step"
+    start_value: Num = 0.0
+    end_value: Num = 0.04
+    start: NonNeg = 0.0
+    duration: Pos = 2.0
+
+
+Reference = Kinded(SineReference, ConstantReference, SmoothStepReference)
+
+
+class SineDisturbance(_Section):
+    kind: Literal["sine"] = "sine"
+    amplitude: Num
+    omega: NonNeg
+    phase: Num = 0.0
+
+
+class StepDisturbance(_Section):
+    kind: Literal["step"] = "step"
+    amplitude: Num
+    at: NonNeg = 0.0
+
+
+class ConstantDisturbance(_Section):
+    kind: Literal["constant"] = "constant"
+    amplitude: Num
+
+
+DisturbanceItem = Kinded(SineDisturbance, StepDisturbance, ConstantDisturbance)
+
+
+class SensorsSection(_Section):
+    ideal: Bool = False
+    position_resolution: NonNeg = 1.0e-6   # m
+    pressure_noise: NonNeg = 300.0         # Pa, standard deviation
+    seed: Int(ge=0) = 0
+    position_offset: Num = 0.0             # m, added to the measured position
+    pressure_offset: Num = 0.0             # Pa, added to each measured pressure
+
+
+class LimitsSection(_Section):
+    u_max: Annotated[float, Field(gt=0.0, le=10.0)] = 10.0
+
+
+class ValveSection(_Section):
+    """Servo-distributor dynamics of the simulated bench (defaults: the ideal valve)."""
+
+    bandwidth_hz: NonNeg = 0.0             # second-order spool bandwidth; 0 = ideal (no lag)
+    damping: Pos = 0.7
+    dead_zone: NonNeg = 0.0                # V
+    offset: Num = 0.0                      # V
+    flow_scale: Pos = 1.0                  # multiplier of the flow polynomials' psi term per volt
+
+
+class PlantSection(_Section):
+    mass: Pos = 3.4                        # kg (Table I)
+    friction: NonNeg = 50.0                # b_v, N s/m
+    area: Pos = 0.0045                     # S, m^2
+    half_volume: Pos = 3.40e-4             # V0, m^3 (Table I; the Siconos model used 3.742e-4)
+    polytropic: Annotated[float, Field(ge=1.0, le=1.67)] = 1.2  # k
+    gas_constant: Pos = 287.0              # r, J/(kg K)
+    temperature: Pos = 293.0               # T, K
+    supply_pressure: Pos = 7.0e5           # Pa absolute
+    exhaust_pressure: Pos = 1.0e5          # Pa absolute
+    stroke: Pos = 0.072                    # |y| end stops, m (hard stops in the simulation)
+    phi: Poly = Field(default_factory=lambda: FrozenList(PHI))
+    psi_plus: Poly = Field(default_factory=lambda: FrozenList(PSI_PLUS))
+    psi_minus: Poly = Field(default_factory=lambda: FrozenList(PSI_MINUS))
+    coulomb_friction: NonNeg = 0.0         # N
+    static_friction: NonNeg = 0.0          # N; <= coulomb_friction means no stiction
+    stribeck_velocity: Pos = 0.01          # m/s
+    valve: ValveSection = _sub(ValveSection)
+    start: Literal["equilibrium", "unbalanced"] = "unbalanced"
+
+    @model_validator(mode="after")
+    def _cross(self):
+        if self.exhaust_pressure >= self.supply_pressure:
+            _check([("exhaust_pressure", "must be below plant.supply_pressure")])
+        return self
+
+
+class _Fault(_Section):
+    start: NonNeg
+    duration: NonNeg = 0.1
+    value: Optional[Num] = None
+
 
 FAULT_KINDS = ("dropout", "stuck", "spike", "nan", "pressure_fail", "valve_stuck", "stall")
-FAULT_SPEC = ListOf(Kinded({k: {"start": (Num(lo=0.0), REQUIRED), "duration": (Num(lo=0.0), 0.1),
-                                "value": (Num(nullable=True), None)} for k in FAULT_KINDS}))
+FAULT_MODELS = tuple(
+    type(f"{k.title().replace('_', '')}Fault", (_Fault,),
+         {"__annotations__": {"kind": Literal[k]}, "kind": k, "__module__": __name__})
+    for k in FAULT_KINDS)
+FaultItem = Kinded(*FAULT_MODELS)
 
-SPEC: dict[str, Any] = {
-    "hal": {"backend": Choice("sim", "socketcan")},
-    "loop": {
-        "rate_hz": Num(lo=1.0, hi=20000.0), "mode": Choice("realtime", "fast"),
-        "duration": Num(lo=0.0), "trigger": Choice("timer", "sensor_frame"),
-        "trigger_timeout_s": Num(**_POS),
-        "overrun_policy": Choice("count", "fault"), "overrun_fault_streak": Num(lo=1, integer=True),
-        "priority": Num(lo=0, hi=99, integer=True), "cpu": Num(lo=0, integer=True, nullable=True),
-        "lock_memory": Bool(), "busy_wait_us": Num(lo=0.0, hi=1000.0),
-    },
-    "controller": {
-        "kind": Choice("ismc", "ism_sign"),
-        "tf": Num(**_POS),
-        "q": Vec(3, lo=0.0),
-        "tracking_q": Vec(3, lo=0.0, nullable=True),
-        "psi_form": Choice("printed", "estimated_acceleration"),
-        "estimator": Choice("auto", "exact", "levant", "levant_filtering", "kalman"),
-        "kalman": {"q_force_rate": Num(lo=0.0), "r_position": Num(**_POS), "r_pressure": Num(**_POS),
-                   "q_pneumatic": Num(**_POS)},
-        "differentiator": {"L": Num(**_POS)},
-        "observer": {"k1": Num(lo=0.0), "k2": Num(lo=0.0), "G": Vec(3), "rho": Num(lo=0.0),
-                     "discretisation": Choice("implicit", "explicit")},
-        "sign_gain": Num(lo=0.0),
-        "model": {k: v for k, v in PLANT_SPEC.items()},  # partial: only given keys
-    },
-    "reference": REFERENCE_SPEC,
-    "disturbance": DISTURBANCE_SPEC,
-    "sensors": {"ideal": Bool(), "position_resolution": Num(lo=0.0), "pressure_noise": Num(lo=0.0),
-                "seed": Num(lo=0, integer=True)},
-    "limits": {"u_max": Num(**_POS, hi=10.0)},
-    "plant": PLANT_SPEC,
-    "sim": {"substeps": Num(lo=1, hi=1000, integer=True), "faults": FAULT_SPEC},
-    "record": {"path": Str(), "enabled": Bool(), "queue_size": Num(lo=16, integer=True),
-               "chunk_size": Num(lo=1024, integer=True), "rotate_mb": Num(lo=0.0), "rotate_s": Num(lo=0.0),
-               "writer_priority": Num(lo=0, hi=98, integer=True)},
-    "can": {
-        "interface": Str(), "channel": Str(), "dbc": Str(), "bitrate": Num(lo=1, integer=True),
-        "ids": {k: Num(lo=0, hi=0x7FF, integer=True) for k in ("command_p", "command_n", "sensors", "status")},
-        "stale_after_s": Num(**_POS), "max_tx_failures": Num(lo=1, integer=True),
-        "max_bad_frames_per_s": Num(lo=0.0), "bad_frames_window_s": Num(**_POS),
-        "receive_own_messages": Bool(), "open_timeout_s": Num(lo=0.0), "status_period_s": Num(lo=0.0),
-        "kernel_filters": Bool(), "tx_timeout_s": Num(lo=0.0), "bus_options": Mapping(),
-    },
-    "safety": {
-        "stroke_limit": Num(**_POS), "stroke_margin": Num(lo=0.0), "v_max": Num(**_POS),
-        "p_min": Num(lo=0.0), "p_max": Num(**_POS), "stale_cycles": Num(lo=1, integer=True),
-        "max_saturated_s": Num(**_POS), "max_observer_output": Num(**_POS),
-        "safe_voltage": Num(lo=-10.0, hi=10.0), "on_fault": Choice("stay", "exit"), "enabled": Bool(),
-    },
-}
 
-# Sections that hold partial overrides: every key optional, none defaulted.
-_PARTIAL = {("controller", "model")}
+class DelayCyclesSection(_Section):
+    command: Int(ge=0) = 0                 # cycles between the controller's u and the valves
+    measurement: Int(ge=0) = 0             # cycles between the plant and the controller's sample
+
+
+class SimSection(_Section):
+    substeps: Int(ge=1, le=1000) = 4
+    faults: ListOf(FaultItem) = Field(default_factory=FrozenList)
+    delay_cycles: DelayCyclesSection = _sub(DelayCyclesSection)
+
+
+class RecordSection(_Section):
+    path: Str = "runs/run.mcap"
+    enabled: Bool = True
+    queue_size: Int(ge=16) = 8192          # cycles buffered between the loop and the writer thread
+    chunk_size: Int(ge=1024) = 65536       # bytes per MCAP chunk
+    rotate_mb: NonNeg = 0.0                # 0 = never rotate by size
+    rotate_s: NonNeg = 0.0                 # 0 = never rotate by time
+    writer_priority: Int(ge=0, le=98) = 10  # SCHED_FIFO priority of the writer in realtime runs
+
+
+_CanId = Int(ge=0, le=0x7FF)
+
+
+class CanIdsSection(_Section):
+    command_p: _CanId = 0x101
+    command_n: _CanId = 0x102
+    sensors: _CanId = 0x201
+    status: _CanId = 0x301
+
+
+class CanSection(_Section):
+    interface: Str = "socketcan"
+    channel: Str = "can0"
+    dbc: Str = "epneu.dbc"                 # shipped with the package (hal/epneu.dbc); or a path
+    bitrate: Int(ge=1) = 1000000
+    ids: CanIdsSection = _sub(CanIdsSection)
+    stale_after_s: Pos = 0.005
+    max_tx_failures: Int(ge=1) = 5
+    max_bad_frames_per_s: NonNeg = 10.0
+    bad_frames_window_s: Pos = 1.0         # window over which the bad-frame rate is measured
+    receive_own_messages: Bool = False
+    open_timeout_s: NonNeg = 1.0           # open() waits this long for the first sensor frame
+    status_period_s: NonNeg = 0.01         # heartbeat (EPNEU_STATUS) period; 0 = off
+    kernel_filters: Bool = True            # let the kernel drop IDs we do not use
+    tx_timeout_s: NonNeg = 0.0             # send() timeout; 0 = never block the loop
+    bus_options: ScalarMap = Field(default_factory=FrozenDict)  # extra keyword arguments for can.Bus
+
+
+class SafetySection(_Section):
+    stroke_limit: Pos = 0.072
+    stroke_margin: NonNeg = 0.002
+    v_max: Pos = 1.0
+    p_min: NonNeg = 1.0e5
+    p_max: Pos = 7.0e5
+    stale_cycles: Int(ge=1) = 5
+    max_saturated_s: Pos = 0.5
+    max_observer_output: Pos = 5000.0
+    safe_voltage: Annotated[float, Field(ge=-10.0, le=10.0)] = 0.0
+    on_fault: Literal["stay", "exit"] = "stay"
+    enabled: Bool = True
+
+    @model_validator(mode="after")
+    def _cross(self):
+        problems = []
+        if self.stroke_margin >= self.stroke_limit:
+            problems.append(("stroke_margin", "must be smaller than safety.stroke_limit"))
+        if self.p_min >= self.p_max:
+            problems.append(("p_min", "must be below safety.p_max"))
+        _check(problems)
+        return self
+
+
+class Config(_Section):
+    """The whole configuration. ``cfg["_base_dir"]`` / ``cfg.base_dir``: the directory
+    relative file names resolve against (the config file's; not a key of the schema)."""
+
+    hal: HalSection = _sub(HalSection)
+    loop: LoopSection = _sub(LoopSection)
+    controller: ControllerSection = _sub(ControllerSection)
+    reference: Reference = _sub(SineReference)
+    disturbance: ListOf(DisturbanceItem) = Field(
+        default_factory=lambda: FrozenList([SineDisturbance(amplitude=500.0, omega=0.5, phase=0.0)]))
+    sensors: SensorsSection = _sub(SensorsSection)
+    limits: LimitsSection = _sub(LimitsSection)
+    plant: PlantSection = _sub(PlantSection)
+    sim: SimSection = _sub(SimSection)
+    record: RecordSection = _sub(RecordSection)
+    can: CanSection = _sub(CanSection)
+    safety: SafetySection = _sub(SafetySection)
+
+    _base_dir: Optional[str] = PrivateAttr(default=None)
+
+    @property
+    def base_dir(self) -> Optional[str]:
+        return self._base_dir
+
+    def __getitem__(self, key):
+        if key == "_base_dir":
+            return self._base_dir
+        return super().__getitem__(key)
+
+    @model_validator(mode="after")
+    def _cross(self, info: ValidationInfo):
+        if self.loop.mode == "fast" and self.hal.backend != "sim":
+            _check([("loop.mode", "fast (simulated time) needs hal.backend: sim")])
+        ctx = info.context or {}
+        if ctx.get("check_files") and self.hal.backend == "socketcan":
+            dbc = locate_dbc(_resolve(ctx.get("base_dir"), self.can.dbc))
+            if not os.path.isfile(dbc) or not os.access(dbc, os.R_OK):
+                _check([("can.dbc", f"cannot read DBC file {dbc}")])
+        return self
+
+
+# --- plain data ------------------------------------------------------------------
+def as_dict(cfg: Any) -> Any:
+    """Plain, JSON-able data (dicts, lists, numbers, strings) of a config or a section;
+    keys starting with ``_`` (``_base_dir``) are left out."""
+    if isinstance(cfg, (_Section, Mapping)):
+        return {str(k): as_dict(v) for k, v in cfg.items() if not str(k).startswith("_")}
+    if isinstance(cfg, (list, tuple)):
+        return [as_dict(v) for v in cfg]
+    return cfg
+
+
+def defaults() -> Config:
+    """Every key at its default."""
+    return Config()
+
+
+DEFAULTS: dict[str, Any] = as_dict(defaults())          # the same, as plain data
+PLANT_DEFAULTS: dict[str, Any] = DEFAULTS["plant"]
 
 
 def _show(v) -> str:
@@ -356,39 +581,84 @@ def _show(v) -> str:
     return s if len(s) <= 60 else s[:57] + "..."
 
 
-# --- loading -----------------------------------------------------------------
+# --- YAML -----------------------------------------------------------------------
 class _Loader(yaml.SafeLoader):
-    """SafeLoader that reads 1e6 and 1.0e-3 as floats (YAML 1.1 wants 1.0e+6)."""
+    """SafeLoader that reads 1e6 and 1.0e-3 as floats (YAML 1.1 wants 1.0e+6) and refuses
+    a mapping that repeats a key (:func:`yaml_load` raises :class:`DuplicateKey`)."""
 
 
 _Loader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
-    __import__("re").compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
     |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
     |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
     |[-+]?\.(?:inf|Inf|INF)
-    |\.(?:nan|NaN|NAN))$""", __import__("re").X),
+    |\.(?:nan|NaN|NAN))$""", re.X),
     list("-+0123456789."))
 
 
+class DuplicateKey(yaml.YAMLError):
+    def __init__(self, key: str, mark):
+        self.key, self.mark = key, mark
+        super().__init__(f"duplicate key {key}")
+
+
+def _check_duplicates(node, prefix: str = "") -> None:
+    if isinstance(node, yaml.MappingNode):
+        seen = set()
+        for k, v in node.value:
+            name = k.value if isinstance(k, yaml.ScalarNode) else None
+            if name == "<<":
+                continue
+            sub = f"{prefix}.{name}" if prefix else str(name)
+            if name is not None:
+                if name in seen:
+                    raise DuplicateKey(sub, k.start_mark)
+                seen.add(name)
+            _check_duplicates(v, sub)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, v in enumerate(node.value):
+            _check_duplicates(v, f"{prefix}[{i}]")
+
+
 def yaml_load(text: str):
-    return yaml.load(text, Loader=_Loader)
+    """YAML (1e6 is a float) -> Python data; a repeated key raises :class:`DuplicateKey`."""
+    loader = _Loader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _check_duplicates(node)
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
 
 
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    mark = getattr(exc, "problem_mark", None) or getattr(exc, "mark", None)
+    problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+    return f"{problem} at line {mark.line + 1}, column {mark.column + 1}" if mark else problem
+
+
+# --- pipeline ---------------------------------------------------------------------
 KINDED_SECTIONS = {"reference"}
 
 
 def merge(base: Any, new: Any, path: str = "") -> Any:
-    """Return base updated by new (see module doc for the rules)."""
+    """Return base updated by new (see module doc for the rules); plain data out."""
+    if isinstance(base, _Section):
+        base = as_dict(base)
+    if isinstance(new, _Section):
+        new = as_dict(new)
     if isinstance(base, dict) and isinstance(new, dict):
         if path in KINDED_SECTIONS and "kind" in new and new["kind"] != base.get("kind"):
             return copy.deepcopy(new)
         out = copy.deepcopy(base)
         for k, v in new.items():
             sub = f"{path}.{k}" if path else str(k)
-            out[k] = merge(base[k], v, sub) if k in base else copy.deepcopy(v)
+            out[k] = merge(base[k], v, sub) if k in base else copy.deepcopy(as_dict(v))
         return out
-    return copy.deepcopy(new)
+    return copy.deepcopy(as_dict(new))
 
 
 def parse_set(item: str) -> tuple[list[str], Any]:
@@ -401,15 +671,11 @@ def parse_set(item: str) -> tuple[list[str], Any]:
         raise ConfigError(key or item, "--set expects dotted.key=value")
     try:
         value = yaml_load(text) if text.strip() else None
+    except DuplicateKey as exc:
+        raise ConfigError(f"{key}.{exc.key}", "duplicate key in the --set value") from None
     except yaml.YAMLError as exc:
         raise ConfigError(key, f"value is not valid YAML ({_yaml_problem(exc)})") from None
     return key.split("."), value
-
-
-def _yaml_problem(exc: yaml.YAMLError) -> str:
-    mark = getattr(exc, "problem_mark", None)
-    problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-    return f"{problem} at line {mark.line + 1}, column {mark.column + 1}" if mark else problem
 
 
 def _nest(path: list[str], value: Any) -> dict:
@@ -419,7 +685,8 @@ def _nest(path: list[str], value: Any) -> dict:
 
 
 def load_file(path: str) -> dict:
-    """Read a YAML configuration file (a mapping); errors name the file."""
+    """Read a YAML configuration file (a mapping); errors name ``--config`` (the file) or the
+    repeated key."""
     try:
         with open(path, encoding="utf-8") as fh:
             text = fh.read()
@@ -427,86 +694,236 @@ def load_file(path: str) -> dict:
         raise ConfigError("--config", f"cannot read {path}: {exc.strerror or exc}") from None
     try:
         data = yaml_load(text)
+    except DuplicateKey as exc:
+        raise ConfigError(exc.key, f"duplicate key in {path} at line {exc.mark.line + 1}") from None
     except yaml.YAMLError as exc:
         raise ConfigError("--config", f"{path} is not valid YAML: {_yaml_problem(exc)}") from None
     if data is None:
-        return {}
+        raise ConfigError("--config", f"{path} holds no configuration (empty, or only comments)")
     if not isinstance(data, dict):
         raise ConfigError("--config", f"{path} must hold a mapping at top level, got {type(data).__name__}")
     return data
 
 
-def build(file_data: dict | None = None, sets: list[str] | tuple = (), base_dir: str | None = None) -> dict:
-    """Defaults <- file <- --set, then validate. Returns a complete, normalised config."""
-    cfg = copy.deepcopy(DEFAULTS)
+def build(file_data: dict | None = None, sets: list[str] | tuple = (), base_dir: str | None = None,
+          check_files: bool = False, *, typed: bool = False):
+    """Defaults <- file <- --set, then validate (all problems at once). ``check_files``: also
+    check that files the configuration names can be read (the DBC with hal.backend: socketcan).
+    Returns plain dicts, or with ``typed`` a :class:`Config` (module doc)."""
+    data = as_dict(DEFAULTS)
     if file_data:
-        cfg = merge(cfg, file_data)
+        data = merge(data, file_data)
     for item in sets:
         path, value = parse_set(item)
-        cfg = merge(cfg, _nest(path, value))
-    cfg = validate(cfg)
-    cfg["_base_dir"] = base_dir or os.getcwd()
+        data = merge(data, _nest(path, value))
+    return validate(data, base_dir=base_dir or os.getcwd(), check_files=check_files, typed=typed)
+
+
+def load(path: str | None = None, sets: list[str] | tuple = (), *, typed: bool = False):
+    """A configuration file (or the defaults) with ``--set`` overrides, validated, named files checked."""
+    data = load_file(path) if path else {}
+    base = os.path.dirname(os.path.abspath(path)) if path else None
+    return build(data, sets, base, check_files=True, typed=typed)
+
+
+def validate(data: Any, base_dir: str | None = None, check_files: bool = False, *, typed: bool = False):
+    """Complete data -> :class:`Config` (``typed``) or its plain dicts with ``_base_dir``; or
+    :class:`ConfigError` listing every problem."""
+    if isinstance(data, Mapping) and not isinstance(data, _Section):
+        data = {k: v for k, v in data.items() if k != "_base_dir"}
+    try:
+        cfg = Config.model_validate(data, context={"check_files": check_files, "base_dir": base_dir})
+    except ValidationError as exc:
+        raise ConfigError.collect(_problems(exc, data)) from None
+    if not typed:
+        out = as_dict(cfg)
+        out["_base_dir"] = base_dir
+        return out
+    cfg._base_dir = base_dir
     return cfg
 
 
-def load(path: str | None = None, sets: list[str] | tuple = ()) -> dict:
-    data = load_file(path) if path else {}
-    base = os.path.dirname(os.path.abspath(path)) if path else None
-    return build(data, sets, base)
+def as_config(cfg: Mapping) -> Config:
+    """The :class:`Config` of a validated configuration (plain or typed)."""
+    if isinstance(cfg, Config):
+        return cfg
+    return validate(cfg, base_dir=cfg.get("_base_dir"), typed=True)
 
 
-def validate(cfg: Any) -> dict:
-    return _check_tree(cfg, SPEC, "", partial=False)
+def replace(cfg: Mapping, changes: dict):
+    """A new config: ``cfg`` with ``changes`` merged in (the merge rules), re-validated; typed
+    if ``cfg`` is."""
+    return validate(merge(cfg, changes), base_dir=cfg.get("_base_dir"), typed=isinstance(cfg, Config))
 
 
-def _check_tree(value: Any, spec: Any, key: str, partial: bool) -> Any:
-    if isinstance(spec, _S):
-        return spec.check(value, key or "<root>")
-    # spec is a mapping of sub-specs
-    if not isinstance(value, dict):
-        raise ConfigError(key or "<root>", f"expected a mapping, got {_show(value)}")
-    out = {}
-    for k, v in value.items():
-        sub = f"{key}.{k}" if key else str(k)
-        if k == "_base_dir" and not key:
+# --- error messages -------------------------------------------------------------
+def _strip(ann):
+    while typing.get_origin(ann) is Annotated:
+        ann = typing.get_args(ann)[0]
+    return ann
+
+
+def _model_of(ann, tag=None):
+    """The section class an annotation stands for (a kinded union: the member for ``tag``)."""
+    ann = _strip(ann)
+    if isinstance(ann, type) and issubclass(ann, BaseModel):
+        return ann
+    if typing.get_origin(ann) in (Union, types.UnionType):
+        members = [m for m in (_model_of(a) for a in typing.get_args(ann)) if m is not None]
+        for m in members:
+            f = m.model_fields.get("kind")
+            if tag is None or (f is not None and f.default == tag):
+                return m
+    return None
+
+
+def _item_of(ann):
+    ann = _strip(ann)
+    if typing.get_origin(ann) in (Union, types.UnionType):   # Optional[list[...]]
+        ann = next((a for a in typing.get_args(ann) if a is not type(None)), ann)
+        ann = _strip(ann)
+    args = typing.get_args(ann)
+    return args[0] if typing.get_origin(ann) is list and args else None
+
+
+def _walk(loc, data):
+    """(dotted key, the section class holding the last key, that section's data) for a
+    pydantic error location; the kinded unions' tags pydantic inserts are dropped."""
+    key, ann, cur = "", Config, data
+    parent, parent_data = Config, data
+    for e in loc:
+        if isinstance(e, int):
+            key += f"[{e}]"
+            ann = _item_of(ann)
+            cur = cur[e] if isinstance(cur, list) and e < len(cur) else None
             continue
-        if k not in spec:
-            close = [s for s in spec if s.startswith(str(k)[:3])]
-            hint = f" (did you mean {close[0]}?)" if close else ""
-            raise ConfigError(sub, f"unknown key{hint}")
-        child_partial = tuple(sub.split(".")) in _PARTIAL
-        out[k] = _check_tree(v, spec[k], sub, child_partial)
-    if not partial:
-        for k in spec:
-            if k not in out:
-                sub = f"{key}.{k}" if key else k
-                raise ConfigError(sub, "missing")
+        if isinstance(cur, dict) and e not in cur and e == cur.get("kind"):
+            continue   # the tag of a discriminated union
+        parent = _model_of(ann, cur.get("kind") if isinstance(cur, dict) else None)
+        parent_data = cur
+        key = f"{key}.{e}" if key else str(e)
+        field = parent.model_fields.get(e) if parent is not None else None
+        ann = field.annotation if field is not None else None
+        cur = cur.get(e) if isinstance(cur, dict) else None
+    return key, parent, parent_data
+
+
+def _expected(ctx_value: str) -> str:
+    return ", ".join(s.strip().strip("'") for s in str(ctx_value).replace(" or ", ",").split(","))
+
+
+def _problems(exc: ValidationError, data: Any) -> list[tuple[str, str]]:
+    out = []
+    for err in exc.errors():
+        loc, typ, inp, ctx = err["loc"], err["type"], err.get("input"), err.get("ctx") or {}
+        key, parent, pdata = _walk(loc, data)
+        kind = pdata.get("kind") if isinstance(pdata, dict) and parent is not None \
+            and "kind" in parent.model_fields and parent is not ControllerSection else None
+        cause = ctx.get("error")
+        if isinstance(cause, _Problems):
+            for sub, problem in cause.problems:
+                out.append((f"{key}.{sub}" if key else sub, problem))
+            continue
+        key = key or "<root>"
+        if typ == "extra_forbidden":
+            allowed = list(parent.model_fields) if parent is not None else []
+            if kind is not None:
+                problem = (f"unknown key for kind {kind!r} (allowed: "
+                           f"{', '.join(k for k in allowed if k != 'kind') or 'none'})")
+            else:
+                name = key.rsplit(".", 1)[-1]
+                close = [s for s in allowed if s.startswith(name[:3])]
+                problem = "unknown key" + (f" (did you mean {close[0]}?)" if close else "")
+        elif typ == "missing":
+            problem = f"required for kind {kind!r}" if kind is not None else "missing"
+        elif typ == "union_tag_invalid":
+            key += ".kind"
+            problem = f"expected one of {_expected(ctx.get('expected_tags'))}; got {_show(ctx.get('tag'))}"
+        elif typ == "union_tag_not_found":
+            key += ".kind"
+            problem = "missing (it chooses which other keys are allowed)"
+        elif typ == "literal_error":
+            problem = f"expected one of {_expected(ctx.get('expected', ''))}; got {_show(inp)}"
+        elif typ == "finite_number":
+            problem = f"must be finite, got {inp!r}"
+        elif typ in ("float_type", "float_parsing"):
+            problem = f"expected a number, got {_show(inp)}"
+        elif typ in ("int_type", "int_parsing", "int_from_float"):
+            problem = f"expected a whole number, got {_show(inp)}"
+        elif typ in ("bool_type", "bool_parsing"):
+            problem = f"expected true or false, got {_show(inp)}"
+        elif typ in ("string_type", "string_too_short"):
+            problem = f"expected a non-empty string, got {_show(inp)}"
+        elif typ in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
+            op = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<",
+                  "less_than_equal": "<="}[typ]
+            bound = next(iter(ctx.values())) if ctx else "?"
+            problem = f"must be {op} {bound:g}, got {inp!r}" if isinstance(bound, (int, float)) \
+                else f"must be {op} {bound}, got {inp!r}"
+        elif typ in ("too_short", "too_long", "list_type"):
+            n = _vec_len(parent, key)
+            problem = (f"expected a list of {n} numbers, got {_show(inp)}" if n
+                       else f"expected a list, got {_show(inp)}")
+        elif typ in ("model_type", "model_attributes_type", "dict_type"):
+            problem = f"expected a mapping, got {_show(inp)}"
+        elif typ == "value_error" and cause is not None:
+            problem = str(cause)
+        else:
+            problem = err["msg"]
+        out.append((key, problem))
     return out
 
 
-def resolve_path(cfg: dict, path: str) -> str:
-    """A file named in the configuration: absolute; else the first that exists of next to the
-    config file, the working directory; else ``path`` unchanged."""
+def _vec_len(parent, key: str):
+    field = parent.model_fields.get(key.rsplit(".", 1)[-1]) if parent is not None else None
+    if field is None:
+        return None
+    ann = field.annotation
+    metas = list(field.metadata)
+    ann = _strip(ann)
+    if typing.get_origin(ann) in (Union, types.UnionType):   # Optional[Vec]
+        inner = next((a for a in typing.get_args(ann) if a is not type(None)), None)
+        if typing.get_origin(inner) is Annotated:
+            metas += list(typing.get_args(inner)[1:])
+    for m in metas:
+        for attr in ("min_length",):
+            v = getattr(m, attr, None)
+            if v is None and hasattr(m, "metadata"):
+                v = next((getattr(x, attr) for x in m.metadata if getattr(x, attr, None) is not None), None)
+            if v is not None:
+                return v
+    return None
+
+
+# --- helpers ------------------------------------------------------------------------
+def _resolve(base_dir: str | None, path: str) -> str:
     if os.path.isabs(path):
         return path
-    for base in (cfg.get("_base_dir"), os.getcwd()):
+    for base in (base_dir, os.getcwd()):
         if base and os.path.exists(os.path.join(base, path)):
             return os.path.join(base, path)
     return path
 
 
-def dbc_path(cfg: dict) -> str:
+def resolve_path(cfg: Mapping, path: str) -> str:
+    """A file named in the configuration: absolute; else the first that exists of next to the
+    config file, the working directory; else ``path`` unchanged."""
+    return _resolve(cfg.get("_base_dir"), path)
+
+
+def dbc_path(cfg: Mapping) -> str:
     """``can.dbc`` resolved: as :func:`resolve_path`; a name not found there whose file name
     is the shipped layout's (``epneu.dbc``) is the copy shipped inside the package."""
     return locate_dbc(resolve_path(cfg, cfg["can"]["dbc"]))
 
 
-def controller_plant(cfg: dict) -> dict:
+def controller_plant(cfg: Mapping) -> dict:
     """The plant parameters the controller's model uses (plant + controller.model overrides)."""
     from .control.model import controller_model_section
 
     return controller_model_section(cfg["plant"], cfg["controller"]["model"])
 
 
-def dump(cfg: dict) -> str:
-    return yaml.safe_dump({k: v for k, v in cfg.items() if not k.startswith("_")}, sort_keys=False)
+def dump(cfg: Mapping) -> str:
+    """YAML of every key (``--print-config``)."""
+    return yaml.safe_dump(as_dict(cfg), sort_keys=False)

@@ -33,15 +33,10 @@ _channels = itertools.count()
 
 
 def make_cfg(**can_over):
-    """A validated config on a fresh virtual channel; extra (not yet validated) keys added after."""
-    extra = {k: can_over.pop(k) for k in list(can_over)
-             if k in ("open_timeout_s", "status_period_s", "kernel_filters", "bad_frames_window_s",
-                      "tx_timeout_s", "bus_options")}
+    """A validated config on a fresh virtual channel."""
     section = {"interface": "virtual", "channel": f"test-{os.getpid()}-{next(_channels)}",
                "stale_after_s": 0.5, **can_over}
-    cfg = config.build({"hal": {"backend": "socketcan"}, "can": section})
-    cfg["can"].update(extra)
-    return cfg
+    return config.build({"hal": {"backend": "socketcan"}, "can": section})
 
 
 class Peer:
@@ -100,7 +95,7 @@ def rig():
 def test_registry_and_config_errors():
     assert hal.backend_class("socketcan") is SocketCanBackend
     cfg = make_cfg()
-    cfg["can"]["ids"]["status"] = cfg["can"]["ids"]["sensors"]
+    cfg = config.replace(cfg, {"can": {"ids": {"status": cfg["can"]["ids"]["sensors"]}}})
     with pytest.raises(HalConfigError, match="must differ"):
         SocketCanBackend(cfg)
     cfg = make_cfg(interface="no_such_interface")
@@ -452,7 +447,7 @@ def test_receive_error_is_a_fault_not_a_crash(rig, monkeypatch):
 def test_kernel_filters_requested_on_socketcan(monkeypatch):
     cfg = make_cfg(open_timeout_s=0.0)
     chan = cfg["can"]["channel"]
-    cfg["can"]["interface"] = "socketcan"
+    cfg = config.replace(cfg, {"can": {"interface": "socketcan"}})
     seen = {}
     real_bus = can.Bus
 
@@ -605,8 +600,7 @@ def test_epneu_run_timer_against_free_running_emulator_process(tmp_path):
     except Exception as exc:  # noqa: BLE001
         pytest.skip(f"udp_multicast unavailable here: {exc}")
     cfg = _cli_cfg({"interface": "udp_multicast", "channel": group, "stale_after_s": 0.2}, "timer")
-    cfg["can"]["bus_options"] = {"port": port}
-    cfg["can"]["open_timeout_s"] = 20.0
+    cfg = config.replace(cfg, {"can": {"bus_options": {"port": port}, "open_timeout_s": 20.0}})
     emu = subprocess.Popen([sys.executable, "-m", "epneu_rt.emulate", "--set", "can.interface=udp_multicast",
                             "--set", f"can.channel={group}", "--bus-option", f"port={port}", "--idle-exit", "2",
                             "--stats", str(tmp_path / "emu.json")],
