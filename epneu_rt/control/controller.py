@@ -30,26 +30,44 @@ from . import reference as refmod
 from ..errors import DesignError
 from .estimators import SuperTwistingObserver, make_estimator
 from .model import BenchModel, BenchParams, controller_model_section, solve_input
+from .params import ControllerParams
+
+
+def _parts(cfg) -> tuple:
+    """A controller's constructor arguments from a validated configuration (a mapping of its shape)."""
+    params = ControllerParams.from_section(cfg["controller"])
+    bench = BenchParams.from_config(controller_model_section(cfg["plant"], cfg["controller"]["model"]))
+    rate_hz = cfg["loop"]["rate_hz"]
+    estimator = make_estimator(params.estimator, params, bench, 1.0 / rate_hz, cfg["sensors"]["ideal"])
+    return params, bench, refmod.from_config(cfg["reference"]), estimator, rate_hz, cfg["limits"]["u_max"]
 
 
 class _Base:
+    """The common part. ``params``: the ``controller`` section (:class:`~.params.ControllerParams`);
+    ``bench``: the controller's model of the bench (:class:`~.model.BenchParams`);
+    ``reference``: y_ref(t) (:mod:`.reference`); ``estimator``: the state estimator
+    (:func:`.estimators.make_estimator`); ``rate_hz``: the loop's rate; ``u_max``: the
+    saturation (V). :func:`build_controller` makes them from a configuration; so does the
+    constructor given a whole configuration alone (``ISMC(cfg)``)."""
+
     kind = "base"
 
-    def __init__(self, cfg: dict):
-        c = cfg["controller"]
-        self.period = 1.0 / cfg["loop"]["rate_hz"]
+    def __init__(self, params, bench=None, reference=None, estimator=None, rate_hz=None, u_max=None):
+        if bench is None:
+            params, bench, reference, estimator, rate_hz, u_max = _parts(params)
+        self.period = 1.0 / rate_hz
         self._dt_max = 5.0 * self.period
-        self.tf = float(c["tf"])
+        self.tf = float(params.tf)
         if not self.tf > 0:
             raise DesignError(f"controller.tf must be > 0, got {self.tf}")
-        self.u_max = float(cfg["limits"]["u_max"])
-        self.model = BenchModel(BenchParams.from_config(controller_model_section(cfg["plant"], cfg["controller"]["model"])))
-        self.reference = refmod.from_config(cfg["reference"])
-        self.estimator = make_estimator(c["estimator"], cfg)
-        self.use_accel = c["psi_form"] == "estimated_acceleration"
-        self.M = dm.riccati(c["q"])
+        self.u_max = float(u_max)
+        self.model = BenchModel(bench)
+        self.reference = reference
+        self.estimator = estimator
+        self.use_accel = params.psi_form == "estimated_acceleration"
+        self.M = dm.riccati(params.q)
         self._m = [float(v) for v in self.M[2]]  # B'M
-        tq = c["tracking_q"]
+        tq = params.tracking_q
         self.K = [float(v) for v in dm.lqr_gain(tq)] if tq is not None else None
         self.traj = None
         self._reset_signals()
@@ -171,10 +189,12 @@ class ISMC(_Base):
 
     kind = "ismc"
 
-    def __init__(self, cfg: dict):
-        super().__init__(cfg)
-        o = cfg["controller"]["observer"]
-        self.observer = SuperTwistingObserver(o["k1"], o["k2"], o["G"], o["rho"], o["discretisation"])
+    def __init__(self, params, bench=None, reference=None, estimator=None, rate_hz=None, u_max=None):
+        if bench is None:
+            params, bench, reference, estimator, rate_hz, u_max = _parts(params)
+        super().__init__(params, bench, reference, estimator, rate_hz, u_max)
+        o = params.observer
+        self.observer = SuperTwistingObserver(o.k1, o.k2, o.G, o.rho, o.discretisation)
 
     def _arm_extra(self, x0):
         self.observer.reset(x0)
@@ -189,9 +209,11 @@ class ISMSign(_Base):
 
     kind = "ism_sign"
 
-    def __init__(self, cfg: dict):
-        super().__init__(cfg)
-        self.gain = float(cfg["controller"]["sign_gain"])
+    def __init__(self, params, bench=None, reference=None, estimator=None, rate_hz=None, u_max=None):
+        if bench is None:
+            params, bench, reference, estimator, rate_hz, u_max = _parts(params)
+        super().__init__(params, bench, reference, estimator, rate_hz, u_max)
+        self.gain = float(params.sign_gain)
 
     def _arm_extra(self, x0):
         self._x3_0 = x0[2]
@@ -209,5 +231,7 @@ class ISMSign(_Base):
 KINDS = {"ismc": ISMC, "ism_sign": ISMSign}
 
 
-def build_controller(cfg: dict) -> _Base:
-    return KINDS[cfg["controller"]["kind"]](cfg)
+def build_controller(cfg) -> _Base:
+    """The configured controller, from a validated configuration (a mapping of its shape)."""
+    parts = _parts(cfg)
+    return KINDS[parts[0].kind](*parts)

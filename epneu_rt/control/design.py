@@ -184,9 +184,3 @@ def simulate_nominal(M, tf, x0, period=1e-3):
         traj.advance()
     return np.array(traj.state[:3])
 
-
-def design_summary(q, tf, x0) -> dict:
-    """The design as stored in logs and summaries."""
-    M = riccati(q)
-    return {"tf": float(tf), "q": [float(v) for v in np.diag(_weight(q))], "x0": [float(v) for v in x0],
-            "M": M.round(12).tolist(), "delta0": initial_costate(M, tf, x0).tolist()}

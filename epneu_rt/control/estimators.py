@@ -91,23 +91,24 @@ class LevantDifferentiator:
         return z0, z1, z2
 
 
-def make_estimator(kind: str, cfg: dict):
+def make_estimator(kind, params, bench, period, sensors_ideal):
     """The state estimator named by ``controller.estimator`` (``auto``: exact states when
-    the sensors provide them, else the Levant differentiator)."""
-    c = cfg["controller"]
+    the sensors provide them (``sensors_ideal``), else the Levant differentiator).
+    ``params``: :class:`~.params.ControllerParams`; ``bench``: the controller's
+    :class:`~.model.BenchParams`; ``period``: the loop's, s."""
     if kind == "auto":
-        kind = "exact" if cfg["sensors"]["ideal"] else "levant"
+        kind = "exact" if sensors_ideal else "levant"
     if kind == "exact":
         return ExactStates()
     if kind == "levant_filtering":
         from .filtering import FilteringDifferentiator  # Levant & Livne 2020, n=2, n_f=1
 
-        return FilteringDifferentiator(c["differentiator"]["L"])
+        return FilteringDifferentiator(params.differentiator_L)
     if kind == "kalman":
         from .kalman import KalmanEstimator  # model-based, uses y, p_P, p_N
 
-        return KalmanEstimator(cfg)
-    return LevantDifferentiator(c["differentiator"]["L"])
+        return KalmanEstimator.from_params(bench, params.kalman, period)
+    return LevantDifferentiator(params.differentiator_L)
 
 
 def gain_condition(k1: float, k2: float, rho: float) -> list[str]:

@@ -1,29 +1,31 @@
-"""Model-based state estimator: a Kalman filter on (y, v, F_ext) driven by the measured pressures.
+"""Model-based state estimator: a steady-state Kalman filter on (y, v, P, dP/dt, F, dF/dt)
+measuring the position y and the pneumatic force P = S (p_P - p_N).
 
 Same interface as the estimators in :mod:`epneu_rt.control.estimators`::
 
     est.reset(m)               # at arming
     y, v, a = est.step(m, dt)  # every cycle
 
-Model (the mechanical line of eq. (1), with the external force as a random walk)::
+Model (the mechanical line of eq. (1); the pneumatic force P and the external force F
+are both integrated random walks, i.e. their second derivatives are white noise)::
 
-    dy/dt = v
-    dv/dt = (S (p_P - p_N) - b_v v - F) / M
-    dF/dt = w,            E[w(t) w(s)] = q_force_rate * delta(t - s)   (N^2/s)
+    dy/dt  = v
+    dv/dt  = (P - b_v v - F) / M
+    dP/dt  = P',   dP'/dt = w_P,   E[w_P(t) w_P(s)] = q_pneumatic  * delta(t - s)   (N^2/s^3)
+    dF/dt  = F',   dF'/dt = w_F,   E[w_F(t) w_F(s)] = q_force_rate * delta(t - s)   (N^2/s^3)
 
-The pressure difference is an *input* (measured, noise ``r_pressure`` Pa standard
-deviation on each sensor, held over the sample), the position the measurement
-(``r_position`` m standard deviation; for a 1 um quantiser the honest value is
-0.29 um, a larger one makes the filter smoother and slower). The system is linear
-time-invariant in (y, v, F) with that input, so the filter uses the steady-state
-gain, computed once from the discrete algebraic Riccati equation: a step is a
-3-state predict/correct in plain floats (a few microseconds; ``bench()`` measures it).
+Both y and P are *measured*: y with ``r_position`` (m) standard deviation (for a 1 um
+quantiser the honest value is 0.29 um; a larger one makes the filter smoother and
+slower), P from the two pressure sensors with ``r_pressure`` (Pa) each, i.e.
+S sqrt(2) r_pressure on P. The system is linear time-invariant, so the filter uses the
+steady-state gain of the discrete algebraic Riccati equation (Van Loan discretisation
+of the process noise), computed once per sample period (a few are cached, for the rare
+cycles whose dt differs by more than 5 %): a step is a 6-state correct/predict in plain
+floats (a few microseconds; :func:`bench` measures it).
 
-The acceleration returned is rebuilt from the pressures,
-a = (S (p_P - p_N) - b_v v_hat - F_hat) / M: it follows the pneumatic force without
-the lag of a differentiator, and the only slow part is F_hat. ``pressure_tau``
-(s, constructor argument; 0 = raw samples) optionally low-passes the pressure
-difference used in that acceleration (not the one driving the filter).
+The acceleration returned is a = (P_hat - b_v v_hat - F_hat) / M from the filtered
+states: it follows the (filtered) pneumatic force without a differentiator's lag; F_hat
+is the slow part. ``est.force`` is F_hat.
 
 The parameters (M, b_v, S) are the controller's model (``plant`` with
 ``controller.model`` overrides), so mass/friction mismatch reaches the filter too.
@@ -36,8 +38,9 @@ import time
 import numpy as np
 from scipy.linalg import expm, solve_discrete_are
 
-from .model import controller_model_section
 from ..errors import DesignError
+from .model import BenchParams, controller_model_section
+from .params import DEFAULT_Q_PNEUMATIC, ControllerParams, KalmanParams
 
 
 def _van_loan(A, Qc, dt):
@@ -75,34 +78,35 @@ class KalmanEstimator:
 
     name = "kalman"
 
-    def __init__(self, cfg: dict | None = None, *, mass=None, friction=None, area=None, period=None,
+    def __init__(self, cfg=None, *, mass=None, friction=None, area=None, period=None,
                  q_force_rate=None, q_pneumatic=None, r_position=None, r_pressure=None):
-        if cfg is not None:
-            plant = controller_model_section(cfg["plant"], cfg["controller"]["model"])
-            k = cfg["controller"]["kalman"]
-            mass = plant["mass"] if mass is None else mass
-            friction = plant["friction"] if friction is None else friction
-            area = plant["area"] if area is None else area
-            period = 1.0 / cfg["loop"]["rate_hz"] if period is None else period
-            q_force_rate = k["q_force_rate"] if q_force_rate is None else q_force_rate
-            q_pneumatic = k.get("q_pneumatic", DEFAULT_Q_PNEUMATIC) if q_pneumatic is None else q_pneumatic
-            r_position = k["r_position"] if r_position is None else r_position
-            r_pressure = k["r_pressure"] if r_pressure is None else r_pressure
-        if q_pneumatic is None:
-            q_pneumatic = DEFAULT_Q_PNEUMATIC
-        vals = {"mass": mass, "friction": friction, "area": area, "period": period,
+        """The parameters as numbers (keywords; ``q_pneumatic`` defaults to
+        DEFAULT_Q_PNEUMATIC). :meth:`from_params` is the typed form the controller uses; a
+        whole validated configuration ``cfg`` is accepted for convenience (keywords given
+        win over it)."""
+        args = {"mass": mass, "friction": friction, "area": area, "period": period,
                 "q_force_rate": q_force_rate, "q_pneumatic": q_pneumatic, "r_position": r_position,
                 "r_pressure": r_pressure}
-        _check(vals, positive=("mass", "area", "period", "q_force_rate", "q_pneumatic", "r_position",
+        if cfg is not None:
+            args = _config_arguments(cfg) | {k: v for k, v in args.items() if v is not None}
+        if args["q_pneumatic"] is None:
+            args["q_pneumatic"] = DEFAULT_Q_PNEUMATIC
+        _check(args, positive=("mass", "area", "period", "q_force_rate", "q_pneumatic", "r_position",
                                "r_pressure"), nonneg=("friction",))
-        self.M, self.bv, self.S = float(mass), float(friction), float(area)
-        self.period = float(period)
-        self.q_f, self.q_p = float(q_force_rate), float(q_pneumatic)
-        self.r_y, self.r_p = float(r_position), float(r_pressure)
+        self.M, self.bv, self.S = float(args["mass"]), float(args["friction"]), float(args["area"])
+        self.period = float(args["period"])
+        self.q_f, self.q_p = float(args["q_force_rate"]), float(args["q_pneumatic"])
+        self.r_y, self.r_p = float(args["r_position"]), float(args["r_pressure"])
         self._cache: dict = {}
         self._use(self.period)
         self.x = [0.0] * 6
         self.force = 0.0
+
+    @classmethod
+    def from_params(cls, bench, kalman: KalmanParams, period: float) -> "KalmanEstimator":
+        """The filter for the controller's model ``bench`` (:class:`~.model.BenchParams`: M,
+        b_v, S), the noise intensities ``kalman`` and the sample period (s)."""
+        return cls(**_arguments(bench, kalman, period))
 
     def _gains(self, dt):
         key = round(dt, 9)
@@ -175,10 +179,20 @@ class KalmanEstimator:
         return y, v, (P - self.bv * v - F) / self.M
 
 
-DEFAULT_Q_PNEUMATIC = 1.0e5   # N^2/s^3; config key controller.kalman.q_pneumatic (lead to add)
+def _arguments(bench, kalman: KalmanParams, period: float) -> dict:
+    return {"mass": bench.mass, "friction": bench.friction, "area": bench.area, "period": period,
+            "q_force_rate": kalman.q_force_rate, "q_pneumatic": kalman.q_pneumatic,
+            "r_position": kalman.r_position, "r_pressure": kalman.r_pressure}
+
+
+def _config_arguments(cfg) -> dict:
+    """The constructor's numbers from a validated configuration (a mapping of its shape)."""
+    bench = BenchParams.from_config(controller_model_section(cfg["plant"], cfg["controller"]["model"]))
+    return _arguments(bench, ControllerParams.from_section(cfg["controller"]).kalman, 1.0 / cfg["loop"]["rate_hz"])
 
 
 def _check(vals, positive=(), nonneg=()):
+    """The one check of the constructor's numbers (DesignError naming the parameter)."""
     for name, v in vals.items():
         if v is None:
             raise DesignError(f"kalman estimator: {name} is required")

@@ -29,7 +29,6 @@ holds -y_ref''' ; erratum 3: Phi depends on sign u)::
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 
@@ -45,7 +44,7 @@ def _horner(c):
 
 @dataclass(frozen=True)
 class BenchParams:
-    """Table I of the paper plus the flow polynomials (see config.PLANT_DEFAULTS)."""
+    """Table I of the paper plus the flow polynomials (defaults: epneu_rt/config.py's schema)."""
 
     mass: float
     friction: float
@@ -62,14 +61,15 @@ class BenchParams:
     psi_minus: tuple
 
     @classmethod
-    def from_config(cls, section: dict) -> "BenchParams":
+    def from_config(cls, section) -> "BenchParams":
+        """From a ``plant``-shaped mapping (other keys there are ignored)."""
         kw = {k: section[k] for k in cls.__dataclass_fields__}
         for k in ("phi", "psi_plus", "psi_minus"):
             kw[k] = tuple(float(x) for x in kw[k])
         return cls(**kw)
 
 
-def controller_model_section(plant: dict, overrides: dict) -> dict:
+def controller_model_section(plant, overrides) -> dict:
     """The plant parameters the controller's model uses: ``plant`` with ``controller.model``'s
     overrides (a controller may be given another mass, friction or flow polynomials, for
     mismatch studies)."""
@@ -214,9 +214,3 @@ def solve_input(psi, phi_pos, phi_neg, ubar):
             return u
     return 0.0
 
-
-def finite(*xs) -> bool:
-    for x in xs:
-        if not math.isfinite(x):
-            return False
-    return True

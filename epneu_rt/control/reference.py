@@ -63,6 +63,7 @@ class SmoothStep:
 KINDS = {"sine": Sine, "constant": Constant, "smooth_step": SmoothStep}
 
 
-def from_config(section: dict):
+def from_config(section):
+    """The reference a ``reference`` section (a mapping with ``kind``) describes."""
     kw = {k: v for k, v in section.items() if k != "kind"}
     return KINDS[section["kind"]](**kw)

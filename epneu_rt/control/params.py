@@ -1,0 +1,69 @@
+"""Typed parameters of the control layer's constructors.
+
+python-control style: a constructor takes the parameters it needs, not the whole
+configuration. These are plain frozen dataclasses; ``from_section`` reads the matching
+section of a validated configuration (any mapping of its shape: the plain dicts or the
+typed ``Config`` of :mod:`epneu_rt.config`, which this layer does not import).
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Optional
+
+# N^2/s^3: controller.kalman.q_pneumatic's default, for KalmanEstimator built without it
+DEFAULT_Q_PNEUMATIC = 1.0e5
+
+
+@dataclass(frozen=True)
+class ObserverParams:
+    """``controller.observer``: the super-twisting disturbance observer, eqs. (8)-(13)."""
+
+    k1: float
+    k2: float
+    G: tuple = (0.0, 0.0, 1.0)
+    rho: Optional[float] = None
+    discretisation: str = "implicit"
+
+    @classmethod
+    def from_section(cls, o: Mapping) -> "ObserverParams":
+        return cls(o["k1"], o["k2"], tuple(o["G"]), o["rho"], o["discretisation"])
+
+
+@dataclass(frozen=True)
+class KalmanParams:
+    """``controller.kalman``: noise intensities of :class:`~epneu_rt.control.kalman.KalmanEstimator`."""
+
+    q_force_rate: float
+    r_position: float
+    r_pressure: float
+    q_pneumatic: float = DEFAULT_Q_PNEUMATIC
+
+    @classmethod
+    def from_section(cls, k: Mapping) -> "KalmanParams":
+        return cls(k["q_force_rate"], k["r_position"], k["r_pressure"],
+                   k.get("q_pneumatic", DEFAULT_Q_PNEUMATIC))
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """``controller`` (but ``controller.model``, which is bench parameters: ``BenchParams``)."""
+
+    kind: str
+    tf: float
+    q: tuple
+    tracking_q: Optional[tuple]
+    psi_form: str
+    estimator: str
+    differentiator_L: float
+    kalman: KalmanParams
+    observer: ObserverParams
+    sign_gain: float
+
+    @classmethod
+    def from_section(cls, c: Mapping) -> "ControllerParams":
+        tq = c["tracking_q"]
+        return cls(kind=c["kind"], tf=c["tf"], q=tuple(c["q"]), tracking_q=tuple(tq) if tq is not None else None,
+                   psi_form=c["psi_form"], estimator=c["estimator"], differentiator_L=c["differentiator"]["L"],
+                   kalman=KalmanParams.from_section(c["kalman"]), observer=ObserverParams.from_section(c["observer"]),
+                   sign_gain=c["sign_gain"])
