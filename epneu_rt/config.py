@@ -123,8 +123,7 @@ def _check(problems: list[tuple[str, str]]) -> None:
 class _Section(BaseModel):
     """A frozen, typed section that is also a read-only mapping of its keys."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False,
-                              validate_default=False, revalidate_instances="never")
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
     # --- read-only Mapping protocol ---------------------------------------------------
     def _keys(self) -> list[str]:
@@ -817,8 +816,7 @@ def _problems(exc: ValidationError, data: Any) -> list[tuple[str, str]]:
     for err in exc.errors():
         loc, typ, inp, ctx = err["loc"], err["type"], err.get("input"), err.get("ctx") or {}
         key, parent, pdata = _walk(loc, data)
-        kind = pdata.get("kind") if isinstance(pdata, dict) and parent is not None \
-            and "kind" in parent.model_fields and parent is not ControllerSection else None
+        kind = pdata.get("kind") if isinstance(pdata, dict) and _is_kinded(parent) else None
         cause = ctx.get("error")
         if isinstance(cause, _Problems):
             for sub, problem in cause.problems:
@@ -874,24 +872,27 @@ def _problems(exc: ValidationError, data: Any) -> list[tuple[str, str]]:
     return out
 
 
+def _is_kinded(model) -> bool:
+    """A member of a tagged union: its ``kind`` is one literal (``controller.kind`` is a choice)."""
+    field = model.model_fields.get("kind") if model is not None else None
+    return field is not None and len(typing.get_args(field.annotation)) == 1
+
+
 def _vec_len(parent, key: str):
+    """The fixed length of the list field ``key`` of ``parent`` (a :func:`Vec`), else None."""
     field = parent.model_fields.get(key.rsplit(".", 1)[-1]) if parent is not None else None
     if field is None:
         return None
-    ann = field.annotation
     metas = list(field.metadata)
-    ann = _strip(ann)
-    if typing.get_origin(ann) in (Union, types.UnionType):   # Optional[Vec]
-        inner = next((a for a in typing.get_args(ann) if a is not type(None)), None)
-        if typing.get_origin(inner) is Annotated:
-            metas += list(typing.get_args(inner)[1:])
+    ann = _strip(field.annotation)
+    if typing.get_origin(ann) in (Union, types.UnionType):   # Optional[Vec(n)]
+        for a in typing.get_args(ann):
+            if typing.get_origin(a) is Annotated:
+                metas += typing.get_args(a)[1:]
     for m in metas:
-        for attr in ("min_length",):
-            v = getattr(m, attr, None)
-            if v is None and hasattr(m, "metadata"):
-                v = next((getattr(x, attr) for x in m.metadata if getattr(x, attr, None) is not None), None)
-            if v is not None:
-                return v
+        for c in [m, *getattr(m, "metadata", ())]:
+            if getattr(c, "min_length", None) is not None:
+                return c.min_length
     return None
 
 

@@ -181,3 +181,20 @@ def test_replace_builds_a_new_validated_config():
         assert new.get("_base_dir") == cfg.get("_base_dir")
         with pytest.raises(ConfigError, match="record.queue_size"):
             config.replace(cfg, {"record": {"queue_size": 1}})
+
+
+def _compiled():
+    from epneu_rt import _build
+
+    return _build.compiled()
+
+
+@pytest.mark.xfail(_compiled(), reason="compiled hot path: SensorModel(section: dict), Supervisor(cfg: dict) and "
+                   "Disturbance(terms: list[dict]) accept exact dicts/lists only (Cython annotation typing)",
+                   raises=TypeError)
+def test_typed_config_drives_the_simulation_like_the_plain_one():
+    from epneu_rt.simulate import simulate
+
+    plain, typed = config.build(), config.build(typed=True)
+    a, b = simulate(plain, duration=0.3), simulate(typed, duration=0.3)
+    assert a.data.tobytes() == b.data.tobytes()

@@ -53,6 +53,15 @@ CASES = [
     ({"set": "controller.tf"}, "controller.tf"),                                  # --set without =
     ({"set": "controller.tf=[1"}, "controller.tf"),                               # --set bad YAML
     ({"set": "controller..tf=1"}, "controller..tf"),
+    ({"file": ""}, "--config"),                                                   # empty file
+    ({"file": "# only a comment\n"}, "--config"),
+    ({"file": "controller:\n  tf: 2\n  tf: 3\n"}, "controller.tf"),             # duplicate key
+    ({"file": "plant:\n  mass: .inf\n"}, "plant.mass"),
+    ({"file": "plant:\n  valve: {flow_scale: 0}\n"}, "plant.valve.flow_scale"),
+    ({"file": "plant:\n  start: midway\n"}, "plant.start"),
+    ({"file": "sim:\n  delay_cycles: {measurement: 1.5}\n"}, "sim.delay_cycles.measurement"),
+    ({"file": "disturbance:\n  - {kind: sine, amplitude: 1, omega: 1}\n  - {kind: gust}\n"}, "disturbance[1].kind"),
+    ({"set": "sensors.position_offset=.nan"}, "sensors.position_offset"),
 ]
 
 
@@ -100,3 +109,26 @@ def test_arming_refused_when_infeasible(tmp_path):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "refusing to arm" in lines[0] and "would be feasible" in lines[0]
+
+
+def test_every_problem_is_reported_first_line_names_the_first(tmp_path):
+    f = tmp_path / "bad.yaml"
+    f.write_text("controller:\n  tf: 0\n  observer: {k1: -1}\nsim:\n  faults: [{kind: nan}]\n")
+    r = epneu_run("--config", str(f), "--no-record")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert lines == ["epneu-run: config error: controller.tf: must be > 0, got 0",
+                     "config error: controller.observer.k1: must be >= 0, got -1",
+                     "config error: sim.faults[0].start: required for kind 'nan'"]
+
+
+def test_print_config_has_every_key_with_its_default():
+    from epneu_rt import config
+
+    r = epneu_run("--print-config")
+    assert r.returncode == 0
+    data = config.yaml_load(r.stdout)
+    assert data == {k: v for k, v in config.build().items() if k != "_base_dir"}
+    assert data["plant"]["valve"] == {"bandwidth_hz": 0.0, "damping": 0.7, "dead_zone": 0.0, "offset": 0.0,
+                                      "flow_scale": 1.0}
+    assert data["sim"]["delay_cycles"] == {"command": 0, "measurement": 0}
