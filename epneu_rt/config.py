@@ -1,4 +1,4 @@
-"""Configuration: defaults -> YAML file -> ``--set`` overrides -> validation -> frozen typed objects.
+"""Configuration: defaults -> YAML file -> ``--set`` overrides -> validation -> a checked config.
 
 One schema (pydantic v2 models below) holds every key: its default, its bounds, its
 choices, which keys may be null, and the checks that involve several keys. A file only
