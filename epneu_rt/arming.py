@@ -14,7 +14,6 @@ the reference settles into a repeating or constant motion, up to one period of i
 """
 from __future__ import annotations
 
-import copy
 import math
 
 import numpy as np

@@ -262,7 +262,7 @@ def _start_recorder(cfg, design, pred):
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     queue = r["queue_size"]
     meta = {
-        "config": {k: v for k, v in cfg.items() if not k.startswith("_")},
+        "config": config_mod.as_dict(cfg),
         "config_yaml": {"yaml": config_mod.dump(cfg)},
         "design": design,
         "arming": pred,
