@@ -16,14 +16,16 @@ import numpy as np
 
 from .config import controller_plant
 from .errors import ArmingError, DesignError
+from .sim.effects import idealised
 from .simulate import COLUMNS, simulate
 
 TF_SCAN = (0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 7.5, 10.0)
 
 
 def _prediction_cfg(cfg: dict, tf: float) -> dict:
-    c = copy.deepcopy(cfg)
-    c["plant"] = controller_plant(cfg)
+    # the controller's model, not the bench twin: no friction, ideal valve, no delay or offsets
+    c = idealised(copy.deepcopy(cfg))
+    c["plant"] = idealised({**c, "plant": controller_plant(cfg)})["plant"]
     c["disturbance"] = []
     c["sensors"] = dict(c["sensors"], ideal=True)
     c["controller"] = dict(c["controller"], tf=tf, estimator="exact")

@@ -54,6 +54,16 @@ PLANT_DEFAULTS = {
     "psi_minus": [c * _SCALE for c in _PSI_MINUS_S],
 }
 
+# the bench twin's effects (epneu_rt/sim/effects.py, docs/bench_twin.md): simulated world only,
+# not the controller's model; every value here is "off" (the idealised plant)
+TWIN_PLANT_DEFAULTS = {
+    "coulomb_friction": 0.0,     # N
+    "static_friction": 0.0,      # N, breakaway (Stribeck peak); <= coulomb_friction: none
+    "stribeck_velocity": 0.01,   # m/s
+    "valve": {"bandwidth_hz": 0.0, "damping": 0.7, "dead_zone": 0.0, "offset": 0.0, "flow_scale": 1.0},
+    "start": "unbalanced",       # unbalanced | equilibrium
+}
+
 DEFAULTS: dict[str, Any] = {
     "hal": {"backend": "sim"},
     "loop": {
@@ -96,10 +106,12 @@ DEFAULTS: dict[str, Any] = {
         "position_resolution": 1.0e-6,  # m
         "pressure_noise": 300.0,        # Pa, standard deviation
         "seed": 0,
+        "position_offset": 0.0,         # m, added to the reading (bench twin)
+        "pressure_offset": 0.0,         # Pa, added to both readings (bench twin)
     },
     "limits": {"u_max": 10.0},
-    "plant": copy.deepcopy(PLANT_DEFAULTS),
-    "sim": {"substeps": 4, "faults": []},
+    "plant": {**copy.deepcopy(PLANT_DEFAULTS), **copy.deepcopy(TWIN_PLANT_DEFAULTS)},
+    "sim": {"substeps": 4, "faults": [], "delay_cycles": {"command": 0, "measurement": 0}},
     "record": {
         "path": "runs/run.mcap",
         "enabled": True,
@@ -324,10 +336,15 @@ SPEC: dict[str, Any] = {
     "reference": REFERENCE_SPEC,
     "disturbance": DISTURBANCE_SPEC,
     "sensors": {"ideal": Bool(), "position_resolution": Num(lo=0.0), "pressure_noise": Num(lo=0.0),
-                "seed": Num(lo=0, integer=True)},
+                "seed": Num(lo=0, integer=True), "position_offset": Num(), "pressure_offset": Num()},
     "limits": {"u_max": Num(**_POS, hi=10.0)},
-    "plant": PLANT_SPEC,
-    "sim": {"substeps": Num(lo=1, hi=1000, integer=True), "faults": FAULT_SPEC},
+    "plant": {**PLANT_SPEC,
+              "coulomb_friction": Num(lo=0.0), "static_friction": Num(lo=0.0), "stribeck_velocity": Num(**_POS),
+              "valve": {"bandwidth_hz": Num(lo=0.0), "damping": Num(**_POS), "dead_zone": Num(lo=0.0),
+                        "offset": Num(), "flow_scale": Num(**_POS)},
+              "start": Choice("unbalanced", "equilibrium")},
+    "sim": {"substeps": Num(lo=1, hi=1000, integer=True), "faults": FAULT_SPEC,
+            "delay_cycles": {"command": Num(lo=0, integer=True), "measurement": Num(lo=0, integer=True)}},
     "record": {"path": Str(), "enabled": Bool(), "queue_size": Num(lo=16, integer=True),
                "chunk_size": Num(lo=1024, integer=True), "rotate_mb": Num(lo=0.0), "rotate_s": Num(lo=0.0),
                "writer_priority": Num(lo=0, hi=98, integer=True)},

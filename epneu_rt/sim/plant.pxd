@@ -35,3 +35,40 @@ cdef class Plant:
     cpdef advance(self, double duration, double u)
 
     cpdef double force_now(self)
+
+
+cdef class TwinPlant(Plant):
+    cdef public double Fc, Fs, dFs, vs, wn, wn2, zw2, dead, u_off, kflow
+    cdef public bint friction_on, equilibrium_start, stuck
+    cdef public double direction, x_s, x_sd, c_last, _sgn, t_break, t_stop
+    cdef public long events
+    cdef public double V0, S, krT, SrT, bv, M
+    cdef public double a0, a1, a2, a3, a4, a5, b0, b1, b2, b3, b4, b5, c0, c1, c2, c3, c4, c5
+    cdef public double _dy, _dv, _dP, _dN, _dxs, _dxsd
+    cdef public double _ey, _ev, _eP, _eN, _ex, _exd, _eF
+
+    @cython.locals(D=double, s=double, blocked=bint)
+    cpdef _stick_or_slip(self, double F)
+    cpdef double drive_force(self, double F)
+    @cython.locals(r=double)
+    cpdef double friction_force(self, double v)
+    cpdef double force_now(self)
+    @cython.locals(x=double, ue=double, dz=double, psP=double, psN=double, V0=double, S=double, SrT=double,
+                   Ff=double, r=double)
+    cdef void _deriv(self, double y, double v, double P, double N, double xs, double xsd, double F, double c)
+    @cython.locals(dist=Disturbance, t=double, hh=double, h6=double, F0=double, Fm=double, F1=double,
+                   y=double, v=double, P=double, N=double, xs=double, xsd=double,
+                   k1y=double, k1v=double, k1P=double, k1N=double, k1x=double, k1xd=double,
+                   k2y=double, k2v=double, k2P=double, k2N=double, k2x=double, k2xd=double,
+                   k3y=double, k3v=double, k3P=double, k3N=double, k3x=double, k3xd=double)
+    cdef void _rk4(self, double tau, double c)
+    cdef double _event(self, double tau, double c, int kind)
+    @cython.locals(a=double, fa=double, b=double, fb=double, x=double, x_prev=double, fx=double)
+    cdef double _locate(self, double tau, double c, int kind, double f0, double f1)
+    @cython.locals(p_lo=double, p_hi=double)
+    cdef void _commit(self, double tau)
+    @cython.locals(rem=double, events=int, theta=double, D1=double, s=double, blocked=bint, g0=double,
+                   d=double, f0=double)
+    cdef void _substep(self, double h, double c)
+    @cython.locals(n=int, h=double, c=double)
+    cpdef advance(self, double duration, double u)

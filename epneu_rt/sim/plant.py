@@ -21,9 +21,9 @@ import cython
 
 
 if cython.compiled:  # C's libm, the same functions Python's math module calls
-    from cython.cimports.libc.math import cos as _cos, log as _log, sin as _sin, sqrt as _sqrt
+    from cython.cimports.libc.math import cos as _cos, exp as _exp, log as _log, sin as _sin, sqrt as _sqrt
 else:
-    from math import cos as _cos, log as _log, sin as _sin, sqrt as _sqrt
+    from math import cos as _cos, exp as _exp, log as _log, sin as _sin, sqrt as _sqrt
 
 from ..control.model import BenchModel, BenchParams
 
@@ -212,3 +212,378 @@ class Plant:
         """F_ext at the plant's time (cached from the last sub-step when it ended there)."""
         t = self.t
         return self._F_val if t == self._F_t else self.disturbance.force(t)
+
+
+_MAX_EVENTS = 8       # stick/slip switches located within one sub-step, at most
+_ROOT_ITER = 60       # Illinois iterations per located event, at most
+
+
+class TwinPlant(Plant):
+    """Eq. (1) with the bench's non-idealities (the "bench twin"; docs/bench_twin.md).
+
+    ``fx``: a :class:`epneu_rt.sim.effects.PlantEffects` (read once here). On top of
+    :class:`Plant`:
+
+    * valve: the command plus the null offset drives a second-order spool
+      (``bandwidth_hz`` > 0, ``damping``; state ``x_s`` in V, rate ``x_sd``), whose
+      position passes a symmetric dead band (``dead_zone``, V) and is scaled by
+      ``flow_scale`` into the ``psi * u`` term; psi(+) or psi(-) is chosen at each RK stage
+      by the sign of that effective opening.
+    * friction: Coulomb ``coulomb_friction`` with a Stribeck peak ``static_friction`` at
+      v = 0 (Gaussian decay over ``stribeck_velocity``), on top of eq. (1)'s viscous b_v,
+      integrated as a stick/slip state machine, not as sign(v) inside RK4. While slipping
+      the direction is fixed over a step; a step whose end velocity has crossed zero is cut
+      at the crossing (Illinois regula falsi on the RK4 step length), where the carriage
+      sticks if |S (p_P - p_N) - F_ext| <= static friction, else reverses. While stuck
+      v = 0 and y is fixed while the pressures and the spool evolve; a step whose end drive
+      force exceeds the breakaway force is cut where it reaches it (same root finder) and
+      continued slipping. At an end stop the carriage is held (stuck) until the drive force
+      pulls it away.
+    * start ``equilibrium``: at rest with S (p_P - p_N) = F_ext(0) and zero net mass flow at
+      command 0 (:meth:`equilibrium_pressures`).
+
+    Each RK4 stage evaluates F_ext at its own time, as :class:`Plant` does.
+    """
+
+    def __init__(self, params: BenchParams, disturbance: Disturbance, substeps: int, fx):
+        self.Fc = float(fx.coulomb_friction)
+        self.Fs = max(float(fx.static_friction), self.Fc)     # breakaway: the Stribeck peak
+        self.dFs = self.Fs - self.Fc
+        self.vs = float(fx.stribeck_velocity)
+        self.friction_on = self.Fs > 0.0
+        self.wn = 2.0 * math.pi * float(fx.valve_bandwidth_hz)
+        self.wn2 = self.wn * self.wn
+        self.zw2 = 2.0 * float(fx.valve_damping) * self.wn
+        self.dead = float(fx.valve_dead_zone)
+        self.u_off = float(fx.valve_offset)
+        self.kflow = float(fx.flow_scale)
+        self.equilibrium_start = fx.start == "equilibrium"
+        m = BenchModel(params)
+        self.V0, self.S, self.krT, self.SrT, self.bv, self.M = m.V0, m.S, m.krT, m.S_over_rT, m.bv, m.M
+        p = params
+        (self.a0, self.a1, self.a2, self.a3, self.a4, self.a5) = map(float, p.phi)
+        (self.b0, self.b1, self.b2, self.b3, self.b4, self.b5) = map(float, p.psi_plus)
+        (self.c0, self.c1, self.c2, self.c3, self.c4, self.c5) = map(float, p.psi_minus)
+        self.stuck = False
+        self.direction = 0.0
+        self.x_s = self.x_sd = 0.0
+        self.c_last = 0.0
+        self.events = 0
+        self._sgn = 0.0
+        self.t_break = self.t_stop = _NAN     # times of the last breakaway, the last stop
+        Plant.__init__(self, params, disturbance, substeps)
+
+    # --- state -------------------------------------------------------------------------
+    def reset(self, y: float = 0.0, v: float = 0.0, p_P: float | None = None, p_N: float | None = None) -> None:
+        if self.equilibrium_start and p_P is None and p_N is None:
+            p_P, p_N = self.equilibrium_pressures(y)
+        Plant.reset(self, y, v, p_P, p_N)
+        self.c_last = self.u_off          # command 0: the spool rests at the null offset
+        self.x_s = self.u_off
+        self.x_sd = 0.0
+        self.events = 0
+        self.t_break = self.t_stop = _NAN
+        self.stuck = False
+        self.direction = 0.0
+        if self.friction_on:
+            if self.v != 0.0:
+                self.direction = 1.0 if self.v > 0.0 else -1.0
+            else:
+                self._stick_or_slip(self.disturbance.force(self.t))
+
+    def equilibrium_pressures(self, y: float = 0.0) -> tuple:
+        """(p_P, p_N) at rest at ``y`` under F_ext(0).
+
+        S (p_P - p_N) = F_ext(0) (eq. (1)'s sign: M dv/dt = S (p_P - p_N) - b_v v - F_ext),
+        and zero net mass flow into the two chambers at command 0,
+        phi(p_P) + psi u0 + phi(p_N) - psi u0 = 0 (u0: the valve's opening at command 0,
+        from the null offset), solved for the mean pressure by bisection. phi has a single
+        root (5.02 bar), so both chambers cannot be stationary under a load; with no root
+        of the net flow within the pressure bounds the mean is that u = 0 pressure.
+        """
+        d = 0.5 * self.disturbance.force(0.0) / self.S
+        p_eq = self.model.equilibrium_pressure()
+        u0 = self._opening(self.u_off)
+        lo, hi = self.p_exhaust + abs(d), self.p_supply - abs(d)
+        if (d == 0.0 and u0 == 0.0) or lo >= hi:
+            pm = p_eq
+        else:
+            flo, fhi = self._net_flow(lo, d, u0), self._net_flow(hi, d, u0)
+            if flo * fhi > 0.0:
+                pm = p_eq
+            else:
+                for _ in range(200):
+                    mid = 0.5 * (lo + hi)
+                    fm = self._net_flow(mid, d, u0)
+                    if fm == 0.0 or hi - lo < 1e-9:
+                        break
+                    if (fm > 0.0) == (flo > 0.0):
+                        lo, flo = mid, fm
+                    else:
+                        hi = mid
+                pm = 0.5 * (lo + hi)
+        pP = min(max(pm + d, self.p_exhaust), self.p_supply)
+        pN = min(max(pm - d, self.p_exhaust), self.p_supply)
+        return pP, pN
+
+    def _net_flow(self, pm, d, ue):
+        """Mass flow into P plus into N (kg/s) at rest, pressures pm +- d, opening ue."""
+        P, N = pm + d, pm - d
+        phP = ((((self.a0 * P + self.a1) * P + self.a2) * P + self.a3) * P + self.a4) * P + self.a5
+        phN = ((((self.a0 * N + self.a1) * N + self.a2) * N + self.a3) * N + self.a4) * N + self.a5
+        if ue >= 0.0:
+            psP = ((((self.b0 * P + self.b1) * P + self.b2) * P + self.b3) * P + self.b4) * P + self.b5
+            psN = ((((self.c0 * N + self.c1) * N + self.c2) * N + self.c3) * N + self.c4) * N + self.c5
+        else:
+            psP = ((((self.c0 * P + self.c1) * P + self.c2) * P + self.c3) * P + self.c4) * P + self.c5
+            psN = ((((self.b0 * N + self.b1) * N + self.b2) * N + self.b3) * N + self.b4) * N + self.b5
+        return phP + psP * ue + phN - psN * ue
+
+    def _opening(self, x):
+        """Effective valve opening (V on the polynomials' scale) at spool position x (V)."""
+        dz = self.dead
+        if x > dz:
+            return (x - dz) * self.kflow
+        if x < -dz:
+            return (x + dz) * self.kflow
+        return 0.0
+
+    def drive_force(self, F):
+        """S (p_P - p_N) - F_ext: the net force on the carriage at rest, before friction."""
+        return self.S * (self.p_P - self.p_N) - F
+
+    def _stick_or_slip(self, F):
+        """At v = 0: stick if the drive force is within the breakaway force (or pushes into
+        the end stop the carriage rests on), else slip in its direction."""
+        D = self.S * (self.p_P - self.p_N) - F
+        s = 1.0 if D > 0.0 else -1.0
+        blocked = (self.y >= self.stroke and s > 0.0) or (self.y <= -self.stroke and s < 0.0)
+        if s * D <= self.Fs or blocked:
+            self.stuck = True
+            self.direction = 0.0
+            self.v = 0.0
+        else:
+            self.stuck = False
+            self.direction = s
+
+    def friction_force(self, v):
+        """Coulomb + Stribeck friction (N) while slipping in the current direction; 0 stuck."""
+        if not self.friction_on or self.stuck:
+            return 0.0
+        r = v / self.vs
+        return self.direction * (self.Fc + self.dFs * _exp(-(r * r)))
+
+    def acceleration(self) -> float:
+        if self.stuck:
+            return 0.0
+        F = self.force_now()
+        return (self.S * (self.p_P - self.p_N) - self.bv * self.v - F - self.friction_force(self.v)) / self.M
+
+    def force_now(self):
+        return self.disturbance.force(self.t)
+
+    # --- integration -------------------------------------------------------------------
+    def _deriv(self, y, v, P, N, xs, xsd, F, c):
+        """Eq. (1) with valve and friction at one RK stage; the result in self._d*."""
+        if self.wn > 0.0:
+            x = xs
+            self._dxs = xsd
+            self._dxsd = self.wn2 * (c - xs) - self.zw2 * xsd
+        else:
+            x = c
+            self._dxs = 0.0
+            self._dxsd = 0.0
+        dz = self.dead
+        if x > dz:
+            ue = (x - dz) * self.kflow
+        elif x < -dz:
+            ue = (x + dz) * self.kflow
+        else:
+            ue = 0.0
+        if ue >= 0.0:
+            psP = ((((self.b0 * P + self.b1) * P + self.b2) * P + self.b3) * P + self.b4) * P + self.b5
+            psN = ((((self.c0 * N + self.c1) * N + self.c2) * N + self.c3) * N + self.c4) * N + self.c5
+        else:
+            psP = ((((self.c0 * P + self.c1) * P + self.c2) * P + self.c3) * P + self.c4) * P + self.c5
+            psN = ((((self.b0 * N + self.b1) * N + self.b2) * N + self.b3) * N + self.b4) * N + self.b5
+        V0 = self.V0
+        S = self.S
+        SrT = self.SrT
+        self._dP = self.krT / (V0 + S * y) * (((((self.a0 * P + self.a1) * P + self.a2) * P + self.a3) * P
+                                               + self.a4) * P + self.a5 + psP * ue - SrT * P * v)
+        self._dN = self.krT / (V0 - S * y) * (((((self.a0 * N + self.a1) * N + self.a2) * N + self.a3) * N
+                                               + self.a4) * N + self.a5 - psN * ue + SrT * N * v)
+        if self.stuck:
+            self._dy = 0.0
+            self._dv = 0.0
+        else:
+            Ff = 0.0
+            if self.friction_on:
+                r = v / self.vs
+                Ff = self.direction * (self.Fc + self.dFs * _exp(-(r * r)))
+            self._dy = v
+            self._dv = (S * (P - N) - self.bv * v - F - Ff) / self.M
+
+    def _rk4(self, tau, c):
+        """One RK4 step of length ``tau`` from the current state in the current mode; the end
+        state in self._e* (the state itself is not changed)."""
+        dist = self.disturbance
+        t = self.t
+        hh = 0.5 * tau
+        h6 = tau / 6.0
+        F0 = dist.force(t)
+        Fm = dist.force(t + hh)
+        F1 = dist.force(t + tau)
+        y = self.y
+        v = self.v
+        P = self.p_P
+        N = self.p_N
+        xs = self.x_s
+        xsd = self.x_sd
+        self._deriv(y, v, P, N, xs, xsd, F0, c)
+        k1y, k1v, k1P, k1N, k1x, k1xd = self._dy, self._dv, self._dP, self._dN, self._dxs, self._dxsd
+        self._deriv(y + hh * k1y, v + hh * k1v, P + hh * k1P, N + hh * k1N, xs + hh * k1x, xsd + hh * k1xd, Fm, c)
+        k2y, k2v, k2P, k2N, k2x, k2xd = self._dy, self._dv, self._dP, self._dN, self._dxs, self._dxsd
+        self._deriv(y + hh * k2y, v + hh * k2v, P + hh * k2P, N + hh * k2N, xs + hh * k2x, xsd + hh * k2xd, Fm, c)
+        k3y, k3v, k3P, k3N, k3x, k3xd = self._dy, self._dv, self._dP, self._dN, self._dxs, self._dxsd
+        self._deriv(y + tau * k3y, v + tau * k3v, P + tau * k3P, N + tau * k3N, xs + tau * k3x,
+                    xsd + tau * k3xd, F1, c)
+        self._ey = y + h6 * (k1y + 2.0 * (k2y + k3y) + self._dy)
+        self._ev = v + h6 * (k1v + 2.0 * (k2v + k3v) + self._dv)
+        self._eP = P + h6 * (k1P + 2.0 * (k2P + k3P) + self._dP)
+        self._eN = N + h6 * (k1N + 2.0 * (k2N + k3N) + self._dN)
+        self._ex = xs + h6 * (k1x + 2.0 * (k2x + k3x) + self._dxs)
+        self._exd = xsd + h6 * (k1xd + 2.0 * (k2xd + k3xd) + self._dxsd)
+        self._eF = F1
+
+    def _event(self, tau, c, kind):
+        """The event function at the end of a step of length tau: kind 0, direction * v
+        (slipping; zero where it stops); kind 1, sgn * drive force - static friction (stuck;
+        zero at breakaway)."""
+        self._rk4(tau, c)
+        if kind == 0:
+            return self.direction * self._ev
+        return self._sgn * (self.S * (self._eP - self._eN) - self._eF) - self.Fs
+
+    def _locate(self, tau, c, kind, f0, f1):
+        """theta in (0, 1] where the event function changes sign (Illinois regula falsi on the
+        step length, to |delta theta| <= 1e-12); leaves the step theta * tau in self._e*."""
+        a = 0.0
+        fa = f0
+        b = 1.0
+        fb = f1
+        x = 1.0
+        x_prev = 2.0
+        for _ in range(_ROOT_ITER):
+            x = b - fb * (b - a) / (fb - fa)
+            if not (0.0 < x <= 1.0):
+                x = 0.5 * (a + b)
+            fx = self._event(x * tau, c, kind)
+            if fx == 0.0 or abs(x - x_prev) <= 1e-12:
+                return x
+            x_prev = x
+            if (fx > 0.0) != (fb > 0.0):
+                a = b
+                fa = fb
+            else:
+                fa = 0.5 * fa
+            b = x
+            fb = fx
+        return x
+
+    def _commit(self, tau):
+        """Take the step in self._e* (length tau); end stops and pressure bounds."""
+        self.y = self._ey
+        self.v = self._ev
+        self.p_P = self._eP
+        self.p_N = self._eN
+        self.x_s = self._ex
+        self.x_sd = self._exd
+        self.t = self.t + tau
+        if self.y > self.stroke:
+            self.y = self.stroke
+            self.at_stop = True
+            if self.friction_on:
+                self.v = 0.0
+                self._stick_or_slip(self._eF)
+            elif self.v > 0.0:
+                self.v = 0.0
+        elif self.y < -self.stroke:
+            self.y = -self.stroke
+            self.at_stop = True
+            if self.friction_on:
+                self.v = 0.0
+                self._stick_or_slip(self._eF)
+            elif self.v < 0.0:
+                self.v = 0.0
+        p_lo = self.p_exhaust
+        p_hi = self.p_supply
+        if self.p_P > p_hi:
+            self.p_P = p_hi
+        elif self.p_P < p_lo:
+            self.p_P = p_lo
+        if self.p_N > p_hi:
+            self.p_N = p_hi
+        elif self.p_N < p_lo:
+            self.p_N = p_lo
+
+    def _substep(self, h, c):
+        """One sub-step of length h, cut at each stick/slip event (at most _MAX_EVENTS)."""
+        rem = h
+        events = 0
+        while rem > 0.0:
+            self._rk4(rem, c)
+            if not self.friction_on or events >= _MAX_EVENTS:
+                self._commit(rem)
+                return
+            theta = 0.0
+            if self.stuck:
+                D1 = self.S * (self._eP - self._eN) - self._eF
+                s = 1.0 if D1 > 0.0 else -1.0
+                blocked = (self.y >= self.stroke and s > 0.0) or (self.y <= -self.stroke and s < 0.0)
+                if s * D1 <= self.Fs or blocked:
+                    self._commit(rem)
+                    return
+                # breakaway within the step: cut it where the drive force reaches the static friction
+                self._sgn = s
+                g0 = s * self.drive_force(self.disturbance.force(self.t)) - self.Fs
+                if g0 < 0.0:
+                    theta = self._locate(rem, c, 1, g0, s * D1 - self.Fs)
+                    self._commit(theta * rem)
+                self.t_break = self.t
+                self.stuck = False
+                self.direction = s
+                self.v = 0.0
+            else:
+                d = self.direction
+                if d * self._ev > 0.0:          # still moving the same way: no event
+                    self._commit(rem)
+                    return
+                f0 = d * self.v
+                if f0 <= 0.0:
+                    # it broke away at the start of this piece but the drive fell back below
+                    # the friction before it moved: stuck again
+                    self.stuck = True
+                    self.direction = 0.0
+                    self.v = 0.0
+                else:
+                    # the velocity reaches zero within the step: cut it there; stick or reverse
+                    theta = self._locate(rem, c, 0, f0, d * self._ev)
+                    self._commit(theta * rem)
+                    self.t_stop = self.t
+                    self.v = 0.0
+                    self._stick_or_slip(self._eF)
+            events += 1
+            self.events += 1
+            rem = rem - theta * rem
+
+    def advance(self, duration, u):
+        """Integrate over ``duration`` s, the command u held (ZOH) at the valve's input."""
+        if duration <= 0.0:
+            return
+        n = self.substeps
+        h = duration / n
+        c = u + self.u_off
+        self.c_last = c
+        for _ in range(n):
+            self._substep(h, c)

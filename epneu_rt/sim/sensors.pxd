@@ -8,6 +8,11 @@ cdef class SensorModel:
     cdef public bint ideal
     cdef public double res, noise
     cdef public object rng, _random
+    cdef public double y_off, p_off
+    cdef public bint offsets
 
-    @cython.locals(y=double, yq=double, res=double, s=double, x2pi=double, g2rad=double, pP=double, pN=double)
     cpdef Measurement sample(self, Plant plant, seq)
+    @cython.locals(y=double, res=double)
+    cpdef Measurement _offset(self, Measurement m)
+    @cython.locals(y=double, yq=double, res=double, s=double, x2pi=double, g2rad=double, pP=double, pN=double)
+    cpdef Measurement _sample(self, Plant plant, seq)

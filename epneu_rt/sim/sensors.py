@@ -24,6 +24,10 @@ class SensorModel:
     bench's sensors: position quantised to ``position_resolution`` (m),
     pressures with Gaussian noise of ``pressure_noise`` Pa standard deviation
     (seeded), no velocity or acceleration.
+
+    Calibration offsets (the bench twin): ``position_offset`` (m) is added to the
+    position reading (before quantisation), ``pressure_offset`` (Pa) to both pressure
+    readings, ideal or not; 0 (the default) leaves the readings untouched.
     """
 
     def __init__(self, section: dict):
@@ -32,8 +36,28 @@ class SensorModel:
         self.noise = float(section["pressure_noise"])
         self.rng = random.Random(section["seed"])
         self._random = self.rng.random
+        self.y_off = float(section.get("position_offset", 0.0))
+        self.p_off = float(section.get("pressure_offset", 0.0))
+        self.offsets = self.y_off != 0.0 or self.p_off != 0.0
 
     def sample(self, plant, seq):
+        if self.offsets:
+            return self._offset(self._sample(plant, seq))
+        return self._sample(plant, seq)
+
+    def _offset(self, m):
+        """The offsets on a reading (the quantiser sees the offset position)."""
+        y = m.true_position + self.y_off
+        if self.ideal:
+            m.position = y
+        else:
+            res = self.res
+            m.position = round(y / res) * res if res > 0.0 and y == y else y
+        m.p_P = m.p_P + self.p_off
+        m.p_N = m.p_N + self.p_off
+        return m
+
+    def _sample(self, plant, seq):
         y = plant.y
         if self.ideal:
             return Measurement(plant.t, seq, y, plant.p_P, plant.p_N, plant.v, plant.acceleration(), y)

@@ -8,8 +8,10 @@ use the same world, so all three give the same numbers for the same configuratio
 from __future__ import annotations
 
 from ..control.model import BenchParams
+from .delay import DelayedWorld
+from .effects import PlantEffects, delay_cycles
 from .faults import FaultyWorld
-from .plant import Disturbance, Plant
+from .plant import Disturbance, Plant, TwinPlant
 from .sensors import SensorModel
 
 
@@ -41,12 +43,25 @@ class SimWorld:
 
 
 def plant_from_config(cfg: dict) -> Plant:
-    return Plant(BenchParams.from_config(cfg["plant"]), Disturbance(cfg["disturbance"]), cfg["sim"]["substeps"])
+    """The configured plant: today's :class:`Plant` when every effect of the twin is at its
+    off value (the fast path, bit for bit the idealised plant), else :class:`TwinPlant`."""
+    params = BenchParams.from_config(cfg["plant"])
+    dist = Disturbance(cfg["disturbance"])
+    fx = PlantEffects.from_config(cfg)
+    if fx.off:
+        return Plant(params, dist, cfg["sim"]["substeps"])
+    return TwinPlant(params, dist, cfg["sim"]["substeps"], fx)
 
 
 def world_from_config(cfg: dict):
     """The configured world: :class:`SimWorld`, wrapped in :class:`FaultyWorld` when
-    ``sim.faults`` is not empty."""
+    ``sim.faults`` is not empty, and that in :class:`DelayedWorld` when ``sim.delay_cycles``
+    is not zero (the link's delay sits between the bench, faults included, and the loop)."""
     world = SimWorld(plant_from_config(cfg), cfg["sensors"])
     faults = cfg["sim"]["faults"]
-    return FaultyWorld(world, faults) if faults else world
+    if faults:
+        world = FaultyWorld(world, faults)
+    d_cmd, d_meas = delay_cycles(cfg)
+    if d_cmd or d_meas:
+        world = DelayedWorld(world, 1.0 / cfg["loop"]["rate_hz"], d_cmd, d_meas)
+    return world
