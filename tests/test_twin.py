@@ -395,3 +395,38 @@ def test_arming_predicts_with_the_controllers_model_not_the_twin():
     p = config.DEFAULTS["plant"]
     assert tw["controller"]["model"]["psi_plus"] == [c * 0.1 for c in p["psi_plus"]]
     assert tw["controller"]["model"]["psi_minus"] == [c * 0.1 for c in p["psi_minus"]]
+
+
+def test_emulator_runs_the_twin_world():
+    """The CAN bench emulator gets the twin through world_from_config (lockstep, virtual bus)."""
+    import threading
+
+    from epneu_rt.sim.emulator import BenchEmulator
+    from hal.socketcan import SocketCanBackend
+
+    data = config.load_file(str(ROOT / "configs/twin.yaml"))
+    data["hal"] = {"backend": "socketcan"}
+    data["can"] = {"interface": "virtual", "channel": f"twin-{os.getpid()}", "stale_after_s": 0.5,
+                   "open_timeout_s": 2.0}
+    cfg = config.build(data)
+    emu = BenchEmulator(cfg, lockstep=True)
+    assert isinstance(emu.plant.world, DelayedWorld) and isinstance(emu.plant.world.plant, TwinPlant)
+    emu.open()
+    th = threading.Thread(target=emu.run, kwargs={"duration": 0.3, "idle_exit": 1.0}, daemon=True)
+    th.start()
+    be = SocketCanBackend(cfg)
+    be.open()
+    be.safe_state()
+    n = 1
+    be.read(0.0)
+    try:
+        while be.wait_for_sample(0.5):
+            m = be.read(n * 1e-3)
+            n += 1
+            be.write(2.0, -2.0, n * 1e-3)   # 2 V x flow scale 0.1: well past the dead band and friction
+    finally:
+        be.close()
+        th.join(5)
+        emu.close()
+    assert emu.summary()["plant_time"] == pytest.approx(0.3)
+    assert m.position > 1e-4 and be.stats()["faults"] == 0
