@@ -138,13 +138,14 @@ def test_stick_slip_converges_with_substeps():
 
 
 def test_closed_loop_with_friction_converges_with_substeps():
-    """The whole closed loop (exact states) on the twin: 4 against 64 sub-steps."""
+    """The whole closed loop (exact states) on the twin: 4 against 64 sub-steps (measured
+    3.7e-10 m)."""
     from epneu_rt.simulate import simulate
 
     over = {"sensors": {"ideal": True}, "plant": {"coulomb_friction": 15.0, "static_friction": 25.0}}
     a = simulate(config.build(over), 4.0)
     b = simulate(config.build(config.merge(over, {"sim": {"substeps": 64}})), 4.0)
-    assert np.abs(a.col("y_true") - b.col("y_true")).max() < 1e-6
+    assert np.abs(a.col("y_true") - b.col("y_true")).max() < 1e-8
 
 
 def test_ideal_sensor_acceleration_includes_friction():
@@ -430,3 +431,16 @@ def test_emulator_runs_the_twin_world():
         emu.close()
     assert emu.summary()["plant_time"] == pytest.approx(0.3)
     assert m.position > 1e-4 and be.stats()["faults"] == 0
+
+
+def test_volts_to_flow_numbers_of_the_docs():
+    """docs/control.md, "Volts to flow": the model's inflow at 10 V into a chamber at phi's root."""
+    P = config.DEFAULTS["plant"]
+    p_eq = 5.0157e5
+    psi = np.polyval(P["psi_plus"], p_eq)
+    assert abs(np.polyval(P["phi"], p_eq)) < 1e-6
+    assert 10.0 * psi == pytest.approx(0.125, abs=5e-4)                      # kg/s with k = 1
+    assert 10.0 * psi / 1.204 * 6e4 == pytest.approx(6227, abs=2)            # Nl/min (ANR)
+    assert 0.1 * 10.0 * psi / 1.204 * 6e4 == pytest.approx(623, abs=1)       # with the twin's k = 0.1
+    assert config.load(str(ROOT / "configs/twin.yaml"))["plant"]["valve"]["flow_scale"] == 0.1
+    assert config.build()["plant"]["valve"]["flow_scale"] == 1.0             # default: today's plant
