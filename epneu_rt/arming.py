@@ -26,10 +26,16 @@ TF_SCAN = (0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 7.5, 10.0)
 
 
 def _prediction_cfg(cfg: dict, tf: float) -> dict:
+    """The controller's own model of the bench, not the bench twin: no friction, an ideal valve,
+    no delay or sensor offsets, no disturbance, exact states."""
     from .config import replace as config_replace
+    from .sim.effects import OFF_PLANT
 
-    return config_replace(cfg, {"plant": controller_plant(cfg), "disturbance": [], "sensors": {"ideal": True},
-                                "controller": {"tf": tf, "estimator": "exact"}, "sim": {"faults": []}})
+    plant = {**controller_plant(cfg), **OFF_PLANT}
+    return config_replace(cfg, {"plant": plant, "disturbance": [],
+                                "sensors": {"ideal": True, "position_offset": 0.0, "pressure_offset": 0.0},
+                                "controller": {"tf": tf, "estimator": "exact"},
+                                "sim": {"faults": [], "delay_cycles": {"command": 0, "measurement": 0}}})
 
 
 def horizon(cfg: dict, tf: float) -> float:
