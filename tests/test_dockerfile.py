@@ -1,7 +1,11 @@
-"""The Dockerfile cannot be built here (no Docker engine); keep it consistent with the README's
-install instead: the same `pip install` (editable or not, extras, -r files), the `epneu-run`
-entry point from pyproject.toml, a Python that satisfies requires-python, and a build context
-that carries what the install needs."""
+"""Keep the Dockerfile consistent with the README's install and pyproject.toml (scripts/container-ci
+builds and runs the image in CI; these checks need no container tool): the README's `pip install`
+of the project, made non-editable and without the `test` extra (the same other extras, -r files
+and packages), into a venv that the runtime stage carries; the `epneu-run` entry point from
+pyproject.toml; a base image taken from the BASE build argument whose default is a Python that
+satisfies requires-python; the compiled-build check run on the installed package (outside any
+source tree) in the runtime stage, which has no compiler; and a build context that carries what
+the install needs."""
 from __future__ import annotations
 
 import fnmatch
@@ -127,6 +131,51 @@ def dockerfile_instructions() -> list[tuple[str, str]]:
     return out
 
 
+def build_args(instructions) -> dict[str, str]:
+    """The ARGs declared before the first FROM, with their defaults (None: no default)."""
+    out = {}
+    for k, v in instructions:
+        if k == "FROM":
+            break
+        if k == "ARG":
+            name, eq, default = v.partition("=")
+            out[name.strip()] = default.strip().strip('"') if eq else None
+    return out
+
+
+def stages(instructions) -> list[dict]:
+    """The build stages: each FROM's image (as written), its name, and its instructions."""
+    out = []
+    for k, v in instructions:
+        if k == "FROM":
+            words = v.split()
+            name = words[2] if len(words) == 3 and words[1].upper() == "AS" else None
+            out.append({"from": words[0], "name": name, "body": []})
+        elif out:
+            out[-1]["body"].append((k, v))
+    return out
+
+
+def workdir_at(body, upto: int | None = None) -> str:
+    """A stage's working directory before instruction `upto` (WORKDIR as Docker resolves it)."""
+    cwd = "/"
+    for k, v in body[:upto]:
+        if k == "WORKDIR":
+            cwd = str(Path(cwd, v)) if not v.startswith("/") else v
+    return cwd
+
+
+def venvs_made(stage) -> list[str]:
+    """The absolute paths of the venvs a stage's RUNs create with `python3 -m venv PATH`."""
+    found = []
+    for i, (k, v) in enumerate(stage["body"]):
+        if k == "RUN":
+            for c in shell_commands(v):
+                if c[:3] == ["python3", "-m", "venv"] and len(c) > 3:
+                    found.append(str(Path(workdir_at(stage["body"], i), c[-1])))
+    return found
+
+
 def exec_form(value: str) -> list[str]:
     value = value.strip()
     if value.startswith("["):
@@ -144,26 +193,53 @@ def pyproject():
     return tomllib.loads((ROOT / "pyproject.toml").read_text())
 
 
-def test_install_matches_readme(docker):
+def test_install_is_the_readmes_without_editable_and_test_extras(docker):
     source, readme_args = readme_install()
     runs = " \n".join(v for k, v in docker if k == "RUN")
     docker_installs = pip_installs(runs)
     assert docker_installs, "the Dockerfile has no `pip install`"
-    want = summary(readme_args)
+    readme = summary(readme_args)
+    # the image is not a development checkout: a normal install, no test tools
+    want = {"targets": [t - {"test"} for t in readme["targets"]], "editable": False,
+            "requirements": readme["requirements"], "packages": readme["packages"]}
     got = [summary(a) for a in docker_installs]
     own = [g for g in got if g["targets"]]
     assert len(own) == 1, f"expected exactly one install of the project, got {got}"
-    assert own[0] == want, f"Dockerfile installs {own[0]}, {source} says {want}"
+    assert own[0] == want, f"Dockerfile installs {own[0]}; {source} says {readme}, so the image wants {want}"
     # nothing installed in the image that the README does not install
     assert all(g == own[0] for g in got), got
-    # and the venv is made the README's way too
-    assert any(c[:3] == ["python3", "-m", "venv"] for c in shell_commands(runs))
+
+
+def test_install_goes_into_a_venv_the_runtime_stage_carries(docker):
+    """`python3 -m venv V && V/bin/pip install .` in some stage; V (the whole venv, at the same
+    path: its scripts name their interpreter by path) in the runtime stage."""
+    st = stages(docker)
+    made = {v: s for s in st for v in venvs_made(s)}
+    assert made, "no `python3 -m venv` in the Dockerfile"
+    pips = []
+    for s in st:
+        for i, (k, v) in enumerate(s["body"]):
+            if k == "RUN":
+                for c in shell_commands(v):
+                    if pip_installs(shlex.join(c)):
+                        pips.append(str(Path(workdir_at(s["body"], i), c[0])))
+    assert pips and all(Path(p).parent.parent.as_posix() in made and Path(p).parent.name == "bin"
+                        for p in pips), (pips, list(made))
+    venv = str(Path(pips[0]).parent.parent)
+    final = st[-1]
+    if made[venv] is not final:
+        copies = [shlex.split(v) for k, v in final["body"] if k == "COPY"]
+        src = made[venv]["name"] or str(st.index(made[venv]))
+        assert any(c[0] == f"--from={src}" and [x.rstrip("/") for x in c[1:]] == [venv, venv] for c in copies), \
+            f"the runtime stage does not COPY --from={src} {venv} {venv}: {copies}"
 
 
 def test_extras_exist_in_pyproject(pyproject):
     _, args = readme_install()
     extras = set().union(*summary(args)["targets"])
     assert extras <= set(pyproject["project"].get("optional-dependencies", {})), extras
+    # the extra the image leaves out is the one the README installs for the tests
+    assert "test" in pyproject["project"].get("optional-dependencies", {})
 
 
 def test_entry_point_is_epneu_run(docker, pyproject):
@@ -174,19 +250,25 @@ def test_entry_point_is_epneu_run(docker, pyproject):
     argv = exec_form(entry[-1]) + (exec_form(cmd[-1]) if cmd else [])
     assert entry[-1].lstrip().startswith("["), "exec form, so epneu-run gets the signals itself"
     assert Path(argv[0]).name == "epneu-run" and "epneu-run" in scripts
-    # the venv the README's install created, in the WORKDIR where it was run
-    workdirs_before_install = []
-    for k, v in docker:
-        if k == "WORKDIR":
-            workdirs_before_install.append(v)
-        if k == "RUN" and pip_installs(v):
-            break
-    assert argv[0] == f"{workdirs_before_install[-1].rstrip('/')}/.venv/bin/epneu-run", argv
+    # the script of the venv the project was installed into
+    venvs = [v for s in stages(docker) for v in venvs_made(s)]
+    assert argv[0] == f"{venvs[-1]}/bin/epneu-run", (argv, venvs)
     assert argv[1:] == ["--config", "/etc/epneu-rt/bench.yaml", "--duration", "0"]
 
 
+def test_base_is_a_build_argument_defaulting_to_the_public_image(docker):
+    args = build_args(docker)
+    assert args.get("BASE") == "python:3.11-slim-bookworm", args
+    st = stages(docker)
+    names = {s["name"] for s in st if s["name"]}
+    for s in st:   # every stage starts from BASE (or from an earlier stage)
+        assert s["from"] in ("${BASE}", "$BASE") or s["from"] in names, s["from"]
+    assert st[-1]["from"] in ("${BASE}", "$BASE"), st[-1]["from"]
+
+
 def test_python_matches_the_project(docker, pyproject):
-    base = next(v for k, v in docker if k == "FROM")
+    base = re.sub(r"^\$\{?BASE\}?$", build_args(docker).get("BASE") or "",
+                  next(v for k, v in docker if k == "FROM").split()[0])
     m = re.match(r"python:(\d+)\.(\d+)", base)
     assert m, base
     ver = (int(m.group(1)), int(m.group(2)))
@@ -195,8 +277,43 @@ def test_python_matches_the_project(docker, pyproject):
     assert ver >= lo and ver == (3, 11), (base, req)
 
 
+COMPILED_CHECK = 'import epneu_rt._build as b, epneu_rt.runtime.loop; assert b.compiled(), b.status()'
+
+
+def test_runtime_stage_checks_the_installed_build_is_compiled(docker):
+    """In the runtime stage, from a directory that holds no source tree: the installed package
+    (a source tree on sys.path would answer for it), and no C compiler left in the image."""
+    final = stages(docker)[-1]
+    source_dirs = {str(Path(workdir_at(final["body"], i), shlex.split(v)[-1]))
+                   for i, (k, v) in enumerate(final["body"])
+                   if k == "COPY" and not v.startswith("--from") and shlex.split(v)[0] in (".", "./")}
+    checked = False
+    for i, (k, v) in enumerate(final["body"]):
+        if k != "RUN":
+            continue
+        cwd = workdir_at(final["body"], i)
+        for c in shell_commands(v):
+            if c[:1] == ["cd"] and len(c) > 1:
+                cwd = str(Path(cwd, c[1]))
+            if len(c) == 3 and c[0].endswith("/bin/python") and c[1] == "-c" and c[2] == COMPILED_CHECK:
+                assert cwd not in source_dirs, f"run the check outside the source tree ({cwd}), e.g. cd / first"
+                checked = True
+    assert checked, f"the runtime stage does not run `python -c {COMPILED_CHECK!r}`"
+    installs = [c for k, v in final["body"] if k == "RUN" for c in shell_commands(v)
+                if c[:2] == ["apt-get", "install"] and "gcc" in c]
+    assert not installs, "a C compiler is installed in the runtime stage"
+
+
+def test_runtime_stage_has_the_configurations(docker):
+    final = stages(docker)[-1]
+    copies = [shlex.split(v) for k, v in final["body"] if k == "COPY"]
+    assert ["configs/", "/opt/epneu-rt/configs/"] in [[c[0].rstrip("/") + "/", c[-1].rstrip("/") + "/"]
+                                                       for c in copies if len(c) == 2], copies
+    assert (ROOT / "configs" / "sim.yaml").exists()
+
+
 def test_runs_unprivileged(docker):
-    users = [v for k, v in docker if k == "USER"]
+    users = [v for k, v in stages(docker)[-1]["body"] if k == "USER"]
     assert users and users[-1] not in ("root", "0"), users
 
 
@@ -223,6 +340,8 @@ def test_dockerignore_keeps_what_the_install_needs_and_drops_host_builds(pyproje
     patterns = [l.strip() for l in (ROOT / ".dockerignore").read_text().splitlines()
                 if l.strip() and not l.lstrip().startswith("#")]
     needed = ["pyproject.toml", pyproject["project"].get("readme", "README.md")]
+    needed += [f"configs/{p.name}" for p in (ROOT / "configs").glob("*.yaml")]   # COPY configs/
+    assert len(needed) > 2, "no configs/*.yaml"
     needed += [f"{p.rstrip('.*').replace('.', '/')}/__init__.py"
                for p in pyproject["tool"]["setuptools"]["packages"]["find"]["include"]]
     for pkg, globs in pyproject["tool"]["setuptools"].get("package-data", {}).items():
@@ -238,6 +357,8 @@ def test_dockerignore_keeps_what_the_install_needs_and_drops_host_builds(pyproje
 
 def test_docs_name_the_flags():
     text = (ROOT / "docs" / "container.md").read_text()
+    for words in ("--build-arg BASE=", "scripts/container-ci"):
+        assert words in text, words
     for flag in ("--network host", "--cap-add SYS_NICE", "--ulimit rtprio=99", "--ulimit memlock=-1",
                  "--cap-add NET_ADMIN"):
         assert flag in text, flag
