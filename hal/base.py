@@ -16,24 +16,83 @@ nothing of control. The loop calls, in this order and from one thread::
 ``now`` is the loop's clock in seconds (wall clock since start in realtime
 mode, simulated time in fast mode); backends that simulate the world advance
 their model to ``now`` (ros2_control's ``read(time, period)``).
+
+Template methods (python-can's ``BusABC.recv`` around ``_recv_internal``): the
+public methods of :class:`BenchBackend` are final and hold the contract once for
+every backend; a backend fills in only the underscored hooks:
+
+==================  =====================  ==================================================
+public (template)   hook (backend)         what the template adds
+==================  =====================  ==================================================
+open()              _open()                no-op when already open; marks it open on success
+read(now)           _read(now)             open first; the hook must return a Measurement
+write(u_P, u_N,     _write(u_P, u_N, now)  open first; a non-finite (or non-numeric) command
+  now)                                     never reaches the hook: safe_state(), then
+                                           HalOperationError ``non_finite_kind``
+safe_state()        _safe_state()          never raises (a failure is logged and counted);
+                                           nothing to drive before open()
+close()             _close()               idempotent; safe_state() first, always
+after_cycle(now)    _after_cycle(now)      optional hook (default: nothing)
+wait_for_sample(t)  _wait_for_sample(t)    optional hook (default: NotImplementedError,
+                                           passed on as is); must return a bool
+stats()             _stats()               the template's counters (``hal_*``) merged in
+==================  =====================  ==================================================
+
+Errors: every template method raises only :class:`HalError` (and
+NotImplementedError for an optional feature the backend lacks). A HalError
+from a hook passes through unchanged (the backend named its ``kind``); any
+other exception becomes a :class:`HalOperationError` of kind
+``"backend_error"`` whose message names the original (``__cause__`` keeps
+it; an OSError's ``errno`` is kept as the error's ``errno``). Errors the
+template itself raises (contract, non-finite command, translated exceptions)
+are also handed to the backend's :meth:`BenchBackend._on_error` first, so
+that a backend reporting its state on the bus (the CAN status frame) can name
+them. After any error the caller drives :meth:`BenchBackend.safe_state` (the
+loop does); the template does so itself only for a non-finite command.
+
+Counters in :meth:`BenchBackend.stats` (``hal_`` + name): ``opens``, ``reads``,
+``writes``, ``safe_states``, ``closes``, ``after_cycles``, ``waits`` (calls,
+contract failures included), ``errors`` (HalErrors raised out of any template
+method), ``backend_errors`` (of those, translated exceptions),
+``non_finite_commands``, ``safe_state_failures`` (swallowed).
 """
 from __future__ import annotations
 
+import logging
 import math
-from abc import ABC, abstractmethod
+
+import cython
+
+if cython.compiled:  # C's isfinite on a C double: no Python call per command
+    from cython.cimports.libc.math import isfinite
+else:
+    from math import isfinite
 
 NAN = math.nan
 
+log = logging.getLogger("epneu.hal")
+
 
 class HalError(Exception):
-    """Base of every error a backend raises. ``kind`` is a short fault name."""
+    """Base of every error a backend raises. ``kind`` is a short fault name (the loop
+    latches it); ``errno`` the OS error number where an OSError caused it, else None.
+
+    Hierarchy::
+
+        HalError                     kind "hal"
+        +-- HalConfigError           (also ValueError) unusable configuration: "hal_config"
+        +-- HalOperationError        the device, the bus or the backend failed: "hal_operation"
+            +-- HalStateError        called out of order (read before open): "not_open"
+            +-- HalTimeoutError      (also TimeoutError) nothing arrived in time: "timeout"
+    """
 
     kind = "hal"
 
-    def __init__(self, message: str, kind: str | None = None):
+    def __init__(self, message: str, kind: str | None = None, *, errno: int | None = None):
         super().__init__(message)
         if kind is not None:
             self.kind = kind
+        self.errno = errno
 
 
 class HalConfigError(HalError, ValueError):
@@ -43,9 +102,23 @@ class HalConfigError(HalError, ValueError):
 
 
 class HalOperationError(HalError):
-    """The bus or device failed during operation (bus-off, send failure...)."""
+    """The bus or device failed during operation (bus-off, send failure...), or the
+    backend broke the contract (kind ``"backend_error"``)."""
 
     kind = "hal_operation"
+
+
+class HalStateError(HalOperationError):
+    """A method called in the wrong state (read/write/after_cycle/wait_for_sample
+    before open() or after close())."""
+
+    kind = "not_open"
+
+
+class HalTimeoutError(HalOperationError, TimeoutError):
+    """Nothing arrived in time (e.g. no sensor frame while opening: kind ``"no_sensor"``)."""
+
+    kind = "timeout"
 
 
 class Measurement:
@@ -93,51 +166,230 @@ class Measurement:
     __hash__ = None
 
 
-class BenchBackend(ABC):
-    """Abstract bench. Subclasses fill in the five methods; see module doc."""
+_COUNTERS = ("opens", "reads", "writes", "safe_states", "closes", "after_cycles", "waits", "errors",
+             "backend_errors", "non_finite_commands", "safe_state_failures")
+
+
+class BenchBackend:
+    """A bench. Subclasses fill in the hooks (``_open``, ``_read``, ``_write``,
+    ``_safe_state``, ``_close``; optional ``_after_cycle``, ``_wait_for_sample``, ``_stats``,
+    ``_on_error``) and leave the public methods alone: see the module doc.
+
+    A subclass need not call ``BenchBackend.__init__``: the template's state (``_hal_open``,
+    the ``_hal_*`` counters) starts closed and at zero by itself. Compiled, the class is a
+    C type (hal/base.pxd) and that state C fields: the template costs the 1 kHz cycle a few
+    field updates, not dictionary look-ups. Subclasses are ordinary Python classes.
+    """
 
     #: registry name, set by subclasses
     name = "abstract"
     #: True if the backend can run in simulated time (``loop.mode: fast``)
     supports_fast = False
+    #: ``kind`` of the HalOperationError a non-finite command raises
+    non_finite_kind = "non_finite_command"
 
-    @abstractmethod
+    # --- hooks ------------------------------------------------------------------
+    def _open(self) -> None:
+        """Acquire the device and drive the outputs to the safe value. Required."""
+        raise NotImplementedError(f"backend {self.name!r} has no _open()")
+
+    def _read(self, now: float) -> Measurement:
+        """The latest measurement (may be the same sample as last time). Required."""
+        raise NotImplementedError(f"backend {self.name!r} has no _read()")
+
+    def _write(self, u_P: float, u_N: float, now: float) -> None:
+        """Command the two servo-distributors, in volts (finite: the template checked). Required."""
+        raise NotImplementedError(f"backend {self.name!r} has no _write()")
+
+    def _safe_state(self) -> None:
+        """Drive both outputs to the safe value now (only called while open). Required."""
+        raise NotImplementedError(f"backend {self.name!r} has no _safe_state()")
+
+    def _close(self) -> None:
+        """Release the device (only called while open, after _safe_state()). Required."""
+        raise NotImplementedError(f"backend {self.name!r} has no _close()")
+
+    def _after_cycle(self, now: float) -> None:
+        """Work once the cycle's command is out (see :meth:`after_cycle`). Default: nothing."""
+
+    def _wait_for_sample(self, timeout: float) -> bool:
+        """Block until a new sample arrives; False on timeout. Default: not supported."""
+        raise NotImplementedError(f"backend {self.name!r} cannot trigger the loop on samples")
+
+    def _stats(self) -> dict:
+        """The backend's own counters. Default: none."""
+        return {}
+
+    def _on_error(self, err: HalError) -> None:
+        """Told of each error the template raises itself (contract, non-finite command, a
+        translated exception), before any safe state it drives. Default: nothing."""
+
+    # --- template methods -----------------------------------------------------------
     def open(self) -> None:
-        """Acquire the device. After open() the outputs are at the safe value."""
+        """Acquire the device (no-op when open). After open() the outputs are at the safe value."""
+        self._hal_opens += 1
+        if self._hal_open:
+            return
+        try:
+            self._open()
+        except HalError:
+            self._hal_errors += 1
+            raise
+        except Exception as exc:
+            raise self._translated("open", exc) from exc
+        self._hal_open = True
 
-    @abstractmethod
+    @cython.annotation_typing(False)  # compiled: the caller's objects, passed on unconverted
     def read(self, now: float) -> Measurement:
-        """Return the latest measurement (may be the same sample as last time)."""
+        """The latest measurement (may be the same sample as last time: same ``seq``)."""
+        self._hal_reads += 1
+        if not self._hal_open:
+            raise self._not_open("read")
+        try:
+            m = self._read(now)
+        except HalError:
+            self._hal_errors += 1
+            raise
+        except Exception as exc:
+            raise self._translated("read", exc) from exc
+        if not isinstance(m, Measurement):  # the compiled stages take nothing else
+            raise self._template_error(HalOperationError(
+                f"{self.name} backend: read() returned {type(m).__name__}, not hal.base.Measurement",
+                kind="backend_error"))
+        return m
 
-    @abstractmethod
+    @cython.annotation_typing(False)  # compiled: the caller's objects, passed on unconverted
     def write(self, u_P: float, u_N: float, now: float) -> None:
-        """Command the two servo-distributors, in volts."""
+        """Command the two servo-distributors, in volts. A non-finite command is not passed
+        on: the outputs go to the safe state, then HalOperationError (``non_finite_kind``)."""
+        self._hal_writes += 1
+        if not self._hal_open:
+            raise self._not_open("write")
+        try:
+            finite = isfinite(u_P) and isfinite(u_N)
+        except (TypeError, OverflowError):  # not a number (or beyond a double): no voltage either
+            finite = False
+        if not finite:
+            self._hal_non_finite_commands += 1
+            err = self._template_error(HalOperationError(
+                f"{self.name} backend: non-finite command u_P={u_P!r}, u_N={u_N!r}", kind=self.non_finite_kind))
+            self.safe_state()
+            raise err
+        try:
+            self._write(u_P, u_N, now)
+        except HalError:
+            self._hal_errors += 1
+            raise
+        except Exception as exc:
+            raise self._translated("write", exc) from exc
 
-    @abstractmethod
     def safe_state(self) -> None:
-        """Drive both outputs to the safe value now. Must not raise."""
+        """Drive both outputs to the safe value now (idempotent). Never raises: a failure is
+        logged and counted (``hal_safe_state_failures``). Before open(): nothing to drive."""
+        self._hal_safe_states += 1
+        if not self._hal_open:
+            return
+        try:
+            self._safe_state()
+        except Exception:  # noqa: BLE001 - the one call that must always return
+            self._hal_safe_state_failures += 1
+            log.exception("%s backend: safe_state() failed", self.name)
 
-    @abstractmethod
     def close(self) -> None:
-        """Release the device; idempotent; leaves outputs safe."""
+        """Release the device; idempotent; the outputs are driven safe first, always (a
+        failing safe state does not stop the release). Raises HalError if the release fails
+        (the backend counts as closed all the same)."""
+        self._hal_closes += 1
+        if not self._hal_open:
+            return
+        self.safe_state()
+        self._hal_open = False
+        try:
+            self._close()
+        except HalError:
+            self._hal_errors += 1
+            raise
+        except Exception as exc:
+            raise self._translated("close", exc) from exc
 
+    @cython.annotation_typing(False)  # compiled: the caller's objects, passed on unconverted
     def after_cycle(self, now: float) -> None:
         """Work the backend may do once the cycle's command is out (the loop calls it after
         recording, outside the measured read-to-write time). Default: nothing. The sim
         backend integrates its plant over the coming period here: that cost belongs to the
         simulated world, which a real bench does not charge to the daemon."""
+        self._hal_after_cycles += 1
+        if not self._hal_open:
+            raise self._not_open("after_cycle")
+        try:
+            self._after_cycle(now)
+        except HalError:
+            self._hal_errors += 1
+            raise
+        except Exception as exc:
+            raise self._translated("after_cycle", exc) from exc
 
+    @cython.annotation_typing(False)  # compiled: the caller's objects, passed on unconverted
     def wait_for_sample(self, timeout: float) -> bool:
         """Block until a new sample arrives (``loop.trigger: sensor_frame``).
 
         Returns False on timeout. Optional: raises NotImplementedError where
         the backend has no notion of arriving samples.
         """
-        raise NotImplementedError(f"backend {self.name!r} cannot trigger the loop on samples")
+        self._hal_waits += 1
+        if not self._hal_open:
+            raise self._not_open("wait_for_sample")
+        try:
+            got = self._wait_for_sample(timeout)
+        except NotImplementedError:     # an optional feature the backend lacks: said as is
+            raise
+        except HalError:
+            self._hal_errors += 1
+            raise
+        except Exception as exc:
+            raise self._translated("wait_for_sample", exc) from exc
+        if got is not True and got is not False:
+            raise self._template_error(HalOperationError(
+                f"{self.name} backend: wait_for_sample() returned {type(got).__name__}, not bool",
+                kind="backend_error"))
+        return got
 
     def stats(self) -> dict:
-        """Counters for the summary (frames, errors...). Default: none."""
-        return {}
+        """The backend's counters (frames, errors...) and the template's (``hal_*``)."""
+        try:
+            own = self._stats()
+        except Exception as exc:  # noqa: BLE001 - the summary must still be written
+            own = {}
+            log.error("%s backend: _stats() failed: %s: %s", self.name, type(exc).__name__, exc)
+        out = dict(own)
+        for name in _COUNTERS:
+            out["hal_" + name] = getattr(self, "_hal_" + name)
+        return out
+
+    @property
+    def is_open(self) -> bool:
+        """True between a successful open() and close()."""
+        return self._hal_open
+
+    # --- error paths (cold) --------------------------------------------------------------
+    def _template_error(self, err: HalError) -> HalError:
+        """Count an error the template raises itself and tell the backend (see _on_error)."""
+        self._hal_errors += 1
+        try:
+            self._on_error(err)
+        except Exception:  # noqa: BLE001 - the error being raised is the one that matters
+            log.exception("%s backend: _on_error() failed", self.name)
+        return err
+
+    def _not_open(self, op: str) -> HalError:
+        return self._template_error(HalStateError(f"{self.name} backend: {op}() before open()"))
+
+    def _translated(self, op: str, exc: Exception) -> HalError:
+        """A non-HalError from a hook, as HalOperationError "backend_error" (errno kept)."""
+        self._hal_backend_errors += 1
+        return self._template_error(HalOperationError(
+            f"{self.name} backend: {op}() failed: {type(exc).__name__}: {exc}", kind="backend_error",
+            errno=exc.errno if isinstance(exc, OSError) else None))
 
     def __enter__(self):
         self.open()
@@ -146,3 +398,10 @@ class BenchBackend(ABC):
     def __exit__(self, *exc):
         self.close()
         return False
+
+
+if not cython.compiled:  # compiled, these are C fields (hal/base.pxd), zero from allocation
+    BenchBackend._hal_open = False
+    for _name in _COUNTERS:
+        setattr(BenchBackend, "_hal_" + _name, 0)
+    del _name

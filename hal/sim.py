@@ -12,6 +12,10 @@ read at another time (arming, a late cycle) advances and samples on the spot. A 
 than 1.5 periods (an overrun in realtime mode) is integrated in pieces of at most one
 period, so that the integrator's sub-step stays what the world promises.
 
+It fills in :class:`~hal.base.BenchBackend`'s hooks only (``_open``, ``_read``, ...); the
+public template methods there check the order of calls and the commands' finiteness, and
+translate errors. ``samples``/``commands`` count the hooks' reads and accepted writes.
+
 Limits: one world, one process; no CAN timing.
 """
 from __future__ import annotations
@@ -61,21 +65,20 @@ class SimBackend(BenchBackend):
         self.world = world
         self._period = float(period)
         self._max_gap = 1.5 * self._period
-        self._opened = False
+        self._u = 0.0       # the command held (V); 0 = the safe value, also before open()
         self.reset_counters()
 
     def reset_counters(self):
         self.samples = 0
         self.commands = 0
 
-    # --- contract -----------------------------------------------------------
-    def open(self) -> None:
+    # --- hooks (the template methods of BenchBackend hold the contract) -----------
+    def _open(self) -> None:
         self.world.reset()
         self._ahead = bool(getattr(self.world, "sample_ahead", True))
         self._u = 0.0
         self._seq = 0
         self._next = None   # the sample for the next read, taken after the last cycle
-        self._opened = True
 
     def _advance_to(self, target: float) -> None:
         """Integrate the world to ``target`` with the command held (ZOH)."""
@@ -93,14 +96,14 @@ class SimBackend(BenchBackend):
         else:
             world.advance(gap, self._u)
 
-    def after_cycle(self, now: float) -> None:
+    def _after_cycle(self, now: float) -> None:
         # the command written at `now` holds over the coming period; the world, not the loop,
         # integrates it, and the sensors sample the result
         self._advance_to(now + self._period)
         if self._ahead:
             self._next = self.world.sample(self._seq + 1)
 
-    def read(self, now: float) -> Measurement:
+    def _read(self, now: float) -> Measurement:
         m = self._next
         self._next = None
         if m is None or now - self.world.t > 1e-9:   # no sample ready for `now` (arming, a late cycle)
@@ -110,21 +113,20 @@ class SimBackend(BenchBackend):
         self.samples += 1
         return m
 
-    def write(self, u_P: float, u_N: float, now: float) -> None:
+    def _write(self, u_P: float, u_N: float, now: float) -> None:
         # eq. (1) has one input u = u_P = -u_N; a mismatched pair is averaged
         self._u = 0.5 * (u_P - u_N)
         self.commands += 1
 
-    def safe_state(self) -> None:
+    def _safe_state(self) -> None:
         self._u = 0.0
 
-    def close(self) -> None:
+    def _close(self) -> None:
         self._u = 0.0
-        self._opened = False
 
-    def wait_for_sample(self, timeout: float) -> bool:
+    def _wait_for_sample(self, timeout: float) -> bool:
         return True  # a sample is always there: the world is sampled on demand
 
-    def stats(self) -> dict:
+    def _stats(self) -> dict:
         world_stats = self.world.stats() if callable(getattr(self.world, "stats", None)) else {}
         return {"samples": self.samples, "commands": self.commands, **world_stats}

@@ -10,6 +10,12 @@ queue without blocking, :meth:`wait_for_sample` blocks in ``bus.recv`` until a
 new sensor frame (``loop.trigger: sensor_frame``). There is no listener thread
 (python-can's Notifier thread dies silently on an exception in a listener).
 
+The backend fills in :class:`~hal.base.BenchBackend`'s hooks (``_open``, ``_read``,
+``_write``, ...); the public template methods there check the order of calls, keep
+non-finite commands off the bus and translate any other exception. The sensor stream's
+bookkeeping (counter unwrapping, retransmissions, gaps, age) is
+:class:`~hal.samples.SampleTracker`'s.
+
 Defined behaviour, each counted in :meth:`stats`; a fault is a
 :class:`~hal.base.HalOperationError` whose ``kind`` names it, raised from the
 next ``read``/``write``/``wait_for_sample`` caller (the loop then calls
@@ -36,7 +42,7 @@ newest sample too old    counted (``stale_reads``)                    ``stale``
 no sensor frame within   ``open()`` fails                             ``no_sensor``
   ``open_timeout_s``
 receive error            counted                                      ``rx_error``
-non-finite command       safe state, fault                            ``bad_command``
+non-finite command       safe state (never sent), fault               ``bad_command``
 =======================  ==========================================  ====================
 
 The age of a sample is the wall clock now minus the frame's receive
@@ -74,7 +80,8 @@ import can
 
 from . import can_codec
 from . import locate_dbc
-from .base import BenchBackend, HalConfigError, HalOperationError, Measurement
+from .base import BenchBackend, HalConfigError, HalError, HalOperationError, HalTimeoutError, Measurement
+from .samples import SampleTracker
 
 log = logging.getLogger("epneu.hal.socketcan")
 
@@ -123,6 +130,7 @@ class SocketCanBackend(BenchBackend):
 
     name = "socketcan"
     supports_fast = False
+    non_finite_kind = "bad_command"     # the fault code the status frame and the emulator know
 
     def __init__(self, cfg: dict, *, dbc_path: str | None = None):
         try:
@@ -183,14 +191,8 @@ class SocketCanBackend(BenchBackend):
 
     # --- state ----------------------------------------------------------------
     def _reset_state(self) -> None:
-        self._latest = None             # decoded (position, p_P, p_N, counter) of the newest sample
-        self._latest_data = b""
-        self._latest_ts = 0.0           # wall-clock receive time of the newest sensor frame
-        self._seq = 0                   # unwrapped sample sequence of the newest sample
-        self._t_anchor = None           # Measurement.t of the first sample read, on the loop's clock
-        self._seq_anchor = 0
-        self._read_seq = 0              # seq last returned by read()
-        self._read_counter = 0          # raw counter of the sample last returned by read()
+        # counter unwrapping, retransmissions, gaps, age and Measurement.t (hal/samples.py)
+        self._samples = SampleTracker(self._sample_period, self.stale_after_s)
         self._answered = True           # a command was sent since the last read()
         self._last_cmd = (self.safe_voltage, self.safe_voltage, 1)
         self._cmd_counter = 0
@@ -205,16 +207,25 @@ class SocketCanBackend(BenchBackend):
         self._safe = False
         self._fault_kind = "none"
         self._state = can_codec.STATE_INIT
-        self._stats = dict.fromkeys((
+        # the bus's counters; counter_jumps, lost_samples, duplicate_samples, stale_reads and
+        # max_age_ms are the tracker's (merged in by _stats, in this order)
+        self._counts = dict.fromkeys((
             "rx_frames", "sensor_frames", "foreign_ids", "own_frames", "command_conflicts",
             "bad_length", "counter_jumps", "lost_samples", "duplicate_samples", "error_frames",
             "bus_off", "rx_errors", "tx_frames", "tx_failures", "tx_queue_full", "tx_errors",
             "tx_streak_max", "status_frames", "stale_reads", "drain_limit_hits", "bad_commands",
             "unanswered_samples", "faults"), 0)
-        self._stats["max_age_ms"] = 0.0
+        self._counts["max_age_ms"] = 0.0
 
-    def stats(self) -> dict:
-        return dict(self._stats)
+    def _stats(self) -> dict:
+        st = dict(self._counts)
+        st.update(self._samples.counts())
+        return st
+
+    @property
+    def _t_anchor(self) -> float | None:
+        """``Measurement.t`` of the first sample read, on the loop's clock (None before)."""
+        return self._samples.t_anchor
 
     @property
     def fault_kind(self) -> str:
@@ -223,7 +234,7 @@ class SocketCanBackend(BenchBackend):
 
     def _fault(self, kind: str, message: str) -> None:
         """Record a fault to raise at the next call (the most severe one wins)."""
-        self._stats["faults"] += 1
+        self._counts["faults"] += 1
         err = HalOperationError(f"{self.channel}: {message}", kind=kind)
         if self._pending is None or _PRECEDENCE.index(kind) < _PRECEDENCE.index(self._pending.kind):
             self._pending = err
@@ -234,10 +245,15 @@ class SocketCanBackend(BenchBackend):
             self._fault_kind = err.kind
             raise err
 
-    # --- lifecycle ---------------------------------------------------------------
-    def open(self) -> None:
-        if self.bus is not None:
-            return
+    def _on_error(self, err: HalError) -> None:
+        # an error the template raised (a non-finite command, a translated exception): named
+        # in the status frame, which the safe state that follows sends
+        self._fault_kind = err.kind
+        if err.kind == self.non_finite_kind:
+            self._counts["bad_commands"] += 1
+
+    # --- lifecycle (hooks of BenchBackend's template methods) ---------------------------
+    def _open(self) -> None:
         self._reset_state()
         kwargs = dict(self.bus_options)
         if self.interface not in ("socketcan", "virtual", "udp_multicast"):
@@ -250,6 +266,14 @@ class SocketCanBackend(BenchBackend):
         except (can.CanError, OSError) as exc:
             raise HalOperationError(f"cannot open CAN {self.interface} {self.channel}: {exc}",
                                     kind="can_open") from None
+        try:
+            self._start()
+        except BaseException:  # the template counts a failed open() as closed: release the bus
+            self._shutdown_bus()
+            raise
+
+    def _start(self) -> None:
+        """On the new bus: filters, the safe commands, the first sample (or the open fails)."""
         if self.interface == "socketcan" and self.kernel_filters:
             self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False}
                                   for i in (self.id_sensors, self.id_cmd_p, self.id_cmd_n)])
@@ -262,7 +286,7 @@ class SocketCanBackend(BenchBackend):
         # Wait for the first sample. Error frames now (a node alone on a bus sees ACK errors
         # until the others are up) are counted and logged; only bus-off fails open().
         deadline = time.monotonic() + self.open_timeout_s
-        while self._latest is None and self.open_timeout_s > 0:
+        while self._samples.latest is None and self.open_timeout_s > 0:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
@@ -273,30 +297,27 @@ class SocketCanBackend(BenchBackend):
             if err is not None:
                 if err.kind == "bus_off":
                     self._fault_kind = err.kind
-                    self._shutdown_bus()
                     raise err
                 log.warning("while opening: %s", err)
-        if self._latest is None and self.open_timeout_s > 0:
-            self._shutdown_bus()
+        if self._samples.latest is None and self.open_timeout_s > 0:
             self._fault_kind = "no_sensor"
-            raise HalOperationError(f"{self.channel}: no sensor frame (ID {self.id_sensors:#x}) within "
-                                    f"{self.open_timeout_s:g} s", kind="no_sensor")
+            raise HalTimeoutError(f"{self.channel}: no sensor frame (ID {self.id_sensors:#x}) within "
+                                  f"{self.open_timeout_s:g} s", kind="no_sensor")
         self._state = can_codec.STATE_RUNNING
 
-    def close(self) -> None:
-        if self.bus is None:
-            return
-        self.safe_state()
-        self._shutdown_bus()
+    def _close(self) -> None:
+        self._shutdown_bus()    # the template drove the safe state first
 
     def _shutdown_bus(self) -> None:
         bus, self.bus = self.bus, None
+        if bus is None:
+            return
         try:
             bus.shutdown()
         except Exception:  # noqa: BLE001 - closing must not fail
             log.exception("shutting down %s", self.channel)
 
-    def safe_state(self) -> None:
+    def _safe_state(self) -> None:
         """Both commands to ``safety.safe_voltage`` with the safe flag; status SAFE/FAULTED."""
         if self.bus is None:
             return
@@ -312,7 +333,7 @@ class SocketCanBackend(BenchBackend):
     # --- receive --------------------------------------------------------------------
     def _handle(self, msg: can.Message) -> bool:
         """Account for one received frame; True if it carried a new sample."""
-        st = self._stats
+        st = self._counts
         st["rx_frames"] += 1
         if msg.is_error_frame:
             st["error_frames"] += 1
@@ -343,30 +364,11 @@ class SocketCanBackend(BenchBackend):
             self._bad_frame(f"sensor frame of {len(data)} bytes, expected {self._sensor_len}")
             return False
         st["sensor_frames"] += 1
-        ts = msg.timestamp or time.time()
         values = self._c_sensors.decode(data)
-        counter = values[3]
-        if self._latest is not None:
-            d = (counter - self._latest[3]) & 0xFF
-            if d == 0:
-                if bytes(data) == self._latest_data:
-                    st["duplicate_samples"] += 1
-                    self._latest_ts = ts
-                    return False
-                st["counter_jumps"] += 1
-                self._bad_frame(f"sensor counter repeated ({counter}) with a different payload")
-                d = 1
-            elif d != 1:
-                st["counter_jumps"] += 1
-                st["lost_samples"] += d - 1
-                self._bad_frame(f"sensor counter jumped {self._latest[3]} -> {counter}")
-            self._seq += d
-        else:
-            self._seq += 1
-        self._latest = values
-        self._latest_data = bytes(data)
-        self._latest_ts = ts
-        return True
+        new, problem = self._samples.add(values, bytes(data), msg.timestamp or time.time(), values[3])
+        if problem is not None:
+            self._bad_frame(problem)
+        return new
 
     def _bad_frame(self, what: str) -> None:
         now = time.monotonic()
@@ -383,7 +385,7 @@ class SocketCanBackend(BenchBackend):
         try:
             return self.bus.recv(timeout)
         except (can.CanError, OSError) as exc:
-            self._stats["rx_errors"] += 1
+            self._counts["rx_errors"] += 1
             self._fault("rx_error", f"receive failed: {exc}")
             return None
 
@@ -395,17 +397,15 @@ class SocketCanBackend(BenchBackend):
             if msg is None:
                 return
             handle(msg)
-        self._stats["drain_limit_hits"] += 1
+        self._counts["drain_limit_hits"] += 1
 
-    def wait_for_sample(self, timeout: float) -> bool:
-        if self.bus is None:
-            raise HalOperationError("backend is not open", kind="hal_operation")
-        if self._seq > self._read_seq or self._pending is not None:
+    def _wait_for_sample(self, timeout: float) -> bool:
+        if self._samples.unread or self._pending is not None:
             return True
         if not self._answered:
             # The sample last read has had no command yet (the loop reads once when arming):
             # answer it with the last command, so that a node in lockstep sends the next one.
-            self._stats["unanswered_samples"] += 1
+            self._counts["unanswered_samples"] += 1
             self._send_commands(*self._last_cmd)
         deadline = time.monotonic() + max(0.0, timeout)
         while True:
@@ -417,34 +417,22 @@ class SocketCanBackend(BenchBackend):
             if msg is None and time.monotonic() >= deadline:
                 return False
 
-    def read(self, now: float) -> Measurement:
-        if self.bus is None:
-            raise HalOperationError("backend is not open", kind="hal_operation")
+    def _read(self, now: float) -> Measurement:
         self._drain()
         self._raise_pending()
-        if self._latest is None:
+        samples = self._samples
+        if samples.latest is None:
             self._fault_kind = "no_sensor"
             raise HalOperationError(f"{self.channel}: no sensor frame yet", kind="no_sensor")
-        age = time.time() - self._latest_ts
-        if age < 0.0:
-            age = 0.0
-        if age > self.stale_after_s:
-            self._stats["stale_reads"] += 1
-            self._stats["faults"] += 1
+        t = samples.take(now, time.time())
+        if t is None:
+            self._counts["faults"] += 1
             self._fault_kind = "stale"
-            raise HalOperationError(f"{self.channel}: newest sensor frame is {age * 1e3:.1f} ms old "
+            raise HalOperationError(f"{self.channel}: newest sensor frame is {samples.last_age * 1e3:.1f} ms old "
                                     f"(can.stale_after_s = {self.stale_after_s * 1e3:g} ms)", kind="stale")
-        if age * 1e3 > self._stats["max_age_ms"]:
-            self._stats["max_age_ms"] = age * 1e3
-        position, p_P, p_N, counter = self._latest
-        if self._t_anchor is None:
-            self._t_anchor = now - age
-            self._seq_anchor = self._seq
-        t = self._t_anchor + (self._seq - self._seq_anchor) * self._sample_period
-        self._read_seq = self._seq
-        self._read_counter = counter
+        position, p_P, p_N, _counter = samples.latest
         self._answered = False
-        return Measurement(t=t, seq=self._seq, position=position, p_P=float(p_P), p_N=float(p_N))
+        return Measurement(t=t, seq=samples.seq, position=position, p_P=float(p_P), p_N=float(p_N))
 
     # --- transmit -------------------------------------------------------------------
     def _send(self, arbitration_id: int, data: bytes) -> int:
@@ -453,14 +441,14 @@ class SocketCanBackend(BenchBackend):
             self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False),
                           timeout=self.tx_timeout_s)
         except (can.CanError, OSError) as exc:
-            self._stats["tx_failures"] += 1
+            self._counts["tx_failures"] += 1
             if isinstance(exc, can.CanError) and _is_queue_full(exc):
-                self._stats["tx_queue_full"] += 1
+                self._counts["tx_queue_full"] += 1
                 return 1
-            self._stats["tx_errors"] += 1
+            self._counts["tx_errors"] += 1
             self._last_tx_error = exc
             return 2
-        self._stats["tx_frames"] += 1
+        self._counts["tx_frames"] += 1
         recent = self._sent_last.get(arbitration_id)
         if recent is None:
             recent = self._sent_last[arbitration_id] = collections.deque(maxlen=16)
@@ -469,16 +457,18 @@ class SocketCanBackend(BenchBackend):
 
     def _send_commands(self, u_P: float, u_N: float, safe: int) -> None:
         c = self._cmd_counter = (self._cmd_counter + 1) & 0xFF
-        echo = self._read_counter
+        echo = self._samples.read_counter
         try:
             d_p = self._c_cmd_p.encode(u_P, c, echo, safe)
             d_n = self._c_cmd_n.encode(u_N, c, echo, safe)
         except (ValueError, OverflowError, TypeError):
-            self._stats["bad_commands"] += 1
+            # the template lets finite voltages only through (and the safe value is finite):
+            # kept for a command the codec refuses all the same
+            self._counts["bad_commands"] += 1
             self._fault_kind = "bad_command"
             if not safe:
-                self.safe_state()
-            raise HalOperationError(f"non-finite command u_P={u_P!r}, u_N={u_N!r}", kind="bad_command") from None
+                self._safe_state()
+            raise HalOperationError(f"unencodable command u_P={u_P!r}, u_N={u_N!r}", kind="bad_command") from None
         self._answered = True
         self._last_cmd = (u_P, u_N, safe)
         r = self._send(self.id_cmd_p, d_p) | self._send(self.id_cmd_n, d_n)
@@ -488,33 +478,31 @@ class SocketCanBackend(BenchBackend):
         if r & 2:
             self._fault("tx_error", f"transmit failed: {self._last_tx_error}")
         self._tx_streak += 1
-        if self._tx_streak > self._stats["tx_streak_max"]:
-            self._stats["tx_streak_max"] = self._tx_streak
+        if self._tx_streak > self._counts["tx_streak_max"]:
+            self._counts["tx_streak_max"] = self._tx_streak
         if self._tx_streak >= self.max_tx_failures:
             self._fault("tx_queue_full", f"{self._tx_streak} writes in a row lost a command frame "
                                          f"(transmit queue full; can.max_tx_failures = {self.max_tx_failures})")
 
     def _send_status(self, mono: float) -> None:
-        st = self._stats
+        st = self._counts
         self._status_counter = (self._status_counter + 1) & 0xFF
         data = self._c_status.encode(
             self._state, self._status_counter,
             can_codec.FAULT_CODES.get(self._fault_kind, can_codec.FAULT_OTHER),
-            min(st["tx_failures"], 255), min(st["bad_length"] + st["counter_jumps"], 255),
+            min(st["tx_failures"], 255), min(st["bad_length"] + self._samples.counter_jumps, 255),
             min(st["error_frames"], 255), self._cmd_counter_total & 0xFFFF)
         if self._send(self.id_status, data) == 0:
             st["status_frames"] += 1
         self._next_status = mono + self.status_period_s
 
-    def write(self, u_P: float, u_N: float, now: float) -> None:
+    def _write(self, u_P: float, u_N: float, now: float) -> None:
         """Send the command pair (and the heartbeat when due).
 
         After :meth:`safe_state`, commands equal to the safe value keep the safe flag
         (the loop holds the safe value after a fault); the first other command
         leaves the safe state (status RUNNING).
         """
-        if self.bus is None:
-            raise HalOperationError("backend is not open", kind="hal_operation")
         self._cmd_counter_total += 1
         mono = time.monotonic()
         safe = 0
