@@ -1,4 +1,6 @@
-"""Hardware abstraction layer: interface in :mod:`hal.base`, one module per backend.
+"""Hardware abstraction layer: interface in :mod:`hal.base` (template methods around the
+backends' hooks), one module per backend, and :mod:`hal.samples` (a sensor stream's
+bookkeeping, bus-free).
 
 Backends are looked up by name (``hal.backend`` in the configuration) and
 imported lazily, like python-can's interface table. This package imports
@@ -10,7 +12,8 @@ from __future__ import annotations
 import importlib
 import os
 
-from .base import BenchBackend, HalConfigError, HalError, HalOperationError, Measurement
+from .base import (BenchBackend, HalConfigError, HalError, HalOperationError, HalStateError, HalTimeoutError,
+                   Measurement)
 
 #: name -> (module, class)
 BACKENDS = {
@@ -40,4 +43,4 @@ def backend_class(name: str) -> type[BenchBackend]:
 
 
 __all__ = ["BACKENDS", "DEFAULT_DBC", "locate_dbc", "BenchBackend", "HalConfigError", "HalError", "HalOperationError",
-           "Measurement", "backend_class"]
+           "HalStateError", "HalTimeoutError", "Measurement", "backend_class"]

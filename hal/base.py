@@ -18,8 +18,8 @@ mode, simulated time in fast mode); backends that simulate the world advance
 their model to ``now`` (ros2_control's ``read(time, period)``).
 
 Template methods (python-can's ``BusABC.recv`` around ``_recv_internal``): the
-public methods of :class:`BenchBackend` are final and hold the contract once for
-every backend; a backend fills in only the underscored hooks:
+public methods of :class:`BenchBackend` hold the contract once for every backend
+and are not overridden; a backend fills in only the underscored hooks:
 
 ==================  =====================  ==================================================
 public (template)   hook (backend)         what the template adds
@@ -31,10 +31,12 @@ write(u_P, u_N,     _write(u_P, u_N, now)  open first; a non-finite (or non-nume
                                            HalOperationError ``non_finite_kind``
 safe_state()        _safe_state()          never raises (a failure is logged and counted);
                                            nothing to drive before open()
-close()             _close()               idempotent; safe_state() first, always
-after_cycle(now)    _after_cycle(now)      optional hook (default: nothing)
-wait_for_sample(t)  _wait_for_sample(t)    optional hook (default: NotImplementedError,
-                                           passed on as is); must return a bool
+close()             _close()               idempotent; safe_state() first, always; a failed
+                                           release raises, closed all the same
+after_cycle(now)    _after_cycle(now)      open first; optional hook (default: nothing)
+wait_for_sample(t)  _wait_for_sample(t)    open first; optional hook (default:
+                                           NotImplementedError, passed on as is); must
+                                           return a bool
 stats()             _stats()               the template's counters (``hal_*``) merged in
 ==================  =====================  ==================================================
 
@@ -55,6 +57,10 @@ Counters in :meth:`BenchBackend.stats` (``hal_`` + name): ``opens``, ``reads``,
 contract failures included), ``errors`` (HalErrors raised out of any template
 method), ``backend_errors`` (of those, translated exceptions),
 ``non_finite_commands``, ``safe_state_failures`` (swallowed).
+
+Compiled (setup.py, Cython), :class:`Measurement` and :class:`BenchBackend` are C
+types (hal/base.pxd): the template's state is C fields, so the checks and counters
+cost the 1 kHz cycle little more than the extra call into the hook.
 """
 from __future__ import annotations
 

@@ -55,6 +55,12 @@ class SimBackend(BenchBackend):
 
     name = "sim"
     supports_fast = True
+    # The attributes of the cycle as slots: compiled, BenchBackend is a C type, and a subclass's
+    # instance dict is then a plain dict, slower to read than CPython's inline attribute values
+    # (~90 ns a cycle here). A __dict__ stays (added where the base has none): callers may
+    # still set attributes, e.g. replace a method on the instance.
+    __slots__ = ("world", "_period", "_max_gap", "_u", "samples", "commands", "_ahead", "_seq", "_next") + (
+        () if BenchBackend.__dictoffset__ else ("__dict__",))
 
     def __init__(self, world: World, period: float):
         if not (isinstance(period, (int, float)) and math.isfinite(period) and period > 0):
