@@ -17,8 +17,9 @@ bookkeeping (counter unwrapping, retransmissions, gaps, age) is
 :class:`~hal.samples.SampleTracker`'s.
 
 Defined behaviour, each counted in :meth:`stats`; a fault is a
-:class:`~hal.base.HalOperationError` whose ``kind`` names it, raised from the
-next ``read``/``write``/``wait_for_sample`` caller (the loop then calls
+:class:`~hal.base.HalOperationError` whose ``kind`` names it (and whose ``errno``
+is the OS error number where one caused it), raised from the next
+``read``/``write``/``wait_for_sample`` caller (the loop then calls
 :meth:`safe_state`):
 
 =======================  ==========================================  ====================
@@ -112,6 +113,11 @@ MAX_DRAIN = 4096
 def error_classes(error_id: int) -> list[str]:
     """Names of the error classes set in an error frame's ID."""
     return [n for bit, n in ERROR_CLASS_NAMES.items() if error_id & bit] or [f"{error_id:#x}"]
+
+
+def _errno(exc: Exception) -> int | None:
+    """The OS error number behind a python-can or OS error (python-can's ``error_code``), if any."""
+    return exc.errno if isinstance(exc, OSError) else getattr(exc, "error_code", None)
 
 
 def _is_queue_full(exc: can.CanError) -> bool:
@@ -232,10 +238,10 @@ class SocketCanBackend(BenchBackend):
         """The last fault raised (``"none"`` if none)."""
         return self._fault_kind
 
-    def _fault(self, kind: str, message: str) -> None:
+    def _fault(self, kind: str, message: str, errno: int | None = None) -> None:
         """Record a fault to raise at the next call (the most severe one wins)."""
         self._counts["faults"] += 1
-        err = HalOperationError(f"{self.channel}: {message}", kind=kind)
+        err = HalOperationError(f"{self.channel}: {message}", kind=kind, errno=errno)
         if self._pending is None or _PRECEDENCE.index(kind) < _PRECEDENCE.index(self._pending.kind):
             self._pending = err
 
@@ -265,7 +271,7 @@ class SocketCanBackend(BenchBackend):
             raise HalConfigError(f"can.interface {self.interface!r}, channel {self.channel!r}: {exc}") from None
         except (can.CanError, OSError) as exc:
             raise HalOperationError(f"cannot open CAN {self.interface} {self.channel}: {exc}",
-                                    kind="can_open") from None
+                                    kind="can_open", errno=_errno(exc)) from None
         try:
             self._start()
         except BaseException:  # the template counts a failed open() as closed: release the bus
@@ -386,7 +392,7 @@ class SocketCanBackend(BenchBackend):
             return self.bus.recv(timeout)
         except (can.CanError, OSError) as exc:
             self._counts["rx_errors"] += 1
-            self._fault("rx_error", f"receive failed: {exc}")
+            self._fault("rx_error", f"receive failed: {exc}", _errno(exc))
             return None
 
     def _drain(self) -> None:
@@ -476,7 +482,7 @@ class SocketCanBackend(BenchBackend):
             self._tx_streak = 0
             return
         if r & 2:
-            self._fault("tx_error", f"transmit failed: {self._last_tx_error}")
+            self._fault("tx_error", f"transmit failed: {self._last_tx_error}", _errno(self._last_tx_error))
         self._tx_streak += 1
         if self._tx_streak > self._counts["tx_streak_max"]:
             self._counts["tx_streak_max"] = self._tx_streak
