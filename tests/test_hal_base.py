@@ -260,3 +260,27 @@ def test_a_backend_without_hooks_cannot_be_opened():
 
     with pytest.raises(HalOperationError, match="NotImplementedError: backend 'empty' has no _open"):
         Empty().open()
+
+
+def test_the_sim_backend_gets_the_same_contract():
+    """The real sim backend, on the configured world, through the template methods."""
+    from epneu_rt import config
+    from epneu_rt.sim.world import world_from_config
+    from hal.sim import SimBackend
+
+    b = SimBackend(world_from_config(config.build()), 1e-3)
+    with pytest.raises(HalStateError):
+        b.read(0.0)
+    b.open()
+    m = b.read(0.0)
+    b.write(1.0, -1.0, 0.0)
+    b.after_cycle(0.0)
+    assert b.read(1e-3).seq == m.seq + 1
+    with pytest.raises(HalOperationError) as ei:
+        b.write(math.nan, -1.0, 1e-3)
+    assert ei.value.kind == "non_finite_command" and b._u == 0.0   # the plant holds the safe value
+    b.close()
+    b.close()
+    st = b.stats()
+    assert st["commands"] == 1 and st["samples"] == 2               # the backend's own: accepted writes
+    assert st["hal_writes"] == 2 and st["hal_non_finite_commands"] == 1 and st["hal_closes"] == 2
