@@ -222,6 +222,10 @@ class BenchBackend:
         """Block until a new sample arrives; False on timeout. Default: not supported."""
         raise NotImplementedError(f"backend {self.name!r} cannot trigger the loop on samples")
 
+    def _sync(self, timeout: float) -> bool:
+        """Get ready for the first cycle (see :meth:`sync`). Default: nothing to do."""
+        return True
+
     def _stats(self) -> dict:
         """The backend's own counters. Default: none."""
         return {}
@@ -334,6 +338,23 @@ class BenchBackend:
             raise
         except Exception as exc:
             raise self._translated("after_cycle", exc) from exc
+
+    @cython.annotation_typing(False)  # compiled: the caller's objects, passed on unconverted
+    def sync(self, timeout: float) -> bool:
+        """Called once, right before the first cycle (after arming, the prediction and the
+        recorder's start, which may take seconds): drop what queued up meanwhile and wait up
+        to ``timeout`` s for a fresh sample. False if none came (the first read then reports
+        the bench as it is, e.g. stale)."""
+        if not self._hal_open:
+            raise self._not_open("sync")
+        try:
+            got = self._sync(timeout)
+        except HalError:
+            self._hal_errors += 1
+            raise
+        except Exception as exc:
+            raise self._translated("sync", exc) from exc
+        return bool(got)
 
     @cython.annotation_typing(False)  # compiled: the caller's objects, passed on unconverted
     def wait_for_sample(self, timeout: float) -> bool:

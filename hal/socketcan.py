@@ -405,6 +405,22 @@ class SocketCanBackend(BenchBackend):
             handle(msg)
         self._counts["drain_limit_hits"] += 1
 
+    def _sync(self, timeout: float) -> bool:
+        # frames that queued up while the daemon was arming are old (and when the socket's
+        # receive buffer filled, the kernel dropped the newest): drain them, then wait for one
+        # that is fresh by the staleness rule the cycles use
+        self._drain()
+        deadline = time.monotonic() + max(0.0, timeout)
+        samples = self._samples
+        while samples.latest is None or samples.age(time.time()) > self.stale_after_s:
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                return False
+            msg = self._recv(min(left, 0.05))
+            if msg is not None:
+                self._handle(msg)
+        return True
+
     def _wait_for_sample(self, timeout: float) -> bool:
         if self._samples.unread or self._pending is not None:
             return True

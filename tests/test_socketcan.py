@@ -663,3 +663,32 @@ def test_emulator_transport_delay_in_lockstep():
     assert len(commanded) == len(applied) >= 100
     assert applied[:3] == [0.0, 0.0, 0.0] and applied[3:] == commanded[:-3]
     assert len(set(commanded)) > 5
+
+
+def test_sync_before_the_first_cycle_waits_for_a_fresh_sample(rig):
+    """Arming, its prediction and the recorder's start take seconds during which the backend
+    does not read: what queued up is old. The loop's sync() drains it and waits for a fresh
+    frame, so the first cycle does not fault on a stale bench that is in fact alive."""
+    import threading
+
+    be, peer = rig(stale_after_s=0.05)
+    for _ in range(5):
+        peer.sensor()
+    time.sleep(0.2)                          # those are now older than stale_after_s
+    sender = threading.Timer(0.1, peer.sensor)
+    sender.start()
+    try:
+        assert be.sync(2.0) is True
+        m = be.read(0.0)                     # fresh: no stale fault
+        assert m.seq >= 6
+    finally:
+        sender.cancel()
+
+
+def test_sync_without_a_sender_reports_false_and_the_read_is_stale(rig):
+    be, peer = rig(stale_after_s=0.05)
+    time.sleep(0.1)
+    assert be.sync(0.1) is False
+    with pytest.raises(HalOperationError) as e:
+        be.read(0.0)
+    assert e.value.kind == "stale"

@@ -20,7 +20,7 @@ cdef class Runtime:
     cdef public object cfg, hal, rec, notifier, mode, trigger, stop_reason, design, rt, m0
     cdef public object _last_seq, _last_fault, progress
     cdef public long long progress_every
-    cdef public double period, duration, busy_wait, safe_v, loop_wall_s, trigger_timeout, _armed_at, start_delay_s
+    cdef public double period, duration, busy_wait, safe_v, loop_wall_s, trigger_timeout, _armed_at, start_delay_s, sync_timeout
     cdef public SimClock clock
     cdef public bint overrun_fault, exit_on_fault, _stop
     cdef public long overrun_streak_limit

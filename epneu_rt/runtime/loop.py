@@ -123,6 +123,7 @@ class Runtime:
         self.clock = None
         self._armed_at = 0.0
         self.start_delay_s = -1.0       # design -> first cycle, s (-1: no cycle ran)
+        self.sync_timeout = max(1.0, lc["trigger_timeout_s"])   # s, for a fresh sample before the first cycle
         self.progress = None            # called with the cycle index every progress_every cycles
         self.progress_every = 1000
         self.stop_reason = None
@@ -177,6 +178,7 @@ class Runtime:
         clock = self.clock = self.make_clock(n_max)
         if not fast:
             self.rt.apply()
+            self._sync()
         gc.collect()
         gc.disable()  # no collector pauses inside the loop; the cycle allocates no reference cycles
         t_start = time.perf_counter()
@@ -286,6 +288,17 @@ class Runtime:
                 self._fault_from(t, exc)
         if sup.faulted and self.exit_on_fault:
             self.request_stop("fault")
+
+    def _sync(self):
+        """Let the bench drop what queued up during arming and deliver a fresh sample."""
+        sync = getattr(self.hal, "sync", None)
+        if sync is None:
+            return
+        try:
+            if not sync(self.sync_timeout):
+                log.warning("no fresh sample within %.3g s before the first cycle", self.sync_timeout)
+        except Exception as exc:  # the first cycle's read reports the bench's state
+            log.warning("bench sync before the first cycle failed: %s", exc)
 
     def _first_cycle(self, t):
         """Measure (and bound) the delay between the design and the first cycle."""
