@@ -705,7 +705,7 @@ def load_file(path: str) -> dict:
 
 
 def build(file_data: dict | None = None, sets: list[str] | tuple = (), base_dir: str | None = None,
-          check_files: bool = False, *, typed: bool = False):
+          check_files: bool = False, *, typed: bool = True):
     """Defaults <- file <- --set, then validate (all problems at once). ``check_files``: also
     check that files the configuration names can be read (the DBC with hal.backend: socketcan).
     Returns plain dicts, or with ``typed`` a :class:`Config` (module doc)."""
@@ -718,14 +718,14 @@ def build(file_data: dict | None = None, sets: list[str] | tuple = (), base_dir:
     return validate(data, base_dir=base_dir or os.getcwd(), check_files=check_files, typed=typed)
 
 
-def load(path: str | None = None, sets: list[str] | tuple = (), *, typed: bool = False):
+def load(path: str | None = None, sets: list[str] | tuple = (), *, typed: bool = True):
     """A configuration file (or the defaults) with ``--set`` overrides, validated, named files checked."""
     data = load_file(path) if path else {}
     base = os.path.dirname(os.path.abspath(path)) if path else None
     return build(data, sets, base, check_files=True, typed=typed)
 
 
-def validate(data: Any, base_dir: str | None = None, check_files: bool = False, *, typed: bool = False):
+def validate(data: Any, base_dir: str | None = None, check_files: bool = False, *, typed: bool = True):
     """Complete data -> :class:`Config` (``typed``) or its plain dicts with ``_base_dir``; or
     :class:`ConfigError` listing every problem."""
     if isinstance(data, Mapping) and not isinstance(data, _Section):

@@ -345,9 +345,9 @@ def test_config_keys_and_defaults():
 
 
 def test_ideal_config_is_todays_sim_config():
-    a, b = config.load(str(ROOT / "configs/ideal.yaml")), config.load(str(ROOT / "configs/sim.yaml"))
+    a, b = (config.as_dict(config.load(str(ROOT / f"configs/{n}.yaml"))) for n in ("ideal", "sim"))
     for c in (a, b):
-        c.pop("_base_dir")
+        c.pop("_base_dir", None)
         c["record"].pop("path")
     assert a == b
 
@@ -388,8 +388,8 @@ def test_arming_predicts_with_the_controllers_model_not_the_twin():
     from epneu_rt import arming
 
     tw = config.load(str(ROOT / "configs/twin.yaml"))
-    ideal = config.load(str(ROOT / "configs/ideal.yaml"))
-    ideal["controller"]["model"] = tw["controller"]["model"]   # the twin's controller knows the flow scale
+    ideal = config.replace(config.load(str(ROOT / "configs/ideal.yaml")),   # the twin's controller
+                           {"controller": {"model": config.as_dict(tw)["controller"]["model"]}})   # knows the flow scale
     init = (0.0, 0.0, 5.0e5, 5.0e5)
     assert arming.predict(tw, init) == arming.predict(ideal, init)
     # and that model is the plant's polynomials with the twin's flow scale: psi x 0.1

@@ -48,7 +48,7 @@ ENVELOPE_MIN = 2.0e-3            # m
 
 
 class Supervisor:
-    def __init__(self, cfg: dict):
+    def __init__(self, cfg):   # a mapping (the configuration)
         s = cfg["safety"]
         self.enabled = s["enabled"]
         self.y_lim = s["stroke_limit"] - s["stroke_margin"]

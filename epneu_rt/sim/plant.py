@@ -41,7 +41,7 @@ class Disturbance:
     the general sum, without its loops.
     """
 
-    def __init__(self, terms: list[dict]):
+    def __init__(self, terms):   # a sequence of mappings (the disturbance section)
         self.sines = [(t["amplitude"], t["omega"], t["phase"]) for t in terms if t["kind"] == "sine"]
         self.steps = [(t["amplitude"], t["at"]) for t in terms if t["kind"] == "step"]
         self.const = float(sum(t["amplitude"] for t in terms if t["kind"] == "constant"))

@@ -30,7 +30,7 @@ class SensorModel:
     readings, ideal or not; 0 (the default) leaves the readings untouched.
     """
 
-    def __init__(self, section: dict):
+    def __init__(self, section):   # a mapping (the sensors section)
         self.ideal = bool(section["ideal"])
         self.res = float(section["position_resolution"])
         self.noise = float(section["pressure_noise"])
