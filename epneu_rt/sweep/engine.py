@@ -1,0 +1,93 @@
+"""The engine: Dask distributed. An embedded LocalCluster by default (one worker process per
+core, one thread each, on 127.0.0.1, no dashboard), or an existing scheduler's address."""
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+from typing import Callable
+
+from .task import run_task, warm_up
+
+CONNECT_TIMEOUT_S = 30.0   # --scheduler: connecting, and waiting for a first worker
+
+
+class Engine:
+    """``with Engine(workers=N) as e: e.map(tasks, on_result)``."""
+
+    def __init__(self, workers: int | None = None, scheduler: str | None = None,
+                 connect_timeout: float | None = None):
+        self.workers_asked = workers
+        self.scheduler = scheduler
+        self.connect_timeout = CONNECT_TIMEOUT_S if connect_timeout is None else connect_timeout
+        self.cluster = None
+        self.client = None
+        self.startup_s = 0.0
+
+    def __enter__(self) -> "Engine":
+        from distributed import Client, LocalCluster
+
+        t0 = time.perf_counter()
+        if self.scheduler:
+            self.client = Client(self.scheduler, timeout=self.connect_timeout)
+            self.client.wait_for_workers(1, timeout=self.connect_timeout)
+        else:
+            n = self.workers_asked or os.cpu_count() or 1
+            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                        scheduler_port=0, dashboard_address=None,
+                                        silence_logs=logging.ERROR)
+            self.client = Client(self.cluster)
+            self.client.wait_for_workers(n, timeout=120)
+        self.client.run(warm_up)
+        self.startup_s = time.perf_counter() - t0
+        return self
+
+    def __exit__(self, *exc):
+        try:
+            if self.client is not None:
+                self.client.close()
+        finally:
+            if self.cluster is not None:
+                self.cluster.close()
+
+    @property
+    def n_workers(self) -> int:
+        return len(self.client.scheduler_info(n_workers=-1)["workers"])
+
+    def describe(self) -> str:
+        where = f"scheduler {self.scheduler}" if self.scheduler else "embedded LocalCluster"
+        return f"{self.n_workers} worker(s), {where}"
+
+    def map(self, tasks: list[dict], on_result: Callable[[dict], None], progress: bool = False) -> None:
+        """Run every task; ``on_result(result)`` in the order they complete. A task that the
+        engine loses (its worker died too often, cancelled) comes back as a result with
+        ``exit_code`` None and ``status`` "lost"."""
+        from distributed import as_completed
+
+        if not tasks:
+            return
+        keys = [f"epneu-run-{t['run_id']}-{os.getpid()}-{time.monotonic_ns()}" for t in tasks]
+        futures = self.client.map(run_task, tasks, key=keys, pure=False)
+        by_key = {f.key: t for f, t in zip(futures, tasks)}
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=len(tasks), file=sys.stdout, unit="run", dynamic_ncols=True, leave=False)
+        try:
+            for fut, res in as_completed(futures, with_results=True, raise_errors=False):
+                if isinstance(res, BaseException) or fut.status == "error":
+                    exc = res if isinstance(res, BaseException) else fut.exception()
+                    res = {"run_id": by_key[fut.key]["run_id"], "exit_code": None, "status": "lost",
+                           "error": f"engine: {type(exc).__name__}: {exc}", "summary": None,
+                           "wall_s": None, "worker": None}
+                fut.release()
+                on_result(res)
+                if bar is not None:
+                    bar.update(1)
+        except BaseException:
+            self.client.cancel(futures)
+            raise
+        finally:
+            if bar is not None:
+                bar.close()

@@ -1,0 +1,593 @@
+"""The sweep specification (YAML, validated with pydantic v2) and its expansion into runs.
+
+A spec::
+
+    name: eight-cases                     # optional; default: the file's stem
+    base: ../configs/sim.yaml             # relative to the spec file; omitted: the embedded default
+    overrides:                            # dotted key -> YAML value, applied to every run
+      sensors.ideal: true
+    grid:                                 # cartesian product; a list, or a mapping label -> value
+      controller.tf: [2, 3, 4, 5]
+      reference:
+        sine: {kind: sine, amplitude: 0.04, omega: 1.0}
+        constant: {kind: constant, value: 0.04}
+    draws:                                # random draws (Monte Carlo); with a grid: each grid point
+      n: 200                              # gets the same n draws
+      seed: 1
+      keys:
+        controller.tf: {dist: uniform, low: 2, high: 5}
+        plant.mass: {dist: normal, mean: 3.4, std: 0.17}
+        controller.differentiator.L: {dist: log-uniform, low: 3, high: 30}
+        controller.estimator: {dist: choice, values: [auto, kalman]}
+        sensors.seed: {dist: integers, low: 0, high: 1000000}
+    collect:                              # dotted paths into epneu-run's summary JSON
+      - tracking.max_abs_sigma_after_tf
+      - {key: control.max_abs_u, label: "max abs u V", format: ".3f"}
+    bounds:                               # pass/fail: every bound holds and the run exited 0
+      - tracking.max_abs_sigma_after_tf <= 5e-4
+    keep_mcap: false                      # keep each run's MCAP log (out/mcap/RUN_ID.mcap)
+    report: {metric: tracking.max_abs_sigma_after_tf, heatmap: [controller.tf, reference]}
+
+Every error is one line naming the key (:class:`SpecError`); ``epneu-sweep`` prints it and
+exits 2, as ``epneu-run`` does for a configuration.
+"""
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import operator
+import os
+import re
+import zlib
+from dataclasses import dataclass, field
+from typing import Annotated, Any, Literal, Union
+
+import yaml
+from pydantic import (BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator)
+
+from .. import cli
+from .. import config as config_mod
+from ..errors import ConfigError
+
+# keys the sweep sets itself: every run is `epneu-run --fast`, recording only with keep_mcap
+RESERVED_KEYS = {"loop.mode": "every run is simulated time (epneu-run --fast)",
+                 "record.enabled": "set keep_mcap: true to keep each run's MCAP",
+                 "record.path": "the sweep names each run's MCAP (out/mcap/RUN_ID.mcap)",
+                 "record": "the sweep sets record.enabled and record.path",
+                 "loop": "name the loop keys one by one (loop.duration, ...); loop.mode is the sweep's"}
+SUMMARY_SECTIONS = ("design", "arming", "tracking", "control", "timing", "faults", "record", "backend",
+                    "stop_reason", "build")
+OPS = {"<=": operator.le, "<": operator.lt, ">=": operator.ge, ">": operator.gt,
+       "==": operator.eq, "!=": operator.ne}
+_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_KEY = r"[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*"
+_BOUND_RE = re.compile(rf"^\s*(?:({_NUM})\s*(<=|<)\s*)?({_KEY})\s*(<=|<|>=|>|==|!=)\s*({_NUM})\s*$")
+
+
+class SpecError(Exception):
+    """One line: ``KEY: problem``."""
+
+    def __init__(self, key: str, problem: str):
+        self.key, self.problem = key, problem
+        super().__init__(f"{key}: {problem}" if key else problem)
+
+
+# --- the schema ------------------------------------------------------------------------------
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _finite(v: float) -> float:
+    if not math.isfinite(v):
+        raise ValueError(f"must be finite, got {v!r}")
+    return v
+
+
+class Uniform(_Model):
+    dist: Literal["uniform"]
+    low: float
+    high: float
+
+    @model_validator(mode="after")
+    def _order(self):
+        _finite(self.low), _finite(self.high)
+        if not self.high > self.low:
+            raise ValueError(f"high ({self.high:g}) must be above low ({self.low:g})")
+        return self
+
+    def centre(self):
+        return 0.5 * (self.low + self.high)
+
+    def sample(self, rng, n):
+        return [float(x) for x in rng.uniform(self.low, self.high, n)]
+
+
+class Normal(_Model):
+    dist: Literal["normal"]
+    mean: float
+    std: Annotated[float, Field(ge=0.0)]
+
+    @model_validator(mode="after")
+    def _fin(self):
+        _finite(self.mean), _finite(self.std)
+        return self
+
+    def centre(self):
+        return self.mean
+
+    def sample(self, rng, n):
+        return [float(x) for x in rng.normal(self.mean, self.std, n)]
+
+
+class LogUniform(_Model):
+    dist: Literal["log-uniform"]
+    low: Annotated[float, Field(gt=0.0)]
+    high: float
+
+    @model_validator(mode="after")
+    def _order(self):
+        _finite(self.low), _finite(self.high)
+        if not self.high > self.low:
+            raise ValueError(f"high ({self.high:g}) must be above low ({self.low:g})")
+        return self
+
+    def centre(self):
+        return math.sqrt(self.low * self.high)
+
+    def sample(self, rng, n):
+        return [float(math.exp(x)) for x in rng.uniform(math.log(self.low), math.log(self.high), n)]
+
+
+class Choice(_Model):
+    dist: Literal["choice"]
+    values: Annotated[list[Any], Field(min_length=1)]
+    weights: list[Annotated[float, Field(ge=0.0)]] | None = None
+
+    @model_validator(mode="after")
+    def _weights(self):
+        if self.weights is not None:
+            if len(self.weights) != len(self.values):
+                raise ValueError(f"weights: {len(self.weights)} weights for {len(self.values)} values")
+            if not sum(self.weights) > 0:
+                raise ValueError("weights: must not all be zero")
+        return self
+
+    def centre(self):
+        return self.values[0]
+
+    def sample(self, rng, n):
+        p = None if self.weights is None else [w / sum(self.weights) for w in self.weights]
+        return [self.values[int(i)] for i in rng.choice(len(self.values), size=n, p=p)]
+
+
+class Integers(_Model):
+    """Whole numbers, uniform on [low, high] (both included): e.g. ``sensors.seed``."""
+    dist: Literal["integers"]
+    low: int
+    high: int
+
+    @model_validator(mode="after")
+    def _order(self):
+        if self.high < self.low:
+            raise ValueError(f"high ({self.high}) must not be below low ({self.low})")
+        return self
+
+    def centre(self):
+        return self.low
+
+    def sample(self, rng, n):
+        return [int(x) for x in rng.integers(self.low, self.high, n, endpoint=True)]
+
+
+DIST_NAMES = ("uniform", "normal", "log-uniform", "choice", "integers")
+Dist = Annotated[Union[Uniform, Normal, LogUniform, Choice, Integers], Field(discriminator="dist")]
+
+
+class Draws(_Model):
+    n: Annotated[int, Field(ge=1, le=10_000_000)]
+    seed: Annotated[int, Field(ge=0)] = 0
+    keys: Annotated[dict[str, Dist], Field(min_length=1)]
+
+
+class Collect(_Model):
+    key: str
+    label: str | None = None
+    scale: float = 1.0             # display only (table.md, figures): e.g. 1000 for mm
+    format: str = ".4g"            # display only
+
+    @field_validator("format")
+    @classmethod
+    def _fmt(cls, v):
+        try:
+            format(1.5, v)
+        except ValueError:
+            raise ValueError(f"not a number format: {v!r} (e.g. '.3f', '.4g')") from None
+        return v
+
+    @property
+    def title(self):
+        return self.label or self.key
+
+
+class Report(_Model):
+    metric: str | None = None            # worst/best rows and figures; default: the first bound's
+    worst: Literal["max", "min"] | None = None   # default: from the bound (<= : the largest is worst)
+    heatmap: Annotated[list[str], Field(min_length=2, max_length=2)] | None = None  # [x key, y key]
+    facet: str | None = None             # one heatmap panel per value of this grid key
+    rows: Annotated[int, Field(ge=1)] = 3  # worst and best rows printed
+
+
+@dataclass(frozen=True)
+class Bound:
+    key: str
+    op: str
+    value: float
+    lower: tuple[str, float] | None = None   # "lo <= key <= hi"
+
+    def holds(self, x) -> bool:
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+            return False
+        if self.lower is not None and not OPS[self.lower[0]](self.lower[1], x):
+            return False
+        return bool(OPS[self.op](x, self.value))
+
+    def __str__(self):
+        lo = f"{self.lower[1]:g} {self.lower[0]} " if self.lower else ""
+        return f"{lo}{self.key} {self.op} {self.value:g}"
+
+
+def parse_bound(text: str) -> Bound:
+    m = _BOUND_RE.match(text) if isinstance(text, str) else None
+    if not m:
+        raise ValueError(f"cannot read {text!r}: expected 'summary.key OP number' (OP: <=, <, >=, >, ==, !=) "
+                         "or 'low <= summary.key <= high'")
+    lo, lo_op, key, op, value = m.groups()
+    lower = None
+    if lo is not None:
+        if op not in ("<=", "<"):
+            raise ValueError(f"cannot read {text!r}: a range is written 'low <= key <= high'")
+        lower = (lo_op, float(lo))
+    return Bound(key, op, float(value), lower)
+
+
+class Spec(_Model):
+    name: str | None = None
+    description: str | None = None
+    base: str | None = None
+    overrides: dict[str, Any] = {}
+    grid: dict[str, Any] = {}
+    draws: Draws | None = None
+    collect: Annotated[list[Union[str, Collect]], Field(min_length=1)]
+    bounds: list[str] = []
+    keep_mcap: bool = False
+    report: Report = Report()
+
+    @field_validator("grid", mode="before")
+    @classmethod
+    def _grid(cls, v):
+        if v is None:
+            return {}
+        if not isinstance(v, dict):
+            raise ValueError(f"expected a mapping of dotted keys to lists of values, got {_show(v)}")
+        for k, vals in v.items():
+            if isinstance(vals, list):
+                if not vals:
+                    raise _Located(f"grid.{k}", "expected a non-empty list of values")
+            elif isinstance(vals, dict):
+                if not vals:
+                    raise _Located(f"grid.{k}", "expected a non-empty mapping of labels to values")
+            else:
+                raise _Located(f"grid.{k}", f"expected a list of values (or a mapping of labels to values), "
+                                            f"got {_show(vals)}")
+        return v
+
+    @field_validator("overrides", mode="before")
+    @classmethod
+    def _overrides(cls, v):
+        return {} if v is None else v
+
+    @field_validator("bounds", mode="before")
+    @classmethod
+    def _bounds(cls, v):
+        if v is None:
+            return []
+        if isinstance(v, str):
+            v = [v]
+        if isinstance(v, list):
+            for i, b in enumerate(v):
+                try:
+                    parse_bound(b)
+                except ValueError as exc:
+                    raise _Located(f"bounds[{i}]", str(exc)) from None
+        return v
+
+    @field_validator("collect", mode="before")
+    @classmethod
+    def _collect(cls, v):
+        if isinstance(v, str):
+            v = [v]
+        return v
+
+    # --- derived ------------------------------------------------------------------------------
+    @property
+    def collected(self) -> list[Collect]:
+        out, seen = [], set()
+        for c in self.collect:
+            c = Collect(key=c) if isinstance(c, str) else c
+            if c.key not in seen:
+                seen.add(c.key)
+                out.append(c)
+        for b in self.parsed_bounds:   # a bound's key is always collected
+            if b.key not in seen:
+                seen.add(b.key)
+                out.append(Collect(key=b.key))
+        return out
+
+    @property
+    def parsed_bounds(self) -> list[Bound]:
+        return [parse_bound(b) for b in self.bounds]
+
+    @property
+    def report_metric(self) -> str:
+        if self.report.metric:
+            return self.report.metric
+        return self.parsed_bounds[0].key if self.bounds else self.collected[0].key
+
+    @property
+    def worst_is_max(self) -> bool:
+        if self.report.worst:
+            return self.report.worst == "max"
+        for b in self.parsed_bounds:
+            if b.key == self.report_metric:
+                return b.op in ("<=", "<")
+        return True
+
+
+class _Located(ValueError):
+    """A validation problem whose key is known better than pydantic's location."""
+
+    def __init__(self, key, problem):
+        self.key, self.problem = key, problem
+        super().__init__(f"@{key}@{problem}")
+
+
+def _show(v) -> str:
+    s = repr(v)
+    return s if len(s) <= 60 else s[:57] + "..."
+
+
+def _first_error(exc: ValidationError) -> SpecError:
+    e = exc.errors(include_url=False)[0]
+    loc = [p for p in e["loc"]]
+    # a discriminated union puts the tag into the location: draws.keys.KEY.normal.std
+    if len(loc) >= 4 and loc[:2] == ["draws", "keys"] or (len(loc) >= 4 and tuple(loc[:2]) == ("draws", "keys")):
+        if loc[3] in DIST_NAMES:
+            loc = loc[:3] + loc[4:]
+    # str | Collect: pydantic tries each member; name the index, not the member
+    if loc and loc[0] == "collect" and len(loc) >= 3 and loc[2] in ("str", "Collect"):
+        loc = loc[:2] + loc[3:]
+    key = ""
+    for p in loc:
+        key += f"[{p}]" if isinstance(p, int) else (f".{p}" if key else str(p))
+    msg = e["msg"]
+    typ = e["type"]
+    ctx_err = (e.get("ctx") or {}).get("error")
+    if isinstance(ctx_err, _Located):
+        return SpecError(ctx_err.key, ctx_err.problem)
+    if typ == "missing":
+        msg = "missing (required)"
+    elif typ == "extra_forbidden":
+        msg = "unknown key"
+    elif typ == "union_tag_invalid":
+        msg = f"unknown distribution {_show(e['input'].get('dist') if isinstance(e['input'], dict) else e['input'])} " \
+              f"(expected one of {', '.join(DIST_NAMES)})"
+    elif typ == "union_tag_not_found":
+        msg = f"missing 'dist' (one of {', '.join(DIST_NAMES)})"
+    else:
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        elif "input" in e and not isinstance(e["input"], (dict, list)):
+            msg = f"{msg[0].lower()}{msg[1:]}, got {_show(e['input'])}"
+        else:
+            msg = msg[0].lower() + msg[1:]
+    if key == "collect" and typ == "too_short":
+        msg = "name at least one summary key to collect (e.g. tracking.max_abs_sigma_after_tf)"
+    return SpecError(key or "<spec>", msg)
+
+
+# --- loading ---------------------------------------------------------------------------------
+@dataclass
+class LoadedSpec:
+    spec: Spec
+    path: str                      # the spec file
+    name: str
+    base: str | None               # absolute path of the base configuration, or None
+    base_digest: str               # sha256 of the base file's text (part of every run id)
+
+
+def load(path: str) -> LoadedSpec:
+    """Read and validate a spec file; :class:`SpecError` (one line) on any problem."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            text = fh.read()
+    except OSError as exc:
+        raise SpecError("SPEC", f"cannot read {path}: {exc.strerror or exc}") from None
+    try:
+        data = config_mod.yaml_load(text)
+    except yaml.YAMLError as exc:
+        raise SpecError("SPEC", f"{path} is not valid YAML: {config_mod._yaml_problem(exc)}") from None
+    if not isinstance(data, dict):
+        raise SpecError("SPEC", f"{path} must hold a mapping at top level, got {type(data).__name__}")
+    try:
+        spec = Spec.model_validate(data)
+    except ValidationError as exc:
+        raise _first_error(exc) from None
+    name = spec.name or os.path.splitext(os.path.basename(path))[0]
+    base = None
+    digest = hashlib.sha256(b"<embedded default>").hexdigest()
+    if spec.base is not None:
+        base = spec.base if os.path.isabs(spec.base) else os.path.join(os.path.dirname(os.path.abspath(path)),
+                                                                       spec.base)
+        base = os.path.normpath(base)
+        try:
+            with open(base, "rb") as fh:
+                digest = hashlib.sha256(fh.read()).hexdigest()
+        except OSError as exc:
+            raise SpecError("base", f"cannot read {base}: {exc.strerror or exc}") from None
+    loaded = LoadedSpec(spec, os.path.abspath(path), name, base, digest)
+    check(loaded)
+    return loaded
+
+
+def _check_keys(spec: Spec) -> None:
+    sections = [("overrides", spec.overrides), ("grid", spec.grid),
+                ("draws.keys", spec.draws.keys if spec.draws else {})]
+    seen: dict[str, str] = {}
+    for where, keys in sections:
+        for k in keys:
+            loc = f"{where}.{k}"
+            if not isinstance(k, str) or not re.fullmatch(_KEY, k):
+                raise SpecError(loc, "expected a dotted configuration key (e.g. controller.tf)")
+            if k in RESERVED_KEYS:
+                raise SpecError(loc, f"set by epneu-sweep itself ({RESERVED_KEYS[k]})")
+            if k in seen:
+                raise SpecError(loc, f"also given in {seen[k]}.{k}")
+            seen[k] = where
+    params = set(spec.grid) | set(spec.draws.keys if spec.draws else ())
+    for i, c in enumerate(spec.collected):
+        if not re.fullmatch(_KEY, c.key) or c.key.split(".")[0] not in SUMMARY_SECTIONS:
+            where = f"collect[{i}]" if i < len(spec.collect) else "bounds"
+            raise SpecError(where, f"{c.key!r} is not a key of the run summary (sections: "
+                                   f"{', '.join(SUMMARY_SECTIONS)})")
+        if c.key in params:
+            raise SpecError(f"collect[{i}]", f"{c.key!r} is also a swept parameter")
+    r = spec.report
+    collected = {c.key for c in spec.collected}
+    if r.metric and r.metric not in collected:
+        raise SpecError("report.metric", f"{r.metric!r} is not collected (add it to collect)")
+    if r.heatmap:
+        for j, k in enumerate(r.heatmap):
+            if k not in spec.grid:
+                raise SpecError(f"report.heatmap[{j}]", f"{k!r} is not a grid key")
+        if r.heatmap[0] == r.heatmap[1]:
+            raise SpecError("report.heatmap", "name two different grid keys")
+    if r.facet and (r.facet not in spec.grid or (r.heatmap and r.facet in r.heatmap)):
+        raise SpecError("report.facet", f"{r.facet!r} is not a grid key outside the heatmap's two")
+
+
+def check(ls: LoadedSpec) -> None:
+    """Every key of the spec names a configuration key, and every grid value is a valid one:
+    build the configuration (as epneu-run does) once per grid value, the other grid keys at
+    their first value and each draw at its distribution's centre."""
+    spec = ls.spec
+    _check_keys(spec)
+    over = list(spec.overrides.items())
+    first = {k: grid_values(spec, k)[0][1] for k in spec.grid}
+    centre = {k: d.centre() for k, d in (spec.draws.keys.items() if spec.draws else ())}
+
+    def attempt(params: dict, blame: str):
+        sets = to_sets(over) + to_sets(params.items())
+        try:
+            cfg = config_mod.load(ls.base, sets)
+            cli.cross_check(cfg)
+        except ConfigError as exc:
+            owner = _owner(exc.key, spec)
+            if owner is None or blame.startswith(owner + "["):
+                owner = blame
+            dotted = owner.split("[")[0]
+            for prefix in ("overrides.", "grid.", "draws.keys."):
+                if dotted.startswith(prefix):
+                    dotted = dotted[len(prefix):]
+            raise SpecError(owner, exc.problem if exc.key == dotted else f"{exc.key}: {exc.problem}") from None
+        if cfg["loop"]["duration"] <= 0:
+            raise SpecError(_owner("loop.duration", spec) or "base",
+                            "loop.duration must be above 0 in a sweep (0 runs until signalled)")
+        if cfg["hal"]["backend"] != "sim":
+            raise SpecError(_owner("hal.backend", spec) or "base", "a sweep runs the sim backend only")
+
+    attempt({**first, **centre}, "overrides")
+    for k in spec.grid:
+        for i, (_, v) in enumerate(grid_values(spec, k)[1:], start=1):
+            attempt({**first, k: v, **centre}, f"grid.{k}[{i}]")
+
+
+def _owner(cfg_key: str, spec: Spec) -> str | None:
+    """The spec location that set ``cfg_key`` (or a section around it)."""
+    for where, keys in (("overrides", spec.overrides), ("grid", spec.grid),
+                        ("draws.keys", spec.draws.keys if spec.draws else {})):
+        for k in keys:
+            if cfg_key == k or cfg_key.startswith(k + ".") or cfg_key.startswith(k + "["):
+                return f"{where}.{k}"
+    return None
+
+
+# --- expansion -------------------------------------------------------------------------------
+def to_sets(items) -> list[str]:
+    """(dotted key, value) -> ``--set`` strings (JSON is YAML: the same parse as the command line)."""
+    return [f"{k}={json.dumps(v, allow_nan=False)}" for k, v in items]
+
+
+def grid_values(spec: Spec, key: str) -> list[tuple[Any, Any]]:
+    """[(label, value)]: the label is what the table shows (the value itself when scalar)."""
+    vals = spec.grid[key]
+    if isinstance(vals, dict):
+        return [(str(label), v) for label, v in vals.items()]
+    return [(_label(v), v) for v in vals]
+
+
+def _label(v):
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
+    return json.dumps(v, sort_keys=True)
+
+
+@dataclass
+class Run:
+    index: int
+    run_id: str
+    params: dict[str, Any]          # dotted key -> value (what the run sets)
+    labels: dict[str, Any]          # dotted key -> what the table shows
+    draw: int | None = None
+    sets: list[str] = field(default_factory=list)
+
+
+def draw_samples(draws: Draws) -> list[dict[str, Any]]:
+    """n samples; each key has its own stream from (seed, key): adding or removing a key does
+    not change the others' draws."""
+    import numpy as np
+
+    cols = {}
+    for k, d in draws.keys.items():
+        rng = np.random.default_rng([draws.seed, zlib.crc32(k.encode())])
+        cols[k] = d.sample(rng, draws.n)
+    return [{k: cols[k][i] for k in draws.keys} for i in range(draws.n)]
+
+
+def run_id(ls: LoadedSpec, params: dict, draw: int | None) -> str:
+    """A stable id: the hash of what makes the run (base file's content, overrides, parameters)."""
+    blob = json.dumps({"base": ls.base_digest, "overrides": ls.spec.overrides, "params": params, "draw": draw},
+                      sort_keys=True, allow_nan=False, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def expand(ls: LoadedSpec) -> list[Run]:
+    spec = ls.spec
+    keys = list(spec.grid)
+    axes = [grid_values(spec, k) for k in keys]
+    samples = draw_samples(spec.draws) if spec.draws else [None]
+    over = to_sets(spec.overrides.items())
+    runs = []
+    for combo in itertools.product(*axes):
+        for j, sample in enumerate(samples):
+            params = {k: v for k, (_, v) in zip(keys, combo)}
+            labels = {k: lab for k, (lab, _) in zip(keys, combo)}
+            draw = None
+            if sample is not None:
+                draw = j
+                params.update(sample)
+                labels.update({k: _label(v) for k, v in sample.items()})
+            runs.append(Run(len(runs), run_id(ls, params, draw), params, labels, draw,
+                            over + to_sets(params.items())))
+    return runs

@@ -1,0 +1,124 @@
+"""epneu-sweep on a real cluster: a `dask scheduler` and two `dask worker` processes on
+127.0.0.1 (random free ports), a small sweep through --scheduler, rows identical to the
+embedded LocalCluster's; the processes are stopped whatever happens."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+from epneu_rt import sweep
+from epneu_rt.sweep import results
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+SIM = ROOT / "configs" / "sim.yaml"
+
+SPEC = f"""
+name: cluster
+base: {SIM}
+overrides: {{loop.duration: 1.0}}
+grid:
+  controller.tf: [0.5, 0.75]
+  reference: [{{kind: sine, amplitude: 0.04, omega: 1.0}}, {{kind: constant, value: 0.04}}]
+collect: [tracking.max_abs_sigma_after_tf, tracking.sigma_at_tf, control.max_abs_u, control.total_variation_u,
+          design.delta0, timing.cycles]
+bounds: ["tracking.max_abs_sigma_after_tf <= 5e-4"]
+"""
+COMPARED = ["run_id", "index", "controller.tf", "reference", "tracking.max_abs_sigma_after_tf",
+            "tracking.sigma_at_tf", "control.max_abs_u", "control.total_variation_u", "design.delta0",
+            "timing.cycles", "pass", "exit_code", "error", "status"]
+
+
+def _stop(procs):
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + 15
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=10)
+
+
+def test_a_sweep_through_a_real_scheduler_equals_the_embedded_one(tmp_path):
+    spec = tmp_path / "cluster.yaml"
+    spec.write_text(SPEC)
+    sched_file = tmp_path / "scheduler.json"
+    env = dict(os.environ, DASK_DISTRIBUTED__WORKER__DAEMON="False")
+    procs = []
+    logs = []
+    try:
+        log = open(tmp_path / "scheduler.log", "w")
+        logs.append(log)
+        procs.append(subprocess.Popen(
+            [str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+             "--scheduler-file", str(sched_file)], stdout=log, stderr=subprocess.STDOUT, cwd=tmp_path, env=env))
+        deadline = time.monotonic() + 60
+        while not sched_file.exists() or not sched_file.read_text().strip():
+            assert procs[0].poll() is None, (tmp_path / "scheduler.log").read_text()
+            assert time.monotonic() < deadline, "the scheduler did not start"
+            time.sleep(0.2)
+        time.sleep(0.2)
+        address = json.loads(sched_file.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:"), address
+        for i in range(2):
+            log = open(tmp_path / f"worker{i}.log", "w")
+            logs.append(log)
+            procs.append(subprocess.Popen(
+                [str(BIN / "dask"), "worker", address, "--host", "127.0.0.1", "--nthreads", "1",
+                 "--nworkers", "1", "--no-dashboard", "--name", f"w{i}"],
+                stdout=log, stderr=subprocess.STDOUT, cwd=tmp_path, env=env))
+        from distributed import Client
+        with Client(address, timeout=60) as c:
+            c.wait_for_workers(2, timeout=90)
+            workers = c.scheduler_info(n_workers=-1)["workers"]
+            assert len(workers) == 2 and all(w.startswith("tcp://127.0.0.1:") for w in workers)
+
+        out_cluster = tmp_path / "on-cluster"
+        assert sweep.main([str(spec), "--out", str(out_cluster), "--scheduler", address, "--no-figures"]) == 0
+        clustered = pq.read_table(out_cluster / results.TABLE).to_pylist()
+        assert len(clustered) == 4
+        # the runs went to the two dask worker processes, not to this one
+        assert all(r["worker"].rsplit(":", 1)[1] != str(os.getpid()) for r in clustered)
+        assert len({r["worker"] for r in clustered}) == 2, [r["worker"] for r in clustered]
+    finally:
+        _stop(procs)
+        for log in logs:
+            log.close()
+    for p in procs:
+        assert p.poll() is not None
+
+    out_local = tmp_path / "embedded"
+    assert sweep.main([str(spec), "--out", str(out_local), "--workers", "2", "--no-figures"]) == 0
+    local = pq.read_table(out_local / results.TABLE).to_pylist()
+    assert [{k: r[k] for k in COMPARED} for r in clustered] == [{k: r[k] for k in COMPARED} for r in local]
+    assert all(r["timing.cycles"] == 1000 for r in local) and any(r["exit_code"] == 0 for r in local)
+    for a, b in zip(clustered, local):   # the whole summary but the wall clock's figures
+        sa, sb = json.loads(a["summary_json"]), json.loads(b["summary_json"])
+        for section in ("design", "arming", "tracking", "control", "faults"):
+            assert sa[section] == sb[section]
+
+
+def test_an_unreachable_scheduler_is_an_error_not_a_hang(tmp_path, capsys, monkeypatch):
+    import socket
+    spec = tmp_path / "cluster.yaml"
+    spec.write_text(SPEC)
+    with socket.socket() as s:      # a free port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.monotonic()
+    from epneu_rt.sweep import engine
+    monkeypatch.setattr(engine, "CONNECT_TIMEOUT_S", 3.0)
+    code = sweep.main([str(spec), "--out", str(tmp_path / "o"), "--scheduler", f"tcp://127.0.0.1:{port}"])
+    err = capsys.readouterr().err
+    assert code == 1 and err.startswith("epneu-sweep: --scheduler: cannot use the cluster"), err
+    assert time.monotonic() - t0 < 30
