@@ -65,7 +65,7 @@ BAD = [
      "greater than 0"),
     ("bounds: ['tracking.max_abs_sigma_after_tf <== 5e-4']\n", "bounds[0]", "cannot read"),
     ("bounds: ['tracking.max_abs_sigma_after_tf <= five']\n", "bounds[0]", "cannot read"),
-    ("bounds: ['controller.tf <= 3']\n", "bounds", "not a key of the run summary"),
+    ("bounds: ['control.max_abs_u <= 10', 'controller.tf <= 3']\n", "bounds[1]", "not a key of the run summary"),
     ("collect: [trackin.sup]\n", "collect[0]", "not a key of the run summary"),
     ("collect: []\n", "collect", "at least one"),
     ("gird: {controller.tf: [1]}\n", "gird", "unknown key"),
@@ -334,6 +334,8 @@ def test_keep_mcap_and_monte_carlo_figure(tmp_path, capsys):
         assert r["record.messages"] == 500
     assert (out / "montecarlo.png").stat().st_size > 5000
     assert "pass: 3/3 (100.0 %)" in stdout
+    # stdout is not a terminal here: no progress bar, the summary only
+    assert stdout.startswith("epneu-sweep: mc: 3 runs") and "\r" not in stdout and "run/s" not in stdout
 
 
 def test_cli_run_is_safe_to_call_repeatedly_in_one_process(tmp_path, monkeypatch):

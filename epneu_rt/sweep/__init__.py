@@ -82,7 +82,7 @@ def main(argv=None) -> int:
 
 def sweep(ls: LoadedSpec, out: str, *, workers=None, scheduler=None, resume=False, figures=True,
           progress=None) -> int:
-    from .engine import Engine
+    from .engine import Engine, EngineError
 
     t0 = time.perf_counter()
     runs = expand(ls)
@@ -122,7 +122,7 @@ def sweep(ls: LoadedSpec, out: str, *, workers=None, scheduler=None, resume=Fals
                 eng.map(tasks_for(ls, todo, out), on_result, progress=progress)
         except KeyboardInterrupt:
             interrupted = True
-        except OSError as exc:   # the scheduler cannot be reached (distributed raises OSError/TimeoutError)
+        except (OSError, EngineError) as exc:   # the scheduler cannot be reached (OSError, TimeoutError)
             results.write(ls, ordered(), out)
             print(f"epneu-sweep: --scheduler: cannot use the cluster at {scheduler}: {exc}" if scheduler else
                   f"epneu-sweep: cannot start the embedded cluster: {exc}", file=sys.stderr)

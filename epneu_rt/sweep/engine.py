@@ -13,6 +13,10 @@ from .task import run_task, warm_up
 CONNECT_TIMEOUT_S = 30.0   # --scheduler: connecting, and waiting for a first worker
 
 
+class EngineError(Exception):
+    """The cluster is there but cannot run the tasks (e.g. its workers lack epneu-rt)."""
+
+
 class Engine:
     """``with Engine(workers=N) as e: e.map(tasks, on_result)``."""
 
@@ -39,7 +43,12 @@ class Engine:
                                         silence_logs=logging.ERROR)
             self.client = Client(self.cluster)
             self.client.wait_for_workers(n, timeout=120)
-        self.client.run(warm_up)
+        try:
+            self.client.run(warm_up)
+        except Exception as exc:
+            self.__exit__(None, None, None)
+            raise EngineError(f"the workers cannot run epneu-rt ({type(exc).__name__}: {exc}); "
+                              "install the same epneu-rt in the workers' environment") from None
         self.startup_s = time.perf_counter() - t0
         return self
 

@@ -458,7 +458,8 @@ def _check_keys(spec: Spec) -> None:
     params = set(spec.grid) | set(spec.draws.keys if spec.draws else ())
     for i, c in enumerate(spec.collected):
         if not re.fullmatch(_KEY, c.key) or c.key.split(".")[0] not in SUMMARY_SECTIONS:
-            where = f"collect[{i}]" if i < len(spec.collect) else "bounds"
+            where = f"collect[{i}]" if i < len(spec.collect) else \
+                f"bounds[{next(j for j, b in enumerate(spec.parsed_bounds) if b.key == c.key)}]"
             raise SpecError(where, f"{c.key!r} is not a key of the run summary (sections: "
                                    f"{', '.join(SUMMARY_SECTIONS)})")
         if c.key in params:
