@@ -355,3 +355,49 @@ def test_cli_run_is_safe_to_call_repeatedly_in_one_process(tmp_path, monkeypatch
     assert {s: signal.getsignal(s) for s in handlers} == handlers
     assert gc.isenabled()
     assert not os.listdir(tmp_path)  # nothing written in the working directory by a task
+
+
+def test_an_interrupted_sweep_keeps_its_rows_and_resume_finishes_it(tmp_path):
+    """SIGTERM in the middle: exit 130, the rows done are in the table; --resume runs the rest."""
+    import signal
+    import time
+
+    p = write_spec(tmp_path, """
+        name: stop
+        base: @SIM@
+        overrides: {loop.duration: 1.0, controller.tf: 0.75}
+        draws: {n: 10, seed: 5, keys: {sensors.seed: {dist: integers, low: 0, high: 1000000}}}
+        collect: [tracking.max_abs_sigma_after_tf]
+        keep_mcap: true
+    """)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([str(BIN / "epneu-sweep"), str(p), "--out", str(out), "--workers", "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 120
+        # a run's MCAP appears when it starts: 3 files with 2 workers = at least one run done
+        while len(list((out / "mcap").glob("*.mcap"))) < 3:
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    if proc.returncode == 0:   # the machine was quicker than the signal: nothing left to test
+        pytest.skip("the sweep completed before SIGTERM arrived")
+    assert proc.returncode == 130, stderr
+    rows = pq.read_table(out / results.TABLE).to_pylist()
+    done = len(rows)
+    assert 1 <= done < 10
+    assert f"epneu-sweep: interrupted: {done} of 10 rows written" in stderr
+    assert all(r["status"] == "done" and r["exit_code"] == 0 for r in rows)
+    r = subprocess.run([str(BIN / "epneu-sweep"), str(p), "--out", str(out), "--workers", "2", "--resume",
+                        "--no-figures"], capture_output=True, text=True, timeout=180, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert f"10 runs ({10 - done} run now, {done} from an earlier sweep)" in r.stdout
+    after = pq.read_table(out / results.TABLE).to_pylist()
+    assert [x["draw"] for x in after] == list(range(10))
+    assert {x["run_id"]: x["summary_json"] for x in rows}.items() <= {x["run_id"]: x["summary_json"] for x in after}.items()

@@ -12,12 +12,14 @@ Monte Carlo draws).
 
 Exit codes: 0 the sweep completed (whatever the runs' pass/fail: see the table), 2 an invalid
 spec or option (one line naming the key), 1 runs lost by the engine (a worker died), or the
-cluster could not be reached, 130 interrupted (the rows done so far are written: --resume).
+cluster could not be reached, 130 interrupted by SIGINT or SIGTERM (the rows done so far are
+written: --resume).
 """
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import time
 
@@ -76,8 +78,17 @@ def main(argv=None) -> int:
         return refuse(f"--out: cannot create {out}: {exc.strerror or exc}")
     if not os.access(out, os.W_OK | os.X_OK):
         return refuse(f"--out: cannot write to {out}")
-    return sweep(ls, out, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
-                 figures=not args.no_figures)
+    # SIGTERM (a batch system's cancel, `kill`) stops the sweep as Ctrl-C does: the rows done
+    # are written, --resume goes on from there
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        return sweep(ls, out, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
+                     figures=not args.no_figures)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def sweep(ls: LoadedSpec, out: str, *, workers=None, scheduler=None, resume=False, figures=True,
