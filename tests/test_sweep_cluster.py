@@ -61,7 +61,7 @@ def test_a_sweep_through_a_real_scheduler_equals_the_embedded_one(tmp_path):
         logs.append(log)
         procs.append(subprocess.Popen(
             [str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-             "--scheduler-file", str(sched_file)], stdout=log, stderr=subprocess.STDOUT, cwd=tmp_path, env=env))
+             "--dashboard-address", "127.0.0.1:0", "--scheduler-file", str(sched_file)], stdout=log, stderr=subprocess.STDOUT, cwd=tmp_path, env=env))
         deadline = time.monotonic() + 60
         while not sched_file.exists() or not sched_file.read_text().strip():
             assert procs[0].poll() is None, (tmp_path / "scheduler.log").read_text()
@@ -75,13 +75,19 @@ def test_a_sweep_through_a_real_scheduler_equals_the_embedded_one(tmp_path):
             logs.append(log)
             procs.append(subprocess.Popen(
                 [str(BIN / "dask"), "worker", address, "--host", "127.0.0.1", "--nthreads", "1",
-                 "--nworkers", "1", "--no-dashboard", "--name", f"w{i}"],
+                 "--nworkers", "1", "--no-dashboard", "--dashboard-address", "127.0.0.1:0", "--name", f"w{i}"],
                 stdout=log, stderr=subprocess.STDOUT, cwd=tmp_path, env=env))
         from distributed import Client
         with Client(address, timeout=60) as c:
             c.wait_for_workers(2, timeout=90)
             workers = c.scheduler_info(n_workers=-1)["workers"]
             assert len(workers) == 2 and all(w.startswith("tcp://127.0.0.1:") for w in workers)
+        # every socket the scheduler, the nannies and the workers listen on is on the loopback
+        import psutil
+        tree = [psutil.Process(p.pid) for p in procs]
+        tree += [c for t in tree for c in t.children(recursive=True)]
+        listening = [c.laddr for t in tree for c in t.net_connections(kind="inet") if c.status == psutil.CONN_LISTEN]
+        assert len(listening) >= 5 and all(a.ip == "127.0.0.1" for a in listening), listening
 
         out_cluster = tmp_path / "on-cluster"
         assert sweep.main([str(spec), "--out", str(out_cluster), "--scheduler", address, "--no-figures"]) == 0
@@ -122,3 +128,17 @@ def test_an_unreachable_scheduler_is_an_error_not_a_hang(tmp_path, capsys, monke
     err = capsys.readouterr().err
     assert code == 1 and err.startswith("epneu-sweep: --scheduler: cannot use the cluster"), err
     assert time.monotonic() - t0 < 30
+
+
+def test_the_embedded_cluster_listens_on_the_loopback_only():
+    import psutil
+
+    from epneu_rt.sweep.engine import Engine
+
+    with Engine(workers=2) as eng:
+        assert eng.n_workers == 2
+        me = psutil.Process()
+        tree = [me, *me.children(recursive=True)]
+        listening = [c.laddr for t in tree for c in t.net_connections(kind="inet") if c.status == psutil.CONN_LISTEN]
+        assert len(listening) >= 3 and all(a.ip == "127.0.0.1" for a in listening), listening
+        assert all(a.port != 8787 for a in listening)   # no dashboard on the default port

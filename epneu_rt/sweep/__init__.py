@@ -32,7 +32,7 @@ CHECKPOINT_S = 30.0
 
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(prog="epneu-sweep", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="epneu-sweep", description=__doc__.splitlines()[0].replace("``", ""))
     p.add_argument("spec", metavar="SPEC.yaml", help="the sweep specification")
     p.add_argument("--out", help="folder for the table and figures (default: runs/sweeps/NAME)")
     p.add_argument("--workers", type=int, help="worker processes of the embedded cluster (default: one per core)")

@@ -38,9 +38,16 @@ class Engine:
             self.client.wait_for_workers(1, timeout=self.connect_timeout)
         else:
             n = self.workers_asked or os.cpu_count() or 1
-            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                        scheduler_port=0, dashboard_address=None,
-                                        silence_logs=logging.ERROR)
+            try:
+                self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                            scheduler_port=0, dashboard_address=None,
+                                            # no dashboard; the scheduler's small HTTP server
+                                            # (health, metrics) on a free loopback port, not :8787
+                                            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                                            silence_logs=logging.ERROR)
+            except (RuntimeError, OSError) as exc:
+                cause = exc.__cause__ or exc
+                raise EngineError(f"{exc} ({type(cause).__name__}: {cause})") from None
             self.client = Client(self.cluster)
             self.client.wait_for_workers(n, timeout=120)
         try:
