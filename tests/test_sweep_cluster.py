@@ -142,3 +142,23 @@ def test_the_embedded_cluster_listens_on_the_loopback_only():
         listening = [c.laddr for t in tree for c in t.net_connections(kind="inet") if c.status == psutil.CONN_LISTEN]
         assert len(listening) >= 3 and all(a.ip == "127.0.0.1" for a in listening), listening
         assert all(a.port != 8787 for a in listening)   # no dashboard on the default port
+
+
+def test_a_task_whose_worker_dies_is_a_lost_row_not_a_crash():
+    import dask
+
+    from epneu_rt.sweep.engine import Engine
+    from epneu_rt.sweep.task import run_task
+
+    ok = {"run_id": "ok", "base": str(SIM), "sets": ["loop.duration=0.2"], "mcap": None}
+    got = []
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        with Engine(workers=1) as eng:
+            # the worker process ends in the middle of the task (os._exit: as a segfault or the OOM killer)
+            eng.map([{"run_id": "dies"}], got.append,
+                    fn=lambda task: os._exit(1) if task["run_id"] == "dies" else None)
+            eng.client.wait_for_workers(1, timeout=60)    # the nanny starts a new worker
+            eng.map([ok], got.append, fn=run_task)         # and the sweep goes on
+    assert got[0]["run_id"] == "dies" and got[0]["status"] == "lost" and got[0]["exit_code"] is None
+    assert "KilledWorker" in got[0]["error"], got[0]["error"]
+    assert got[1]["run_id"] == "ok" and got[1]["exit_code"] == 0

@@ -75,7 +75,8 @@ class Engine:
         where = f"scheduler {self.scheduler}" if self.scheduler else "embedded LocalCluster"
         return f"{self.n_workers} worker(s), {where}"
 
-    def map(self, tasks: list[dict], on_result: Callable[[dict], None], progress: bool = False) -> None:
+    def map(self, tasks: list[dict], on_result: Callable[[dict], None], progress: bool = False,
+            fn: Callable[[dict], dict] = run_task) -> None:
         """Run every task; ``on_result(result)`` in the order they complete. A task that the
         engine loses (its worker died too often, cancelled) comes back as a result with
         ``exit_code`` None and ``status`` "lost"."""
@@ -84,7 +85,7 @@ class Engine:
         if not tasks:
             return
         keys = [f"epneu-run-{t['run_id']}-{os.getpid()}-{time.monotonic_ns()}" for t in tasks]
-        futures = self.client.map(run_task, tasks, key=keys, pure=False)
+        futures = self.client.map(fn, tasks, key=keys, pure=False)
         by_key = {f.key: t for f, t in zip(futures, tasks)}
         bar = None
         if progress:
