@@ -53,7 +53,7 @@ BAD = [
     # (what to change, the key the one line must name, a word of the problem)
     ("grid:\n  controller.tf: 2.0\n", "grid.controller.tf", "expected a list"),
     ("grid:\n  controller.tff: [2.0, 3.0]\n", "grid.controller.tff", "unknown key"),
-    ("grid:\n  controller.tf: [2.0, -1.0]\n", "grid.controller.tf[1]", "out of range"),
+    ("grid:\n  controller.tf: [2.0, -1.0]\n", "grid.controller.tf[1]", "must be > 0"),
     ("grid:\n  controller.tf: []\n", "grid.controller.tf", "non-empty"),
     ("draws: {n: 3, keys: {controller.tf: {dist: gauss, mean: 2}}}\n", "draws.keys.controller.tf",
      "unknown distribution 'gauss'"),

@@ -492,7 +492,6 @@ def check(ls: LoadedSpec) -> None:
         sets = to_sets(over) + to_sets(params.items())
         try:
             cfg = config_mod.load(ls.base, sets)
-            cli.cross_check(cfg)
         except ConfigError as exc:
             owner = _owner(exc.key, spec)
             if owner is None or blame.startswith(owner + "["):

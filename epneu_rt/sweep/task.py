@@ -1,7 +1,7 @@
 """One run of a sweep, in a Dask worker: the code path of ``epneu-run --fast --summary FILE``.
 
-:func:`run_task` builds the configuration as ``epneu-run`` does (``config.load(base, sets)``
-then ``cli.cross_check``), with ``loop.mode=fast`` and recording off (or to the sweep's
+:func:`run_task` builds the configuration as ``epneu-run`` does (``config.load(base, sets)``,
+which runs the cross-field checks too), with ``loop.mode=fast`` and recording off (or to the sweep's
 ``mcap/RUN_ID.mcap`` with ``keep_mcap``), calls :func:`epneu_rt.cli.run` and reads the summary
 JSON back from the file it wrote. ``cli.run`` installs nothing process-wide (no signal handler:
 its StopRequest is not installed; ``gc`` is re-enabled, the realtime set-up is not applied in
@@ -52,7 +52,6 @@ def run_task(task: dict) -> dict:
                     with open(base, "w", encoding="utf-8") as fh:
                         fh.write(task["base_text"])
                 cfg = config_mod.load(base, [*forced_sets(task.get("mcap")), *task["sets"]])
-                cli.cross_check(cfg)
                 if cfg["loop"]["duration"] <= 0:
                     raise ConfigError("loop.duration", "must be above 0 in a sweep")
                 code = cli.run(cfg, summary_path)
