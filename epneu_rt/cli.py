@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import os
 import sys
 import time
@@ -19,6 +18,7 @@ import warnings
 from . import __version__, _build
 from . import config as config_mod
 from .errors import ArmingError, ConfigError, DesignError
+from .record import jsonable
 from .runtime.locks import InstanceLock, LockHeld, bench_lock_path, output_lock_path
 
 log = logging.getLogger("epneu_rt")
@@ -228,7 +228,7 @@ def _run(cfg: dict, summary_path: str | None, stop) -> int:
     print_summary(summary)
     if summary_path:
         with open(summary_path, "w", encoding="utf-8") as fh:
-            json.dump(summary, fh, indent=2, default=_json_default)
+            json.dump(jsonable(summary), fh, indent=2)
             fh.write("\n")
     return EXIT_FAULT if summary["faults"] else EXIT_OK
 
@@ -307,15 +307,6 @@ def build_summary(cfg, runtime, design, pred, wall, rec_stats, backend_stats) ->
         "stop_reason": runtime.stop_reason,
         "build": _build.status(),
     }
-
-
-def _json_default(o):
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    try:
-        return float(o)
-    except (TypeError, ValueError):
-        return str(o)
 
 
 def print_summary(s: dict) -> None:

@@ -167,7 +167,7 @@ class _Section(BaseModel):
         return hash(tuple(self.items()))
 
     def tolist(self):
-        """Plain data (the protocol ``epneu_rt.record.recording._jsonable`` uses for
+        """Plain data (the protocol ``epneu_rt.record.jsonable`` uses for
         numpy values): the MCAP metadata of a section is its plain mapping."""
         return as_dict(self)
 

@@ -40,6 +40,7 @@ from hal.base import HalError, Measurement
 
 from ..realtime import RealtimeSetup
 from ..record import fields as F
+from ..record import jsonable
 from .clocks import SimClock, TimerClock, TriggerClock
 from .metrics import OnlineStats
 from .supervisor import Supervisor
@@ -354,11 +355,5 @@ class Runtime:
                 "realtime": dict(self.rt.granted), "realtime_warnings": list(self.rt.warnings)}
 
     def fault_list(self) -> list:
-        return [{"t": t, "kind": k, "detail": {a: _jsonable(b) for a, b in d.items()}}
+        return [{"t": t, "kind": k, "detail": jsonable(d)}
                 for t, k, d in self.sup.faults]
-
-
-def _jsonable(v):
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
