@@ -189,9 +189,6 @@ def _compiled():
     return _build.compiled()
 
 
-@pytest.mark.xfail(_compiled(), reason="compiled hot path: SensorModel(section: dict), Supervisor(cfg: dict) and "
-                   "Disturbance(terms: list[dict]) accept exact dicts/lists only (Cython annotation typing)",
-                   raises=TypeError)
 def test_typed_config_drives_the_simulation_like_the_plain_one():
     from epneu_rt.simulate import simulate
 

@@ -11,12 +11,13 @@ cdef class SimClock:
 
     @cython.locals(k="long long", missed="long long")
     cpdef long long next(self)
+    cpdef long long _after(self, long long k, long long missed)
 
 
 cdef class TimerClock(SimClock):
     cdef public double period, busy_wait, t_start
 
-    @cython.locals(k="long long", n_max="long long", missed="long long", period=double, deadline=double,
+    @cython.locals(k="long long", n_max="long long", period=double, deadline=double,
                    wake_at=double, now=double, late=double)
     cpdef long long next(self)
 

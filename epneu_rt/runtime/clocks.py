@@ -65,21 +65,27 @@ class SimClock:
         k = self.k
         if self.n_max >= 0 and k >= self.n_max:
             return -1
+        missed = self._pending.pop(0)[1] if self._pending and k >= self._pending[0][0] else 0
+        return self._after(k, missed)
+
+    def _after(self, k, missed):
+        """Cycle k is due after ``missed`` skipped deadlines: count them (overruns, the streak)
+        and return the index of the cycle to run, or -1 when the run's time is used up."""
         self.missed = 0
-        if self._pending and k >= self._pending[0][0]:
-            missed = self._pending.pop(0)[1]
-            if self.n_max >= 0 and k + missed >= self.n_max:
-                self.overruns += self.n_max - k
-                self.k = self.n_max
-                return -1
-            self.missed = missed
-            self.overruns += missed
-            self.streak += missed
-            if self.streak > self.max_streak:
-                self.max_streak = self.streak
-            k += missed
-        else:
+        if missed <= 0:
             self.streak = 0
+            self.k = k + 1
+            return k
+        if self.n_max >= 0 and k + missed >= self.n_max:
+            self.overruns += self.n_max - k   # the run's time is up: count what was missed, stop
+            self.k = self.n_max
+            return -1
+        self.missed = missed
+        self.overruns += missed
+        self.streak += missed
+        if self.streak > self.max_streak:
+            self.max_streak = self.streak
+        k += missed
         self.k = k + 1
         return k
 
@@ -117,23 +123,7 @@ class TimerClock(SimClock):
             pass
         late = _monotonic() - deadline
         self.late_s = late
-        self.missed = 0
-        if late >= period:
-            missed = int(late / period)
-            if n_max >= 0 and k + missed >= n_max:
-                self.overruns += n_max - k   # the run's time is up: count what was missed, stop
-                self.k = n_max
-                return -1
-            self.missed = missed
-            self.overruns += missed
-            self.streak += missed
-            if self.streak > self.max_streak:
-                self.max_streak = self.streak
-            k += missed
-        else:
-            self.streak = 0
-        self.k = k + 1
-        return k
+        return self._after(k, int(late / period) if late >= period else 0)
 
 
 class TriggerClock(SimClock):
