@@ -183,12 +183,6 @@ def test_replace_builds_a_new_validated_config():
             config.replace(cfg, {"record": {"queue_size": 1}})
 
 
-def _compiled():
-    from epneu_rt import _build
-
-    return _build.compiled()
-
-
 def test_typed_config_drives_the_simulation_like_the_plain_one():
     from epneu_rt.simulate import simulate
 
