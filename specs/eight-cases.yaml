@@ -1,16 +1,16 @@
 # The 8-case table (tF in {2, 3, 4, 5} x {sine, constant}) for the three controllers of the
-# control-core issue, exact states: what scripts/eight-cases prints, one row per run.
+# control-core issue, exact states, one row per run (it replaced the hand-written scripts/eight-cases).
 #
 #     epneu-sweep specs/eight-cases.yaml          # -> runs/sweeps/eight-cases/
 #
 # Each run is `epneu-run --config configs/sim.yaml --fast --no-record --set ...` (10 s,
-# F_ext = 500 sin 0.5t, 1 ms ZOH). scripts/eight-cases runs epneu_rt.simulate without the
+# F_ext = 500 sin 0.5t, 1 ms ZOH). The old script ran epneu_rt.simulate without the
 # arming check; here every run is armed as the daemon arms it (a refused run is a row, exit 2).
 name: eight-cases
 description: 8-case table, exact states, three controllers
 base: ../configs/sim.yaml
 overrides:
-  sensors.ideal: true          # exact states (scripts/eight-cases without --realistic)
+  sensors.ideal: true          # exact states
   safety.enabled: false        # a diverging case runs to the end instead of latching a fault
 grid:
   controller:                  # labelled values: a partial controller section each

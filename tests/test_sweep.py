@@ -403,10 +403,12 @@ def test_an_interrupted_sweep_keeps_its_rows_and_resume_finishes_it(tmp_path):
     assert {x["run_id"]: x["summary_json"] for x in rows}.items() <= {x["run_id"]: x["summary_json"] for x in after}.items()
 
 
-@pytest.mark.parametrize("name,runs", [("eight-cases", 24), ("mismatch", 64), ("monte-carlo", 200)])
-def test_the_project_specs_are_valid(name, runs):
+@pytest.mark.parametrize("name,runs,base", [("eight-cases", 24, "sim"), ("mismatch", 64, "sim"),
+                                           ("monte-carlo", 200, "sim"), ("output-feedback", 136, "sim"),
+                                           ("twin-robustness", 104, "ideal")])
+def test_the_project_specs_are_valid(name, runs, base):
     """specs/: every key names a configuration key, every grid value builds (as epneu-run would)."""
     ls = spec_mod.load(str(ROOT / "specs" / f"{name}.yaml"))
     expanded = spec_mod.expand(ls)
     assert len(expanded) == runs and len({r.run_id for r in expanded}) == runs
-    assert ls.base == str(SIM)
+    assert ls.base == str(ROOT / "configs" / f"{base}.yaml")
