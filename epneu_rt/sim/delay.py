@@ -11,14 +11,16 @@ from __future__ import annotations
 
 from hal.base import Measurement
 
+from .wrapper import WorldWrapper
 
-class DelayedWorld:
+
+class DelayedWorld(WorldWrapper):
     """A world (hal.sim.World) seen through a link with a transport delay."""
 
     def __init__(self, world, period: float, command: int = 0, measurement: int = 0):
         if command < 0 or measurement < 0:
             raise ValueError("sim.delay_cycles must be >= 0")
-        self.world = world
+        WorldWrapper.__init__(self, world)
         self.period = float(period)
         self.d_cmd = int(command) * self.period
         self.d_meas = int(measurement) * self.period
@@ -29,14 +31,6 @@ class DelayedWorld:
     def reset_link(self) -> None:
         self._cmds: list[tuple[float, float]] = []     # (time written, command)
         self._samples: list[tuple[float, Measurement]] = []
-
-    @property
-    def t(self) -> float:
-        return self.world.t
-
-    @property
-    def plant(self):
-        return self.world.plant
 
     def reset(self) -> None:
         self.world.reset()
@@ -103,6 +97,3 @@ class DelayedWorld:
         # the old content, a new frame: new seq; the true position stays the current one
         return Measurement(old.t, m.seq, old.position, old.p_P, old.p_N, old.velocity, old.acceleration,
                            m.true_position)
-
-    def stats(self) -> dict:
-        return self.world.stats()

@@ -24,18 +24,20 @@ from __future__ import annotations
 import math
 import time
 
+from .wrapper import WorldWrapper
+
 KINDS = ("dropout", "stuck", "spike", "nan", "pressure_fail", "valve_stuck", "stall")
 DEFAULT_VALUE = {"spike": 0.01, "pressure_fail": 0.2e5, "valve_stuck": 2.0}
 
 
-class FaultyWorld:
+class FaultyWorld(WorldWrapper):
     """A world (:class:`epneu_rt.sim.world.SimWorld`) with faults injected into its sensors
     and valves. Same protocol as the world it wraps (hal.sim.World)."""
 
     sample_ahead = False
 
     def __init__(self, world, faults: list[dict]):
-        self.world = world
+        WorldWrapper.__init__(self, world)
         self.faults = [dict(f, value=f["value"] if f.get("value") is not None else DEFAULT_VALUE.get(f["kind"]))
                        for f in faults]
         for f in self.faults:
@@ -43,22 +45,6 @@ class FaultyWorld:
                 raise ValueError(f"unknown fault kind {f['kind']!r}; known: {', '.join(KINDS)}")
         self._stalled: set[int] = set()
         self._last = None
-
-    @property
-    def t(self) -> float:
-        return self.world.t
-
-    @property
-    def plant(self):
-        return self.world.plant
-
-    @property
-    def initial(self):
-        return self.world.initial
-
-    @initial.setter
-    def initial(self, value):
-        self.world.initial = value
 
     def reset(self) -> None:
         self.world.reset()
@@ -98,8 +84,6 @@ class FaultyWorld:
         self._last = m
         return m
 
-    def stats(self) -> dict:
-        return self.world.stats()
 
 
 def _active(f, t) -> bool:

@@ -1,0 +1,27 @@
+"""The base of the world wrappers (fault injection, the link's delay): a world seen through
+something, with the inner world's time, plant, initial state and counters passed through."""
+from __future__ import annotations
+
+
+class WorldWrapper:
+    def __init__(self, world):
+        self.world = world
+
+    @property
+    def t(self) -> float:
+        return self.world.t
+
+    @property
+    def plant(self):
+        return self.world.plant
+
+    @property
+    def initial(self):
+        return self.world.initial
+
+    @initial.setter
+    def initial(self, value):   # simulate(initial=...) reaches the innermost world
+        self.world.initial = value
+
+    def stats(self) -> dict:
+        return self.world.stats()
