@@ -272,7 +272,11 @@ def main(argv=None) -> int:
     with open(os.path.join(out_dir, "summary.json"), "w", encoding="utf-8") as fh:
         json.dump({"log": os.path.abspath(path), **s}, fh, indent=2, default=str)
         fh.write("\n")
-    print_summary(s, path, out_dir)
+    try:
+        print_summary(s, path, out_dir)
+        sys.stdout.flush()
+    except BrokenPipeError:   # `epneu-report RUN.mcap | head`: the reader left, the files are written
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return EXIT_OK
 
 

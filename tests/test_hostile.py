@@ -105,3 +105,47 @@ def test_a_first_cycle_long_after_arming_is_a_fault(tmp_path):
     s = json.loads(summ.read_text())
     assert s["faults"][0]["kind"] == "start_delay" and s["faults"][0]["t"] == 0.0
     assert s["timing"]["start_delay_s"] > 5.0
+
+
+def _foreign_mcap(path, payload, with_recording_metadata):
+    import json as _json
+
+    from mcap.writer import Writer
+
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        if with_recording_metadata:
+            w.add_metadata("recording", {"run_id": '"x"'})
+        schema = w.register_schema("x", "jsonschema", b"{}")
+        ch = w.register_channel("/epneu/cycle", "json", schema)
+        w.add_message(ch, 0, _json.dumps(payload).encode(), 0)
+        w.finish()
+
+
+@pytest.mark.parametrize("payload, meta, words", [({"a": 1}, False, "not an epneu-rt log"),
+                                                  ([1, 2, 3], True, "not an object")])
+def test_report_refuses_foreign_or_malformed_logs(tmp_path, payload, meta, words):
+    # before: exit 0 with "0 cycles" on another tool's MCAP; a traceback on JSON arrays
+    path = tmp_path / "other.mcap"
+    _foreign_mcap(path, payload, meta)
+    r = subprocess.run([os.path.join(BIN, "epneu-report"), str(path), "--out", str(tmp_path / "rep")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and words in _one_line(r)
+
+
+def test_report_refuses_a_flipped_bit_and_is_quiet_under_head(tmp_path):
+    out = tmp_path / "run.mcap"
+    r = epneu_run("--fast", "--duration", "2", "--quiet", "--output", str(out))
+    assert r.returncode == 0, r.stderr
+    # `| head`: the reader leaves after one line; no BrokenPipeError, exit 0
+    p = subprocess.run(f"set -o pipefail; {os.path.join(BIN, 'epneu-report')} {out} --out {tmp_path / 'rep'} | head -1",
+                       shell=True, capture_output=True, text=True, timeout=120, executable="/bin/bash")
+    assert p.returncode == 0 and "Error" not in p.stderr and p.stdout.count("\n") == 1, p.stderr
+    data = bytearray(out.read_bytes())
+    data[len(data) // 2] ^= 0x10               # one bit in the middle of a finished file
+    bad = tmp_path / "flipped.mcap"
+    bad.write_bytes(bytes(data))
+    r = subprocess.run([os.path.join(BIN, "epneu-report"), str(bad), "--out", str(tmp_path / "rep2")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "corrupt" in _one_line(r)

@@ -18,7 +18,7 @@ from operator import itemgetter
 from typing import Any, Iterable
 
 from mcap.records import Channel, Footer, Message, Metadata
-from mcap.stream_reader import StreamReader
+from mcap.stream_reader import CRCValidationError, StreamReader
 
 from .fields import CYCLE_TOPIC, FAULT_TOPIC, FIELD_NAMES
 from .ring import rotated_name
@@ -59,6 +59,17 @@ def _rotated_set(first: str) -> list[str]:
     return files
 
 
+_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _ends_with_magic(fh) -> bool:
+    try:
+        fh.seek(-len(_MAGIC), os.SEEK_END)
+        return fh.read(len(_MAGIC)) == _MAGIC
+    except OSError:
+        return False
+
+
 def _read_one(path: str):
     """-> (metadata, cycle message data list, faults, truncated)."""
     topics: dict[int, str] = {}
@@ -67,7 +78,7 @@ def _read_one(path: str):
     faults: list[dict] = []
     truncated = True
     with open(path, "rb") as fh:
-        reader = StreamReader(fh, record_size_limit=1 << 31)
+        reader = StreamReader(fh, record_size_limit=1 << 31, validate_crcs=True)
         try:
             for rec in reader.records:
                 if isinstance(rec, Message):
@@ -91,7 +102,11 @@ def _read_one(path: str):
                     meta.setdefault(rec.name, decoded)
                 elif isinstance(rec, Footer):
                     truncated = False
+        except CRCValidationError as exc:   # a flipped bit is not a cut: never read it as data
+            raise ValueError(f"{path}: corrupt ({exc})") from exc
         except Exception as exc:  # a cut file ends with EndOfFile / a short record
+            if _ends_with_magic(fh):   # the writer closed it: a read error inside is damage, not a cut
+                raise ValueError(f"{path}: corrupt ({type(exc).__name__}: {exc})") from exc
             if not meta and not cycles and not topics:
                 raise ValueError(f"{path}: not a readable MCAP file ({type(exc).__name__}: {exc})") from exc
             truncated = True
@@ -135,12 +150,16 @@ def read_cycles(path: "str | os.PathLike | Iterable[str]") -> CycleLog:
         faults.extend(fl)
         truncated = truncated or trunc
         used.append(f)
+    if "recording" not in metadata:
+        raise ValueError(f"{files[0]}: not an epneu-rt log (no 'recording' metadata; written by another tool?)")
     names = tuple(metadata.get("recording", {}).get("fields") or FIELD_NAMES)
     rows = []
     get = itemgetter(*names)
     for i in range(0, len(blobs), _DECODE_BATCH):
         decoded = json.loads(b"[" + b",".join(blobs[i:i + _DECODE_BATCH]) + b"]")
-        for d in decoded:
+        for j, d in enumerate(decoded):
+            if not isinstance(d, dict):
+                raise ValueError(f"{files[0]}: cycle message {i + j} is a JSON {type(d).__name__}, not an object")
             try:
                 rows.append(get(d))
             except KeyError:
