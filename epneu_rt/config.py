@@ -246,9 +246,9 @@ class HalSection(_Section):
 
 
 class LoopSection(_Section):
-    rate_hz: Annotated[float, Field(ge=1.0, le=20000.0)] = 1000.0
+    rate_hz: Annotated[float, Field(ge=100.0, le=20000.0)] = 1000.0   # Hz; the design is discrete at this rate
     mode: Literal["realtime", "fast"] = "realtime"
-    duration: NonNeg = 10.0                # s; 0 = until signalled
+    duration: Annotated[float, Field(ge=0.0, le=1.0e7)] = 10.0   # s; 0 = until signalled
     trigger: Literal["timer", "sensor_frame"] = "timer"
     trigger_timeout_s: Pos = 0.1           # sensor_frame: no frame for this long -> sensor_stale fault
     overrun_policy: Literal["count", "fault"] = "fault"  # count only: never latch on overruns
@@ -267,7 +267,7 @@ class LoopSection(_Section):
 
 
 class DifferentiatorSection(_Section):
-    L: Pos = 10.0
+    L: Annotated[float, Field(gt=0.0, le=1.0e6)] = 10.0
 
 
 class KalmanSection(_Section):
@@ -280,8 +280,8 @@ class KalmanSection(_Section):
 
 
 class ObserverSection(_Section):
-    k1: NonNeg = 100.0
-    k2: NonNeg = 100.0
+    k1: Annotated[float, Field(ge=0.0, le=1.0e7)] = 100.0
+    k2: Annotated[float, Field(ge=0.0, le=1.0e7)] = 100.0
     G: Vec(3) = Field(default_factory=lambda: FrozenList([0.0, 0.0, 1.0]))
     rho: NonNeg = 40.0                     # declared bound on |G B dDelta/dt| for gain condition (13)
     discretisation: Literal["implicit", "explicit"] = "implicit"
@@ -291,7 +291,7 @@ class ModelOverrides(_Section):
     """``controller.model``: overrides of plant parameters for the controller's model.
     Partial: only the keys given are there (``keys()``, ``as_dict``)."""
 
-    mass: Optional[Pos] = None
+    mass: Optional[Annotated[float, Field(ge=0.01, le=1000.0)]] = None
     friction: Optional[NonNeg] = None
     area: Optional[Pos] = None
     half_volume: Optional[Pos] = None
@@ -300,7 +300,7 @@ class ModelOverrides(_Section):
     temperature: Optional[Pos] = None
     supply_pressure: Optional[Pos] = None
     exhaust_pressure: Optional[Pos] = None
-    stroke: Optional[Pos] = None
+    stroke: Optional[Annotated[float, Field(ge=1.0e-3, le=10.0)]] = None
     phi: Optional[Poly] = None
     psi_plus: Optional[Poly] = None
     psi_minus: Optional[Poly] = None
@@ -319,7 +319,7 @@ class ModelOverrides(_Section):
 
 class ControllerSection(_Section):
     kind: Literal["ismc", "ism_sign"] = "ismc"
-    tf: Pos = 2.0                          # predefined convergence time, s
+    tf: Annotated[float, Field(gt=0.0, le=60.0)] = 2.0   # predefined convergence time, s
     q: Vec(3, NonNeg) = Field(default_factory=lambda: FrozenList([1.0, 1.0, 1.0]))  # Riccati weight diag (R = 1)
     # LQ weight diag of the 2-DOF tracking gain, or null
     tracking_q: Optional[Vec(3, NonNeg)] = Field(default_factory=lambda: FrozenList([1.0e6, 1.0e4, 1.0e2]))
@@ -379,7 +379,7 @@ DisturbanceItem = Kinded(SineDisturbance, StepDisturbance, ConstantDisturbance)
 
 class SensorsSection(_Section):
     ideal: Bool = False
-    position_resolution: NonNeg = 1.0e-6   # m
+    position_resolution: Annotated[float, Field(ge=0.0, le=1.0e-3)] = 1.0e-6   # m
     pressure_noise: NonNeg = 300.0         # Pa, standard deviation
     seed: Int(ge=0) = 0
     position_offset: Num = 0.0             # m, added to the measured position
@@ -401,7 +401,7 @@ class ValveSection(_Section):
 
 
 class PlantSection(_Section):
-    mass: Pos = 3.4                        # kg (Table I)
+    mass: Annotated[float, Field(ge=0.01, le=1000.0)] = 3.4   # kg (Table I)
     friction: NonNeg = 50.0                # b_v, N s/m
     area: Pos = 0.0045                     # S, m^2
     half_volume: Pos = 3.40e-4             # V0, m^3 (Table I; the Siconos model used 3.742e-4)
@@ -410,7 +410,7 @@ class PlantSection(_Section):
     temperature: Pos = 293.0               # T, K
     supply_pressure: Pos = 7.0e5           # Pa absolute
     exhaust_pressure: Pos = 1.0e5          # Pa absolute
-    stroke: Pos = 0.072                    # |y| end stops, m (hard stops in the simulation)
+    stroke: Annotated[float, Field(ge=1.0e-3, le=10.0)] = 0.072   # |y| end stops, m (hard stops in the simulation)
     phi: Poly = Field(default_factory=lambda: FrozenList(PHI))
     psi_plus: Poly = Field(default_factory=lambda: FrozenList(PSI_PLUS))
     psi_minus: Poly = Field(default_factory=lambda: FrozenList(PSI_MINUS))
@@ -455,11 +455,21 @@ class SimSection(_Section):
 class RecordSection(_Section):
     path: Str = "runs/run.mcap"
     enabled: Bool = True
-    queue_size: Int(ge=16) = 8192          # cycles buffered between the loop and the writer thread
+    queue_size: Int(ge=16, le=1_000_000) = 8192   # cycles buffered between the loop and the writer
     chunk_size: Int(ge=1024) = 65536       # bytes per MCAP chunk
     rotate_mb: NonNeg = 0.0                # 0 = never rotate by size
-    rotate_s: NonNeg = 0.0                 # 0 = never rotate by time
+    rotate_s: NonNeg = 0.0                 # 0 = never rotate by time; else at least 1 s
     writer_priority: Int(ge=0, le=98) = 10  # SCHED_FIFO priority of the writer in realtime runs
+
+    @model_validator(mode="after")
+    def _cross(self):
+        problems = []
+        if 0.0 < self.rotate_s < 1.0:   # 1e-9 once made 3485 files in 3 s
+            problems.append(("rotate_s", f"must be 0 (never) or at least 1 s, got {self.rotate_s!r}"))
+        if 0.0 < self.rotate_mb < 0.1:
+            problems.append(("rotate_mb", f"must be 0 (never) or at least 0.1 MB, got {self.rotate_mb!r}"))
+        _check(problems)
+        return self
 
 
 _CanId = Int(ge=0, le=0x7FF)
@@ -683,14 +693,44 @@ def _nest(path: list[str], value: Any) -> dict:
     return value
 
 
+#: bounds on what a configuration file may be (a 417-byte alias bomb once expanded into
+#: millions of values and took a minute and 1.4 GB before its error)
+MAX_FILE_BYTES = 1 << 20
+MAX_VALUES = 100_000
+
+
+def _too_many_values(data, limit: int) -> bool:
+    """True if ``data`` holds more than ``limit`` values, counting shared (aliased) ones each
+    time they appear; stops counting at the limit."""
+    count = 0
+    stack = [data]
+    while stack:
+        v = stack.pop()
+        count += 1
+        if count > limit:
+            return True
+        if isinstance(v, dict):
+            stack.extend(v.values())
+        elif isinstance(v, (list, tuple)):
+            stack.extend(v)
+    return False
+
+
 def load_file(path: str) -> dict:
     """Read a YAML configuration file (a mapping); errors name ``--config`` (the file) or the
     repeated key."""
     try:
-        with open(path, encoding="utf-8") as fh:
-            text = fh.read()
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_FILE_BYTES + 1)   # bounded: /dev/zero or a huge file is refused
     except OSError as exc:
         raise ConfigError("--config", f"cannot read {path}: {exc.strerror or exc}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ConfigError("--config", f"{path} is larger than {MAX_FILE_BYTES // 1024} KiB: not a configuration")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError("--config", f"{path} is not UTF-8 text (byte {raw[exc.start]:#04x} at offset "
+                          f"{exc.start})") from None
     try:
         data = yaml_load(text)
     except DuplicateKey as exc:
@@ -699,6 +739,9 @@ def load_file(path: str) -> dict:
         raise ConfigError("--config", f"{path} is not valid YAML: {_yaml_problem(exc)}") from None
     if data is None:
         raise ConfigError("--config", f"{path} holds no configuration (empty, or only comments)")
+    if _too_many_values(data, MAX_VALUES):
+        raise ConfigError("--config", f"{path} expands to more than {MAX_VALUES} values (YAML aliases?): "
+                          "not a configuration")
     if not isinstance(data, dict):
         raise ConfigError("--config", f"{path} must hold a mapping at top level, got {type(data).__name__}")
     return data

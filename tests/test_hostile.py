@@ -149,3 +149,36 @@ def test_report_refuses_a_flipped_bit_and_is_quiet_under_head(tmp_path):
     r = subprocess.run([os.path.join(BIN, "epneu-report"), str(bad), "--out", str(tmp_path / "rep2")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "corrupt" in _one_line(r)
+
+
+@pytest.mark.parametrize("setting, key", [
+    ("controller.tf=1e308", "controller.tf"), ("controller.tf=1e6", "controller.tf"),
+    ("plant.mass=1e-300", "plant.mass"), ("controller.model.mass=1e-300", "controller.model.mass"),
+    ("loop.duration=1e308", "loop.duration"), ("record.queue_size=1e12", "record.queue_size"),
+    ("sensors.position_resolution=1e308", "sensors.position_resolution"), ("plant.stroke=1e-9", "plant.stroke"),
+    ("record.rotate_s=1e-9", "record.rotate_s"), ("controller.observer.k1=1e308", "controller.observer.k1"),
+    ("controller.differentiator.L=1e308", "controller.differentiator.L"), ("loop.rate_hz=1", "loop.rate_hz"),
+    ("sim.substeps=.nan", "sim.substeps")])
+def test_physically_meaningless_values_are_refused_naming_the_key(setting, key):
+    # before: tracebacks (OverflowError, LinAlgError, ZeroDivisionError), or accepted and
+    # driven to the end stop with no fault (position_resolution 1e308); rate 1 Hz blamed tF
+    r = epneu_run("--fast", "--no-record", "--duration", "0.1", "--set", setting)
+    assert r.returncode == 2
+    assert _one_line(r).startswith(f"epneu-run: config error: {key}:"), r.stderr
+
+
+def test_hostile_files_are_refused_in_bounded_time(tmp_path):
+    bad = tmp_path / "latin1.yaml"
+    bad.write_bytes(b"loop: {rate_hz: 1000}\n\xff\xfe\n")
+    bomb = tmp_path / "bomb.yaml"           # 417 bytes that expand to 4.8 million values
+    rows = ['a: &a ["x","x","x","x","x","x","x","x","x"]']
+    for prev, name in zip("abcdef", "bcdefg"):
+        rows.append(f"{name}: &{name} [" + ",".join([f"*{prev}"] * 9) + "]")
+    bomb.write_text("\n".join(rows) + "\ncontroller: {q: *g}\n")
+    big = tmp_path / "big.yaml"
+    big.write_text("# " + "x" * (2 << 20) + "\n")
+    for path, words in ((bad, "not UTF-8"), (bomb, "expands to more than"), (big, "larger than"),
+                        ("/dev/zero", "larger than")):
+        # the bound is the run's timeout (a hang or a minute-long expansion fails it), not a speed
+        r = epneu_run("--config", str(path), "--fast", timeout=120)
+        assert r.returncode == 2 and words in _one_line(r), (path, r.stderr)
