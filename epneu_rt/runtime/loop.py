@@ -33,7 +33,6 @@ from __future__ import annotations
 import gc
 import logging
 import math
-import signal
 import time
 
 from hal.base import HalError, Measurement
@@ -141,15 +140,10 @@ class Runtime:
 
     # --- control of the run ---------------------------------------------------
     def request_stop(self, reason: str = "signal") -> None:
+        """Stop after the current cycle (epneu_rt.runtime.signals.StopRequest calls it)."""
         if self.stop_reason is None:
             self.stop_reason = reason
         self._stop = True
-
-    def install_signal_handlers(self):
-        def handler(signum, frame):
-            self.request_stop(signal.Signals(signum).name)
-        for s in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(s, handler)
 
     def arm(self) -> dict:
         """Open the bench, read x(0), design the nominal trajectory. Outputs stay safe."""
