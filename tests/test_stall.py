@@ -47,3 +47,48 @@ def test_a_long_stall_goes_safe_on_the_first_cycle_after_it(tmp_path):
     after = t >= 5.0
     assert (log.column("u_P")[after] == 0.0).all()
     assert np.abs(log.column("y_true")).max() < 0.070       # faulted before the stroke limit
+
+
+def test_a_real_100ms_sigstop_in_realtime_recovers(tmp_path):
+    """The same gap for real: the realtime daemon is stopped for 100 ms (SIGSTOP, SIGCONT),
+    as a VM or a debugger stalls it. The loop's clock skips the missed deadlines (policy
+    `count`), the sim world integrates the gap with the command held, and the estimators and
+    the observer re-synchronise. Nothing here depends on this machine's speed: the gap is
+    found in the log, and the checks are on the tracking error after it."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    from conftest import BIN, ROOT
+
+    out, summ = tmp_path / "rt.mcap", tmp_path / "s.json"
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "6",
+                          "--set", "loop.overrun_policy=count", "--output", str(out), "--summary", str(summ)],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen, deadline = [], time.monotonic() + 120
+    for line in p.stderr:
+        seen.append(line)
+        if "armed:" in line:
+            break
+        assert time.monotonic() < deadline, "".join(seen)
+    time.sleep(2.5)                       # past tF = 2 s of the run on an idle machine
+    p.send_signal(signal.SIGSTOP)
+    time.sleep(0.1)
+    p.send_signal(signal.SIGCONT)
+    _, err = p.communicate(timeout=120)
+    err = "".join(seen) + err
+    assert p.returncode == 0, err
+    s = json.loads(summ.read_text())
+    assert s["faults"] == [], err
+    log = read_cycles(str(out))
+    t, e = log.column("t"), np.abs(log.column("y_true") - log.column("y_ref"))
+    gaps = np.diff(t)
+    k = int(np.argmax(gaps))
+    assert gaps[k] >= 0.09, f"no stall seen in the log (largest gap {gaps[k]:.3f} s)"
+    t_gap_end = t[k + 1]
+    if t_gap_end + 1.0 > t[-1] - 0.2:
+        pytest.skip(f"the stall landed too late in the run to watch a second after it (t = {t_gap_end:.2f} s)")
+    assert e[t > t_gap_end + 1.0].max() <= 0.5e-3
+    assert np.abs(log.column("y_true")).max() < 0.045        # nowhere near the end stop
+    assert not s["backend"]["end_stop_hit"]
