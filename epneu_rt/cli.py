@@ -28,7 +28,9 @@ EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_FAULT = 0, 1, 2, 3
 
 def parse_args(argv):
     p = argparse.ArgumentParser(prog="epneu-run", description=__doc__.splitlines()[0])
-    p.add_argument("--config", help="YAML configuration (default: the embedded sim default)")
+    p.add_argument("--config", action="append", metavar="FILE",
+                   help="YAML configuration (default: the embedded sim default); repeatable: later "
+                        "files merge over earlier ones (e.g. --config bench.yaml --config cal.yaml)")
     p.add_argument("--duration", type=float, help="run length in s (loop.duration); 0 = until signalled")
     p.add_argument("--fast", action="store_true", help="simulated time, as fast as possible (sim backend)")
     p.add_argument("--output", help="MCAP file to record to (record.path)")

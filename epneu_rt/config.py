@@ -317,6 +317,20 @@ class ModelOverrides(_Section):
         return [k for k in type(self).model_fields if k in self.model_fields_set]
 
 
+# --- controller.compensation (minimal: the keys epneu-calibrate writes; docs/calibration.md) ---
+# Placeholder definition for the calibration branch, no behaviour attached: the controller's
+# compensation (issue 12, item 2) owns this section; its definition replaces this one at merge.
+_Volt1 = Annotated[float, Field(ge=-1.0, le=1.0)]
+
+
+class CompensationSection(_Section):
+    valve_offset: _Volt1 = 0.0                                   # V, null offset the plant adds
+    valve_dead_zone: Annotated[float, Field(ge=0.0, le=1.0)] = 0.0   # V, dead band half-width
+    coulomb_friction: NonNeg = 0.0                               # N
+    static_friction: NonNeg = 0.0                                # N, breakaway
+    stribeck_velocity: NonNeg = 0.0                              # m/s
+
+
 class ControllerSection(_Section):
     kind: Literal["ismc", "ism_sign"] = "ismc"
     tf: Annotated[float, Field(gt=0.0, le=60.0)] = 2.0   # predefined convergence time, s
@@ -330,6 +344,7 @@ class ControllerSection(_Section):
     observer: ObserverSection = _sub(ObserverSection)
     sign_gain: NonNeg = 150.0              # ism_sign: gain of -G sign(s), m/s^3
     model: ModelOverrides = _sub(ModelOverrides)
+    compensation: CompensationSection = _sub(CompensationSection)   # epneu-calibrate's output
 
 
 class SineReference(_Section):
@@ -761,11 +776,47 @@ def build(file_data: dict | None = None, sets: list[str] | tuple = (), base_dir:
     return validate(data, base_dir=base_dir or os.getcwd(), check_files=check_files, typed=typed)
 
 
-def load(path: str | None = None, sets: list[str] | tuple = (), *, typed: bool = True):
-    """A configuration file (or the defaults) with ``--set`` overrides, validated, named files checked."""
-    data = load_file(path) if path else {}
-    base = os.path.dirname(os.path.abspath(path)) if path else None
-    return build(data, sets, base, check_files=True, typed=typed)
+def load(path: str | list[str] | tuple | None = None, sets: list[str] | tuple = (), *, typed: bool = True):
+    """A configuration file (or the defaults) with ``--set`` overrides, validated, named files checked.
+
+    ``path`` may be several files (``--config bench.yaml --config cal.yaml``): each later file
+    merges over the earlier ones by the merge rules (mappings key by key, lists and scalars
+    replace), then ``--set``. Relative file names in the configuration resolve against the
+    first file's folder. A problem names the file it comes from where one of several files
+    sets that key."""
+    paths = [path] if isinstance(path, str) else [p for p in (path or ()) if p is not None]
+    if len(paths) <= 1:
+        data = load_file(paths[0]) if paths else {}
+        base = os.path.dirname(os.path.abspath(paths[0])) if paths else None
+        return build(data, sets, base, check_files=True, typed=typed)
+    files = [(p, load_file(p)) for p in paths]
+    data = as_dict(DEFAULTS)
+    for _p, fd in files:
+        data = merge(data, fd)
+    base = os.path.dirname(os.path.abspath(paths[0]))
+    try:
+        return build(data, sets, base, check_files=True, typed=typed)
+    except ConfigError as exc:
+        raise ConfigError.collect([(k, _with_origin(k, p, files)) for k, p in exc.errors]) from None
+
+
+def _with_origin(key: str, problem: str, files) -> str:
+    """``problem`` plus the last of ``files`` [(path, data)] that sets ``key``, if any."""
+    parts = re.sub(r"\[\d+\]", "", key).split(".")
+    origin = None
+    for path, data in files:
+        cur = data
+        for part in parts:
+            if not isinstance(cur, dict) or part not in cur:
+                cur = _MISSING
+                break
+            cur = cur[part]
+        if cur is not _MISSING:
+            origin = path
+    return f"{problem} (set in {origin})" if origin else problem
+
+
+_MISSING = object()
 
 
 def validate(data: Any, base_dir: str | None = None, check_files: bool = False, *, typed: bool = True):
