@@ -185,7 +185,7 @@ def _side_gain(u, e, edges, side):
     sxe = xb @ e
     with np.errstate(divide="ignore", invalid="ignore"):
         slope = np.where(sxx > 0.0, sxe / sxx, 0.0)
-        gain = np.where((sxx > 0.0) & (slope > 0.0), sxe * sxe / sxx, 0.0)
+        gain = np.where((sxx > 0.0) & (slope > 0.0), sxe * sxe / sxx, -np.inf)
     return gain, np.where(slope > 0.0, slope, 0.0), beyond.sum(axis=1)
 
 
@@ -221,9 +221,10 @@ def fit_dead_band(u, opening, resolution: float = 2e-6, min_beyond: int = 3) -> 
         total = gp + best_m
         i_p = int(np.argmax(total))
         if not np.isfinite(total[i_p]):
+            sides = [name for name, g in (("upper", gp), ("lower", gm)) if not np.isfinite(g).any()]
             raise Inconclusive(
-                f"no flow measured on {'both sides' if not np.isfinite(gp).any() and not np.isfinite(gm).any() else ('the upper side' if not np.isfinite(gp).any() else 'the lower side')}"
-                f" of the band within {lo:+.4f}..{hi:+.4f} V with at least {min_beyond} levels beyond its edge: "
+                f"no flow measured on the {' and '.join(sides) or 'upper or lower'} side of the band within "
+                f"{lo:+.4f}..{hi:+.4f} V with at least {min_beyond} levels beyond its edge: "
                 "raise --amplitude (or check the supply pressure)")
         i_m = int(arg_m[i_p])
         up, um = float(edges[i_p]), float(edges[i_m])
@@ -248,8 +249,13 @@ def fit_dead_band(u, opening, resolution: float = 2e-6, min_beyond: int = 3) -> 
         try:
             cov = s2 * np.linalg.inv(J.T @ J)
             se[name] = math.sqrt(max(0.0, float(cov[1, 1])))
+            se_k = math.sqrt(max(0.0, float(cov[0, 0])))
         except np.linalg.LinAlgError:
-            se[name] = math.inf
+            se[name] = se_k = math.inf
+        if not k > 5.0 * se_k:    # a slope the noise could make: no flow measured on that side
+            side = "upper" if name == "p" else "lower"
+            raise Inconclusive(f"no significant flow on the {side} side of the band within {lo:+.4f}..{hi:+.4f} V "
+                               f"(slope {k:.3g} +- {se_k:.2g}): raise --amplitude (or check the supply pressure)")
     return DeadBandFit(
         valve_offset=-(up + um) / 2.0, valve_dead_zone=max(0.0, (up - um) / 2.0), u_plus=up, u_minus=um,
         k_plus=k_p, k_minus=k_m, se_offset=0.5 * math.hypot(se["p"], se["m"]),

@@ -1,0 +1,418 @@
+"""epneu-calibrate (issue 12, item 3): the fit alone on synthetic data, the experiment against the
+bench twin with known valve values, the command line end to end (a real YAML file that
+``epneu-run --config X --config cal.yaml`` loads), bad input, aborts, and over CAN against the
+bench emulator (python-can's virtual bus in lockstep; udp_multicast between two processes).
+
+Accuracy asked: null offset within 2 mV, dead zone within 10 % (a dead zone of 0: within 1 mV).
+"""
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+from conftest import BIN, ROOT, epneu_run
+from epneu_rt import calibrate as C
+from epneu_rt import config
+from epneu_rt.assemble import build_backend
+
+TWIN = os.path.join(ROOT, "configs", "twin.yaml")
+
+
+def _calibrate_cli(*args, timeout=300, **kw):
+    exe = os.path.join(BIN, "epneu-calibrate")
+    cmd = [exe] if os.path.exists(exe) else [sys.executable, "-m", "epneu_rt.calibrate"]
+    return subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT, **kw)
+
+
+def _check_accuracy(fit, offset, dead_zone):
+    assert abs(fit.valve_offset - offset) <= 2e-3, (fit.valve_offset, offset)
+    if dead_zone > 0:
+        assert abs(fit.valve_dead_zone - dead_zone) <= 0.1 * dead_zone, (fit.valve_dead_zone, dead_zone)
+    else:
+        assert fit.valve_dead_zone <= 1e-3, fit.valve_dead_zone
+
+
+# --- the fit alone ------------------------------------------------------------------------------
+def _hinge(u, offset, d, kp=1.0, km=1.0):
+    u = np.asarray(u)
+    x = u + offset
+    return np.where(x > d, kp * (x - d), np.where(x < -d, km * (x + d), 0.0))
+
+
+@pytest.mark.parametrize("offset,d,kp,km", [(0.03, 0.02, 1.0, 1.0), (-0.015, 0.005, 1.0, 1.0),
+                                            (-0.015, 0.0, 1.0, 1.0), (0.01, 0.04, 1.3, 0.8)])
+def test_fit_recovers_the_band_from_noisy_openings(offset, d, kp, km):
+    rng = np.random.default_rng(1)
+    u = np.concatenate([[0.0], np.ravel([[a, -a] for a in np.linspace(0.006, 0.12, 20)])])
+    e = _hinge(u, offset, d, kp, km) + rng.normal(0.0, 0.7e-3, len(u))    # 0.7 mV: the twin's windows
+    fit = C.fit_dead_band(u, e)
+    assert abs(fit.valve_offset - offset) < 0.7e-3 and abs(fit.valve_dead_zone - d) < 0.7e-3
+    assert fit.k_plus == pytest.approx(kp, rel=0.03) and fit.k_minus == pytest.approx(km, rel=0.03)
+    assert fit.u_minus <= fit.u_plus
+    # the reported uncertainty is about right: the error within 3 standard errors
+    assert abs(fit.valve_offset - offset) < 3 * fit.se_offset + 1e-5
+    assert 0 < fit.se_offset < 1e-3 and fit.residual_rms == pytest.approx(0.7e-3, rel=0.35)
+
+
+def test_fit_exact_data_is_exact():
+    u = np.linspace(-0.1, 0.1, 41)
+    fit = C.fit_dead_band(u, _hinge(u, 0.0123, 0.0217))
+    assert fit.valve_offset == pytest.approx(0.0123, abs=5e-6)
+    assert fit.valve_dead_zone == pytest.approx(0.0217, abs=5e-6)
+
+
+def test_fit_refuses_one_sided_data():
+    u = np.linspace(0.0, 0.05, 20)      # offset 0.03, d 0.02: the band is [-0.05, -0.01], no flow below
+    with pytest.raises(C.Inconclusive, match="lower side"):
+        C.fit_dead_band(u, _hinge(u, 0.03, 0.02))
+    with pytest.raises(C.Inconclusive):
+        C.fit_dead_band(u, np.zeros_like(u))
+
+
+def _chamber_data(ue, model, T=0.25, dt=1e-3, moving=True, seed=0):
+    """Samples of eq. (1)'s chambers with the opening ``ue`` held and the carriage moving on a
+    prescribed path (RK4 at 0.1 ms), with the bench's sensors (300 Pa, 1 um)."""
+    rT = model.krT / model.k
+    sub = 10
+    h = dt / sub
+
+    def path(t):
+        return (2e-3 * np.sin(2 * np.pi * 3 * t), 2e-3 * 2 * np.pi * 3 * np.cos(2 * np.pi * 3 * t)) if moving \
+            else (0.0, 0.0)
+
+    s = 1.0 if ue >= 0 else -1.0
+    psiP, psiN = (model.psi_plus, model.psi_minus) if s > 0 else (model.psi_minus, model.psi_plus)
+
+    def f(t, P, N):
+        y, v = path(t)
+        VP, VN = model.V0 + model.S * y, model.V0 - model.S * y
+        dP = model.krT / VP * (np.polyval(model.phi, P) + np.polyval(psiP, P) * ue - model.S * P * v / rT)
+        dN = model.krT / VN * (np.polyval(model.phi, N) - np.polyval(psiN, N) * ue + model.S * N * v / rT)
+        return dP, dN
+
+    P, N, t = 5.2e5, 4.8e5, 0.0
+    rows = []
+    rng = np.random.default_rng(seed)
+    for _ in range(int(round(T / dt))):
+        y, _v = path(t)
+        rows.append((t, np.round(y / 1e-6) * 1e-6, P + rng.normal(0, 300.0), N + rng.normal(0, 300.0)))
+        for _ in range(sub):
+            a = f(t, P, N)
+            b = f(t + h / 2, P + h / 2 * a[0], N + h / 2 * a[1])
+            c = f(t + h / 2, P + h / 2 * b[0], N + h / 2 * b[1])
+            d = f(t + h, P + h * c[0], N + h * c[1])
+            P += h / 6 * (a[0] + 2 * b[0] + 2 * c[0] + d[0])
+            N += h / 6 * (a[1] + 2 * b[1] + 2 * c[1] + d[1])
+            t += h
+    return [np.array(c) for c in zip(*rows)]
+
+
+@pytest.mark.parametrize("ue", [0.02, -0.035, 0.0])
+@pytest.mark.parametrize("moving", [False, True])
+def test_opening_from_the_mass_balance_of_both_chambers(ue, moving):
+    """The estimate holds whether the carriage is stuck or moving (here +-2 mm at 3 Hz, a volume
+    change of 5 %): the mass balance takes the motion out exactly."""
+    model = C.ChamberModel.from_config(config.load(TWIN))
+    t, y, pP, pN = _chamber_data(ue, model, moving=moving)
+    est = C.estimate_opening(t, y, pP, pN, model)
+    assert abs(est.value - ue) < 2.5e-3 and abs(est.value - ue) < 4 * est.se
+    assert 200 < est.rms_pa < 450          # the residual is the pressure sensors' 300 Pa noise
+    assert est.n == len(t)
+
+
+# --- against the twin (sim backend, simulated time) --------------------------------------------
+def _run_twin(sets, **plan):
+    cfg = config.load(TWIN, ["loop.mode=fast", *sets])
+    p = C.Plan(**plan)
+    p.check(cfg)
+    be = build_backend(cfg)
+    be.open()
+    exp = C.Experiment(be, cfg, p)
+    try:
+        rec = exp.run()
+    finally:
+        be.close()
+    fit, ws = C.calibrate(rec, C.ChamberModel.from_config(cfg), p)
+    return fit, ws, exp, rec
+
+
+@pytest.mark.parametrize("offset,dead_zone,load", [
+    (0.03, 0.02, True),          # configs/twin.yaml as it is, its 500 sin 0.5t load acting
+    (0.03, 0.02, False),
+    (-0.015, 0.005, False),
+    (-0.015, 0.0, False),
+    (0.06, 0.01, True),
+])
+def test_twin_values_recovered(offset, dead_zone, load):
+    sets = [f"plant.valve.offset={offset}", f"plant.valve.dead_zone={dead_zone}"]
+    if not load:
+        sets.append("disturbance=[]")
+    fit, ws, exp, rec = _run_twin(sets)
+    _check_accuracy(fit, offset, dead_zone)
+    assert fit.k_plus == pytest.approx(1.0, abs=0.05) and fit.k_minus == pytest.approx(1.0, abs=0.05)
+    # short and safe: under 20 s, the carriage within the band, |u| at most the recentring command
+    assert rec.t[-1] - rec.t[0] < 20.0
+    assert exp.max_excursion <= exp.plan.band_m
+    assert max(abs(u) for u in rec.u) <= max(exp.plan.amplitude, exp.plan.recentre_u)
+    assert len(ws) >= 40 and fit.n_above >= 3 and fit.n_below >= 3
+
+
+def test_twin_without_friction_and_a_slower_valve():
+    """No stiction to hold the carriage, a 40 Hz valve and 2 + 2 cycles of delay: the same result."""
+    fit, *_ = _run_twin(["disturbance=[]", "plant.coulomb_friction=0", "plant.static_friction=0",
+                         "plant.valve.bandwidth_hz=40", "sim.delay_cycles={command: 2, measurement: 2}"])
+    _check_accuracy(fit, 0.03, 0.02)
+
+
+def test_the_tool_does_not_read_the_plants_valve_values():
+    """The valve's true values are the simulated world's; the controller's model (and so the tool)
+    never sees them: the same experiment with another twin gives another result, and the model
+    built from both configurations is the same."""
+    a = config.load(TWIN, ["plant.valve.offset=0.01"])
+    b = config.load(TWIN, ["plant.valve.offset=0.04"])
+    assert C.ChamberModel.from_config(a) == C.ChamberModel.from_config(b)
+
+
+def test_abort_goes_to_zero_volts_in_the_same_cycle():
+    """A carriage leaving the band: the outputs are at 0 V from that cycle on, nothing after."""
+    cfg = config.load(TWIN, ["loop.mode=fast"])
+    plan = C.Plan(band_m=0.0005)
+    be = build_backend(cfg)
+    writes = []
+    real_write = be.write
+
+    def write(u_P, u_N, now):
+        writes.append((now, u_P))
+        real_write(u_P, u_N, now)
+
+    be.write = write
+    be.open()
+    exp = C.Experiment(be, cfg, plan)
+    with pytest.raises(C.CalibrationAbort) as ei:
+        exp.run()
+    try:
+        assert ei.value.kind == "calibration_band"
+        assert be._u == 0.0                   # the sim backend's held command: the safe value
+        # the sample that broke the band is the last recorded one; no command was written after it
+        assert exp.rec.t[-1] <= ei.value.t and writes[-1][0] < ei.value.t + 1e-9
+        assert abs(exp.rec.y[-1] - exp.y0) <= plan.band_m
+    finally:
+        be.close()
+
+
+# --- the command line ------------------------------------------------------------------------------
+def test_cli_writes_a_fragment_that_epneu_run_merges(tmp_path):
+    out, summ = tmp_path / "cal.yaml", tmp_path / "cal.json"
+    r = _calibrate_cli("--config", "configs/twin.yaml", "--fast", "--output", str(out), "--summary", str(summ))
+    assert r.returncode == 0, r.stderr
+    text = out.read_text()
+    assert text.startswith("# epneu-calibrate") and "configs/twin.yaml" in text and "2-sigma" in text
+    frag = yaml.safe_load(text)
+    comp = frag["controller"]["compensation"]
+    assert set(frag) == {"controller"} and set(frag["controller"]) == {"compensation"}
+    assert set(comp) == {"valve_offset", "valve_dead_zone"}
+    assert abs(comp["valve_offset"] - 0.03) <= 2e-3 and abs(comp["valve_dead_zone"] - 0.02) <= 2e-3
+    s = json.loads(summ.read_text())
+    assert s["fit"]["valve_offset"] == pytest.approx(comp["valve_offset"], abs=1e-6) and len(s["windows"]) >= 40
+    # merged by epneu-run over the bench's configuration
+    r = epneu_run("--config", "configs/twin.yaml", "--config", str(out), "--print-config")
+    assert r.returncode == 0, r.stderr
+    cfg = yaml.safe_load(r.stdout)
+    assert cfg["controller"]["compensation"]["valve_offset"] == comp["valve_offset"]
+    assert cfg["controller"]["compensation"]["valve_dead_zone"] == comp["valve_dead_zone"]
+    assert cfg["plant"]["valve"]["offset"] == 0.03            # the twin's own keys untouched
+    assert cfg["controller"]["model"]["psi_plus"] == config.load(TWIN)["controller"]["model"]["psi_plus"]
+
+
+@pytest.mark.parametrize("args,key", [
+    (["--amplitude", "5"], "--amplitude"),
+    (["--amplitude", "nan"], "--amplitude"),
+    (["--levels", "1"], "--levels"),
+    (["--hold", "0.05"], "--hold"),
+    (["--band", "0.5"], "--band"),
+    (["--set", "controller.tf=-1"], "controller.tf"),
+    (["--set", "controller.compensation.valve_dead_zone=-0.01"], "controller.compensation.valve_dead_zone"),
+    (["--config", "/nonexistent/cal.yaml"], "--config"),
+])
+def test_cli_bad_input_exits_2_naming_it(tmp_path, args, key):
+    out = tmp_path / "cal.yaml"
+    r = _calibrate_cli("--config", "configs/twin.yaml", "--fast", "--output", str(out), *args)
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("epneu-calibrate:")]
+    assert len(lines) == 1 and f" {key}:" in lines[0], r.stderr
+    assert not out.exists()
+
+
+def test_cli_output_a_directory_exits_2(tmp_path):
+    r = _calibrate_cli("--config", "configs/twin.yaml", "--fast", "--output", str(tmp_path))
+    assert r.returncode == 2 and "--output" in r.stderr
+
+
+def test_cli_abort_and_inconclusive_exit_3_and_write_nothing(tmp_path):
+    out = tmp_path / "cal.yaml"
+    r = _calibrate_cli("--config", "configs/twin.yaml", "--fast", "--output", str(out), "--band", "0.0005")
+    assert r.returncode == 3 and "aborted" in r.stderr and "calibration_band" in r.stderr, r.stderr
+    assert not out.exists()
+    # +-10 mV never opens the twin's valve below its band (-50..-10 mV): no line on that side
+    r = _calibrate_cli("--config", "configs/twin.yaml", "--fast", "--output", str(out), "--amplitude", "0.01",
+                       "--levels", "5")
+    assert r.returncode == 3 and "inconclusive" in r.stderr and "--amplitude" in r.stderr, r.stderr
+    assert not out.exists()
+
+
+def test_cli_stop_signal_during_the_experiment(tmp_path):
+    """SIGINT in real time: outputs safe, exit 3, nothing written."""
+    out = tmp_path / "cal.yaml"
+    exe = os.path.join(BIN, "epneu-calibrate")
+    cmd = [exe] if os.path.exists(exe) else [sys.executable, "-m", "epneu_rt.calibrate"]
+    p = subprocess.Popen([*cmd, "--config", "configs/twin.yaml", "--set", "loop.overrun_policy=count",
+                          "--output", str(out)], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in p.stderr:
+            if "calibration:" in line:
+                break
+        time.sleep(0.3)
+        p.send_signal(signal.SIGINT)
+        err = p.communicate(timeout=60)[1]
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 3 and "stop" in err, err
+    assert not out.exists()
+
+
+# --- several --config files ---------------------------------------------------------------------------
+def test_several_config_files_merge_in_order(tmp_path):
+    a = tmp_path / "a.yaml"
+    b = tmp_path / "sub" / "b.yaml"
+    b.parent.mkdir()
+    a.write_text("controller: {tf: 3.0, q: [1.0, 2.0, 3.0]}\nsensors: {seed: 4}\ndisturbance:\n"
+                 "  - {kind: sine, amplitude: 100.0, omega: 1.0}\n  - {kind: constant, amplitude: 5.0}\n"
+                 "record: {path: runs/a.mcap}\n")
+    b.write_text("controller: {q: [4.0, 5.0, 6.0], compensation: {valve_offset: 0.01}}\n"
+                 "disturbance: [{kind: constant, amplitude: 7.0}]\n")
+    cfg = config.load([str(a), str(b)])
+    assert cfg["controller"]["tf"] == 3.0                              # kept from a (deep merge)
+    assert list(cfg["controller"]["q"]) == [4.0, 5.0, 6.0]             # lists replace
+    assert [d["amplitude"] for d in cfg["disturbance"]] == [7.0]
+    assert cfg["controller"]["compensation"]["valve_offset"] == 0.01
+    assert cfg["sensors"]["seed"] == 4
+    assert cfg["_base_dir"] == str(tmp_path)                         # the first file's folder
+    # the other order: a's values win
+    cfg2 = config.load([str(b), str(a)])
+    assert list(cfg2["controller"]["q"]) == [1.0, 2.0, 3.0] and len(cfg2["disturbance"]) == 2
+    # one file: as before
+    assert config.load([str(a)]) == config.load(str(a))
+    # --set still last
+    assert config.load([str(a), str(b)], ["controller.tf=4"])["controller"]["tf"] == 4.0
+
+
+def test_several_config_files_errors_name_the_file(tmp_path):
+    a = tmp_path / "a.yaml"
+    a.write_text("controller: {tf: 3.0}\n")
+    bad = tmp_path / "cal.yaml"
+    bad.write_text("controller: {compensation: {valve_offset: 2.0, valve_dead_zonee: 0.01}}\n")
+    with pytest.raises(config.ConfigError) as ei:
+        config.load([str(a), str(bad)])
+    keys = dict(ei.value.errors)
+    assert "controller.compensation.valve_offset" in keys and str(bad) in keys["controller.compensation.valve_offset"]
+    assert "controller.compensation.valve_dead_zonee" in keys
+    r = epneu_run("--config", str(a), "--config", str(bad), "--print-config")
+    assert r.returncode == 2 and "controller.compensation.valve_offset" in r.stderr and str(bad) in r.stderr
+    r = epneu_run("--config", str(a), "--config", str(tmp_path / "missing.yaml"), "--print-config")
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "missing.yaml" in r.stderr
+
+
+def test_compensation_keys_and_bounds():
+    c = config.load()["controller"]["compensation"]
+    assert dict(c) == {"valve_offset": 0.0, "valve_dead_zone": 0.0, "coulomb_friction": 0.0,
+                       "static_friction": 0.0, "stribeck_velocity": 0.0}
+    for key, value in [("valve_offset", 1.5), ("valve_offset", -1.5), ("valve_dead_zone", -0.001),
+                       ("valve_dead_zone", 1.5), ("coulomb_friction", -1.0), ("static_friction", ".inf"),
+                       ("stribeck_velocity", -0.1)]:
+        with pytest.raises(config.ConfigError) as ei:
+            config.load(None, [f"controller.compensation.{key}={value}"])
+        assert ei.value.key == f"controller.compensation.{key}"
+
+
+# --- over CAN, against the bench emulator -----------------------------------------------------------------
+def _can_overrides(tmp_path, can):
+    over = {"hal": {"backend": "socketcan"}, "can": can,
+            "loop": {"trigger": "sensor_frame", "priority": 0, "lock_memory": False, "trigger_timeout_s": 1.0}}
+    path = tmp_path / "can.yaml"
+    path.write_text(yaml.safe_dump(over))
+    return path
+
+
+def test_over_can_virtual_bus_against_the_emulator_in_lockstep(tmp_path):
+    """epneu-calibrate's main() on the CAN backend, the twin behind the emulator's frames (lockstep,
+    python-can's virtual bus): the same accuracy as on the sim backend."""
+    from epneu_rt.sim.emulator import BenchEmulator
+
+    over = _can_overrides(tmp_path, {"interface": "virtual", "channel": f"calib-{os.getpid()}",
+                                     "stale_after_s": 0.5, "open_timeout_s": 2.0})
+    cfg = config.load([TWIN, str(over)])
+    emu = BenchEmulator(cfg, lockstep=True)
+    emu.open()
+    stop = []
+    th = threading.Thread(target=emu.run, kwargs={"stop": lambda: bool(stop)}, daemon=True)
+    th.start()
+    out, summ = tmp_path / "cal.yaml", tmp_path / "cal.json"
+    try:
+        rc = C.main(["--config", TWIN, "--config", str(over), "--output", str(out), "--summary", str(summ),
+                     "--quiet"])
+    finally:
+        stop.append(1)
+        th.join(5)
+        emu.close()
+    assert rc == 0
+    comp = yaml.safe_load(out.read_text())["controller"]["compensation"]
+    assert abs(comp["valve_offset"] - 0.03) <= 2e-3 and abs(comp["valve_dead_zone"] - 0.02) <= 2e-3
+    es = emu.summary()
+    assert es["command_pairs"] > 10000 and es["bad_commands"] == 0
+    assert es["last_u"] == [0.0, 0.0]                 # left at the safe value
+    assert json.loads(summ.read_text())["info"]["backend"] == "socketcan"
+
+
+def test_over_can_two_processes_udp_multicast(tmp_path):
+    """Both commands as processes: `epneu-emulator --lockstep` and `epneu-calibrate` over
+    python-can's udp_multicast bus (a private group and port)."""
+    import can
+
+    port = random.randint(20000, 60000)
+    group = "239.74.164.%d" % random.randint(10, 250)
+    try:
+        probe = can.Bus(interface="udp_multicast", channel=group, port=port)
+        probe.shutdown()
+    except Exception as exc:  # noqa: BLE001
+        pytest.skip(f"udp_multicast unavailable here: {exc}")
+    over = _can_overrides(tmp_path, {"interface": "udp_multicast", "channel": group, "stale_after_s": 2.0,
+                                     "open_timeout_s": 20.0, "bus_options": {"port": port}})
+    emu = subprocess.Popen([sys.executable, "-m", "epneu_rt.emulate", "--config", TWIN,
+                            "--set", "can.interface=udp_multicast", "--set", f"can.channel={group}",
+                            "--bus-option", f"port={port}", "--lockstep", "--idle-exit", "3",
+                            "--stats", str(tmp_path / "emu.json")],
+                           cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    out = tmp_path / "cal.yaml"
+    try:
+        r = _calibrate_cli("--config", TWIN, "--config", str(over), "--output", str(out), "--levels", "12",
+                           "--hold", "0.2", timeout=600)
+    finally:
+        try:
+            emu.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            emu.terminate()
+            emu.communicate(timeout=10)
+    assert r.returncode == 0, r.stderr
+    comp = yaml.safe_load(out.read_text())["controller"]["compensation"]
+    assert abs(comp["valve_offset"] - 0.03) <= 2e-3 and abs(comp["valve_dead_zone"] - 0.02) <= 2e-3
+    stats = json.loads((tmp_path / "emu.json").read_text())
+    assert stats["command_pairs"] > 5000 and stats["last_u"] == [0.0, 0.0]
