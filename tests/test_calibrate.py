@@ -416,3 +416,11 @@ def test_over_can_two_processes_udp_multicast(tmp_path):
     assert abs(comp["valve_offset"] - 0.03) <= 2e-3 and abs(comp["valve_dead_zone"] - 0.02) <= 2e-3
     stats = json.loads((tmp_path / "emu.json").read_text())
     assert stats["command_pairs"] > 5000 and stats["last_u"] == [0.0, 0.0]
+
+
+def test_cli_bench_that_cannot_be_opened_exits_1(tmp_path):
+    out = tmp_path / "cal.yaml"
+    r = _calibrate_cli("--config", "configs/bench.yaml", "--set", "can.channel=epneu-no-such-can9",
+                       "--set", "can.open_timeout_s=0.2", "--output", str(out))
+    assert r.returncode == 1 and "cannot open the bench" in r.stderr, r.stderr
+    assert not out.exists()
