@@ -86,6 +86,8 @@ class ChamberModel:
     phi: tuple         # kg/s, highest power first
     psi_plus: tuple    # kg/(s V): filling
     psi_minus: tuple   # kg/(s V): exhausting
+    M: float = 3.4     # kg, moving mass (the friction phase's force balance)
+    bv: float = 50.0   # N s/m, viscous friction
 
     @classmethod
     def from_config(cls, cfg) -> "ChamberModel":
@@ -94,7 +96,7 @@ class ChamberModel:
         return cls(float(p["half_volume"]), float(p["area"]), k,
                    k * float(p["gas_constant"]) * float(p["temperature"]),
                    tuple(map(float, p["phi"])), tuple(map(float, p["psi_plus"])),
-                   tuple(map(float, p["psi_minus"])))
+                   tuple(map(float, p["psi_minus"])), float(p["mass"]), float(p["friction"]))
 
 
 def _cumtrapz(f: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -314,6 +316,7 @@ class Segment:
     i0: int             # first sample index (into the record)
     i1: int = -1        # one past the last
     t0: float = 0.0
+    direction: float = 0.0   # friction phase: the way the carriage is driven (+1, -1)
 
 
 @dataclass
@@ -351,6 +354,7 @@ class Experiment:
         self.rec = Record()
         self.y0 = math.nan
         self.max_excursion = 0.0
+        self.friction = dict(FRICTION_DEFAULTS)
 
     # --- supervision ---------------------------------------------------------------------
     def _check(self, m) -> None:
@@ -376,12 +380,15 @@ class Experiment:
                                        f"{self.plan.max_speed:g} m/s", m.t)
 
     # --- the loop ------------------------------------------------------------------------
-    def run(self) -> Record:
+    def run(self, friction_edges: tuple | None = None) -> Record:
+        """The staircase; then, given the band's edges (u+, u-), the friction phase instead."""
         from hal import HalError
 
         hal = self.hal
         try:
-            return self._run()
+            if friction_edges is None:
+                return self._run()
+            return self._run_friction(*friction_edges)
         except HalError as exc:
             hal.safe_state()
             raise CalibrationAbort(getattr(exc, "kind", "hal"), str(exc)) from None
@@ -391,71 +398,100 @@ class Experiment:
         finally:
             hal.safe_state()
 
+    def _begin(self, n_max_s: float) -> None:
+        """A phase begins: the loop's clock goes on from the last phase (the bench's time is one)."""
+        first = not hasattr(self, "_k")
+        if first:
+            self._k = 0
+            self._t_start = time.monotonic()
+            self._last_seq = None
+            self._same = 0
+        self._n_max = self._k + int(n_max_s / self.dt)
+        if first:
+            try:
+                self.hal.sync(0.5)
+            except NotImplementedError:
+                pass
+
+    def _abort(self, kind: str, detail: str, t: float = math.nan):
+        self.hal.safe_state()
+        raise CalibrationAbort(kind, detail, t)
+
+    def _sample(self):
+        """Wait for this cycle, read and supervise the sample; record it if new. Returns
+        (measurement, new?). Any limit: outputs safe, CalibrationAbort."""
+        hal, rec = self.hal, self.rec
+        if self.stop is not None and self.stop.requested:
+            self._abort("stop", f"stop requested ({self.stop.reason})", rec.t[-1] if rec.t else math.nan)
+        if self._k > self._n_max:
+            self._abort("timeout", f"the experiment ran past {self._n_max * self.dt:.1f} s")
+        if self.fast:
+            now = self._k * self.dt
+        elif self.on_frames:
+            if not hal.wait_for_sample(self.trigger_timeout):
+                self._abort("sensor_stale", f"no sensor frame within {self.trigger_timeout:g} s")
+            now = time.monotonic() - self._t_start
+        else:
+            left = self._t_start + self._k * self.dt - time.monotonic()
+            if left > 0.0:
+                time.sleep(left)
+            now = time.monotonic() - self._t_start
+        self._now = now
+        m = hal.read(now)
+        if m.seq == self._last_seq:
+            self._same += 1
+            if self._same >= self.stale_cycles:
+                self._abort("sensor_stale", f"no new sample for {self._same} cycles", m.t)
+            return m, False
+        self._same = 0
+        self._last_seq = m.seq
+        try:
+            self._check(m)
+        except CalibrationAbort:
+            hal.safe_state()
+            raise
+        if not math.isfinite(self.y0):
+            self.y0 = m.position
+        rec.t.append(m.t)
+        rec.y.append(m.position)
+        rec.p_P.append(m.p_P)
+        rec.p_N.append(m.p_N)
+        rec.u.append(math.nan)
+        return m, True
+
+    def _command(self, u: float, new: bool) -> None:
+        """Write u for this cycle (u_P = u, u_N = -u), noted beside the sample just taken."""
+        if new:
+            self.rec.u[-1] = u
+        self.hal.write(u, -u, self._now)
+        self.hal.after_cycle(self._now)
+        self._k += 1
+
+    def _segment(self, kind: str, u: float, m, direction: float = 0.0) -> Segment:
+        seg = Segment(kind, u, len(self.rec.t) - 1, t0=m.t, direction=direction)
+        self.rec.segments.append(seg)
+        return seg
+
     def _run(self) -> Record:
-        hal, plan, rec = self.hal, self.plan, self.rec
-        steps = plan.steps()
-        queue = [("rest", 0.0)] + [("level", u) for u in steps]
+        plan, rec = self.plan, self.rec
+        queue = [("rest", 0.0)] + [("level", u) for u in plan.steps()]
         seg = None
         u = 0.0
-        last_seq = None
-        same = 0
-        k = 0
-        t_start = time.monotonic()
-        n_max = int((plan.duration() + 2 * plan.levels * plan.recenter_max_s + 5.0) / self.dt)
-        try:
-            hal.sync(0.5)
-        except NotImplementedError:
-            pass
+        self._begin(plan.duration() + 2 * plan.levels * plan.recenter_max_s + 5.0)
         while True:
-            if self.stop is not None and self.stop.requested:
-                hal.safe_state()
-                raise CalibrationAbort("stop", f"stop requested ({self.stop.reason})",
-                                       rec.t[-1] if rec.t else math.nan)
-            if k > n_max:
-                hal.safe_state()
-                raise CalibrationAbort("timeout", f"the experiment ran past {n_max * self.dt:.1f} s")
-            if self.fast:
-                now = k * self.dt
-            elif self.on_frames:
-                if not hal.wait_for_sample(self.trigger_timeout):
-                    hal.safe_state()
-                    raise CalibrationAbort("sensor_stale", f"no sensor frame within {self.trigger_timeout:g} s")
-                now = time.monotonic() - t_start
-            else:
-                target = t_start + k * self.dt
-                left = target - time.monotonic()
-                if left > 0.0:
-                    time.sleep(left)
-                now = time.monotonic() - t_start
-            m = hal.read(now)
-            if m.seq == last_seq:
-                same += 1
-                if same >= self.stale_cycles:
-                    hal.safe_state()
-                    raise CalibrationAbort("sensor_stale", f"no new sample for {same} cycles", m.t)
-            else:
-                same = 0
-                last_seq = m.seq
-                try:
-                    self._check(m)
-                except CalibrationAbort:
-                    hal.safe_state()
-                    raise
-                if not math.isfinite(self.y0):
-                    self.y0 = m.position
-                i = len(rec.t)
+            m, new = self._sample()
+            if new:
+                i = len(rec.t) - 1
                 # the schedule: end the segment that has run its time, start the next
                 if seg is not None:
                     done = False
                     if seg.kind == "recentre":
-                        back = abs(m.position - self.y0) <= plan.recenter_m / 3.0
-                        if back:
+                        if abs(m.position - self.y0) <= plan.recenter_m / 3.0:
                             done = True
                         elif m.t - seg.t0 > plan.recenter_max_s:
-                            hal.safe_state()
-                            raise CalibrationAbort("calibration_recentre", f"the carriage did not come back "
-                                                   f"within {plan.recenter_max_s:g} s at {seg.u:+.3f} V "
-                                                   f"({(m.position - self.y0) * 1e3:+.2f} mm from its start)", m.t)
+                            self._abort("calibration_recentre", f"the carriage did not come back within "
+                                        f"{plan.recenter_max_s:g} s at {seg.u:+.3f} V ({(m.position - self.y0) * 1e3:+.2f} "
+                                        "mm from its start)", m.t)
                     else:
                         dur = plan.rest_s if seg.kind == "rest" else plan.hold_s
                         done = m.t - seg.t0 >= dur - 1e-9
@@ -468,20 +504,77 @@ class Experiment:
                     elif queue:
                         nxt = queue.pop(0)
                     else:
+                        rec.u[-1] = 0.0
                         break
-                    seg = Segment(nxt[0], nxt[1], i, t0=m.t)
-                    rec.segments.append(seg)
+                    seg = self._segment(nxt[0], nxt[1], m)
                     u = seg.u
-                rec.t.append(m.t)
-                rec.y.append(m.position)
-                rec.p_P.append(m.p_P)
-                rec.p_N.append(m.p_N)
-                rec.u.append(u)
-            hal.write(u, -u, now)
-            hal.after_cycle(now)
-            k += 1
-        hal.safe_state()
+            self._command(u, new)
+        self.hal.safe_state()
         return rec
+
+    # --- friction (opt-in) ---------------------------------------------------------------
+    def _hold(self, u: float, until, max_s: float, what: str):
+        """Command u until ``until(m)`` is true for a new sample (or raise after max_s)."""
+        t0 = None
+        while True:
+            m, new = self._sample()
+            if new:
+                t0 = m.t if t0 is None else t0
+                if until(m):
+                    return m
+                if m.t - t0 > max_s:
+                    self._abort("calibration_friction", f"{what}: not within {max_s:g} s at {u:+.3f} V "
+                                f"({(m.position - self.y0) * 1e3:+.2f} mm from the start)", m.t)
+            self._command(u, new)
+
+    def _run_friction(self, u_plus: float, u_minus: float) -> Record:
+        """Breakaway and sliding each way, twice (docs/calibration.md, "Friction"): per direction
+        s, the carriage is put 3 mm to the other side and left to stick at 0 V; then a small
+        opening (30 mV beyond the band's edge) raises the pressure difference slowly until
+        the carriage breaks away (segment ``breakaway``), then a larger one (0.25 V beyond)
+        slides it (``slide``), then 0 V (``stop``)."""
+        plan = self.plan
+        rec = self.rec = Record()
+        fr = self.friction
+        u_null = 0.5 * (u_plus + u_minus)        # the band's centre: the valve closed
+        self._begin(60.0)
+        m, new = self._sample()
+        y0 = self.y0                              # the staircase's start (this sample's if none)
+        self._command(u_null, new)
+        u_rc = max(plan.recentre_u, plan.amplitude)
+        for rep in range(fr["repeats"]):
+            for s in (1.0, -1.0):
+                edge = u_plus if s > 0 else u_minus
+                target = y0 - s * fr["preposition_m"]
+                d0 = math.copysign(1.0, target - m.position)
+                m = self._hold(d0 * u_rc, lambda m: (m.position - target) * d0 >= 0.0, plan.recenter_max_s,
+                               "positioning")
+                seg = self._segment("settle", u_null, m)
+                m = self._hold(u_null, lambda m: m.t - seg.t0 >= fr["settle_s"], 5.0, "settle")
+                seg.i1 = len(rec.t) - 1
+                y_st = m.position
+                if abs(m.position - rec.y[max(seg.i0, seg.i1 - 50)]) > 2e-6:
+                    self._abort("calibration_friction", "the carriage does not stick with the valve closed (no stiction to "
+                                "measure, or a load moving it): calibrate without --friction", m.t)
+                seg = self._segment("breakaway", edge + s * fr["ramp_opening"], m, s)
+                m = self._hold(seg.u, lambda m: abs(m.position - y_st) >= fr["motion_m"], fr["ramp_max_s"],
+                               "breakaway")
+                seg.i1 = len(rec.t)
+                seg = self._segment("slide", edge + s * fr["slide_opening"], m, s)
+                self._hold(seg.u, lambda m: m.t - seg.t0 >= fr["slide_s"] or abs(m.position - y0) >= 0.7 * plan.band_m,
+                           1.0, "slide")
+                seg.i1 = len(rec.t)
+                seg = self._segment("stop", u_null, m)
+                m = self._hold(u_null, lambda m: m.t - seg.t0 >= fr["stop_s"], 5.0, "stop")
+                seg.i1 = len(rec.t)
+        m = self._hold(0.0, lambda m: True, 1.0, "end")
+        self.hal.safe_state()
+        return rec
+
+
+FRICTION_DEFAULTS = {"repeats": 2, "preposition_m": 0.003, "settle_s": 0.3, "ramp_opening": 0.03,
+                     "ramp_max_s": 6.0, "motion_m": 3e-6, "slide_opening": 0.5, "slide_s": 0.3, "stop_s": 0.3,
+                     "min_speed": 0.03}
 
 
 # --- from the record to the fit ------------------------------------------------------------------
@@ -512,19 +605,107 @@ def windows(rec: Record, model: ChamberModel, settle_s: float, min_s: float = 0.
     return out
 
 
+@dataclass
+class FrictionFit:
+    static_friction: float     # N, breakaway: half the difference of the two directions' drive forces
+    coulomb_friction: float    # N, sliding above min_speed
+    external_force: float      # N, the load the two directions agree on (0 with the load off)
+    breakaway: list            # N, S (p_P - p_N) at each breakaway, in order (+, -, +, -, ...)
+    sliding: list              # N, median friction per slide (signed)
+    se_static: float           # N, standard errors from the repeats' spread
+    se_coulomb: float
+    n_sliding: int             # samples above min_speed
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def fit_friction(rec: Record, model: ChamberModel, min_speed: float = 0.03, window: int = 21) -> FrictionFit:
+    """Friction from the friction phase's record (:meth:`Experiment.run` with the band's edges).
+
+    Breakaway: the drive force S (p_P - p_N) just before the carriage moved (a line fitted over
+    the 60 ms before the first sample 3 um away, taken at that sample); in one direction it is
+    F_ext + F_s, in the other F_ext - F_s. Sliding: M a = S (p_P - p_N) - b_v v - F_ext - F_f
+    with v and a from the position (Savitzky-Golay, ``window`` samples, cubic), the friction's
+    median over the samples above ``min_speed`` (where the Stribeck peak has decayed) each way."""
+    from scipy.signal import savgol_filter
+
+    t, y, pP, pN = rec.arrays()
+    D = model.S * (pP - pN)
+    dt = float(np.median(np.diff(t)))
+    brk, slides = [], []
+    for seg in rec.segments:
+        if seg.kind == "breakaway":
+            i_on = seg.i1 - 1
+            lo = max(seg.i0, i_on - 60)
+            if i_on - 2 - lo < 10:
+                raise Inconclusive("a breakaway came too soon after the ramp began")
+            c = np.polyfit(t[lo:i_on - 1] - t[i_on], D[lo:i_on - 1], 1)
+            brk.append((seg.direction, float(c[1])))
+    dplus = [f for s, f in brk if s > 0]
+    dminus = [f for s, f in brk if s < 0]
+    n = min(len(dplus), len(dminus))
+    if n < 1:
+        raise Inconclusive("no breakaway recorded each way")
+    pairs_s = [(a - b) / 2.0 for a, b in zip(dplus[:n], dminus[:n])]
+    pairs_e = [(a + b) / 2.0 for a, b in zip(dplus[:n], dminus[:n])]
+    f_s, f_ext = float(np.mean(pairs_s)), float(np.mean(pairs_e))
+    if not f_s > 0.0 or any(b - f_ext <= 0.0 for b in dplus) or any(b - f_ext >= 0.0 for b in dminus):
+        raise Inconclusive(f"breakaway drive forces {', '.join(f'{f:+.1f}' for _s, f in brk)} N do not bracket a "
+                           "constant load: the load must be off or constant during the friction phase")
+    tol = max(5.0, 0.1 * f_s)
+    if max(pairs_e) - min(pairs_e) > tol or max(pairs_s) - min(pairs_s) > tol:
+        raise Inconclusive(f"the repeats disagree (breakaway drive forces {', '.join(f'{f:+.1f}' for _s, f in brk)} N,"
+                           f" more than {tol:.1f} N apart): a load that changes, or no repeatable breakaway")
+    v = savgol_filter(y, window, 3, deriv=1, delta=dt)
+    a = savgol_filter(y, window, 3, deriv=2, delta=dt)
+    Ds = savgol_filter(D, window, 3)
+    F = Ds - model.bv * v - model.M * a - f_ext
+    per = {1.0: [], -1.0: []}
+    n_sl = 0
+    for seg in rec.segments:
+        if seg.kind != "slide":
+            continue
+        s = seg.direction
+        idx = np.arange(seg.i0, seg.i1)
+        idx = idx[s * v[idx] >= min_speed]
+        if len(idx) < 10:
+            raise Inconclusive(f"a slide stayed below {min_speed:g} m/s")
+        med = float(np.median(F[idx]))
+        slides.append(med)
+        per[s].append(s * med)
+        n_sl += len(idx)
+    if not per[1.0] or not per[-1.0]:
+        raise Inconclusive("no slide each way")
+    f_c = 0.5 * (float(np.mean(per[1.0])) + float(np.mean(per[-1.0])))
+    every = per[1.0] + per[-1.0]
+    if max(every) - min(every) > tol or not 0.0 <= f_c <= 1.1 * f_s + 2.0:
+        raise Inconclusive(f"sliding friction {', '.join(f'{x:+.1f}' for x in slides)} N is not one Coulomb level "
+                           f"below the breakaway {f_s:.1f} N: a load that changes, or a slide too short")
+    spread_s = float(np.std(pairs_s, ddof=1)) / math.sqrt(n) if n > 1 else math.nan
+    cs = [0.5 * (a_ + b_) for a_, b_ in zip(per[1.0], per[-1.0])]
+    spread_c = float(np.std(cs, ddof=1)) / math.sqrt(len(cs)) if len(cs) > 1 else math.nan
+    return FrictionFit(static_friction=f_s, coulomb_friction=f_c, external_force=f_ext,
+                       breakaway=[f for _s, f in brk], sliding=slides, se_static=spread_s,
+                       se_coulomb=spread_c, n_sliding=n_sl)
+
+
 def calibrate(rec: Record, model: ChamberModel, plan: Plan) -> tuple[DeadBandFit, list[Window]]:
     ws = windows(rec, model, plan.settle_s)
     fit = fit_dead_band([w.u for w in ws], [w.opening for w in ws])
     return fit, ws
 
 
-def fragment(fit: DeadBandFit) -> dict:
+def fragment(fit: DeadBandFit, friction: FrictionFit | None = None) -> dict:
     """The configuration fragment (the keys of docs/calibration.md)."""
-    return {"controller": {"compensation": {"valve_offset": round(fit.valve_offset, 6),
-                                            "valve_dead_zone": round(fit.valve_dead_zone, 6)}}}
+    comp = {"valve_offset": round(fit.valve_offset, 6), "valve_dead_zone": round(fit.valve_dead_zone, 6)}
+    if friction is not None:
+        comp["coulomb_friction"] = round(max(0.0, friction.coulomb_friction), 2)
+        comp["static_friction"] = round(max(0.0, friction.static_friction), 2)
+    return {"controller": {"compensation": comp}}
 
 
-def render(fit: DeadBandFit, ws: list[Window], info: dict) -> str:
+def render(fit: DeadBandFit, ws: list[Window], info: dict, friction: FrictionFit | None = None) -> str:
     """The YAML file: comment header, then the fragment."""
     import yaml
 
@@ -545,10 +726,17 @@ def render(fit: DeadBandFit, ws: list[Window], info: dict) -> str:
         f"dead zone +-{2e3 * fit.se_dead_zone:.2f} mV",
         "# merge: epneu-run --config <bench.yaml> --config <this file>  (docs/calibration.md)",
     ]
+    if friction is not None:
+        f = friction
+        lines.insert(-1, f"# friction ({info.get('friction_s', 0.0):.1f} s, two breakaways and two slides each way): breakaway "
+                     f"drive forces {', '.join(f'{x:+.1f}' for x in f.breakaway)} N -> static {f.static_friction:.1f} N "
+                     f"(+-{2 * f.se_static:.1f}), external force {f.external_force:+.1f} N; sliding above "
+                     f"{info.get('friction_min_speed', 0.03):g} m/s ({f.n_sliding} samples) -> Coulomb {f.coulomb_friction:.1f} N "
+                     f"(+-{2 * f.se_coulomb:.1f}); stribeck_velocity not identified")
     if not (0.7 <= fit.k_plus <= 1.4 and 0.7 <= fit.k_minus <= 1.4):
         lines.append("# WARNING: the measured flow gain is far from the model's: check plant.valve.flow_scale / "
                      "controller.model.psi_plus, psi_minus before trusting the controller")
-    return "\n".join(lines) + "\n" + yaml.safe_dump(fragment(fit), sort_keys=False)
+    return "\n".join(lines) + "\n" + yaml.safe_dump(fragment(fit, friction), sort_keys=False)
 
 
 # --- command line --------------------------------------------------------------------------------
@@ -567,6 +755,9 @@ def parse_args(argv):
     p.add_argument("--band", type=float, default=d.band_m,
                    help=f"abort when the carriage is this far from its start, m (default {d.band_m})")
     p.add_argument("--max-speed", type=float, default=d.max_speed, help=f"abort above, m/s (default {d.max_speed})")
+    p.add_argument("--friction", action="store_true",
+                   help="also measure the static (breakaway) and Coulomb friction (about 8 s more; the load "
+                        "must be off or constant)")
     p.add_argument("--summary", help="write the windows and the fit as JSON here")
     p.add_argument("--quiet", action="store_true", help="only warnings and the result line")
     p.add_argument("--version", action="version", version=f"epneu-rt {__version__}")
@@ -655,11 +846,21 @@ def _calibrate(cfg, plan, model, args, out_path, summary_path, stop) -> int:
                  plan.levels, plan.amplitude, plan.hold_s, plan.duration(), plan.band_m * 1e3)
         exp = Experiment(backend, cfg, plan, stop=stop)
         wall0 = time.perf_counter()
+        ffit = rec_f = None
         try:
             rec = exp.run()
+            fit, ws = calibrate(rec, model, plan)
+            if args.friction:
+                log.info("valve: offset %+.2f mV, dead zone %.2f mV; friction phase", fit.valve_offset * 1e3,
+                         fit.valve_dead_zone * 1e3)
+                rec_f = exp.run((fit.u_plus, fit.u_minus))
+                ffit = fit_friction(rec_f, model, exp.friction["min_speed"])
         except CalibrationAbort as exc:
             print(f"epneu-calibrate: aborted at t = {exc.t:.3f} s: {exc.kind}: {exc.detail}; outputs at the "
                   "safe value, nothing written", file=sys.stderr)
+            return EXIT_FAULT
+        except Inconclusive as exc:
+            print(f"epneu-calibrate: inconclusive: {exc}; outputs at the safe value, nothing written", file=sys.stderr)
             return EXIT_FAULT
         finally:
             backend.close()
@@ -667,11 +868,6 @@ def _calibrate(cfg, plan, model, args, out_path, summary_path, stop) -> int:
     finally:
         if lock is not None:
             lock.release()
-    try:
-        fit, ws = calibrate(rec, model, plan)
-    except Inconclusive as exc:
-        print(f"epneu-calibrate: inconclusive: {exc}; nothing written", file=sys.stderr)
-        return EXIT_FAULT
     info = {
         "version": __version__,
         "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
@@ -681,7 +877,10 @@ def _calibrate(cfg, plan, model, args, out_path, summary_path, stop) -> int:
         "max_excursion_m": exp.max_excursion,
         "recentres": sum(1 for s in rec.segments if s.kind == "recentre"), "wall_s": wall,
     }
-    text = render(fit, ws, info)
+    if rec_f is not None:
+        info["friction_s"] = rec_f.t[-1] - rec_f.t[0]
+        info["friction_min_speed"] = exp.friction["min_speed"]
+    text = render(fit, ws, info, ffit)
     tmp = out_path + ".tmp"
     with open(tmp, "w", encoding="utf-8") as fh:
         fh.write(text)
@@ -689,12 +888,14 @@ def _calibrate(cfg, plan, model, args, out_path, summary_path, stop) -> int:
     if summary_path:
         with open(summary_path, "w", encoding="utf-8") as fh:
             json.dump({"info": info, "plan": asdict(plan), "fit": fit.as_dict(),
-                       "windows": [asdict(w) for w in ws]}, fh, indent=1)
+                       "windows": [asdict(w) for w in ws],
+                       "friction": None if ffit is None else ffit.as_dict()}, fh, indent=1)
             fh.write("\n")
     print(f"epneu-calibrate: valve_offset = {fit.valve_offset * 1e3:+.2f} mV (+-{2e3 * fit.se_offset:.2f}), "
           f"valve_dead_zone = {fit.valve_dead_zone * 1e3:.2f} mV (+-{2e3 * fit.se_dead_zone:.2f}), "
           f"flow gain {fit.k_plus:.3f}/{fit.k_minus:.3f}, {len(ws)} windows over {info['duration_s']:.1f} s "
-          f"-> {out_path}", flush=True)
+          + (f", static friction {ffit.static_friction:.1f} N, Coulomb {ffit.coulomb_friction:.1f} N"
+             if ffit is not None else "") + f" -> {out_path}", flush=True)
     return EXIT_OK
 
 

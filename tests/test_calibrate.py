@@ -424,3 +424,60 @@ def test_cli_bench_that_cannot_be_opened_exits_1(tmp_path):
                        "--set", "can.open_timeout_s=0.2", "--output", str(out))
     assert r.returncode == 1 and "cannot open the bench" in r.stderr, r.stderr
     assert not out.exists()
+
+
+# --- friction (--friction) ----------------------------------------------------------------------------
+def _run_friction(sets):
+    cfg = config.load(TWIN, ["loop.mode=fast", *sets])
+    p = C.Plan()
+    be = build_backend(cfg)
+    be.open()
+    exp = C.Experiment(be, cfg, p)
+    model = C.ChamberModel.from_config(cfg)
+    try:
+        fit, _ws = C.calibrate(exp.run(), model, p)
+        rec = exp.run((fit.u_plus, fit.u_minus))
+    finally:
+        be.close()
+    return C.fit_friction(rec, model), rec, exp
+
+
+@pytest.mark.parametrize("coulomb,static,load", [(60.0, 90.0, 0.0), (30.0, 45.0, -150.0), (60.0, 0.0, 0.0),
+                                                 (100.0, 150.0, 80.0)])
+def test_friction_levels_of_the_twin(coulomb, static, load):
+    """Breakaway each way gives F_ext +- F_s, sliding above 3 Stribeck velocities gives F_c: within
+    3 % of the twin's values, and a constant load is told apart from the friction."""
+    sets = [f"plant.coulomb_friction={coulomb}", f"plant.static_friction={static}",
+            "disturbance=[]" if not load else f"disturbance=[{{kind: constant, amplitude: {load}}}]"]
+    ff, rec, exp = _run_friction(sets)
+    f_s = max(static, coulomb)
+    assert ff.static_friction == pytest.approx(f_s, rel=0.03)
+    assert ff.coulomb_friction == pytest.approx(coulomb, rel=0.03)
+    assert ff.external_force == pytest.approx(load, abs=3.0)
+    assert exp.max_excursion <= exp.plan.band_m and rec.t[-1] - rec.t[0] < 15.0
+    assert max(abs(u) for u in rec.u) < 0.6
+
+
+def test_friction_refuses_a_changing_load(tmp_path):
+    """The twin's 500 sin 0.5t load moves the drive force between breakaways: exit 3, nothing written
+    (the valve part alone, without --friction, works under it: test_twin_values_recovered)."""
+    out = tmp_path / "cal.yaml"
+    r = _calibrate_cli("--config", "configs/twin.yaml", "--fast", "--friction", "--output", str(out))
+    assert r.returncode == 3 and "inconclusive" in r.stderr and "load" in r.stderr, r.stderr
+    assert not out.exists()
+
+
+def test_cli_friction_keys_merge(tmp_path):
+    out = tmp_path / "cal.yaml"
+    r = _calibrate_cli("--config", "configs/twin.yaml", "--set", "disturbance=[]", "--fast", "--friction",
+                       "--output", str(out))
+    assert r.returncode == 0, r.stderr
+    comp = yaml.safe_load(out.read_text())["controller"]["compensation"]
+    assert set(comp) == {"valve_offset", "valve_dead_zone", "coulomb_friction", "static_friction"}
+    assert comp["static_friction"] == pytest.approx(90.0, rel=0.03)
+    assert comp["coulomb_friction"] == pytest.approx(60.0, rel=0.03)
+    assert "breakaway drive forces" in out.read_text()
+    r = epneu_run("--config", "configs/twin.yaml", "--config", str(out), "--print-config")
+    assert r.returncode == 0, r.stderr
+    merged = yaml.safe_load(r.stdout)["controller"]["compensation"]
+    assert merged["coulomb_friction"] == comp["coulomb_friction"] and merged["stribeck_velocity"] == 0.0
