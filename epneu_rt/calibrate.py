@@ -623,8 +623,9 @@ class FrictionFit:
 def fit_friction(rec: Record, model: ChamberModel, min_speed: float = 0.03, window: int = 21) -> FrictionFit:
     """Friction from the friction phase's record (:meth:`Experiment.run` with the band's edges).
 
-    Breakaway: the drive force S (p_P - p_N) just before the carriage moved (a line fitted over
-    the 60 ms before the first sample 3 um away, taken at that sample); in one direction it is
+    Breakaway: the drive force S (p_P - p_N) when the carriage broke away (a line fitted over
+    the 60 ms before the first sample 3 um away, taken at that sample, less the force it rose
+    by while the carriage covered those 3 um from rest: see the code); in one direction it is
     F_ext + F_s, in the other F_ext - F_s. Sliding: M a = S (p_P - p_N) - b_v v - F_ext - F_f
     with v and a from the position (Savitzky-Golay, ``window`` samples, cubic), the friction's
     median over the samples above ``min_speed`` (where the Stribeck peak has decayed) each way."""
@@ -641,7 +642,13 @@ def fit_friction(rec: Record, model: ChamberModel, min_speed: float = 0.03, wind
             if i_on - 2 - lo < 10:
                 raise Inconclusive("a breakaway came too soon after the ramp began")
             c = np.polyfit(t[lo:i_on - 1] - t[i_on], D[lo:i_on - 1], 1)
-            brk.append((seg.direction, float(c[1])))
+            # the carriage was seen to move only once it had gone dy: from rest with the drive
+            # exceeding the friction by rate * tau, y = rate tau^3 / (6 M), so it broke away
+            # tau = (6 M dy / rate)^(1/3) earlier, at a drive force rate * tau lower
+            rate = abs(float(c[0]))
+            dy = abs(y[i_on] - y[seg.i0])
+            tau = (6.0 * model.M * dy / rate) ** (1.0 / 3.0) if rate > 0.0 else 0.0
+            brk.append((seg.direction, float(c[1]) - math.copysign(rate * tau, seg.direction)))
     dplus = [f for s, f in brk if s > 0]
     dminus = [f for s, f in brk if s < 0]
     n = min(len(dplus), len(dminus))
