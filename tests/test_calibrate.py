@@ -344,21 +344,25 @@ def test_compensation_keys_and_bounds():
 
 
 # --- over CAN, against the bench emulator -----------------------------------------------------------------
-def _can_overrides(tmp_path, can):
+def _can_overrides(tmp_path, can, no_load=False):
     over = {"hal": {"backend": "socketcan"}, "can": can,
             "loop": {"trigger": "sensor_frame", "priority": 0, "lock_memory": False, "trigger_timeout_s": 1.0}}
+    if no_load:
+        over["disturbance"] = []
     path = tmp_path / "can.yaml"
     path.write_text(yaml.safe_dump(over))
     return path
 
 
-def test_over_can_virtual_bus_against_the_emulator_in_lockstep(tmp_path):
+@pytest.mark.parametrize("friction", [False, True])
+def test_over_can_virtual_bus_against_the_emulator_in_lockstep(tmp_path, friction):
     """epneu-calibrate's main() on the CAN backend, the twin behind the emulator's frames (lockstep,
-    python-can's virtual bus): the same accuracy as on the sim backend."""
+    python-can's virtual bus): the same accuracy as on the sim backend; with --friction, the load
+    off (the bench procedure), the friction levels too."""
     from epneu_rt.sim.emulator import BenchEmulator
 
-    over = _can_overrides(tmp_path, {"interface": "virtual", "channel": f"calib-{os.getpid()}",
-                                     "stale_after_s": 0.5, "open_timeout_s": 2.0})
+    over = _can_overrides(tmp_path, {"interface": "virtual", "channel": f"calib-{os.getpid()}-{int(friction)}",
+                                     "stale_after_s": 0.5, "open_timeout_s": 2.0}, friction)
     cfg = config.load([TWIN, str(over)])
     emu = BenchEmulator(cfg, lockstep=True)
     emu.open()
@@ -368,7 +372,7 @@ def test_over_can_virtual_bus_against_the_emulator_in_lockstep(tmp_path):
     out, summ = tmp_path / "cal.yaml", tmp_path / "cal.json"
     try:
         rc = C.main(["--config", TWIN, "--config", str(over), "--output", str(out), "--summary", str(summ),
-                     "--quiet"])
+                     "--quiet", *(["--friction"] if friction else [])])
     finally:
         stop.append(1)
         th.join(5)
@@ -380,6 +384,11 @@ def test_over_can_virtual_bus_against_the_emulator_in_lockstep(tmp_path):
     assert es["command_pairs"] > 10000 and es["bad_commands"] == 0
     assert es["last_u"] == [0.0, 0.0]                 # left at the safe value
     assert json.loads(summ.read_text())["info"]["backend"] == "socketcan"
+    if friction:
+        assert comp["static_friction"] == pytest.approx(90.0, rel=0.03)
+        assert comp["coulomb_friction"] == pytest.approx(60.0, rel=0.03)
+    else:
+        assert "coulomb_friction" not in comp
 
 
 def test_over_can_two_processes_udp_multicast(tmp_path):
