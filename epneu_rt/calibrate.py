@@ -1,7 +1,8 @@
 """``epneu-calibrate``: the servo-valves' null offset and dead band, measured on the bench.
 
     epneu-calibrate --config FILE [--config FILE2 ...] [--set key=value ...] --output cal.yaml
-                    [--fast] [--amplitude V] [--levels N] [--hold S] [--band M] [--summary FILE.json]
+                    [--fast] [--friction] [--amplitude V] [--levels N] [--hold S] [--band M]
+                    [--max-speed M/S] [--summary FILE.json]
 
 A short open-loop experiment through the HAL (the same backends as ``epneu-run``): an
 alternating staircase of small commands u (u_P = u, u_N = -u) around 0 V, +a1, -a1, +a2,
@@ -26,12 +27,21 @@ in u_eff fitted by least squares over the hold's samples (both chambers, one u_e
 for the model whether the carriage is stuck or moving (stick-slip included); the friction
 does not enter. See docs/calibration.md (experiment, keys, accuracy, safety, the bench).
 
+With ``--friction``, a second phase follows (the load off or constant): per direction, the
+carriage left to stick with the valve closed, then a small opening beyond the band's edge
+raises the pressure difference slowly until it breaks away (the drive force there is
+F_ext + F_s one way, F_ext - F_s the other), then a larger one slides it above three Stribeck
+velocities (the force balance M a = S (p_P - p_N) - b_v v - F_ext - F_c), twice each way
+(:func:`fit_friction`).
+
 Output: a configuration fragment for ``epneu-run --config bench.yaml --config cal.yaml``::
 
     controller:
       compensation:
         valve_offset: <V>
         valve_dead_zone: <V>
+        coulomb_friction: <N>     # with --friction
+        static_friction: <N>      # with --friction
 
 with a comment header (date, configuration, experiment, fit residuals, 2-sigma uncertainty).
 
@@ -720,7 +730,8 @@ def render(fit: DeadBandFit, ws: list[Window], info: dict, friction: FrictionFit
         return f"{v * 1e3:+.2f} mV"
 
     lines = [
-        f"# epneu-calibrate {info['version']}, {info['date']}: valve null offset and dead band",
+        f"# epneu-calibrate {info['version']}, {info['date']}: valve null offset and dead band"
+        + (", friction" if friction is not None else ""),
         f"# configuration: {info['config']}" + (f"; --set {' '.join(info['sets'])}" if info["sets"] else ""),
         f"# bench: {info['backend']} ({info['mode']}); experiment {info['duration_s']:.2f} s, "
         f"{len(ws)} windows, |u| <= {info['amplitude']:g} V, the carriage within "
@@ -900,7 +911,7 @@ def _calibrate(cfg, plan, model, args, out_path, summary_path, stop) -> int:
             fh.write("\n")
     print(f"epneu-calibrate: valve_offset = {fit.valve_offset * 1e3:+.2f} mV (+-{2e3 * fit.se_offset:.2f}), "
           f"valve_dead_zone = {fit.valve_dead_zone * 1e3:.2f} mV (+-{2e3 * fit.se_dead_zone:.2f}), "
-          f"flow gain {fit.k_plus:.3f}/{fit.k_minus:.3f}, {len(ws)} windows over {info['duration_s']:.1f} s "
+          f"flow gain {fit.k_plus:.3f}/{fit.k_minus:.3f}, {len(ws)} windows over {info['duration_s']:.1f} s"
           + (f", static friction {ffit.static_friction:.1f} N, Coulomb {ffit.coulomb_friction:.1f} N"
              if ffit is not None else "") + f" -> {out_path}", flush=True)
     return EXIT_OK
