@@ -352,10 +352,12 @@ class Experiment:
         self.cfg = cfg
         self.plan = plan
         self.stop = stop
-        sf = cfg["safety"]
-        self.stroke = float(sf["stroke_limit"]) - float(sf["stroke_margin"])
-        self.p_min, self.p_max = float(sf["p_min"]), float(sf["p_max"])
-        self.stale_cycles = int(sf["stale_cycles"])
+        from .runtime.supervisor import Supervisor
+
+        # the daemon's per-sample checks with the configuration's safety limits: non-finite,
+        # stale, stuck (bit-identical samples), position jump, stroke, pressures; always on here
+        self.sup = Supervisor(cfg)
+        self.sup.enabled = True
         lc = cfg["loop"]
         self.dt = 1.0 / float(lc["rate_hz"])
         self.fast = lc["mode"] == "fast"
@@ -368,14 +370,8 @@ class Experiment:
 
     # --- supervision ---------------------------------------------------------------------
     def _check(self, m) -> None:
-        y, pP, pN = m.position, m.p_P, m.p_N
-        if not (math.isfinite(y) and math.isfinite(pP) and math.isfinite(pN)):
-            raise CalibrationAbort("non_finite", f"sample y={y!r} p_P={pP!r} p_N={pN!r}", m.t)
-        if abs(y) > self.stroke:
-            raise CalibrationAbort("stroke_limit", f"|y| = {abs(y) * 1e3:.2f} mm > {self.stroke * 1e3:.1f} mm", m.t)
-        if not (self.p_min <= pP <= self.p_max and self.p_min <= pN <= self.p_max):
-            raise CalibrationAbort("pressure_limit", f"p_P = {pP:.0f} Pa, p_N = {pN:.0f} Pa outside "
-                                   f"[{self.p_min:.0f}, {self.p_max:.0f}] Pa", m.t)
+        """The calibration's own limits on a new sample (the daemon's supervisor ran first)."""
+        y = m.position
         if math.isfinite(self.y0):
             dy = abs(y - self.y0)
             self.max_excursion = max(self.max_excursion, dy)
@@ -415,7 +411,6 @@ class Experiment:
             self._k = 0
             self._t_start = time.monotonic()
             self._last_seq = None
-            self._same = 0
         self._n_max = self._k + int(n_max_s / self.dt)
         if first:
             try:
@@ -442,18 +437,24 @@ class Experiment:
                 self._abort("sensor_stale", f"no sensor frame within {self.trigger_timeout:g} s")
             now = time.monotonic() - self._t_start
         else:
+            # the timer, as the daemon's: on the period grid; a late cycle skips the periods it
+            # missed rather than running several at once (a sim world would see a period twice)
+            late = time.monotonic() - self._t_start - self._k * self.dt
+            if late > self.dt:
+                self._k += int(late / self.dt)
             left = self._t_start + self._k * self.dt - time.monotonic()
             if left > 0.0:
                 time.sleep(left)
-            now = time.monotonic() - self._t_start
+            now = self._k * self.dt
         self._now = now
         m = hal.read(now)
+        fault = self.sup.check_measurement(m.t, m)
+        if fault is not None:
+            _t, kind, detail = fault
+            self._abort(kind, ", ".join(f"{k} = {v:.6g}" if isinstance(v, float) else f"{k} = {v}"
+                                        for k, v in detail.items()), m.t)
         if m.seq == self._last_seq:
-            self._same += 1
-            if self._same >= self.stale_cycles:
-                self._abort("sensor_stale", f"no new sample for {self._same} cycles", m.t)
             return m, False
-        self._same = 0
         self._last_seq = m.seq
         try:
             self._check(m)

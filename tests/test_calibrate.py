@@ -490,3 +490,18 @@ def test_cli_friction_keys_merge(tmp_path):
     assert r.returncode == 0, r.stderr
     merged = yaml.safe_load(r.stdout)["controller"]["compensation"]
     assert merged["coulomb_friction"] == comp["coulomb_friction"] and merged["stribeck_velocity"] == 0.0
+
+
+@pytest.mark.parametrize("fault,kind", [("nan", "non_finite"), ("dropout", "sensor_stale"),
+                                        ("stuck", "sensor_stuck"), ("pressure_fail", "pressure_limit"),
+                                        ("spike", "position_jump")])
+def test_injected_sensor_faults_abort_with_the_daemons_checks(tmp_path, fault, kind):
+    """The daemon's supervisor checks every sample (sim.faults at t = 2 s): the fault named, exit 3,
+    nothing written. Without them a frozen sensor (``stuck``) gave a wrong calibration quietly."""
+    out = tmp_path / "cal.yaml"
+    r = _calibrate_cli("--config", "configs/twin.yaml", "--fast", "--output", str(out),
+                       "--set", f"sim.faults=[{{kind: {fault}, start: 2.0, duration: 0.2}}]")
+    assert r.returncode == 3 and f": {kind}:" in r.stderr, r.stderr
+    t_abort = float(r.stderr.split("aborted at t = ")[1].split(" s:")[0])
+    assert 1.99 <= t_abort <= 2.1      # within a few cycles of the fault (a dropout: 5 stale ones)
+    assert not out.exists()
