@@ -358,6 +358,7 @@ class Experiment:
         # stale, stuck (bit-identical samples), position jump, stroke, pressures; always on here
         self.sup = Supervisor(cfg)
         self.sup.enabled = True
+        self.u_max = float(cfg["limits"]["u_max"])
         lc = cfg["loop"]
         self.dt = 1.0 / float(lc["rate_hz"])
         self.fast = lc["mode"] == "fast"
@@ -471,7 +472,9 @@ class Experiment:
         return m, True
 
     def _command(self, u: float, new: bool) -> None:
-        """Write u for this cycle (u_P = u, u_N = -u), noted beside the sample just taken."""
+        """Write u for this cycle (u_P = u, u_N = -u; within limits.u_max), noted beside the
+        sample just taken."""
+        u = max(-self.u_max, min(self.u_max, u))
         if new:
             self.rec.u[-1] = u
         self.hal.write(u, -u, self._now)
@@ -479,6 +482,7 @@ class Experiment:
         self._k += 1
 
     def _segment(self, kind: str, u: float, m, direction: float = 0.0) -> Segment:
+        u = max(-self.u_max, min(self.u_max, u))
         seg = Segment(kind, u, len(self.rec.t) - 1, t0=m.t, direction=direction)
         self.rec.segments.append(seg)
         return seg
@@ -552,7 +556,7 @@ class Experiment:
         m, new = self._sample()
         y0 = self.y0                              # the staircase's start (this sample's if none)
         self._command(u_null, new)
-        u_rc = max(plan.recentre_u, plan.amplitude)
+        u_rc = min(max(plan.recentre_u, plan.amplitude), self.u_max)
         for rep in range(fr["repeats"]):
             for s in (1.0, -1.0):
                 edge = u_plus if s > 0 else u_minus

@@ -505,3 +505,29 @@ def test_injected_sensor_faults_abort_with_the_daemons_checks(tmp_path, fault, k
     t_abort = float(r.stderr.split("aborted at t = ")[1].split(" s:")[0])
     assert 1.99 <= t_abort <= 2.1      # within a few cycles of the fault (a dropout: 5 stale ones)
     assert not out.exists()
+
+
+def test_limits_u_max_caps_every_command():
+    """limits.u_max below the recentring command: every command written stays within it (and the
+    valve's values still come out, the load off: the staircase is below it; with the twin's
+    500 N sine a 0.15 V recentring cannot hold the carriage and the run aborts, safely)."""
+    cfg = config.load(TWIN, ["loop.mode=fast", "limits.u_max=0.15", "disturbance=[]"])
+    be = build_backend(cfg)
+    seen = []
+    real_write = be.write
+
+    def write(u_P, u_N, now):
+        seen.append(max(abs(u_P), abs(u_N)))
+        real_write(u_P, u_N, now)
+
+    be.write = write
+    be.open()
+    plan = C.Plan()
+    exp = C.Experiment(be, cfg, plan)
+    try:
+        rec = exp.run()
+    finally:
+        be.close()
+    assert max(seen) == pytest.approx(0.15) and any(s.kind == "recentre" for s in rec.segments)
+    fit, _ws = C.calibrate(rec, C.ChamberModel.from_config(cfg), plan)
+    _check_accuracy(fit, 0.03, 0.02)
