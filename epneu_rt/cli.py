@@ -273,9 +273,32 @@ def _start_recorder(cfg, design, pred):
                    rotate_mb=r["rotate_mb"], rotate_s=r["rotate_s"],
                    # simulated time outruns any writer: wait for it rather than drop
                    block_when_full=cfg["loop"]["mode"] == "fast",
-                   writer_priority=_writer_priority(cfg))
+                   writer_priority=_writer_priority(cfg),
+                   live=_live_options(cfg), status_line=_status_line(cfg))
     rec.start()
+    if rec.live_url:
+        log.info("live view: %s (Foxglove: Open connection, Foxglove WebSocket; docs/live.md)", rec.live_url)
     return rec
+
+
+def live_enabled(cfg) -> bool:
+    """``live.enabled``: ``auto`` = on in realtime runs (that record), off in fast mode."""
+    on = cfg["live"]["enabled"]
+    if on == "auto":
+        return cfg["loop"]["mode"] == "realtime" and bool(cfg["record"]["enabled"])
+    return on is True
+
+
+def _live_options(cfg):
+    """What the writer process needs to serve the live view, or None (docs/live.md)."""
+    if not live_enabled(cfg):
+        return None
+    return {"bind": cfg["live"]["bind"], "port": cfg["live"]["port"]}
+
+
+def _status_line(cfg) -> bool:
+    """Realtime runs on a terminal: the writer prints a one-line status every few seconds."""
+    return cfg["loop"]["mode"] == "realtime" and sys.stdout.isatty() and sys.stderr.isatty()
 
 
 def _writer_priority(cfg) -> int:

@@ -28,6 +28,7 @@ new config: :func:`replace` (re-validated; the result is of the kind given).
 from __future__ import annotations
 
 import copy
+import ipaddress
 import math
 import os
 import re
@@ -472,6 +473,37 @@ class RecordSection(_Section):
         return self
 
 
+def _auto_or_bool(v):
+    if v is True or v is False or (isinstance(v, str) and v == "auto"):
+        return v
+    raise ValueError(f"expected auto, true or false, got {_show(v)}")
+
+
+_HOSTNAME = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
+                       r"(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
+
+
+def _host(v: str) -> str:
+    try:
+        ipaddress.ip_address(v)
+        return v
+    except ValueError:
+        pass
+    if _HOSTNAME.match(v):
+        return v
+    raise ValueError(f"expected an IP address or a host name, got {_show(v)}")
+
+
+class LiveSection(_Section):
+    """The live view (Foxglove WebSocket protocol, served by the recorder's writer process;
+    docs/live.md). ``enabled``: ``auto`` = on in realtime runs that record, off in fast mode;
+    ``true`` = on in any mode (needs ``record.enabled``); ``false`` = off."""
+
+    enabled: Annotated[Union[Literal["auto"], bool], BeforeValidator(_auto_or_bool)] = "auto"
+    bind: Annotated[str, Field(min_length=1), AfterValidator(_host)] = "127.0.0.1"   # elsewhere: an explicit choice
+    port: Int(ge=0, le=65535) = 8765       # 0 = any free port (the log names it)
+
+
 _CanId = Int(ge=0, le=0x7FF)
 
 
@@ -541,6 +573,7 @@ class Config(_Section):
     record: RecordSection = _sub(RecordSection)
     can: CanSection = _sub(CanSection)
     safety: SafetySection = _sub(SafetySection)
+    live: LiveSection = _sub(LiveSection)
 
     _base_dir: Optional[str] = PrivateAttr(default=None)
 
@@ -557,6 +590,9 @@ class Config(_Section):
     def _cross(self, info: ValidationInfo):
         if self.loop.mode == "fast" and self.hal.backend != "sim":
             _check([("loop.mode", "fast (simulated time) needs hal.backend: sim")])
+        if self.live.enabled is True and not self.record.enabled:
+            _check([("live.enabled", "true needs record.enabled: true (the recorder's writer "
+                     "process serves the live view)")])
         ctx = info.context or {}
         if ctx.get("check_files") and self.hal.backend == "socketcan":
             dbc = locate_dbc(_resolve(ctx.get("base_dir"), self.can.dbc))

@@ -143,7 +143,8 @@ class Recorder:
 
     def __init__(self, path: str, *, metadata: dict[str, dict], queue_size: int = 8192,
                  chunk_size: int = 65536, rotate_mb: float = 0.0, rotate_s: float = 0.0,
-                 block_when_full: bool = False, writer_priority: int = 0):
+                 block_when_full: bool = False, writer_priority: int = 0,
+                 live: dict | None = None, status_line: bool = False):
         """``block_when_full``: for simulated time only - record() waits for the writer
         instead of dropping (the 1 kHz realtime loop must never use it).
         ``writer_priority``: > 0 runs the writer SCHED_FIFO at that priority (below the
@@ -162,6 +163,11 @@ class Recorder:
         self.rotate_s = float(rotate_s)
         self.block_when_full = bool(block_when_full)
         self.writer_priority = int(writer_priority)
+        # the writer process also serves the live view ({"bind", "port"}) and/or prints the
+        # terminal's status line (epneu_rt/record/live.py); live_url once it serves
+        self.live = dict(live) if live else None
+        self.status_line = bool(status_line)
+        self.live_url: str | None = None
         self.nfields = len(FIELD_NAMES)
         self._row = struct.Struct("<%dd" % self.nfields)
         self._proc: subprocess.Popen | None = None
@@ -203,6 +209,7 @@ class Recorder:
                 "rotate_mb": self.rotate_mb, "rotate_s": self.rotate_s,
                 "fields": [list(f) for f in CYCLE_FIELDS], "ppid": os.getpid(),
                 "parent_cpus": parent_cpus, "writer_priority": self.writer_priority,
+                "live": self.live, "status_line": self.status_line,
                 # encoded here, once: the writer stores the strings as they are
                 "metadata": {name: {str(k): json.dumps(jsonable(v)) for k, v in value.items()}
                              for name, value in self.metadata.items()},
@@ -231,6 +238,7 @@ class Recorder:
             self._proc.wait()
             msg = line.decode(errors="replace").strip() or "writer process exited"
             raise RecordingError(f"recorder: cannot record to {self.path}: {msg}")
+        self.live_url = line[len(b"READY"):].decode(errors="replace").strip() or None
         self._install_hot_path()
 
     def _read_line(self, timeout: float) -> bytes:

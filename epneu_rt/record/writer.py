@@ -73,6 +73,7 @@ from typing import Sequence
 from mcap.writer import CompressionType, Writer
 
 from ..realtime import RealtimeSetup
+from . import live as _live
 from .fields import CYCLE_FIELDS, CYCLE_TOPIC, FAULT_TOPIC
 from .ring import (STATE_ERROR, STATE_FINISHED, STATE_RUNNING, RingReader, read_config_frame,
                    rotated_name, split_fault_frames)
@@ -178,6 +179,8 @@ class _Writer:
         self.last_flush_t = None
         self.last_t = None
         self.error = None
+        # the live view and the status line (epneu_rt/record/live.py); off unless asked
+        self.live = _live.from_config(cfg)
 
     # -- files ------------------------------------------------------------------------
     def open_next(self) -> None:
@@ -185,7 +188,7 @@ class _Writer:
         idx = len(self.files)
         path = rotated_name(self.path, idx)
         fh = open(path, "wb")
-        w = Writer(fh, chunk_size=self.chunk_size, compression=COMPRESSION)
+        w = self.live.tap(Writer(fh, chunk_size=self.chunk_size, compression=COMPRESSION))
         w.start(profile="", library="epneu-rt")
         # ids 1 and 2, in this order (the Writer numbers them from 1)
         w.register_schema("epneu_rt.Cycle", "jsonschema", json.dumps(cycle_schema(self.fields)).encode())
@@ -283,11 +286,13 @@ class _Writer:
         self.mcap.add_message(2, ns, payload, ns, self.seq & 0xFFFFFFFF)
         self.faults += 1
         self.flush()
+        self.live.fault(payload)
 
     def poll_ring(self) -> int:
         done = 0
         for rows in self.ring.take():
             self.write_rows(rows)
+            self.live.rows(rows)
             done += len(rows)
         if done:
             self.ring.publish(messages=self.messages)
@@ -334,7 +339,7 @@ def main() -> None:  # pragma: no cover - runs in the writer process (tested end
         stdout.flush()
         return
     ring.publish(state=STATE_RUNNING)
-    stdout.write(b"READY\n")
+    stdout.write(b"READY" + (b" " + w.live.url.encode() if w.live.url else b"") + b"\n")
     stdout.flush()
     ppid = cfg["ppid"]
     eof = False
@@ -343,6 +348,7 @@ def main() -> None:  # pragma: no cover - runs in the writer process (tested end
         while True:
             got = w.poll_ring()
             w.maybe_clock()
+            w.live.tick()
             now = time.monotonic()
             if now - w.last_flush_wall >= FLUSH_PERIOD_S:
                 w.flush()
@@ -379,3 +385,7 @@ def main() -> None:  # pragma: no cover - runs in the writer process (tested end
         stdout.flush()
     except OSError:
         pass
+    # the file is complete and reported: now the live view (a client that stopped reading can
+    # hold the server's stop for long; then the process ends without waiting for it)
+    if not w.live.close():
+        os._exit(0)

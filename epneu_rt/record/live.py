@@ -1,0 +1,465 @@
+"""The live view and the realtime status line, both in the MCAP writer process (never in the
+1 kHz loop's process): the writer has every row already, and whatever this module costs or
+does wrong stays out of the loop.
+
+Live view (``live`` in the configuration, docs/live.md): a Foxglove WebSocket server
+(foxglove-sdk, subprotocol ``foxglove.sdk.v1``) with
+
+* every channel the writer puts in the MCAP file, advertised with the file's own schema
+  (name, schema encoding, schema data) and message encoding, each message the same bytes
+  with the same log time as in the file (``/epneu/cycle`` every cycle, ``/epneu/fault``).
+  :meth:`LiveView.tap` wraps the writer's ``mcap.writer.Writer``: whatever encoding the file
+  uses, the live channels follow it;
+* :data:`STATUS_TOPIC` once a second: state, latched faults, counters, the last second's
+  timing percentiles (JSON);
+* :data:`RUN_TOPIC` at start and again whenever a client subscribes to it: the configuration,
+  the design, the arming prediction (the file's metadata records, as one JSON message).
+
+It never slows the writer for a client: the SDK queues at most :data:`BACKLOG` messages per
+client and drops the oldest ones for a slow client (one warning line per client here); a
+port that cannot be bound is one warning line and the run goes on without the live view.
+An exception from the SDK while publishing switches the live view off (one warning line)
+and the file is written as before (it is written first, message by message).
+
+Status line: on a terminal (the daemon decides: realtime mode, stdout and stderr both
+terminals), one line on stderr every :data:`LINE_PERIOD_S` seconds:
+``t``, ``|sigma|``, ``u``, overruns and faults.
+
+Log times are the file's: loop time ``t`` in ns from 0 (the file's ``clock`` metadata gives
+the wall clock of ``t = 0``).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+import threading
+import time
+from typing import Any, Sequence
+
+from .fields import FAULT_TOPIC, FLAG_FAULTED, FLAG_OVERRUN, FLAG_SATURATED, FLAG_STALE
+
+__all__ = ["LiveView", "from_config", "STATUS_TOPIC", "RUN_TOPIC", "STATUS_SCHEMA", "RUN_SCHEMA",
+           "STATUS_PERIOD_S", "LINE_PERIOD_S", "BACKLOG", "status_line"]
+
+log = logging.getLogger("epneu_rt.record.live")
+
+STATUS_TOPIC = "/epneu/status"
+RUN_TOPIC = "/epneu/run"
+#: seconds between two /epneu/status messages
+STATUS_PERIOD_S = 1.0
+#: seconds between two terminal status lines
+LINE_PERIOD_S = 5.0
+#: messages queued per client before the oldest are dropped (~4 s of cycles at 1 kHz)
+BACKLOG = 4096
+#: at most this many latched faults are listed in a status message
+MAX_LISTED_FAULTS = 20
+
+_PCT = {"type": "object", "properties": {k: {"type": "number"} for k in ("p50", "p99", "max")}}
+STATUS_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "epneu_rt.Status",
+    "description": "Once a second: state, latched faults, counters, timing of the last second",
+    "type": "object",
+    "properties": {
+        "t": {"type": "number", "description": "loop time of the last cycle, s"},
+        "state": {"type": "string", "description": "waiting | running | faulted | stopped"},
+        "cycles": {"type": "integer", "description": "cycles so far"},
+        "overruns": {"type": "integer", "description": "cycles flagged overrun so far"},
+        "stale": {"type": "integer", "description": "cycles without a fresh sample so far"},
+        "faults": {"type": "array", "description": "latched faults (first 20): t, kind, detail",
+                   "items": {"type": "object"}},
+        "fault_count": {"type": "integer", "description": "fault messages so far"},
+        "abs_sigma": {"type": "number", "description": "|sigma| of the last cycle, m"},
+        "y": {"type": "number", "description": "position of the last cycle, m"},
+        "u": {"type": "number", "description": "control of the last cycle, V"},
+        "window_s": {"type": "number", "description": "loop time the percentiles cover, s"},
+        "window_cycles": {"type": "integer", "description": "cycles the percentiles cover"},
+        "saturated_fraction": {"type": "number", "description": "saturated cycles in the window"},
+        "compute_us": dict(_PCT, description="read-to-write compute time in the window, us"),
+        "wakeup_us": dict(_PCT, description="wake-up latency in the window, us"),
+        "max_compute_us": {"type": "number", "description": "largest compute time so far, us"},
+        "max_wakeup_us": {"type": "number", "description": "largest wake-up latency so far, us"},
+    },
+}
+RUN_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "epneu_rt.Run",
+    "description": "The run's configuration, design and arming prediction (the log's metadata)",
+    "type": "object",
+    "properties": {
+        "recording": {"type": "object"}, "config": {"type": "object"}, "design": {"type": "object"},
+        "arming": {"type": "object"}, "run": {"type": "object"},
+    },
+}
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def _pct(values: list) -> dict:
+    v = sorted(x for x in values if x == x)
+    if not v:
+        return {"p50": None, "p99": None, "max": None}
+    n = len(v)
+    return {"p50": v[(n - 1) // 2], "p99": v[min(n - 1, int(math.ceil(0.99 * n)) - 1)], "max": v[-1]}
+
+
+class _Watch:
+    """What the status message and the status line say, accumulated row by row."""
+
+    def __init__(self, fields: Sequence[Sequence[str]]):
+        idx = {f[0]: i for i, f in enumerate(fields)}
+        self.i_t, self.i_sigma, self.i_u, self.i_y = idx["t"], idx["sigma"], idx["u"], idx["y"]
+        self.i_flags, self.i_comp, self.i_wake = idx["flags"], idx["compute_us"], idx["wakeup_us"]
+        self.cycles = self.overruns = self.stale = 0
+        self.faulted = False
+        self.last = None
+        self.faults: list[dict] = []
+        self.fault_count = 0
+        self.max_comp = self.max_wake = 0.0
+        self._reset_window()
+
+    def _reset_window(self) -> None:
+        self.w_comp: list = []
+        self.w_wake: list = []
+        self.w_sat = 0
+        self.w_t0 = None
+
+    def rows(self, rows: list) -> None:
+        if not rows:
+            return
+        fl, ic, iw = self.i_flags, self.i_comp, self.i_wake
+        for r in rows:
+            f = int(r[fl]) if r[fl] == r[fl] else 0
+            if f:
+                if f & FLAG_OVERRUN:
+                    self.overruns += 1
+                if f & FLAG_STALE:
+                    self.stale += 1
+                if f & FLAG_SATURATED:
+                    self.w_sat += 1
+                if f & FLAG_FAULTED:
+                    self.faulted = True
+        comp = [r[ic] for r in rows]
+        wake = [r[iw] for r in rows]
+        self.w_comp += comp
+        self.w_wake += wake
+        self.max_comp = max(self.max_comp, max((c for c in comp if c == c), default=0.0))
+        self.max_wake = max(self.max_wake, max((w for w in wake if w == w), default=0.0))
+        if self.w_t0 is None:
+            self.w_t0 = rows[0][self.i_t]
+        self.cycles += len(rows)
+        self.last = rows[-1]
+
+    def fault(self, payload: bytes) -> None:
+        self.fault_count += 1
+        self.faulted = True
+        if len(self.faults) < MAX_LISTED_FAULTS:
+            try:
+                f = json.loads(payload)
+            except ValueError:
+                f = {"kind": "unreadable fault message"}
+            self.faults.append(f if isinstance(f, dict) else {"kind": str(f)})
+
+    def state(self, stopped: bool = False) -> str:
+        if stopped:
+            return "stopped"
+        if self.faulted:
+            return "faulted"
+        return "running" if self.last is not None else "waiting"
+
+    def status(self, stopped: bool = False) -> dict:
+        """The /epneu/status message; starts a new percentile window."""
+        last = self.last
+        t = last[self.i_t] if last is not None else None
+        n = len(self.w_comp)
+        msg = {
+            "t": t, "state": self.state(stopped), "cycles": self.cycles, "overruns": self.overruns,
+            "stale": self.stale, "faults": self.faults, "fault_count": self.fault_count,
+            "abs_sigma": abs(last[self.i_sigma]) if last is not None else None,
+            "y": last[self.i_y] if last is not None else None,
+            "u": last[self.i_u] if last is not None else None,
+            "window_s": (t - self.w_t0) if (n and t is not None) else 0.0, "window_cycles": n,
+            "saturated_fraction": self.w_sat / n if n else None,
+            "compute_us": _pct(self.w_comp), "wakeup_us": _pct(self.w_wake),
+            "max_compute_us": self.max_comp, "max_wakeup_us": self.max_wake,
+        }
+        self._reset_window()
+        return msg
+
+    def line(self) -> str:
+        return status_line(self)
+
+
+def status_line(w: "_Watch") -> str:
+    """The terminal's one-line status: t, |sigma|, u, overruns, faults."""
+    last = w.last
+    if last is None:
+        return "epneu-run: waiting for the first cycle"
+
+    def num(v, scale=1.0, fmt="%.3g"):
+        return fmt % (v * scale) if _finite(v) else "n/a"
+
+    if w.faults:
+        kinds = sorted({str(f.get("kind")) for f in w.faults})
+        faults = f"{w.fault_count} ({', '.join(kinds)})"
+    else:
+        faults = "latched" if w.faulted else "none"
+    return (f"epneu-run: t = {num(last[w.i_t], fmt='%.1f')} s  |sigma| = {num(abs(last[w.i_sigma]), 1e3)} mm"
+            f"  u = {num(last[w.i_u], fmt='%+.3f')} V  overruns {w.overruns}  faults {faults}")
+
+
+class _SdkLog(logging.Handler):
+    """The SDK's own log records (Rust, through Python logging): a slow client's full queue
+    becomes one warning per client; its warnings and errors pass, named; the rest is dropped."""
+
+    def __init__(self):
+        super().__init__(logging.INFO)
+        self.slow: set = set()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            msg = record.getMessage()
+        except Exception:
+            return
+        if "outbox for client" in msg and "full" in msg:
+            client = msg.split("outbox for client", 1)[1].replace("full", "").strip()
+            if client not in self.slow:
+                self.slow.add(client)
+                log.warning("live view: client %s reads too slowly, the oldest messages to it are "
+                            "dropped (the log file keeps every row)", client)
+        elif record.levelno >= logging.WARNING:
+            log.log(record.levelno, "live view (foxglove-sdk): %s", msg)
+
+
+class _Tap:
+    """The writer's ``mcap.writer.Writer`` as the writer sees it, with every schema, channel
+    and message it writes also advertised and published live (same bytes, same log time)."""
+
+    def __init__(self, writer, live: "LiveView"):
+        self._w = writer
+        self._live = live
+        self._schemas: dict[int, tuple[str, str, bytes]] = {}
+        self._logs: dict[int, Any] = {}
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        sid = self._w.register_schema(name, encoding, data)
+        self._schemas[sid] = (name, encoding, bytes(data))
+        return sid
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata=None) -> int:
+        cid = self._w.register_channel(topic, message_encoding, schema_id, metadata or {})
+        schema = self._schemas.get(schema_id, ("", "", b""))
+        log_fn = self._live.channel(topic, schema[0], schema[1], schema[2], message_encoding)
+        if log_fn is not None:
+            self._logs[cid] = log_fn
+        return cid
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0):
+        self._w.add_message(channel_id, log_time, data, publish_time, sequence)   # the file first
+        fn = self._logs.get(channel_id)
+        if fn is not None:
+            try:
+                fn(data, log_time)
+            except Exception as exc:        # never the file's problem
+                self._live.failed(exc)
+                self._logs.clear()
+
+    def __getattr__(self, name):
+        return getattr(self._w, name)
+
+
+class LiveView:
+    """The writer process's live outputs: the Foxglove server (``server`` options or None)
+    and/or the terminal status line. All methods are cheap when both are off."""
+
+    def __init__(self, fields: Sequence[Sequence[str]], *, server: dict | None = None,
+                 status_line: bool = False, metadata: dict | None = None, name: str = "epneu-rt",
+                 out=None):
+        self.watch = _Watch(fields) if (server or status_line) else None
+        self.show_line = bool(status_line)
+        self.out = out if out is not None else sys.stderr
+        self.metadata = metadata or {}
+        self.server = None
+        self.port = None
+        self.url = None          # ws://bind:port once serving
+        self._ctx = None
+        self._channels: dict[str, Any] = {}
+        self._status_log = self._run_log = None
+        self._run_wanted = threading.Event()
+        now = time.monotonic()
+        self._next_status = now + STATUS_PERIOD_S
+        self._next_line = now + LINE_PERIOD_S
+        self._dead = False
+        if server:
+            self._start(server, name)
+
+    # -- server -----------------------------------------------------------------------
+    def _start(self, opts: dict, name: str) -> None:
+        host, port = str(opts.get("bind", "127.0.0.1")), int(opts.get("port", 8765))
+        try:
+            import foxglove
+            from foxglove.websocket import ServerListener
+        except ImportError as exc:
+            log.warning("live view off: foxglove-sdk is not installed (%s); the run records as usual", exc)
+            return
+        sdk = logging.getLogger("foxglove")
+        if not any(isinstance(h, _SdkLog) for h in sdk.handlers):
+            sdk.addHandler(_SdkLog())
+            sdk.propagate = False
+            sdk.setLevel(logging.INFO)
+            for other in ("foxglove_py",):
+                lg = logging.getLogger(other)
+                lg.addHandler(sdk.handlers[-1])
+                lg.propagate = False
+                lg.setLevel(logging.INFO)
+            try:
+                foxglove.set_log_level("INFO")
+            except Exception:   # pragma: no cover - only the first call counts
+                pass
+        wanted = self._run_wanted
+
+        class _Listener(ServerListener):
+            def on_subscribe(self, client, channel):
+                if channel.topic == RUN_TOPIC:
+                    wanted.set()        # the writer's loop sends it again (not from this thread)
+
+        try:
+            self._ctx = foxglove.Context()
+            self.server = foxglove.start_server(name=name, host=host, port=port, context=self._ctx,
+                                                server_listener=_Listener(), message_backlog_size=BACKLOG)
+        except Exception as exc:
+            why = str(exc).replace("FoxgloveError: ", "")
+            log.warning("live view off: cannot serve on %s:%d (%s); the run goes on and records as usual",
+                        host, port, why)
+            self.server = self._ctx = None
+            return
+        self.port = self.server.port
+        self.url = f"ws://{host}:{self.port}"
+        self._status_log = self.channel(STATUS_TOPIC, "epneu_rt.Status", "jsonschema",
+                                        json.dumps(STATUS_SCHEMA).encode(), "json")
+        self._run_log = self.channel(RUN_TOPIC, "epneu_rt.Run", "jsonschema",
+                                     json.dumps(RUN_SCHEMA).encode(), "json")
+        self._publish_run()
+
+    def channel(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                message_encoding: str):
+        """Advertise ``topic`` (once: a rotated file registers it again) -> ``log(data, ns)``,
+        or None when the live view is off."""
+        if self.server is None or self._dead:
+            return None
+        ch = self._channels.get(topic)
+        if ch is None:
+            import foxglove
+
+            schema = foxglove.Schema(name=schema_name, encoding=schema_encoding, data=bytes(schema_data)) \
+                if schema_encoding else None
+            ch = foxglove.Channel(topic, schema=schema, message_encoding=message_encoding, context=self._ctx)
+            self._channels[topic] = ch
+        return ch.base.log
+
+    def failed(self, exc: BaseException) -> None:
+        if not self._dead:
+            self._dead = True
+            log.warning("live view off after an error in foxglove-sdk (%s: %s); the log file is unaffected",
+                        type(exc).__name__, exc)
+
+    def _publish(self, fn, msg: dict, ns: int) -> None:
+        if fn is None or self._dead:
+            return
+        try:
+            fn(json.dumps(_clean(msg), separators=(",", ":")).encode(), ns)
+        except Exception as exc:
+            self.failed(exc)
+
+    def _publish_run(self) -> None:
+        msg = {}
+        for name, value in self.metadata.items():
+            if name == "config_yaml":
+                continue
+            try:
+                msg[name] = {k: json.loads(v) for k, v in value.items()}
+            except (ValueError, TypeError, AttributeError):
+                msg[name] = value
+        self._publish(self._run_log, msg, 0)
+
+    # -- hooks from the writer ----------------------------------------------------------
+    def tap(self, writer):
+        """The MCAP writer to use: itself, or wrapped so that the live channels follow it."""
+        return _Tap(writer, self) if self.server is not None else writer
+
+    def rows(self, rows: list) -> None:
+        if self.watch is not None:
+            self.watch.rows(rows)
+
+    def fault(self, payload: bytes) -> None:
+        if self.watch is not None:
+            self.watch.fault(payload)
+
+    def tick(self, now: float | None = None) -> None:
+        """Called from the writer's loop: the status message and the status line when due."""
+        if self.watch is None:
+            return
+        now = time.monotonic() if now is None else now
+        if self._run_wanted.is_set():
+            self._run_wanted.clear()
+            self._publish_run()
+        if now >= self._next_status:
+            self._next_status = now + STATUS_PERIOD_S
+            self._send_status()
+        if self.show_line and now >= self._next_line:
+            self._next_line = now + LINE_PERIOD_S
+            try:
+                self.out.write(self.watch.line() + "\n")
+                self.out.flush()
+            except (OSError, ValueError):
+                self.show_line = False
+
+    def _send_status(self, stopped: bool = False) -> None:
+        if self._status_log is None:
+            return
+        msg = self.watch.status(stopped)
+        t = msg["t"]
+        self._publish(self._status_log, msg, int(t * 1e9 + 0.5) if _finite(t) and t > 0 else 0)
+
+    def close(self, timeout: float = 1.0) -> bool:
+        """The last status (state ``stopped``), then the server stops. False if the stop did
+        not end within ``timeout`` (a client that stopped reading holds it): the caller should
+        then end its process without waiting for the SDK."""
+        if self.server is None:
+            return True
+        if self.watch is not None:
+            self._send_status(stopped=True)
+        server, self.server = self.server, None
+
+        def stop():
+            try:
+                server.stop()
+            except Exception:   # pragma: no cover
+                pass
+
+        th = threading.Thread(target=stop, name="live-view-stop", daemon=True)
+        th.start()
+        th.join(timeout)
+        return not th.is_alive()
+
+
+def _clean(obj):
+    """NaN/inf -> None (JSON has neither)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    return obj
+
+
+def from_config(cfg: dict) -> LiveView:
+    """The writer's :class:`LiveView` from its config frame (``live``: server options or
+    None, ``status_line``: bool)."""
+    return LiveView(cfg["fields"], server=cfg.get("live"), status_line=bool(cfg.get("status_line")),
+                    metadata=cfg.get("metadata"), name="epneu-rt")
