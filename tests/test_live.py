@@ -300,3 +300,46 @@ def test_the_layout_plots_the_papers_signals():
     for p in paths:
         if p.startswith(CYCLE_TOPIC + "."):
             assert p.split(".", 1)[1] in FIELD_NAMES, p
+
+
+def test_status_and_status_line_from_rows():
+    """The writer's status (without a server): counters from the flags, percentiles over one
+    window (then a new one: memory stays bounded), faults named on the line."""
+    import io
+
+    from epneu_rt.record.fields import CYCLE_FIELDS, FIELD_INDEX, FLAG_FAULTED, FLAG_OVERRUN
+    from epneu_rt.record.live import LiveView
+
+    out = io.StringIO()
+    lv = LiveView(CYCLE_FIELDS, status_line=True, out=out)
+    assert lv.server is None and lv.tap("w") == "w"
+    rows = []
+    for k in range(1000):
+        r = [0.0] * len(CYCLE_FIELDS)
+        r[FIELD_INDEX["t"]] = k * 1e-3
+        r[FIELD_INDEX["sigma"]] = -2e-4
+        r[FIELD_INDEX["u"]] = 0.5
+        r[FIELD_INDEX["compute_us"]] = float(k)          # 0 .. 999
+        r[FIELD_INDEX["wakeup_us"]] = float("nan") if k == 7 else 10.0
+        r[FIELD_INDEX["flags"]] = float(FLAG_OVERRUN if k % 250 == 0 else 0)
+        rows.append(tuple(r))
+    lv.rows(rows)
+    t0 = time.monotonic()
+    lv.tick(now=t0 + 10)
+    assert lv.watch.w_comp == [] and lv.watch.w_wake == []       # a new window began
+    line = out.getvalue().strip().splitlines()[-1]
+    assert line == "epneu-run: t = 1.0 s  |sigma| = 0.2 mm  u = +0.500 V  overruns 4  faults none", line
+    s = lv.watch.status()
+    assert s["window_cycles"] == 0 and s["cycles"] == 1000 and s["overruns"] == 4
+    lv.rows(rows[:100])
+    s = lv.watch.status()
+    assert s["compute_us"] == {"p50": 49.0, "p99": 98.0, "max": 99.0} and s["wakeup_us"]["max"] == 10.0
+    assert s["state"] == "running" and s["max_compute_us"] == 999.0
+    lv.fault(json.dumps({"t": 1.0, "kind": "stroke_limit", "detail": {}}).encode())
+    bad = list(rows[-1])
+    bad[FIELD_INDEX["flags"]] = float(FLAG_FAULTED)
+    lv.rows([tuple(bad)])
+    lv.tick(now=t0 + 20)
+    assert out.getvalue().strip().splitlines()[-1].endswith("faults 1 (stroke_limit)")
+    assert lv.watch.status()["state"] == "faulted"
+    assert lv.close() is True

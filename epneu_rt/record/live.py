@@ -419,9 +419,9 @@ class LiveView:
                 self.show_line = False
 
     def _send_status(self, stopped: bool = False) -> None:
+        msg = self.watch.status(stopped)     # also starts the next window (bounded memory)
         if self._status_log is None:
             return
-        msg = self.watch.status(stopped)
         t = msg["t"]
         self._publish(self._status_log, msg, int(t * 1e9 + 0.5) if _finite(t) and t > 0 else 0)
 
