@@ -187,9 +187,37 @@ def test_a_busy_port_warns_and_the_run_records_every_row(tmp_path):
     assert not s["record"].get("dropped")
 
 
+def _read_advertise(s):
+    """Raw socket: the HTTP upgrade answer, then text frames until the advertise -> channel ids."""
+    buf = b""
+    while b"\r\n\r\n" not in buf:
+        buf += s.recv(4096)
+    head, buf = buf.split(b"\r\n\r\n", 1)
+    assert b" 101 " in head.split(b"\r\n", 1)[0], head
+    while True:
+        while len(buf) < 2:
+            buf += s.recv(4096)
+        n, off = buf[1] & 0x7F, 2
+        if n == 126:
+            while len(buf) < 4:
+                buf += s.recv(4096)
+            n, off = struct.unpack(">H", buf[2:4])[0], 4
+        elif n == 127:
+            while len(buf) < 10:
+                buf += s.recv(4096)
+            n, off = struct.unpack(">Q", buf[2:10])[0], 10
+        while len(buf) < off + n:
+            buf += s.recv(65536)
+        frame, buf = buf[off:off + n], buf[off + n:]
+        if frame[:1] == b"{":
+            j = json.loads(frame)
+            if j.get("op") == "advertise":
+                return [ch["id"] for ch in j["channels"]]
+
+
 def test_a_client_that_never_reads_does_not_cost_the_file_a_row(tmp_path):
     """A client subscribes to everything, then stops reading: the server drops its oldest
-    messages (one warning at most), the run ends on time and the file has every row."""
+    messages (one warning line), the run ends and the file has every row."""
     p, out = _start(tmp_path, "--set", "loop.rate_hz=5000", "--summary", str(tmp_path / "s.json"),
                     duration="6")
     try:
@@ -204,8 +232,9 @@ def test_a_client_that_never_reads_does_not_cost_the_file_a_row(tmp_path):
         s.sendall(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
                   b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n"
                   b"Sec-WebSocket-Protocol: foxglove.sdk.v1\r\n\r\n")
-        time.sleep(0.5)
-        sub = json.dumps({"op": "subscribe", "subscriptions": [{"id": i, "channelId": i} for i in range(1, 9)]})
+        channels = _read_advertise(s)
+        sub = json.dumps({"op": "subscribe", "subscriptions": [{"id": i + 1, "channelId": c}
+                                                               for i, c in enumerate(channels)]})
         payload = sub.encode()
         mask = b"\x01\x02\x03\x04"
         frame = bytes([0x81, 0x80 | 126]) + struct.pack(">H", len(payload)) + mask + \
@@ -221,6 +250,7 @@ def test_a_client_that_never_reads_does_not_cost_the_file_a_row(tmp_path):
     assert p.returncode == 0, err
     slow = [ln for ln in err.splitlines() if "reads too slowly" in ln]
     assert len(slow) <= 1, err
+    assert not [ln for ln in err.splitlines() if "live view (foxglove-sdk)" in ln], err
     summary = json.loads((tmp_path / "s.json").read_text())
     times, _ = _file_cycles(out)
     assert len(times) == summary["timing"]["cycles"] == summary["record"]["messages"] > 0
