@@ -3,7 +3,10 @@
 Exit codes: 0 run completed (duration reached or SIGINT/SIGTERM), 2 bad
 configuration or refused arming (one line on stderr naming the key/problem),
 1 the bench could not be opened or an unexpected error, 3 a fault latched
-during the run (outputs went to the safe state; see the summary's ``faults``).
+during the run (outputs went to the safe state; see the summary's ``faults``),
+4 the log is incomplete: the recording failed (disk full, writer died or stuck; see
+``record.on_error``) or rows were dropped (the summary's ``record``: ``rows`` = ``written`` +
+``dropped`` + ``lost``). A bench fault (3) takes precedence over 4.
 """
 from __future__ import annotations
 
@@ -18,12 +21,12 @@ import warnings
 from . import __version__, _build
 from . import config as config_mod
 from .errors import ArmingError, ConfigError, DesignError
-from .record import jsonable
+from .record import RecordingError, jsonable
 from .runtime.locks import InstanceLock, LockHeld, bench_lock_path, output_lock_path
 
 log = logging.getLogger("epneu_rt")
 
-EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_FAULT = 0, 1, 2, 3
+EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_FAULT, EXIT_RECORD = 0, 1, 2, 3, 4
 
 
 def parse_args(argv):
@@ -94,6 +97,9 @@ def _main(argv, stop) -> int:
     except LockHeld as exc:
         print(f"epneu-run: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    except RecordingError as exc:   # the writer could not start: nothing moved (outputs safe)
+        print(f"epneu-run: {exc}", file=sys.stderr)
+        return EXIT_RECORD
     except Exception as exc:  # never die silently: traceback to the log, one line to the operator
         log.exception("unexpected error")
         print(f"epneu-run: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
@@ -121,6 +127,20 @@ def check_paths(cfg: dict, summary_path: str | None) -> None:
             raise ConfigError(key, f"cannot create the folder {folder}: {exc.strerror or exc}") from None
         if not os.access(folder, os.W_OK | os.X_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
             raise ConfigError(key, f"cannot write {path} (permission denied or read-only file system)")
+        # a file system already (nearly) full: refused now rather than found during the run
+        need = 2 * cfg["record"]["chunk_size"] if key == "record.path" else SUMMARY_MIN_FREE
+        try:
+            st = os.statvfs(folder)
+            free = st.f_bavail * st.f_frsize
+        except OSError:
+            free = None
+        if free is not None and free < need:
+            raise ConfigError(key, f"no space for {path}: {free} bytes free on its file system, "
+                                   f"at least {need} needed")
+
+
+#: bytes that must be free for the summary (a few kB) before the run starts
+SUMMARY_MIN_FREE = 65536
 
 
 def acquire_locks(cfg: dict) -> list:
@@ -230,6 +250,16 @@ def _run(cfg: dict, summary_path: str | None, stop) -> int:
         with open(summary_path, "w", encoding="utf-8") as fh:
             json.dump(jsonable(summary), fh, indent=2)
             fh.write("\n")
+    return exit_code(summary)
+
+
+def exit_code(summary: dict) -> int:
+    """3 for a bench or control fault; else 4 when the log is incomplete; else 0."""
+    if any(f["kind"] != "record_failed" for f in summary["faults"]):
+        return EXIT_FAULT
+    r = summary["record"]
+    if r.get("failure") or r.get("error") or r.get("dropped") or r.get("lost"):
+        return EXIT_RECORD
     return EXIT_FAULT if summary["faults"] else EXIT_OK
 
 
@@ -302,11 +332,22 @@ def build_summary(cfg, runtime, design, pred, wall, rec_stats, backend_stats) ->
         "control": runtime.stats.control(),
         "timing": timing,
         "faults": runtime.fault_list(),
-        "record": rec_stats,
+        "record": _record_summary(runtime, rec_stats),
         "backend": backend_stats,
         "stop_reason": runtime.stop_reason,
         "build": _build.status(),
     }
+
+
+def _record_summary(runtime, rec_stats) -> dict:
+    """The recorder's counts, plus where the loop saw its failure (loop time, policy)."""
+    rec = dict(rec_stats)
+    rec["stop_rows"] = runtime.stop_rows
+    if runtime.record_failure is not None:
+        rec["failure"] = {**(rec.get("failure") or {}), **runtime.record_failure}
+    elif rec.get("failure"):
+        rec["failure"] = {**rec["failure"], "t": None, "policy": "found when closing the log"}
+    return rec
 
 
 def print_summary(s: dict) -> None:
@@ -330,8 +371,14 @@ def print_summary(s: dict) -> None:
         f"{fmt(t['wakeup_latency_us']['p99'])}/{fmt(t['wakeup_latency_us']['max'])} us, overruns {t['overruns']}, "
         f"first cycle {fmt(t.get('start_delay_s'))} s after arming",
         f"  record: {s['record'].get('path')} ({s['record'].get('messages', 0)} cycle messages"
-        + (f", {s['record']['dropped']} dropped" if s["record"].get("dropped") else "") + ")",
+        + (f" of {s['record']['rows']} rows" if s["record"].get("rows") else "")
+        + (f", {s['record']['dropped']} dropped" if s["record"].get("dropped") else "")
+        + (f", {s['record']['lost']} lost" if s["record"].get("lost") else "") + ")",
     ]
+    fail = s["record"].get("failure")
+    if fail:
+        lines.append(f"  RECORDING FAILED (log incomplete) at t = {fmt(fail.get('t'))} s: {fail.get('reason')} "
+                     f"[record.on_error: {fail.get('policy')}]")
     if s["faults"]:
         f0 = s["faults"][0]
         lines.append(f"  FAULT: {len(s['faults'])} latched, first at t = {f0['t']:.4f} s: {f0['kind']} {f0['detail']}")

@@ -460,6 +460,10 @@ class RecordSection(_Section):
     rotate_mb: NonNeg = 0.0                # 0 = never rotate by size
     rotate_s: NonNeg = 0.0                 # 0 = never rotate by time; else at least 1 s
     writer_priority: Int(ge=0, le=98) = 10  # SCHED_FIFO priority of the writer in realtime runs
+    # the recording failed (disk full, writer died or stuck): "safe" = outputs to the safe value,
+    # fault record_failed, end the run; "continue" = keep controlling, the rows counted as lost.
+    # Either way the run exits 4 (docs/reliability.md)
+    on_error: Literal["safe", "continue"] = "safe"
 
     @model_validator(mode="after")
     def _cross(self):

@@ -28,7 +28,7 @@ import sys
 
 import numpy as np
 
-from .record.fields import FLAG_NAMES
+from .record.fields import FLAG_NAMES, FLAG_SAFE_STOP
 
 EXIT_OK = 0
 EXIT_UNREADABLE = 2
@@ -99,14 +99,30 @@ def tracking_error(log):
     return None, None
 
 
+def _without_stop_rows(log):
+    """The log's control cycles only: the final safe write (FLAG_SAFE_STOP) is no cycle."""
+    if not len(log) or "flags" not in log.names:
+        return log, 0
+    stop = (np.nan_to_num(log.column("flags")).astype(np.int64) & FLAG_SAFE_STOP) != 0
+    k = int(np.count_nonzero(stop))
+    if not k:
+        return log, 0
+    import dataclasses
+    return dataclasses.replace(log, data=log.data[~stop]), k
+
+
 def summarize(log) -> dict:
     """The numbers the report prints (JSON-safe)."""
+    full = log
+    log, stop_rows = _without_stop_rows(log)
     n = len(log)
     t = log.column("t") if n else np.array([])
     tf, tf_source = _tf_from(log.metadata)
     out: dict = {
         "files": list(getattr(log, "files", [])),
         "cycles": n,
+        "stop_rows": stop_rows,
+        "safe_stop": None,
         "t_start": _finite_or_none(t[0]) if n else None,
         "t_end": _finite_or_none(t[-1]) if n else None,
         "duration_s": _finite_or_none(t[-1] - t[0]) if n > 1 else 0.0,
@@ -133,6 +149,10 @@ def summarize(log) -> dict:
         out["flag_counts"] = {name: int(np.count_nonzero(flags & bit)) for bit, name in FLAG_NAMES.items()}
     out["faults"] = [{"t": _finite_or_none(f.get("t")), "kind": f.get("kind"), "detail": f.get("detail")}
                      for f in log.faults if isinstance(f, dict)]
+    if stop_rows and all(k in full.names for k in ("t", "u_P", "u_N")):
+        last = full.data[-1]
+        if int(np.nan_to_num(last[full.names.index("flags")])) & FLAG_SAFE_STOP:
+            out["safe_stop"] = {k: _finite_or_none(last[full.names.index(k)]) for k in ("t", "u_P", "u_N")}
     return out
 
 
@@ -146,6 +166,9 @@ def print_summary(s: dict, path: str, out_dir: str, stream=None) -> None:
         f"  {s['cycles']} cycles, duration {_fmt(s['duration_s'], spec='.3f')} s"
         f" (t {_fmt(s['t_start'], spec='.3f')} .. {_fmt(s['t_end'], spec='.3f')} s),"
         f" truncated: {'yes' if s['truncated'] else 'no'}",
+        ("  stop: " + ("the last row is the final safe write at t = {t:.3f} s: u_P = {u_P:g} V, u_N = {u_N:g} V"
+                       .format(**s["safe_stop"]) if s.get("safe_stop") and None not in s["safe_stop"].values()
+                       else "no final safe write in the log (the run or its log did not end cleanly)")),
         f"  control: max |u| = {_fmt(s['max_abs_u'])} V, total variation of u = {_fmt(s['total_variation_u'])} V,"
         f" saturated {_fmt(s['saturated_fraction'], 100, '.3g')} %",
     ]

@@ -11,7 +11,7 @@ from mcap.reader import make_reader
 
 from conftest import BIN, ROOT, epneu_run
 from epneu_rt import config
-from epneu_rt.record.fields import CYCLE_TOPIC, FIELD_NAMES
+from epneu_rt.record.fields import CYCLE_TOPIC, FIELD_NAMES, FLAG_SAFE_STOP
 from epneu_rt.record import read_cycles
 from epneu_rt.simulate import simulate
 
@@ -30,12 +30,13 @@ def test_fast_10s_run_writes_10000_messages_and_matches_simulation(tmp_path):
         schemas = {c.schema_id: summary.schemas[c.schema_id] for c in summary.channels.values()
                    if c.topic == CYCLE_TOPIC}
         msgs = [json.loads(m.data) for _, ch, m in reader.iter_messages(topics=[CYCLE_TOPIC])]
-    assert len(msgs) == 10000
+    assert len(msgs) == 10001           # a message per cycle, then the final safe write
     (schema,) = schemas.values()
     assert schema.encoding == "jsonschema"
     assert set(json.loads(schema.data)["properties"]) == set(FIELD_NAMES)
     assert set(msgs[0]) == set(FIELD_NAMES)
-    assert s["record"]["messages"] == 10000 and s["timing"]["cycles"] == 10000
+    assert s["record"]["messages"] == 10001 and s["timing"]["cycles"] == 10000
+    assert s["record"]["rows"] == 10001 and s["record"]["stop_rows"] == 1 and s["record"]["lost"] == 0
     # the summary's tracking figures are the control core's simulation's for the same config
     ref = simulate(config.load("configs/sim.yaml"), duration=10.0)
     for k in ("sigma_at_tf", "sigma_at_half_tf", "max_abs_sigma_after_tf", "rms_sigma_after_tf"):
@@ -47,7 +48,7 @@ def test_fast_10s_run_writes_10000_messages_and_matches_simulation(tmp_path):
     assert log.metadata["design"]["tf"] == 2.0
     assert log.metadata["config"]["controller"]["tf"] == 2.0
     assert not log.truncated
-    assert len(log) == 10000
+    assert len(log) == 10001
 
 
 def test_set_changes_take_effect(tmp_path):
@@ -83,9 +84,9 @@ def test_sigterm_during_realtime_run_leaves_readable_file(tmp_path):
     assert s["timing"]["mode"] == "realtime" and s["timing"]["cycles"] > 0
     log = read_cycles(str(out))
     assert not log.truncated
-    assert len(log) == s["record"]["messages"] == s["timing"]["cycles"]
-    # the last command written was the safe state? the loop's finally puts outputs to 0 V;
-    # the last recorded cycle is a normal one, and no fault was raised
+    assert len(log) == s["record"]["messages"] == s["timing"]["cycles"] + 1
+    # the last row is the final safe write (tests/test_stop_row.py), and no fault was raised
+    assert log.column("u_P")[-1] == 0.0 and int(log.column("flags")[-1]) & FLAG_SAFE_STOP
     assert s["faults"] == []
 
 
@@ -104,6 +105,6 @@ def test_rotation_by_time_through_the_cli(tmp_path):
     files = sorted(p.name for p in tmp_path.glob("rot*.mcap"))
     assert files == ["rot.001.mcap", "rot.002.mcap", "rot.mcap"]
     log = read_cycles(str(out))
-    assert len(log) == 3000 and len(log.files) == 3
+    assert len(log) == 3001 and len(log.files) == 3   # the final safe write in the last file
     t = log.column("t")
     assert t[0] == 0.0 and abs(t[-1] - 2.999) < 1e-9

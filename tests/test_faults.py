@@ -54,7 +54,7 @@ def test_fault_detected_and_outputs_safe_in_same_cycle(tmp_path, kind):
     assert log.faults and log.faults[0]["kind"] == first["kind"]
     assert log.faults[0]["t"] == pytest.approx(t[k_fault])
     # the daemon stayed up in the faulted state and kept logging until the end (on_fault: stay)
-    assert len(log) == 4000 and not log.truncated
+    assert len(log) == 4001 and not log.truncated     # 4000 cycles and the final safe write
 
 
 def test_on_fault_exit_stops_the_run(tmp_path):

@@ -47,7 +47,8 @@ def test_stop_signal_at_each_stage(tmp_path, sig, marker):
     assert s["faults"] == []
     if out.exists():      # a log that was started is a valid, complete MCAP
         log = read_cycles(str(out))
-        assert not log.truncated and len(log) == s["timing"]["cycles"]
+        assert not log.truncated and len(log) == s["timing"]["cycles"] + s["record"]["stop_rows"]
+        assert s["record"]["stop_rows"] == (1 if s["timing"]["cycles"] else 0)
 
 
 @pytest.mark.parametrize("delay", [0.0, 0.05, 0.2])

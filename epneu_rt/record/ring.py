@@ -25,13 +25,23 @@ Process protocol
   :meth:`Recorder.start`), then any number of fault frames (``b"F"`` + u64 log time ns + u64
   length + JSON payload). EOF on stdin means: drain the ring and finish the files.
 * writer -> loop, on its stdout: ``READY`` or ``ERROR <text>`` once the first file is open;
-  at the end one JSON line (``messages``, ``fault_messages``, ``peak_queue``, ``files``,
-  ``error``).
+  at the end one JSON line (``messages``, ``written``, ``fault_messages``, ``peak_queue``,
+  ``files``, ``error``).
 * Live counters go through the ring header (``_MSGS``, ``_PEAK``, ``_FAULTS``, ``_NFILES``,
-  ``_STATE``), so :meth:`Recorder.stats` never talks to the writer.
+  ``_STATE``, ``_DURABLE``, ``_ERRNO``), so :meth:`Recorder.stats` never talks to the writer.
+
+Failures
+--------
+:meth:`Recorder.check` (the loop's slow path, every ~0.1 s) tells a failed writer (its own
+report in the header: ENOSPC, EIO ...), a dead one (``waitpid``) and a stuck one (ring full,
+tail still for :data:`STUCK_S`) from a working one, once; from then on ``record()`` only counts.
+The counts add up: ``rows`` (every row handed over) = ``written`` (rows the log file(s) hold)
++ ``dropped`` (no room in the ring while the writer was working) + ``lost`` (handed over but
+not in the log because the writer failed: the ring's contents, the rows after the failure).
 """
 from __future__ import annotations
 
+import errno as _errno
 import json
 import math
 import mmap
@@ -60,11 +70,15 @@ _NFILES = 152        # u64 files opened
 _T0 = 160            # i64 unix ns of t = 0 (set by the loop at the first row; 0 = unset)
 _T0SET = 168         # u64 1 once _T0 is valid
 _STATE = 176         # u64 0 starting, 1 running, 2 finished, 3 error
+_DURABLE = 184       # u64 cycle messages handed to the kernel (file flushed after them)
+_ERRNO = 192         # u64 errno of the writer's failure (0: none or not an OSError)
 _SLOTS = 256
 
 STATE_RUNNING, STATE_FINISHED, STATE_ERROR = 1, 2, 3
 #: rows handed to the writer per batch
 MAX_BATCH = 2048
+#: a writer that takes no row for this long while the ring is full is stuck (a recording failure)
+STUCK_S = 1.0
 
 _U64 = struct.Struct("<Q")
 _I64 = struct.Struct("<q")
@@ -141,6 +155,9 @@ def split_fault_frames(buf: bytes) -> tuple[list[tuple[int, bytes]], bytes]:
 class Recorder:
     """Records cycle rows to MCAP through a writer process. See the module docstring."""
 
+    #: the loop records one more row after its last cycle, the final safe write (FLAG_SAFE_STOP)
+    stop_row = True
+
     def __init__(self, path: str, *, metadata: dict[str, dict], queue_size: int = 8192,
                  chunk_size: int = 65536, rotate_mb: float = 0.0, rotate_s: float = 0.0,
                  block_when_full: bool = False, writer_priority: int = 0):
@@ -169,7 +186,15 @@ class Recorder:
         self._closed = False
         self._final: dict | None = None
         self._dropped = lambda: 0
+        self._offered = lambda: 0
         self.writer_pid: int | None = None
+        #: the first recording failure seen: {"reason", "unix"} (None while the recording is whole)
+        self.failure: dict | None = None
+        self._dropped_at_failure = 0
+        self._lost_after = 0
+        self._tail_seen = -1
+        self._tail_since = 0.0
+        self._stuck = None          # set by the blocking record() when it gave up waiting
 
     # -- lifecycle --------------------------------------------------------------------
     def start(self) -> None:
@@ -263,6 +288,7 @@ class Recorder:
         head = 0
         tail = 0
         dropped = 0
+        rec = self
 
         def record(row):
             nonlocal head, tail, dropped
@@ -281,16 +307,29 @@ class Recorder:
         def get_dropped():
             return dropped
 
+        def get_offered():
+            return head + dropped
+
         if self.block_when_full:
             proc = self._proc
             sleep = time.sleep
+            monotonic = time.monotonic
 
             def record_blocking(row):
-                # simulated time (fast mode): wait for the writer instead of dropping
+                # simulated time (fast mode): wait for the writer instead of dropping, unless it
+                # died or took nothing for STUCK_S (then the row is dropped; check() reports it)
                 nonlocal tail
+                since = None
                 while head - tail >= q:
                     tail = unpack_u64(mm, _TAIL)[0]
-                    if head - tail < q or proc.poll() is not None:
+                    if head - tail < q or proc.poll() is not None or rec._stuck is not None:
+                        break
+                    if since is None:
+                        since, seen = monotonic(), tail
+                    elif tail != seen:
+                        since, seen = monotonic(), tail
+                    elif monotonic() - since >= STUCK_S:
+                        rec._stuck = f"the writer is stuck: it took no row for {STUCK_S:g} s with the ring full"
                         break
                     sleep(0.0005)
                 record(row)
@@ -299,6 +338,56 @@ class Recorder:
         else:
             self.record = record          # instance attribute: no bound-method creation per call
         self._dropped = get_dropped
+        self._offered = get_offered
+
+    # -- failures (the loop's slow path) ---------------------------------------------
+    def check(self) -> str | None:
+        """Has the recording failed since the last call? -> the reason, once; else None.
+
+        For the loop's slow path (every ~0.1 s, not per cycle): reads the ring header (the
+        writer publishes its own failure there at once: state, errno), asks the kernel whether
+        the writer process is alive (one ``waitpid(WNOHANG)``), and calls the writer stuck when
+        the ring is full and its tail has not moved for :data:`STUCK_S`. On a failure the
+        hot path is swapped for one that only counts the rows (``lost``)."""
+        if self.failure is not None or self._proc is None or self._closed or self._mm is None:
+            return None
+        reason = self._probe()
+        if reason is not None:
+            self._fail(reason)
+        return reason
+
+    def _probe(self) -> str | None:
+        mm = self._mm
+        if _U64.unpack_from(mm, _STATE)[0] == STATE_ERROR:
+            err = _U64.unpack_from(mm, _ERRNO)[0]
+            if err:
+                return (f"the writer failed: {_errno.errorcode.get(err, 'errno %d' % err)} "
+                        f"({os.strerror(err)}) writing {self.path}")
+            return f"the writer failed writing {self.path} (see record.error)"
+        rc = self._proc.poll()
+        if rc is not None:
+            how = f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
+            return f"the writer process {self._proc.pid} died ({how})"
+        if self._stuck is not None:
+            return self._stuck
+        tail = _U64.unpack_from(mm, _TAIL)[0]
+        head = _U64.unpack_from(mm, _HEAD)[0]
+        now = time.monotonic()
+        if tail != self._tail_seen or head - tail < self.queue_size:
+            self._tail_seen, self._tail_since = tail, now
+        elif now - self._tail_since >= STUCK_S:
+            return (f"the writer process {self._proc.pid} is stuck: it took no row for "
+                    f"{now - self._tail_since:.1f} s with the ring full")
+        return None
+
+    def _fail(self, reason: str) -> None:
+        self.failure = {"reason": reason, "unix": time.time()}
+        self._dropped_at_failure = self._dropped()
+
+        def record_lost(row):
+            self._lost_after += 1
+
+        self.record = record_lost
 
     def record(self, row: tuple) -> None:
         """HOT PATH: queue one row (``len(row) == len(FIELD_NAMES)``, numbers; NaN allowed).
@@ -308,7 +397,7 @@ class Recorder:
 
     def record_fault(self, t: float, kind: str, detail: dict) -> None:
         """Write one fault message on FAULT_TOPIC (rare; formats JSON in the caller)."""
-        if self._proc is None or self._closed:
+        if self._proc is None or self._closed or self.failure is not None:
             return
         payload = json.dumps(jsonable({"t": t, "kind": str(kind), "detail": detail or {}})).encode()
         ns = max(0, int(round(t * 1e9))) if isinstance(t, (int, float)) and math.isfinite(t) else 0
@@ -325,6 +414,12 @@ class Recorder:
         self._closed = True
         extra: dict = {}
         if self._proc is not None:
+            if self.failure is None and self._mm is not None:
+                reason = self._probe()            # a failure in the last check period
+                if reason is not None:
+                    self._fail(reason)
+            if self.failure is not None and "stuck" in self.failure["reason"]:
+                self._proc.kill()                 # it would not drain: what it flushed stays
             try:
                 self._proc.stdin.close()          # EOF = drain and finish
             except OSError:
@@ -347,10 +442,25 @@ class Recorder:
             except (ValueError, IndexError):
                 extra.setdefault("error", f"writer exited with code {self._proc.returncode}")
             self._proc.stdout.close()
+            if self.failure is None and extra.get("error"):
+                # failed while finishing (the last chunk, the summary): the log is incomplete
+                self.failure = {"reason": f"the writer failed finishing {self.path}: {extra['error']}",
+                                "unix": time.time()}
+                self._dropped_at_failure = self._dropped()
         self._final = self.stats()
+        if isinstance(extra.get("written"), int) and self._mm is not None:
+            self._final["written"] = extra["written"]
         self._final.update({k: v for k, v in extra.items() if k in ("files", "error")})
+        if self._final.get("error") is None and self.failure is not None:
+            self._final["error"] = self.failure["reason"]
         self._final.setdefault("error", None)
+        self._account(self._final)
         return dict(self._final)
+
+    def _account(self, st: dict) -> None:
+        """The counts add up: ``rows`` = ``written`` + ``dropped`` + ``lost``."""
+        st["lost"] = max(0, st["rows"] - st["written"] - st["dropped"])
+        st["messages"] = st["written"]
 
     def stats(self) -> dict:
         """Counters so far (live while running)."""
@@ -359,15 +469,24 @@ class Recorder:
         mm = self._mm
         dropped = self._dropped()
         if mm is None:
-            return {"path": self.path, "files": [], "messages": 0, "dropped": dropped,
-                    "peak_queue": 0, "fault_messages": 0}
+            return {"path": self.path, "files": [], "messages": 0, "rows": 0, "written": 0, "dropped": dropped,
+                    "lost": 0, "peak_queue": 0, "fault_messages": 0, "failure": None}
         nfiles = _U64.unpack_from(mm, _NFILES)[0]
         peak = _U64.unpack_from(mm, _PEAK)[0]
         if dropped:
             peak = self.queue_size
-        return {"path": self.path, "files": [rotated_name(self.path, i) for i in range(max(1, nfiles))],
-                "messages": _U64.unpack_from(mm, _MSGS)[0], "dropped": dropped,
-                "peak_queue": peak, "fault_messages": _U64.unpack_from(mm, _FAULTS)[0]}
+        st = {"path": self.path, "files": [rotated_name(self.path, i) for i in range(max(1, nfiles))],
+              "messages": _U64.unpack_from(mm, _MSGS)[0],
+              # every row the loop handed over, and where each went
+              "rows": self._offered() + self._lost_after,
+              "written": _U64.unpack_from(mm, _DURABLE)[0],
+              "dropped": self._dropped_at_failure if self.failure is not None else dropped,
+              "lost": 0,
+              "peak_queue": peak, "fault_messages": _U64.unpack_from(mm, _FAULTS)[0],
+              "failure": dict(self.failure) if self.failure is not None else None}
+        if self.failure is not None:
+            self._account(st)
+        return st
 
     def __enter__(self) -> "Recorder":
         if self._proc is None:
@@ -421,7 +540,9 @@ class RingReader:
         return None
 
     def publish(self, *, messages: int | None = None, faults: int | None = None,
-                files: int | None = None, state: int | None = None) -> None:
-        for off, value in ((_MSGS, messages), (_FAULTS, faults), (_NFILES, files), (_STATE, state)):
+                files: int | None = None, state: int | None = None, durable: int | None = None,
+                errno: int | None = None) -> None:
+        for off, value in ((_MSGS, messages), (_FAULTS, faults), (_NFILES, files), (_DURABLE, durable),
+                           (_ERRNO, errno), (_STATE, state)):
             if value is not None:
                 _U64.pack_into(self.mm, off, value)

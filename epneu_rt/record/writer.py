@@ -45,6 +45,15 @@ messages end a chunk at once. After a SIGKILL of the whole process group the fil
 everything up to the last ended chunk and :func:`~epneu_rt.record.reader.read_cycles` reads it
 with ``truncated=True``. (No fsync: a power cut can lose what the kernel had not written back.)
 
+Failures (issue 13): after each chunk end the rows of the rest of that step are ended in a
+chunk of their own, so the file always holds exactly the messages counted as ``durable`` (the
+ring header's ``_DURABLE``, the end line's ``written``). A write that fails (ENOSPC, EIO, ...)
+publishes ``STATE_ERROR`` and its errno in the ring header at once (the loop's
+:meth:`Recorder.check <epneu_rt.record.ring.Recorder.check>` sees it within its check period),
+then the writer *abandons* the current file: closed without a footer and truncated back to
+its last flush (a footer after a half-written chunk would read as damage), so the reader reads
+it as truncated with exactly ``written`` rows; the writer then exits.
+
 Rotation: ``rotate_mb`` (MB of 10^6 bytes, checked at chunk ends) and/or ``rotate_s`` (seconds
 of log time, split exactly at ``t_first + k*rotate_s``) start a new file, ``run.mcap``, then
 ``run.001.mcap``, ... (:func:`~epneu_rt.record.ring.rotated_name`), each a complete MCAP file
@@ -178,6 +187,10 @@ class _Writer:
         self.last_flush_t = None
         self.last_t = None
         self.error = None
+        # what a failure leaves readable: the cycle messages before the last explicit flush
+        # (all of them in complete chunks) and the file position after it
+        self.durable = 0
+        self.durable_pos = 0
 
     # -- files ------------------------------------------------------------------------
     def open_next(self) -> None:
@@ -185,6 +198,9 @@ class _Writer:
         idx = len(self.files)
         path = rotated_name(self.path, idx)
         fh = open(path, "wb")
+        # the file is the current one from here on: a failure below abandons this file
+        self.fh, self.durable_pos = fh, 0
+        self.files.append(path)
         w = Writer(fh, chunk_size=self.chunk_size, compression=COMPRESSION)
         w.start(profile="", library="epneu-rt")
         # ids 1 and 2, in this order (the Writer numbers them from 1)
@@ -199,9 +215,9 @@ class _Writer:
         if self.t0_unix_ns is not None:
             w.add_metadata("clock", self._clock())
         fh.flush()
-        self.fh, self.mcap = fh, w
+        self.mcap = w
         self.file_messages = 0
-        self.files.append(path)
+        self._durable()
         self.ring.publish(files=len(self.files))
 
     def finish(self) -> None:
@@ -210,6 +226,8 @@ class _Writer:
             self.mcap.finish()
             self.fh.close()
             self.mcap = self.fh = None
+            self.durable = self.messages        # the finished file holds them all
+            self.ring.publish(durable=self.durable)
 
     def _clock(self) -> dict:
         return {"t0_unix_ns": json.dumps(self.t0_unix_ns),
@@ -226,6 +244,45 @@ class _Writer:
         """End the chunk in progress (if any) and hand the file to the kernel."""
         self.mcap.flush()
         self._chunk_ended()
+        if self.mcap is not None and self.fh is not None:
+            self._durable()
+
+    def _durable(self) -> None:
+        """Every message so far is in the kernel's hands (the caller flushed the file)."""
+        self.durable = self.messages
+        self.durable_pos = self.fh.tell()
+        self.ring.publish(durable=self.durable)
+
+    # -- failures ---------------------------------------------------------------------
+    def fail(self, exc: BaseException) -> None:
+        """Note the first failure and tell the loop at once (ring header: state, errno)."""
+        if self.error is None:
+            self.error = f"{type(exc).__name__}: {exc}"
+            err = exc.errno if isinstance(exc, OSError) and isinstance(exc.errno, int) else 0
+            self.ring.publish(errno=max(0, err), state=STATE_ERROR)
+
+    def abandon(self) -> None:
+        """After a failure: leave the current file as a clean cut after its last explicit flush
+        (no footer: the reader reads it as truncated, every complete chunk kept), so that what
+        the file holds is exactly ``durable`` cycle messages. Writing a footer after a partly
+        written chunk would make the file read as damaged. A file with nothing yet is removed."""
+        fh, self.fh, self.mcap = self.fh, None, None
+        if fh is None or not self.files:
+            return
+        path = self.files[-1]
+        try:
+            fh.close()              # its buffer's flush may fail again (ENOSPC): the data is dropped
+        except OSError:
+            pass
+        try:
+            if self.durable_pos > 0:
+                os.truncate(path, self.durable_pos)   # frees space: works on a full disk
+            else:
+                os.unlink(path)
+                self.files.pop()
+                self.ring.publish(files=len(self.files))
+        except OSError:
+            pass
 
     def _chunk_ended(self) -> None:
         self.fh.flush()
@@ -274,7 +331,9 @@ class _Writer:
             if self.last_flush_t is None:
                 self.last_flush_t = part[0][0]
             if fh.tell() != pos:        # the Writer ended a chunk (chunk_size reached)
-                self._chunk_ended()
+                # end the rest of the step's rows too: after every chunk end the file holds every
+                # message so far, so a failure or a kill leaves exactly ``durable`` messages
+                self.flush()
             elif self.last_t - self.last_flush_t >= FLUSH_PERIOD_S:
                 self.flush()
 
@@ -325,11 +384,14 @@ def main() -> None:  # pragma: no cover - runs in the writer process (tested end
     if cfg is None:
         return
     _realtime(cfg)
+    w = None
     try:
         ring = RingReader(cfg["fd"], cfg["size"], cfg["queue_size"], len(cfg["fields"]))
         w = _Writer(cfg, ring)
         w.open_next()
     except Exception as exc:
+        if w is not None:
+            w.abandon()         # no half-written file left behind (a full disk at start)
         stdout.write(f"ERROR {type(exc).__name__}: {exc}\n".encode())
         stdout.flush()
         return
@@ -366,15 +428,20 @@ def main() -> None:  # pragma: no cover - runs in the writer process (tested end
                     ring.publish(faults=w.faults)
         w.maybe_clock()
     except Exception as exc:
-        w.error = f"{type(exc).__name__}: {exc}"
+        w.fail(exc)     # e.g. ENOSPC: the loop sees it in the ring header at once
+    if w.error is None:
+        try:
+            w.finish()
+            w.durable = w.messages
+            ring.publish(durable=w.durable, state=STATE_FINISHED)
+        except Exception as exc:
+            w.fail(exc)
+    if w.error is not None:
+        w.abandon()
+    # "messages": rows encoded; "written": rows the file(s) hold (= messages unless it failed)
+    ring.publish(messages=w.messages, faults=w.faults, durable=w.durable)
     try:
-        w.finish()
-        ring.publish(state=STATE_FINISHED if w.error is None else STATE_ERROR)
-    except Exception as exc:
-        w.error = w.error or f"{type(exc).__name__}: {exc}"
-    ring.publish(messages=w.messages, faults=w.faults)
-    try:
-        stdout.write((json.dumps({"messages": w.messages, "fault_messages": w.faults,
+        stdout.write((json.dumps({"messages": w.messages, "written": w.durable, "fault_messages": w.faults,
                                   "peak_queue": ring.peak, "files": w.files, "error": w.error}) + "\n").encode())
         stdout.flush()
     except OSError:

@@ -39,7 +39,10 @@ class InstanceLock:
             os.close(fd)
             raise LockHeld(self.what, self.path, pid) from None
         os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        try:
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        except OSError:   # a full disk: the flock holds all the same, the holder goes unnamed
+            pass
         self._fd = fd
         return self
 

@@ -18,11 +18,11 @@ cdef class Histogram:
 cdef class Runtime:
     cdef public _Base ctl
     cdef public object cfg, hal, rec, notifier, mode, trigger, stop_reason, design, rt, m0
-    cdef public object _last_seq, _last_fault, progress
-    cdef public long long progress_every
-    cdef public double period, duration, busy_wait, safe_v, loop_wall_s, trigger_timeout, _armed_at, start_delay_s, sync_timeout
+    cdef public object _last_seq, _last_fault, progress, record_failure
+    cdef public long long progress_every, rec_check_every, stop_rows
+    cdef public double period, duration, busy_wait, safe_v, loop_wall_s, trigger_timeout, _armed_at, start_delay_s, sync_timeout, _last_t
     cdef public SimClock clock
-    cdef public bint overrun_fault, exit_on_fault, _stop
+    cdef public bint overrun_fault, exit_on_fault, _stop, record_on_error_safe
     cdef public long overrun_streak_limit
     cdef public Supervisor sup
     cdef public Histogram compute, wakeup
@@ -33,5 +33,6 @@ cdef class Runtime:
                    pP=double, pN=double, sup=Supervisor, ctl=_Base)
     cpdef _cycle(self, double t, long long k, double t0, double wake_us, long flags=*)
 
-    @cython.locals(k="long long", t=double, t0=double, period=double, flags=long, sup=Supervisor)
+    @cython.locals(k="long long", t=double, t0=double, period=double, flags=long, sup=Supervisor,
+                   check_every="long long", check_in="long long")
     cpdef _loop(self, SimClock clock)

@@ -52,6 +52,9 @@ log = logging.getLogger("epneu_rt.runtime.loop")
 START_DELAY_LIMIT_S = 5.0
 START_DELAY_WARN_S = 1.0
 
+#: s of loop time between two looks at the recorder (its writer failed, died, stuck?)
+RECORD_CHECK_S = 0.1
+
 HIST_BINS = 20000  # 1 us bins up to 20 ms; beyond goes into the last bin (max is kept exactly)
 
 
@@ -135,6 +138,12 @@ class Runtime:
         self._last_fault = (None, -1e9)  # (kind, t) of the last fault logged
         self.repeated_faults = 0        # faults repeated while latched, counted but not logged
         self.rt = RealtimeSetup.from_loop_section(lc)
+        # recording failures (issue 13): looked for every RECORD_CHECK_S of loop time
+        self.rec_check_every = max(1, int(round(RECORD_CHECK_S / self.period)))
+        self.record_on_error_safe = cfg["record"].get("on_error", "safe") == "safe"
+        self.record_failure = None      # {"t", "reason", "policy"} once the recording failed
+        self._last_t = -1.0             # loop time of the last cycle (-1: none ran)
+        self.stop_rows = 0              # rows recorded after the last cycle (the safe write)
         # tracking figures in constant memory (true position where the backend knows it)
         self.stats = OnlineStats(controller.tf, self.period, cfg["limits"]["u_max"])
 
@@ -185,6 +194,7 @@ class Runtime:
             self.max_overrun_streak = clock.max_streak
             gc.enable()
             self._safe()
+            self._record_stop()
             if not fast:
                 self.rt.undo()
         if self.stop_reason is None:
@@ -195,6 +205,8 @@ class Runtime:
         period = self.period
         perf = time.perf_counter
         sup = self.sup
+        check_every = self.rec_check_every
+        check_in = check_every
         clock.start()
         while not self._stop:
             k = clock.next()
@@ -218,8 +230,14 @@ class Runtime:
                 if not sup.faulted:
                     self._latch(t, "sensor_stale", waited_s=self.trigger_timeout)
             self._cycle(t, k, t0, clock.late_s * 1e6, flags)
+            self._last_t = t
             if self.progress is not None and k % self.progress_every == 0:
                 self.progress(k)
+            check_in -= 1
+            if check_in <= 0:          # slow path, every rec_check_every cycles
+                check_in = check_every
+                if self.rec is not None:
+                    self._check_recorder(t)
 
     def _cycle(self, t, k, t0, wake_us, flags=0):
         """read -> supervise -> control -> saturate -> write -> record. Never raises."""
@@ -283,6 +301,45 @@ class Runtime:
                 self._fault_from(t, exc)
         if sup.faulted and self.exit_on_fault:
             self.request_stop("fault")
+
+    def _check_recorder(self, t):
+        """The recording failed (writer error such as ENOSPC, writer dead or stuck)? One log
+        line, then ``record.on_error``: ``safe`` latches ``record_failed`` (outputs to the safe
+        value this cycle) and ends the run; ``continue`` keeps controlling, rows counted lost."""
+        check = getattr(self.rec, "check", None)     # in-memory recorders cannot fail
+        reason = check() if check is not None else None
+        if reason is None:
+            return
+        policy = "safe" if self.record_on_error_safe else "continue"
+        self.record_failure = {"t": t, "reason": reason, "policy": policy}
+        if self.record_on_error_safe:
+            self._safe()
+            first = not self.sup.faulted
+            self.sup.latch(t, "record_failed", error=reason)
+            log.error("recording failed at t=%.4f s: %s; record.on_error=safe: outputs to the safe value, "
+                      "ending the run (fault record_failed%s)", t, reason, "" if first else ", already faulted")
+            self.request_stop("record_failed")
+        else:
+            log.error("recording failed at t=%.4f s: %s; record.on_error=continue: still controlling, "
+                      "the rows from here on are not recorded (counted as lost)", t, reason)
+
+    def _record_stop(self):
+        """After the last cycle and the final safe write: one more row showing that write
+        (u = 0, u_P = u_N = the safe value, flag ``FLAG_SAFE_STOP``; no new sample: seq -1,
+        measurements NaN; the controller's last state). Not a control cycle: ``cycles`` does
+        not count it, the record's ``rows`` do. Only for recorders that ask for it
+        (``stop_row = True``: the MCAP log; not the in-memory table of ``simulate``)."""
+        if self.rec is None or self._last_t < 0.0 or not getattr(self.rec, "stop_row", False):
+            return
+        ctl = self.ctl
+        nan = math.nan
+        flags = F.FLAG_SAFE_STOP | (F.FLAG_FAULTED if self.sup.faulted else 0)
+        safe = self.safe_v
+        # its time is the last cycle's: the write follows that cycle within its period
+        self.rec.record((self._last_t, -1, nan, nan, ctl.y_ref, ctl.sigma, ctl.sigma_dot,
+                         ctl.sigma_ddot, ctl.v_hat, nan, nan, 0.0, safe, safe, ctl.u_n, ctl.u_d,
+                         ctl.delta_hat, ctl.sigma_star, flags, nan, nan))
+        self.stop_rows += 1
 
     def _sync(self):
         """Let the bench drop what queued up during arming and deliver a fresh sample."""
