@@ -1,0 +1,86 @@
+"""The log's last row shows the final safe write (issue 13), through the real CLI.
+
+After the last control cycle the loop drives the outputs to the safe value and records one
+more row: ``FLAG_SAFE_STOP``, u = 0, u_P = u_N = safety.safe_voltage, no sample (seq -1,
+measurements NaN), the last cycle's time. It is not a cycle (``timing.cycles`` does not count
+it; ``record.rows`` and ``record.stop_rows`` do). Checked after a duration end, a SIGTERM in a
+realtime run and an injected fault with ``safety.on_fault: exit``; epneu-report names it.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import time
+
+from conftest import BIN, ROOT, epneu_run
+from epneu_rt.record import read_cycles
+from epneu_rt.record.fields import FLAG_FAULTED, FLAG_SAFE_STOP
+
+
+def _check_stop_row(log, s, *, faulted=False):
+    flags = log.column("flags").astype(int)
+    stop = (flags & FLAG_SAFE_STOP) != 0
+    assert stop[-1] and stop.sum() == 1, "one stop row, the last"
+    assert s["record"]["stop_rows"] == 1 and s["record"]["rows"] == s["timing"]["cycles"] + 1
+    assert len(log) == s["timing"]["cycles"] + 1 == s["record"]["written"]
+    last = log.data[-1]
+    row = dict(zip(log.names, last))
+    assert row["u_P"] == 0.0 and row["u_N"] == 0.0 and row["u"] == 0.0
+    assert row["seq"] == -1 and math.isnan(row["y"]) and math.isnan(row["p_P"])
+    assert row["t"] == log.column("t")[-2]          # the last cycle's time
+    assert bool(int(row["flags"]) & FLAG_FAULTED) == faulted
+    # the cycle before it is a control cycle
+    assert not (flags[-2] & FLAG_SAFE_STOP) and log.column("seq")[-2] >= 0
+
+
+def test_after_the_duration(tmp_path):
+    out, summ = tmp_path / "d.mcap", tmp_path / "d.json"
+    r = epneu_run("--fast", "--duration", "1", "--output", str(out), "--summary", str(summ))
+    assert r.returncode == 0, r.stderr
+    s = json.loads(summ.read_text())
+    assert s["stop_reason"] == "duration" and s["timing"]["cycles"] == 1000
+    log = read_cycles(str(out))
+    assert not log.truncated
+    _check_stop_row(log, s)
+    # the control before the stop was not zero: the row shows a change
+    assert log.column("u_P")[-2] != 0.0
+    rep = subprocess.run([os.path.join(BIN, "epneu-report"), str(out), "--out", str(tmp_path / "rep")],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert rep.returncode == 0, rep.stderr
+    assert "1000 cycles" in rep.stdout
+    assert "the last row is the final safe write at t = 0.999 s: u_P = 0 V, u_N = 0 V" in rep.stdout
+
+
+def test_after_sigterm_in_a_realtime_run(tmp_path):
+    out, summ = tmp_path / "t.mcap", tmp_path / "t.json"
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "30",
+                          "--output", str(out), "--summary", str(summ)],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (out.exists() and out.stat().st_size > 2000):
+        time.sleep(0.05)
+    time.sleep(0.3)
+    p.send_signal(signal.SIGTERM)
+    _, stderr = p.communicate(timeout=60)
+    assert p.returncode == 0, stderr
+    s = json.loads(summ.read_text())
+    assert s["stop_reason"] == "SIGTERM" and s["faults"] == []
+    log = read_cycles(str(out))
+    assert not log.truncated
+    _check_stop_row(log, s)
+
+
+def test_after_an_injected_fault_with_on_fault_exit(tmp_path):
+    out, summ = tmp_path / "f.mcap", tmp_path / "f.json"
+    r = epneu_run("--fast", "--duration", "4", "--output", str(out), "--summary", str(summ),
+                  "--set", "safety.on_fault=exit", "--set", "sim.faults=[{kind: nan, start: 1.0}]")
+    assert r.returncode == 3, r.stderr
+    s = json.loads(summ.read_text())
+    assert s["stop_reason"] == "fault" and s["timing"]["cycles"] == 1001
+    log = read_cycles(str(out))
+    _check_stop_row(log, s, faulted=True)
+    # the faulted cycle already wrote the safe value; the stop row repeats it, flagged
+    assert log.column("u_P")[-2] == 0.0 and int(log.column("flags")[-2]) & FLAG_FAULTED
