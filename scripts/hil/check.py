@@ -2,10 +2,18 @@
 """Check a HIL run's results (the folder scripts/hil/inner filled) and print its figures.
 
 Checks the daemon's summary (cycles, no faults, tracking within bounds, backend counters
-for the injected frames), the MCAP file (readable, one message per cycle), and the wire:
-every frame candump saw is decoded with cantools against the DBC, independently of the
-daemon's own codec -- command pairs consistent (u_N = -u_P, |u| <= 10 V), status frames
-valid, and the command voltages on the wire equal the u_P the daemon recorded.
+for the injected frames), the MCAP file (readable, one message per cycle and the final safe
+write), and the wire: every frame candump saw is decoded with cantools against the DBC,
+independently of the daemon's own codec -- command pairs consistent (u_N = -u_P, |u| <= 10 V),
+status frames valid, and the command voltages on the wire equal the u_P the daemon recorded.
+
+Capture loss is not the daemon's loss: candump runs with a large receive buffer (``-r``) and
+its drop counter (``-d``: ``DROPCOUNT`` lines, the kernel's SO_RXQ_OVFL count of frames its
+socket had no room for). The daemon's frames count as missing only beyond what candump says
+it dropped: the daemon's own transmit counter (``tx_frames``) against the frames captured,
+and the emulator (a second, independent receiver on the bus) must have received every
+command the daemon sent. The checks on the capture's contents (pairs, counters, voltages in
+order) allow exactly as many gaps as candump reported dropping.
 
     scripts/hil/check.py OUT [--duration S] [--max-sigma-after-tf M] [--json]
 Exit 0 if every check passed; writes OUT/hil-result.json.
@@ -21,11 +29,18 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 sys.path.insert(0, ROOT)
 
 
-def parse_candump(path):
-    """``(ts) iface ID#DATA`` lines -> list of (ts, id, extended, remote, data bytes)."""
+def parse_candump(path, drops=None):
+    """``(ts) iface ID#DATA`` lines -> list of (ts, id, extended, remote, data bytes).
+    ``drops``: a list that receives candump's ``DROPCOUNT`` totals (``-d``)."""
     frames = []
     with open(path, encoding="ascii", errors="replace") as fh:
         for line in fh:
+            if line.startswith("DROPCOUNT:"):
+                # DROPCOUNT: dropped N CAN frame(s) on 'vcan0' socket (total drops M)
+                tail = line.rsplit("total drops", 1)[-1].strip(" )\n")
+                if drops is not None and tail.isdigit():
+                    drops.append(int(tail))
+                continue
             parts = line.split()
             if len(parts) != 3 or "#" not in parts[2]:
                 continue
@@ -111,10 +126,15 @@ def main(argv=None) -> int:
 
         with open(mcap_path, "rb") as fh:
             n = sum(1 for _s, ch, _m in make_reader(fh).iter_messages() if ch.topic == CYCLE_TOPIC)
+        from epneu_rt.record.fields import FLAG_SAFE_STOP
+
         log = read_cycles(mcap_path)
-        u_P_rec = [float(x) for x in log.column("u_P")]
-        check("MCAP readable, one cycle message per cycle", n == cycles and len(log) == n and not log.truncated,
-              f"{n} messages, truncated={log.truncated}")
+        stop = (log.column("flags").astype(int) & FLAG_SAFE_STOP) != 0
+        u_P_rec = [float(x) for x in log.column("u_P")[~stop]]     # the control cycles
+        check("MCAP readable, one cycle message per cycle and the final safe write",
+              n == (cycles or 0) + 1 and len(log) == n and not log.truncated and stop[-1] and stop.sum() == 1
+              and log.column("u_P")[-1] == 0.0,
+              f"{n} messages, truncated={log.truncated}, stop rows {int(stop.sum())}")
         result["mcap"] = {"path": mcap_path, "size_bytes": os.path.getsize(mcap_path), "cycle_messages": n}
     except Exception as exc:  # noqa: BLE001 - report, do not crash the checker
         check("MCAP readable", False, f"{type(exc).__name__}: {exc}")
@@ -122,11 +142,13 @@ def main(argv=None) -> int:
 
     # --- the wire, decoded by cantools ---------------------------------------------------
     db = cantools.database.load_file(args.dbc)
+    drop_totals: list[int] = []
     try:
-        frames = parse_candump(os.path.join(out, "candump.log"))
+        frames = parse_candump(os.path.join(out, "candump.log"), drop_totals)
     except OSError as exc:
         check("candump.log readable", False, exc)
         frames = []
+    capture_drops = max(drop_totals, default=0)
     by_id: dict[int, int] = {}
     decoded = {ids["command_p"]: [], ids["command_n"]: [], ids["sensors"]: [], ids["status"]: []}
     undecodable = []
@@ -141,22 +163,50 @@ def main(argv=None) -> int:
     cmd_p, cmd_n = decoded[ids["command_p"]], decoded[ids["command_n"]]
     status, sensors = decoded[ids["status"]], decoded[ids["sensors"]]
     result["wire"] = {"frames": len(frames), "by_id": {f"{k:#x}": v for k, v in sorted(by_id.items())},
-                      "undecodable": undecodable}
-    check("candump saw the daemon's frames", len(cmd_p) >= (cycles or 1) and len(cmd_n) == len(cmd_p) and status,
-          f"{len(cmd_p)} P, {len(cmd_n)} N, {len(status)} status, {len(sensors)} sensor")
+                      "undecodable": undecodable, "capture_drops": capture_drops}
+    # the daemon's own count of what it sent vs what the capture holds: a shortfall within
+    # candump's own drop count is capture loss; beyond it, the daemon's frames are missing
+    be = (summary or {}).get("backend", {})
+    sent = be.get("tx_frames")
+    captured = len(cmd_p) + len(cmd_n) + len(status)
+    missing = None if sent is None else sent - captured
+    result["wire"]["daemon_tx_frames"] = sent
+    result["wire"]["missing_from_capture"] = missing
+    check("the daemon's frames are on the wire (capture loss told apart)",
+          missing is not None and 0 <= missing <= capture_drops and len(cmd_p) > 0 and status,
+          f"daemon sent {sent}, captured {captured} ({len(cmd_p)} P, {len(cmd_n)} N, {len(status)} status; "
+          f"{len(sensors)} sensor), candump reports {capture_drops} dropped"
+          + (" (capture loss, not the daemon's)" if missing and 0 < missing <= capture_drops else ""))
     check("only the injected malformed frame is undecodable",
           len(undecodable) == 1 and undecodable[0][1] == "0102", undecodable)
     injected = {(0x201, False, False, b"\x01\x02"), (0x123, False, False, bytes.fromhex("DEADBEEF")),
                 (0x201, True, False, bytes.fromhex("0011223344556677")), (0x201, False, True, b"")}
     seen = {(f[1], f[2], f[3], f[4]) for f in frames}
     check("injected frames on the wire", injected <= seen, sorted(injected - seen))
-    pairs = list(zip(cmd_p, cmd_n))
-    bad_pairs = [(p, n) for p, n in pairs if p["counter"] != n["counter"] or abs(p["voltage"] + n["voltage"]) > 1e-9
+    # pairs in wire order: a P frame and the N frame after it with the same counter; a frame
+    # without its partner is a gap, allowed only as far as candump dropped frames
+    it_p, it_n = iter(cmd_p), iter(cmd_n)
+    seq = [(fid, next(it_p) if fid == ids["command_p"] else next(it_n))
+           for _ts, fid, ext, rtr, _data in frames
+           if not ext and not rtr and fid in (ids["command_p"], ids["command_n"])]
+    pairs, unpaired, i = [], 0, 0
+    while i < len(seq):
+        if (i + 1 < len(seq) and seq[i][0] == ids["command_p"] and seq[i + 1][0] == ids["command_n"]
+                and seq[i][1]["counter"] == seq[i + 1][1]["counter"]):
+            pairs.append((seq[i][1], seq[i + 1][1]))
+            i += 2
+        else:
+            unpaired += 1
+            i += 1
+    bad_pairs = [(p, n) for p, n in pairs if abs(p["voltage"] + n["voltage"]) > 1e-9
                  or p["sample_counter"] != n["sample_counter"]]
-    check("command pairs: u_N = -u_P, same counters", not bad_pairs, bad_pairs[:3])
+    check("command pairs: u_N = -u_P, same counters", not bad_pairs and unpaired <= capture_drops,
+          f"{len(pairs)} pairs, {unpaired} frames without their partner (capture drops {capture_drops})"
+          + (f"; bad {bad_pairs[:3]}" if bad_pairs else ""))
     check("|u| <= 10 V on the wire", all(abs(p["voltage"]) <= 10.0 for p in cmd_p))
-    jumps = sum(1 for a, b in zip(cmd_p, cmd_p[1:]) if (b["counter"] - a["counter"]) % 256 != 1)
-    check("command counter +1 per frame", jumps == 0, f"{jumps} jumps")
+    gaps = sum((b["counter"] - a["counter"] - 1) % 256 for a, b in zip(cmd_p, cmd_p[1:]))
+    check("command counter +1 per frame (gaps only where candump dropped)", gaps <= capture_drops,
+          f"{gaps} frames missing between counters (capture drops {capture_drops})")
     states = sorted({str(s["state"]) for s in status})
     faults = sorted({str(s["fault"]) for s in status})
     check("status frames: states INIT/RUNNING/SAFE, fault NONE",
@@ -168,8 +218,10 @@ def main(argv=None) -> int:
         # the recorded command of every cycle is on the wire, in order
         it = iter(wire_u)
         matched = sum(1 for u in rec_u if any(abs(u - w) <= 0.0011 for w in it))
-        check("wire voltages = recorded u_P (cantools vs MCAP)", matched == len(rec_u) and len(rec_u) > 0,
-              f"{matched} of {len(rec_u)} recorded cycles found in order among {len(wire_u)} wire commands")
+        check("wire voltages = recorded u_P (cantools vs MCAP)",
+              len(rec_u) > 0 and len(rec_u) - capture_drops <= matched <= len(rec_u),
+              f"{matched} of {len(rec_u)} recorded cycles found in order among {len(wire_u)} wire commands"
+              f" (capture drops {capture_drops})")
         result["wire"]["max_abs_u_V"] = max((abs(u) for u in wire_u), default=None)
     # --- the emulator -----------------------------------------------------------------------
     try:
@@ -178,6 +230,11 @@ def main(argv=None) -> int:
                                                        "bad_commands", "foreign_frames", "status_frames",
                                                        "plant_time", "last_status")}
         check("emulator: no bad command frames", emu.get("bad_commands") == 0, emu.get("bad_commands"))
+        # the emulator is a second receiver on the bus: it got every command the daemon sent
+        cmd_sent = None if sent is None else sent - be.get("status_frames", 0)
+        check("emulator received every command frame the daemon sent",
+              cmd_sent is not None and emu.get("command_frames") == cmd_sent,
+              f"emulator {emu.get('command_frames')}, daemon sent {cmd_sent}")
     except (OSError, ValueError) as exc:
         check("emulator stats", False, exc)
 
