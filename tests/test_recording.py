@@ -247,7 +247,8 @@ def test_not_mcap_and_missing(tmp_path):
 
 
 def test_measure_figures(tmp_path, capsys):
-    """Hot-path cost and writer throughput (printed; loose bounds)."""
+    """Hot-path cost and writer throughput: printed, not asserted (a default-run test must not
+    depend on the machine's speed or load; scripts/bench-loop measures the loop)."""
     n_rows = 60000
     rows = [make_row(i) for i in range(n_rows)]
     rec = Recorder(str(tmp_path / "perf.mcap"), metadata={}, queue_size=n_rows)
@@ -269,8 +270,6 @@ def test_measure_figures(tmp_path, capsys):
     with capsys.disabled():
         print(f"\n[recording] record() p50 {p50:.2f} us, p99 {p99:.2f} us; "
               f"writer {n_rows / elapsed:.0f} rows/s (producer flat out on the other core)")
-    assert p50 < 20
-    assert n_rows / elapsed > 5000
 
 
 def test_public_names_and_jsonable():

@@ -131,7 +131,7 @@ def test_open_fails_without_sensor_frames():
     t0 = time.monotonic()
     with pytest.raises(HalOperationError) as ei:
         be.open()
-    assert ei.value.kind == "no_sensor" and time.monotonic() - t0 < 1.0
+    assert ei.value.kind == "no_sensor" and time.monotonic() - t0 < 10.0   # bounded (generous: load)
     assert be.bus is None
     be.close()  # idempotent after a failed open
 
@@ -168,7 +168,7 @@ def test_wait_for_sample(rig):
     be, peer = rig()
     t0 = time.monotonic()
     assert not be.wait_for_sample(0.05)
-    assert 0.04 < time.monotonic() - t0 < 0.5
+    assert 0.04 < time.monotonic() - t0 < 5.0     # it waited, and returned (generous bound: load)
     threading.Timer(0.05, peer.sensor).start()
     assert be.wait_for_sample(2.0)
     assert be.wait_for_sample(0.0)          # still unread

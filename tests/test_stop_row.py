@@ -1,8 +1,8 @@
 """The log's last row shows the final safe write (issue 13), through the real CLI.
 
 After the last control cycle the loop drives the outputs to the safe value and records one
-more row: ``FLAG_SAFE_STOP``, u = 0, u_P = u_N = safety.safe_voltage, no sample (seq -1,
-measurements NaN), the last cycle's time. It is not a cycle (``timing.cycles`` does not count
+more row: ``FLAG_SAFE_STOP`` (and ``FLAG_STALE``: no new sample, the last one repeated), u = 0,
+u_P = u_N = safety.safe_voltage, the last cycle's time. It is not a cycle (``timing.cycles`` does not count
 it; ``record.rows`` and ``record.stop_rows`` do). Checked after a duration end, a SIGTERM in a
 realtime run and an injected fault with ``safety.on_fault: exit``; epneu-report names it.
 """
@@ -17,7 +17,7 @@ import time
 
 from conftest import BIN, ROOT, epneu_run
 from epneu_rt.record import read_cycles
-from epneu_rt.record.fields import FLAG_FAULTED, FLAG_SAFE_STOP
+from epneu_rt.record.fields import FLAG_FAULTED, FLAG_SAFE_STOP, FLAG_STALE
 
 
 def _check_stop_row(log, s, *, faulted=False):
@@ -29,7 +29,12 @@ def _check_stop_row(log, s, *, faulted=False):
     last = log.data[-1]
     row = dict(zip(log.names, last))
     assert row["u_P"] == 0.0 and row["u_N"] == 0.0 and row["u"] == 0.0
-    assert row["seq"] == -1 and math.isnan(row["y"]) and math.isnan(row["p_P"])
+    # no new sample: the last cycle's repeated, flagged stale
+    assert int(row["flags"]) & FLAG_STALE
+    for k in ("seq", "y", "y_true", "p_P", "p_N"):
+        prev = log.column(k)[-2]
+        assert row[k] == prev or (math.isnan(row[k]) and math.isnan(prev)), k   # the nan fault: NaN
+    assert math.isfinite(row["compute_us"]) and row["wakeup_us"] == 0.0
     assert row["t"] == log.column("t")[-2]          # the last cycle's time
     assert bool(int(row["flags"]) & FLAG_FAULTED) == faulted
     # the cycle before it is a control cycle

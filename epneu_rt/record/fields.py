@@ -36,8 +36,9 @@ FLAG_STALE = 4          # no new sensor sample this cycle
 FLAG_FAULTED = 8        # supervisor latched a fault; outputs at the safe value
 FLAG_AFTER_TF = 16      # t > tF: nominal part is the plain LQ feedback
 FLAG_SAFE_STOP = 32     # not a control cycle: the final safe write after the last cycle (u_P = u_N =
-                        # safety.safe_voltage, u = 0, no sample: seq -1, measurements NaN); the log's
-                        # last row after a stop (duration end, signal, fault exit, recording failure)
+                        # safety.safe_voltage, u = 0; no new sample: the last one repeated, also
+                        # flagged stale); the log's last row after a stop (duration end, signal,
+                        # fault exit)
 FLAG_NAMES = {FLAG_SATURATED: "saturated", FLAG_OVERRUN: "overrun", FLAG_STALE: "stale",
               FLAG_FAULTED: "faulted", FLAG_AFTER_TF: "after_tf", FLAG_SAFE_STOP: "safe_stop"}
 

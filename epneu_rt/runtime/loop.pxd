@@ -18,7 +18,7 @@ cdef class Histogram:
 cdef class Runtime:
     cdef public _Base ctl
     cdef public object cfg, hal, rec, notifier, mode, trigger, stop_reason, design, rt, m0
-    cdef public object _last_seq, _last_fault, progress, record_failure
+    cdef public object _last_seq, _last_fault, progress, record_failure, _last_m
     cdef public long long progress_every, rec_check_every, stop_rows
     cdef public double period, duration, busy_wait, safe_v, loop_wall_s, trigger_timeout, _armed_at, start_delay_s, sync_timeout, _last_t
     cdef public SimClock clock

@@ -143,6 +143,7 @@ class Runtime:
         self.record_on_error_safe = cfg["record"].get("on_error", "safe") == "safe"
         self.record_failure = None      # {"t", "reason", "policy"} once the recording failed
         self._last_t = -1.0             # loop time of the last cycle (-1: none ran)
+        self._last_m = None             # the last cycle's sample (repeated in the stop row)
         self.stop_rows = 0              # rows recorded after the last cycle (the safe write)
         # tracking figures in constant memory (true position where the backend knows it)
         self.stats = OnlineStats(controller.tf, self.period, cfg["limits"]["u_max"])
@@ -193,8 +194,9 @@ class Runtime:
             self.overruns = clock.overruns
             self.max_overrun_streak = clock.max_streak
             gc.enable()
+            t_safe = time.perf_counter()
             self._safe()
-            self._record_stop()
+            self._record_stop((time.perf_counter() - t_safe) * 1e6)
             if not fast:
                 self.rt.undo()
         if self.stop_reason is None:
@@ -287,6 +289,7 @@ class Runtime:
             if self._last_seq == m_seq:
                 flags |= F.FLAG_STALE
             self._last_seq = m_seq
+        self._last_m = m
         self.stats.add(k, t, (y_true if y_true == y_true else y) - ctl.y_ref, u)
         if self.rec is not None:
             self.rec.record((t, m_seq, y, y_true, ctl.y_ref, ctl.sigma, ctl.sigma_dot, ctl.sigma_ddot,
@@ -323,22 +326,27 @@ class Runtime:
             log.error("recording failed at t=%.4f s: %s; record.on_error=continue: still controlling, "
                       "the rows from here on are not recorded (counted as lost)", t, reason)
 
-    def _record_stop(self):
+    def _record_stop(self, write_us=0.0):
         """After the last cycle and the final safe write: one more row showing that write
-        (u = 0, u_P = u_N = the safe value, flag ``FLAG_SAFE_STOP``; no new sample: seq -1,
-        measurements NaN; the controller's last state). Not a control cycle: ``cycles`` does
-        not count it, the record's ``rows`` do. Only for recorders that ask for it
-        (``stop_row = True``: the MCAP log; not the in-memory table of ``simulate``)."""
+        (u = 0, u_P = u_N = the safe value, flags ``FLAG_SAFE_STOP | FLAG_STALE``). No new
+        sample was read: the last cycle's sample is repeated (its seq, as any stale row), the
+        controller's last state; ``compute_us`` = the safe write's duration, ``wakeup_us`` 0;
+        the last cycle's time (the write follows that cycle within its period). Not a control
+        cycle: ``cycles`` does not count it, the record's ``rows`` do. Only for recorders that
+        ask for it (``stop_row = True``: the MCAP log; not the in-memory table of ``simulate``)."""
         if self.rec is None or self._last_t < 0.0 or not getattr(self.rec, "stop_row", False):
             return
-        ctl = self.ctl
+        ctl, m = self.ctl, self._last_m
         nan = math.nan
-        flags = F.FLAG_SAFE_STOP | (F.FLAG_FAULTED if self.sup.faulted else 0)
+        if m is None:
+            m_seq, y, y_true, pP, pN = -1, nan, nan, nan, nan
+        else:
+            m_seq, y, y_true, pP, pN = m.seq, m.position, m.true_position, m.p_P, m.p_N
+        flags = F.FLAG_SAFE_STOP | F.FLAG_STALE | (F.FLAG_FAULTED if self.sup.faulted else 0)
         safe = self.safe_v
-        # its time is the last cycle's: the write follows that cycle within its period
-        self.rec.record((self._last_t, -1, nan, nan, ctl.y_ref, ctl.sigma, ctl.sigma_dot,
-                         ctl.sigma_ddot, ctl.v_hat, nan, nan, 0.0, safe, safe, ctl.u_n, ctl.u_d,
-                         ctl.delta_hat, ctl.sigma_star, flags, nan, nan))
+        self.rec.record((self._last_t, m_seq, y, y_true, ctl.y_ref, ctl.sigma, ctl.sigma_dot,
+                         ctl.sigma_ddot, ctl.v_hat, pP, pN, 0.0, safe, safe, ctl.u_n, ctl.u_d,
+                         ctl.delta_hat, ctl.sigma_star, flags, write_us, 0.0))
         self.stop_rows += 1
 
     def _sync(self):
