@@ -103,8 +103,11 @@ def main(argv=None) -> int:
         s_after = tr["max_abs_sigma_after_tf"]
         check("tracking sup |sigma| after tF", s_after is not None and s_after <= args.max_sigma_after_tf,
               f"{s_after!r} m (bound {args.max_sigma_after_tf} m)")
-        check("record messages = cycles", summary["record"].get("messages") == cycles,
-              summary["record"].get("messages"))
+        rec = summary["record"]
+        check("record messages = cycles + the final safe write, nothing lost",
+              rec.get("messages") == cycles + rec.get("stop_rows", 0) and not rec.get("lost") and not rec.get("dropped"),
+              f"{rec.get('messages')} messages, {rec.get('stop_rows')} stop row, "
+              f"{rec.get('dropped')} dropped, {rec.get('lost')} lost")
         check("malformed frame counted (bad_length 1)", be.get("bad_length") == 1, be.get("bad_length"))
         # The kernel filter (can.kernel_filters, default on with socketcan) passes the sensor ID in
         # standard format only; of the injected frames only the remote frame on 0x201 reaches the
@@ -126,11 +129,13 @@ def main(argv=None) -> int:
 
         with open(mcap_path, "rb") as fh:
             n = sum(1 for _s, ch, _m in make_reader(fh).iter_messages() if ch.topic == CYCLE_TOPIC)
-        from epneu_rt.record.fields import FLAG_SAFE_STOP
+        from epneu_rt.record.fields import FLAG_FAULTED, FLAG_SAFE_STOP
 
         log = read_cycles(mcap_path)
-        stop = (log.column("flags").astype(int) & FLAG_SAFE_STOP) != 0
-        u_P_rec = [float(x) for x in log.column("u_P")[~stop]]     # the control cycles
+        flags = log.column("flags").astype(int)
+        stop = (flags & FLAG_SAFE_STOP) != 0
+        # the control cycles that sent a command (a faulted cycle sends the safe value, flagged safe)
+        u_P_rec = [float(x) for x in log.column("u_P")[~stop & ((flags & FLAG_FAULTED) == 0)]]
         check("MCAP readable, one cycle message per cycle and the final safe write",
               n == (cycles or 0) + 1 and len(log) == n and not log.truncated and stop[-1] and stop.sum() == 1
               and log.column("u_P")[-1] == 0.0,
@@ -215,9 +220,15 @@ def main(argv=None) -> int:
     if u_P_rec is not None:
         wire_u = [round(p["voltage"], 3) for p in cmd_p if not p["safe"]]
         rec_u = [round(u, 3) for u in u_P_rec]
-        # the recorded command of every cycle is on the wire, in order
-        it = iter(wire_u)
-        matched = sum(1 for u in rec_u if any(abs(u - w) <= 0.0011 for w in it))
+        # the recorded command of every cycle is on the wire, in order; a command the capture
+        # dropped is skipped (looked for only a few frames ahead, so the rest still lines up)
+        window = 8 + capture_drops
+        matched, j = 0, 0
+        for u in rec_u:
+            for i in range(j, min(len(wire_u), j + window)):
+                if abs(u - wire_u[i]) <= 0.0011:
+                    matched, j = matched + 1, i + 1
+                    break
         check("wire voltages = recorded u_P (cantools vs MCAP)",
               len(rec_u) > 0 and len(rec_u) - capture_drops <= matched <= len(rec_u),
               f"{matched} of {len(rec_u)} recorded cycles found in order among {len(wire_u)} wire commands"
@@ -230,11 +241,12 @@ def main(argv=None) -> int:
                                                        "bad_commands", "foreign_frames", "status_frames",
                                                        "plant_time", "last_status")}
         check("emulator: no bad command frames", emu.get("bad_commands") == 0, emu.get("bad_commands"))
-        # the emulator is a second receiver on the bus: it got every command the daemon sent
+        # the emulator is a second receiver on the bus: every control cycle's command pair reached
+        # it (the safe writes at the very end may still sit in its socket when it is stopped)
         cmd_sent = None if sent is None else sent - be.get("status_frames", 0)
-        check("emulator received every command frame the daemon sent",
-              cmd_sent is not None and emu.get("command_frames") == cmd_sent,
-              f"emulator {emu.get('command_frames')}, daemon sent {cmd_sent}")
+        check("emulator received every control cycle's command pair",
+              cycles is not None and (emu.get("command_frames") or 0) >= 2 * cycles,
+              f"emulator {emu.get('command_frames')} command frames, {cycles} cycles, daemon sent {cmd_sent}")
     except (OSError, ValueError) as exc:
         check("emulator stats", False, exc)
 
