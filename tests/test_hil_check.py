@@ -1,0 +1,132 @@
+"""scripts/hil/check.py tells capture loss from the daemon's own loss (issue 13).
+
+A synthetic HIL result folder (what scripts/hil/inner leaves): a real MCAP log written by the
+Recorder, a candump log of frames encoded by cantools from the project's DBC, the daemon's
+summary and the emulator's stats. Frames missing from the capture pass as capture loss when
+candump's drop counter (``DROPCOUNT``, ``-d``) accounts for them, and fail the checks when it
+does not; a daemon that really sent fewer frames than its cycles fails whatever candump says.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import cantools
+import pytest
+
+from conftest import ROOT
+from epneu_rt.record import Recorder
+from epneu_rt.record.fields import FIELD_INDEX, FIELD_NAMES, FLAG_SAFE_STOP
+
+CYCLES = 400
+CHECK = os.path.join(ROOT, "scripts", "hil", "check.py")
+
+
+def _u(k):
+    return round(0.5 + 0.001 * (k % 300), 3)
+
+
+def _make_out(out, drop_frames=0, drop_reported=0, daemon_short=0):
+    """A HIL result folder for a clean run of CYCLES cycles; ``drop_frames`` command frames
+    removed from the capture, ``drop_reported`` the DROPCOUNT total candump printed,
+    ``daemon_short`` cycles whose commands the daemon never sent (its counter says so)."""
+    db = cantools.database.load_file(os.path.join(ROOT, "hal", "epneu.dbc"))
+    out.mkdir()
+    # the log: CYCLES control cycles and the final safe write
+    rec = Recorder(str(out / "hil.mcap"), metadata={"design": {"tf": 1.0}})
+    rec.start()
+    for k in range(CYCLES + 1):
+        r = [0.0] * len(FIELD_NAMES)
+        r[FIELD_INDEX["t"]] = k * 0.001
+        r[FIELD_INDEX["seq"]] = k
+        stop = k == CYCLES
+        r[FIELD_INDEX["u_P"]] = 0.0 if stop else _u(k)
+        r[FIELD_INDEX["u_N"]] = -r[FIELD_INDEX["u_P"]]
+        r[FIELD_INDEX["flags"]] = FLAG_SAFE_STOP if stop else 0
+        rec.record(tuple(r))
+    rec.close()
+    # the wire: a sensor frame and a command pair per cycle, a status frame every 10
+    lines, sent = [], 0
+    ts = 1000.0
+
+    def frame(fid, data):
+        nonlocal ts
+        ts += 0.0002
+        lines.append(f"({ts:.6f}) vcan0 {fid:03X}#{data.hex().upper()}\n")
+
+    def status(state, c):
+        frame(0x301, db.encode_message(0x301, {"state": state, "counter": c, "fault": 0, "tx_failures": 0,
+                                               "bad_frames": 0, "error_frames": 0, "cycles": c}))
+
+    status(0, 0)
+    sent += 1
+    for k in range(CYCLES + 1):
+        frame(0x201, db.encode_message(0x201, {"position": 0.0, "p_P": 3e5, "p_N": 3e5, "counter": k & 0xFF}))
+        if k >= CYCLES - daemon_short and k < CYCLES:
+            continue                    # the daemon did not send these
+        safe = k == CYCLES
+        u = 0.0 if safe else _u(k)
+        for fid, v in ((0x101, u), (0x102, -u)):
+            frame(fid, db.encode_message(fid, {"voltage": v, "counter": (k + 1) & 0xFF,
+                                               "sample_counter": k & 0xFF, "safe": int(safe)}))
+            sent += 1
+        if k % 10 == 0:
+            status(2 if safe else 1, k // 10 + 1)
+            sent += 1
+        if k == 200:
+            lines.append("(1000.1) vcan0 201#0102\n(1000.1) vcan0 123#DEADBEEF\n"
+                         "(1000.1) vcan0 00000201#0011223344556677\n(1000.1) vcan0 201#R\n")
+    # capture loss: drop command pairs from the middle
+    if drop_frames:
+        idx = [i for i, ln in enumerate(lines) if " 101#" in ln or " 102#" in ln][100:100 + drop_frames]
+        lines = [ln for i, ln in enumerate(lines) if i not in set(idx)]
+    if drop_reported:
+        lines.insert(len(lines) // 2, f"DROPCOUNT: dropped {drop_reported} CAN frames on 'vcan0' socket "
+                                      f"(total drops {drop_reported})\n")
+    (out / "candump.log").write_text("".join(lines))
+    n_status = 1 + sum(1 for k in range(CYCLES + 1) if k % 10 == 0)
+    (out / "summary.json").write_text(json.dumps({
+        "timing": {"cycles": CYCLES, "trigger": "sensor_frame", "wall_s": 1.0, "realtime_factor": 1.0},
+        "tracking": {"sigma_at_tf": 1e-6, "max_abs_sigma_after_tf": 1e-4},
+        "faults": [],
+        "record": {"messages": CYCLES + 1, "stop_rows": 1, "dropped": 0, "lost": 0},
+        "backend": {"bad_length": 1, "foreign_ids": 1, "error_frames": 0, "tx_failures": 0, "counter_jumps": 0,
+                    "rx_errors": 0, "tx_frames": sent, "status_frames": n_status}}))
+    (out / "emulator.json").write_text(json.dumps({"bad_commands": 0, "command_frames": sent - n_status}))
+    (out / "inner.rc").write_text("0\n")
+    return out
+
+
+def _check(out):
+    r = subprocess.run([sys.executable, CHECK, str(out), "--duration", str(CYCLES / 1000)],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    failed = [ln for ln in r.stdout.splitlines() if "[FAIL]" in ln]
+    return r.returncode, failed, r.stdout
+
+
+def test_a_clean_capture_passes(tmp_path):
+    rc, failed, text = _check(_make_out(tmp_path / "o"))
+    assert rc == 0 and not failed, text
+
+
+@pytest.mark.parametrize("dropped", [1, 2, 30])
+def test_capture_drops_that_candump_reports_are_capture_loss(tmp_path, dropped):
+    rc, failed, text = _check(_make_out(tmp_path / "o", drop_frames=dropped, drop_reported=dropped))
+    assert rc == 0 and not failed, text
+    assert "capture loss, not the daemon's" in text
+
+
+@pytest.mark.parametrize("dropped", [2, 30])
+def test_frames_missing_beyond_what_candump_reports_fail(tmp_path, dropped):
+    rc, failed, text = _check(_make_out(tmp_path / "o", drop_frames=dropped, drop_reported=0))
+    assert rc == 1
+    assert any("the daemon's frames are on the wire" in ln for ln in failed), text
+
+
+def test_a_daemon_that_did_not_send_fails_whatever_candump_says(tmp_path):
+    rc, failed, text = _check(_make_out(tmp_path / "o", daemon_short=5, drop_reported=50))
+    assert rc == 1
+    # its own counter agrees with the capture, but the emulator (and the log) miss the commands
+    assert any("emulator received every control cycle's command pair" in ln for ln in failed), text
