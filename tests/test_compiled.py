@@ -89,7 +89,7 @@ def test_compiled_and_pure_runs_are_bit_identical(tmp_path, case):
     s_c, rows_c = _run(tmp_path, case, False, CASES[case])
     s_p, rows_p = _run(tmp_path, case, True, CASES[case])
     assert s_c["build"]["compiled"] and not s_p["build"]["compiled"]
-    assert len(rows_c) == len(rows_p) == 3000
+    assert len(rows_c) == len(rows_p) == 3001       # 3000 cycles and the final safe write
     for rc, rp in zip(rows_c, rows_p):
         for k in rc:
             if k not in TIMING_FIELDS:
