@@ -331,7 +331,7 @@ def test_keep_mcap_and_monte_carlo_figure(tmp_path, capsys):
     assert [r["exit_code"] for r in rows] == [0, 0, 0]
     for r in rows:
         assert (out / "mcap" / f"{r['run_id']}.mcap").stat().st_size > 1000
-        assert r["record.messages"] == 500
+        assert r["record.messages"] == 501          # 500 cycles and the final safe write
     assert (out / "montecarlo.png").stat().st_size > 5000
     assert "pass: 3/3 (100.0 %)" in stdout
     # stdout is not a terminal here: no progress bar, the summary only
