@@ -159,7 +159,7 @@ def test_a_foxglove_client_receives_the_cycles_of_a_realtime_run(tmp_path):
     assert run["config"]["loop"]["mode"] == "realtime" and run["design"]["tf"] == 2.0
     status = [json.loads(b) for b in c.payloads[STATUS_TOPIC]]
     assert len(status) >= 2
-    assert status[-1]["state"] == "stopped" and status[-1]["cycles"] == len(file_times)
+    assert status[-1]["state"] == "stopped" and status[-1]["cycles"] == len(file_times) - 1   # the stop row is no cycle
     running = [s for s in status if s["state"] == "running" and s["window_cycles"]]
     assert running and all(s["compute_us"]["p50"] <= s["compute_us"]["p99"] <= s["compute_us"]["max"]
                            for s in running)
@@ -183,7 +183,8 @@ def test_a_busy_port_warns_and_the_run_records_every_row(tmp_path):
     assert len(warn) == 1 and f"127.0.0.1:{port}" in warn[0] and "in use" in warn[0], r.stderr
     s = json.loads((tmp_path / "s.json").read_text())
     times, _ = _file_cycles(out)
-    assert len(times) == s["timing"]["cycles"] == s["record"]["messages"] > 0
+    # every cycle, and the final safe write after them (the stop row)
+    assert len(times) == s["record"]["rows"] == s["record"]["written"] == s["timing"]["cycles"] + 1 > 1
     assert not s["record"].get("dropped")
 
 
@@ -253,7 +254,7 @@ def test_a_client_that_never_reads_does_not_cost_the_file_a_row(tmp_path):
     assert not [ln for ln in err.splitlines() if "live view (foxglove-sdk)" in ln], err
     summary = json.loads((tmp_path / "s.json").read_text())
     times, _ = _file_cycles(out)
-    assert len(times) == summary["timing"]["cycles"] == summary["record"]["messages"] > 0
+    assert len(times) == summary["record"]["rows"] == summary["record"]["written"] == summary["timing"]["cycles"] + 1 > 1
     assert not summary["record"].get("dropped")
     print(f"slow client: {'warned' if slow else 'no warning (the kernel buffers held it)'}; "
           f"{len(times)} rows in the file")

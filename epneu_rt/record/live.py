@@ -38,7 +38,7 @@ import threading
 import time
 from typing import Any, Sequence
 
-from .fields import FAULT_TOPIC, FLAG_FAULTED, FLAG_OVERRUN, FLAG_SATURATED, FLAG_STALE
+from .fields import FAULT_TOPIC, FLAG_FAULTED, FLAG_OVERRUN, FLAG_SAFE_STOP, FLAG_SATURATED, FLAG_STALE
 
 __all__ = ["LiveView", "from_config", "STATUS_TOPIC", "RUN_TOPIC", "STATUS_SCHEMA", "RUN_SCHEMA",
            "STATUS_PERIOD_S", "LINE_PERIOD_S", "BACKLOG", "status_line"]
@@ -116,6 +116,7 @@ class _Watch:
         self.i_flags, self.i_comp, self.i_wake = idx["flags"], idx["compute_us"], idx["wakeup_us"]
         self.cycles = self.overruns = self.stale = 0
         self.faulted = False
+        self.safe_stop = False      # the final safe write has been logged
         self.last = None
         self.faults: list[dict] = []
         self.fault_count = 0
@@ -129,9 +130,13 @@ class _Watch:
         self.w_t0 = None
 
     def rows(self, rows: list) -> None:
+        fl, ic, iw = self.i_flags, self.i_comp, self.i_wake
+        if rows and rows[-1][fl] == rows[-1][fl] and int(rows[-1][fl]) & FLAG_SAFE_STOP:
+            # the final safe write (one row, the run's last): not a control cycle
+            self.safe_stop = True
+            rows = rows[:-1]
         if not rows:
             return
-        fl, ic, iw = self.i_flags, self.i_comp, self.i_wake
         for r in rows:
             f = int(r[fl]) if r[fl] == r[fl] else 0
             if f:
