@@ -25,16 +25,21 @@ from .simulate import COLUMNS, simulate
 TF_SCAN = (0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 7.5, 10.0)
 
 
+COMPENSATION_OFF = {"valve_offset": 0.0, "valve_dead_zone": 0.0, "coulomb_friction": 0.0, "static_friction": 0.0}
+
+
 def _prediction_cfg(cfg: dict, tf: float) -> dict:
     """The controller's own model of the bench, not the bench twin: no friction, an ideal valve,
-    no delay or sensor offsets, no disturbance, exact states."""
+    no delay or sensor offsets, no disturbance, exact states (and so no compensation of the
+    valve's offset and dead band nor of friction, ``controller.compensation``: there is none
+    to compensate in this model)."""
     from .config import replace as config_replace
     from .sim.effects import OFF_PLANT
 
     plant = {**controller_plant(cfg), **OFF_PLANT}
     return config_replace(cfg, {"plant": plant, "disturbance": [],
                                 "sensors": {"ideal": True, "position_offset": 0.0, "pressure_offset": 0.0},
-                                "controller": {"tf": tf, "estimator": "exact"},
+                                "controller": {"tf": tf, "estimator": "exact", "compensation": COMPENSATION_OFF},
                                 "sim": {"faults": [], "delay_cycles": {"command": 0, "measurement": 0}}})
 
 

@@ -317,6 +317,19 @@ class ModelOverrides(_Section):
         return [k for k in type(self).model_fields if k in self.model_fields_set]
 
 
+class CompensationSection(_Section):
+    """``controller.compensation``: what the controller knows (from a calibration) of the bench's
+    valves and seals, and cancels (docs/control.md, "Compensation"). Every default is off."""
+
+    valve_offset: Annotated[float, Field(ge=-1.0, le=1.0)] = 0.0      # V: the command sent is u - valve_offset
+    valve_dead_zone: Annotated[float, Field(ge=0.0, le=1.0)] = 0.0    # V: dead band half-width, inverted
+    coulomb_friction: Annotated[float, Field(ge=0.0, le=5000.0)] = 0.0  # N: 0 = no friction compensation
+    static_friction: Annotated[float, Field(ge=0.0, le=5000.0)] = 0.0   # N: breakaway; <= coulomb: no peak
+    stribeck_velocity: Annotated[float, Field(gt=0.0, le=1.0)] = 0.01   # m/s
+    friction_smoothing: Annotated[float, Field(gt=0.0, le=1.0)] = 1.0e-3  # m/s: width of the smoothed sign
+    friction_velocity: Literal["nominal", "reference", "estimated"] = "nominal"  # whose velocity the friction follows
+
+
 class ControllerSection(_Section):
     kind: Literal["ismc", "ism_sign"] = "ismc"
     tf: Annotated[float, Field(gt=0.0, le=60.0)] = 2.0   # predefined convergence time, s
@@ -330,6 +343,7 @@ class ControllerSection(_Section):
     observer: ObserverSection = _sub(ObserverSection)
     sign_gain: NonNeg = 150.0              # ism_sign: gain of -G sign(s), m/s^3
     model: ModelOverrides = _sub(ModelOverrides)
+    compensation: CompensationSection = _sub(CompensationSection)
 
 
 class SineReference(_Section):

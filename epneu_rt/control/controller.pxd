@@ -3,7 +3,7 @@ import cython
 from hal.base cimport Measurement
 from epneu_rt.control.design cimport NominalTrajectory
 from epneu_rt.control.estimators cimport SuperTwistingObserver
-from epneu_rt.control.model cimport BenchModel, solve_input
+from epneu_rt.control.model cimport BenchModel, solve_input, dead_zone, dead_zone_inverse, friction_force
 
 
 cdef class _Base:
@@ -16,6 +16,10 @@ cdef class _Base:
     cdef public double sigma, sigma_dot, sigma_ddot, y_ref, y_hat, v_hat, u_n, u_d, delta_hat, sigma_star
     cdef public double psi, phi_pos, phi_neg, u_unsat, u, _ubar_applied
     cdef public long gaps
+    cdef public double valve_offset, valve_dead_zone, f_coulomb, f_static, f_stribeck, f_smoothing
+    cdef public double _inv_M, friction_hat, _f_prev, opening
+    cdef public long f_mode
+    cdef public bint _comp_valve, _comp_friction
 
     @cython.locals(tr=double, dt=double, y_r=double, yd_r=double, ydd_r=double, yddd_r=double,
                    y=double, v=double, a=double, x1=double, x2=double, x3=double, k=long,
@@ -24,6 +28,8 @@ cdef class _Base:
                    after_tf=bint, gap=bint, st=list, m3=list, mm=list)
     cpdef double step(self, double t, Measurement m) except? -1.0
     cpdef applied(self, double u)
+    @cython.locals(mode=long, vf=double, F=double, _dF=double, prev=double)
+    cpdef double _friction_jerk(self, double dt, bint gap, double xs2, double yd_r, double v) except? -1.0
     cpdef double _robust_term(self, double x1, double x2, double x3, double dt) except? -1.0
     cpdef _on_gap(self, double x1, double x2, double x3)
 

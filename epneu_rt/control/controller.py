@@ -29,7 +29,8 @@ from . import design as dm
 from . import reference as refmod
 from ..errors import DesignError
 from .estimators import SuperTwistingObserver, make_estimator
-from .model import BenchModel, BenchParams, controller_model_section, solve_input
+from .model import (BenchModel, BenchParams, controller_model_section, dead_zone, dead_zone_inverse,
+                    friction_force, solve_input)
 from .params import ControllerParams
 
 
@@ -70,6 +71,19 @@ class _Base:
         tq = params.tracking_q
         self.K = [float(v) for v in dm.lqr_gain(tq)] if tq is not None else None
         self.traj = None
+        # controller.compensation (docs/control.md, "Compensation"): all off by default, and then
+        # nothing below changes a single operation of the law
+        comp = params.compensation
+        self.valve_offset = float(comp.valve_offset)
+        self.valve_dead_zone = float(comp.valve_dead_zone)
+        self._comp_valve = self.valve_offset != 0.0 or self.valve_dead_zone != 0.0
+        self.f_coulomb = float(comp.coulomb_friction)
+        self.f_static = float(comp.static_friction)
+        self.f_stribeck = float(comp.stribeck_velocity)
+        self.f_smoothing = float(comp.friction_smoothing)
+        self.f_mode = {"nominal": 0, "reference": 1, "estimated": 2}[comp.friction_velocity]
+        self._comp_friction = self.f_coulomb > 0.0 or self.f_static > 0.0
+        self._inv_M = 1.0 / bench.mass
         self._reset_signals()
 
     def _reset_signals(self):
@@ -86,6 +100,9 @@ class _Base:
         self.after_tf = False
         self._ubar_applied = 0.0
         self.gaps = 0
+        self.friction_hat = 0.0
+        self._f_prev = math.nan
+        self.opening = 0.0
 
     # --- arming -------------------------------------------------------------
     def initial_state(self, t0: float, m0) -> list[float]:
@@ -174,8 +191,14 @@ class _Base:
 
         # invert the jerk channel, eq. (4), sign-consistently, then saturate
         psi, phi_p, phi_n = self.model.psi_phi(y, v, m.p_P, m.p_N, yddd_r, a if self.use_accel else None)
+        if self._comp_friction:
+            psi -= self._friction_jerk(dt, gap, xs2, yd_r, v)
         self.psi, self.phi_pos, self.phi_neg = psi, phi_p, phi_n
         u = solve_input(psi, phi_p, phi_n, ubar)
+        if self._comp_valve:
+            # the opening u the law asks for, as a command through the valve's null offset and
+            # dead band: opening = dead_zone(command + offset)
+            u = dead_zone_inverse(u, self.valve_dead_zone) - self.valve_offset
         self.u_unsat = u
         lim = self.u_max
         if u > lim:
@@ -187,9 +210,35 @@ class _Base:
         return u
 
     def applied(self, u):
-        """Tell the controller what was really applied over the coming interval (anti-windup)."""
+        """Tell the controller what was really applied over the coming interval (anti-windup).
+        ``u`` is the command sent (V); with valve compensation the opening it gives is
+        dead_zone(u + valve_offset)."""
         self.u = u
+        if self._comp_valve:
+            u = dead_zone(u + self.valve_offset, self.valve_dead_zone)
+        self.opening = u
         self._ubar_applied = self.psi + (self.phi_pos if u >= 0.0 else self.phi_neg) * u
+
+    def _friction_jerk(self, dt, gap, xs2, yd_r, v):
+        """The jerk the modelled seal friction adds over this interval, -dF_f/dt / M, as a
+        difference of the smoothed Stribeck force along the chosen motion (so its sum is
+        F_f(now) - F_f(arming): no drift). ``nominal``: the nominal trajectory's motion
+        x*(t) + y_ref(t) (the motion the law asks for, rest at arming); ``reference``: y_ref(t);
+        ``estimated``: the estimator's v."""
+        mode = self.f_mode
+        if mode == 0:
+            vf = xs2 + yd_r
+        elif mode == 1:
+            vf = yd_r
+        else:
+            vf = v
+        F, _dF = friction_force(vf, self.f_coulomb, self.f_static, self.f_stribeck, self.f_smoothing)
+        prev = self._f_prev
+        self._f_prev = F
+        self.friction_hat = F
+        if gap or prev != prev or not dt > 0.0:
+            return 0.0
+        return (F - prev) * self._inv_M / dt
 
     def _robust_term(self, x1, x2, x3, dt):
         raise NotImplementedError

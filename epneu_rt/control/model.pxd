@@ -18,3 +18,9 @@ cdef class BenchModel:
 
 @cython.locals(need=double, u=double)
 cpdef double solve_input(double psi, double phi_pos, double phi_neg, double ubar)
+
+
+cpdef double dead_zone(double x, double d)
+cpdef double dead_zone_inverse(double u, double d)
+@cython.locals(th=double, peak=double, r=double, ex=double, g=double, dg=double)
+cpdef tuple friction_force(double v, double coulomb, double static, double stribeck_velocity, double smoothing)

@@ -29,6 +29,7 @@ holds -y_ref''' ; erratum 3: Phi depends on sign u)::
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 
@@ -214,3 +215,46 @@ def solve_input(psi, phi_pos, phi_neg, ubar):
             return u
     return 0.0
 
+
+
+# --- compensation (controller.compensation): the controller's model of the valve and seals ---
+def dead_zone(x, d):
+    """The valve's dead band on an opening x (V): x - d above d, x + d below -d, 0 between."""
+    if x > d:
+        return x - d
+    if x < -d:
+        return x + d
+    return 0.0
+
+
+def dead_zone_inverse(u, d):
+    """The command that gives the opening u through :func:`dead_zone` with half-width d:
+    u + d for u > 0, u - d for u < 0, 0 for u = 0 (exact: dead_zone(dead_zone_inverse(u, d), d) == u
+    up to rounding)."""
+    if u > 0.0:
+        return u + d
+    if u < 0.0:
+        return u - d
+    return 0.0
+
+
+def friction_force(v, coulomb, static, stribeck_velocity, smoothing):
+    """The seals' friction at velocity v, smoothed: (F, dF/dv).
+
+    F = tanh(v/eps) [F_c + (F_s - F_c) exp(-(v/v_s)^2)] (the twin's Stribeck curve,
+    docs/bench_twin.md, with sign(v) replaced by tanh(v/eps), eps = ``smoothing``);
+    no peak when static <= coulomb.
+    """
+    if coulomb <= 0.0 and static <= 0.0:
+        return 0.0, 0.0
+    th = math.tanh(v / smoothing)
+    peak = static - coulomb
+    if peak > 0.0:
+        r = v / stribeck_velocity
+        ex = math.exp(-r * r)
+        g = coulomb + peak * ex
+        dg = -2.0 * peak * ex * r / stribeck_velocity
+    else:
+        g = coulomb
+        dg = 0.0
+    return th * g, (1.0 - th * th) / smoothing * g + th * dg

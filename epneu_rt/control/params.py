@@ -46,6 +46,27 @@ class KalmanParams:
 
 
 @dataclass(frozen=True)
+class CompensationParams:
+    """``controller.compensation``: the valve's null offset and dead band, the seals' friction
+    (calibrated values the controller cancels; all 0 = off). See
+    :mod:`epneu_rt.control.compensation`."""
+
+    valve_offset: float = 0.0
+    valve_dead_zone: float = 0.0
+    coulomb_friction: float = 0.0
+    static_friction: float = 0.0
+    stribeck_velocity: float = 0.01
+    friction_smoothing: float = 1.0e-3
+    friction_velocity: str = "nominal"
+
+    @classmethod
+    def from_section(cls, c: Optional[Mapping]) -> "CompensationParams":
+        if c is None:
+            return cls()
+        return cls(**{k: c[k] for k in cls.__dataclass_fields__ if k in c})
+
+
+@dataclass(frozen=True)
 class ControllerParams:
     """``controller`` (but ``controller.model``, which is bench parameters: ``BenchParams``)."""
 
@@ -59,6 +80,7 @@ class ControllerParams:
     kalman: KalmanParams
     observer: ObserverParams
     sign_gain: float
+    compensation: CompensationParams = CompensationParams()
 
     @classmethod
     def from_section(cls, c: Mapping) -> "ControllerParams":
@@ -66,4 +88,4 @@ class ControllerParams:
         return cls(kind=c["kind"], tf=c["tf"], q=tuple(c["q"]), tracking_q=tuple(tq) if tq is not None else None,
                    psi_form=c["psi_form"], estimator=c["estimator"], differentiator_L=c["differentiator"]["L"],
                    kalman=KalmanParams.from_section(c["kalman"]), observer=ObserverParams.from_section(c["observer"]),
-                   sign_gain=c["sign_gain"])
+                   sign_gain=c["sign_gain"], compensation=CompensationParams.from_section(c.get("compensation")))
