@@ -62,6 +62,13 @@ CASES = [
     ({"file": "sim:\n  delay_cycles: {measurement: 1.5}\n"}, "sim.delay_cycles.measurement"),
     ({"file": "disturbance:\n  - {kind: sine, amplitude: 1, omega: 1}\n  - {kind: gust}\n"}, "disturbance[1].kind"),
     ({"set": "sensors.position_offset=.nan"}, "sensors.position_offset"),
+    ({"set": "controller.compensation.valve_offset=2.0"}, "controller.compensation.valve_offset"),
+    ({"set": "controller.compensation.valve_dead_zone=-0.01"}, "controller.compensation.valve_dead_zone"),
+    ({"set": "controller.compensation.coulomb_friction=-5"}, "controller.compensation.coulomb_friction"),
+    ({"set": "controller.compensation.static_friction=1e6"}, "controller.compensation.static_friction"),
+    ({"set": "controller.compensation.stribeck_velocity=0"}, "controller.compensation.stribeck_velocity"),
+    ({"set": "controller.compensation.friction_velocity=measured"}, "controller.compensation.friction_velocity"),
+    ({"file": "controller:\n  compensation: {null_offset: 0.03}\n"}, "controller.compensation.null_offset"),
 ]
 
 

@@ -1,0 +1,92 @@
+"""The controller on the bench twin (issue 12 item 2): the 8 cases through `epneu-run --fast`
+(the installed console script, in subprocesses, two at a time), with configs/twin.yaml and
+the best controller measured (docs/bench_twin.md, "After"): the calibrated compensation
+(`controller.compensation` at the twin's true values), the Kalman estimator, observer gains
+k1 = k2 = 300.
+
+What holds is asserted; the issue's target (|sigma(tF)| <= 0.5 mm and sup after tF <= 0.5 mm
+in all 8) is not reached with the twin's Stribeck peak, and is a strict xfail with the
+measured shortfall, so that it turns into a failure the day it passes."""
+import concurrent.futures
+import json
+import os
+
+import pytest
+
+from conftest import epneu_run
+
+REFS = {"sine": "{kind: sine, amplitude: 0.04, omega: 1.0}", "constant": "{kind: constant, value: 0.04}"}
+TFS = (2.0, 3.0, 4.0, 5.0)
+COMPENSATION = ("{valve_offset: 0.03, valve_dead_zone: 0.02, coulomb_friction: 60.0, "
+                "static_friction: 90.0, stribeck_velocity: 0.01}")
+BEST = ["controller.observer.k1=300", "controller.observer.k2=300", "controller.estimator=kalman",
+        f"controller.compensation={COMPENSATION}"]
+
+
+def _run(tmp, name, ref, tf, sets):
+    path = os.path.join(tmp, f"{name}-{ref}-{tf:g}.json")
+    args = ["--config", "configs/twin.yaml", "--fast", "--no-record", "--quiet", "--summary", path,
+            "--set", f"controller.tf={tf!r}", "--set", f"reference={REFS[ref]}"]
+    for s in sets:
+        args += ["--set", s]
+    r = epneu_run(*args, timeout=600)
+    assert r.returncode in (0, 1), r.stderr[-2000:]
+    with open(path) as fh:
+        s = json.load(fh)
+    return {"ref": ref, "tf": tf, "sigma_at_tf": s["tracking"]["sigma_at_tf"],
+            "sup": s["tracking"]["max_abs_sigma_after_tf"], "faults": [f["kind"] for f in s["faults"]],
+            "max_abs_u": s["control"]["max_abs_u"], "tv_u": s["control"]["total_variation_u"]}
+
+
+def _table(tmp, name, sets, cases):
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        return list(pool.map(lambda c: _run(tmp, name, c[0], c[1], sets), cases))
+
+
+EIGHT = [(r, tf) for r in REFS for tf in TFS]
+
+
+@pytest.fixture(scope="module")
+def twin_best(tmp_path_factory):
+    return _table(str(tmp_path_factory.mktemp("twin")), "best", BEST, EIGHT)
+
+
+def test_twin_8_cases_run_to_the_end_without_a_fault(twin_best):
+    """With the compensation, the Kalman estimator and k = 300 the 8 runs stay in the
+    envelope (today's controller: 8 of 8 at the stroke limit / divergence watchdog)."""
+    assert len(twin_best) == 8
+    for r in twin_best:
+        assert r["faults"] == [], r
+        assert r["max_abs_u"] <= 10.0
+        assert r["sigma_at_tf"] is not None and r["sup"] is not None
+        assert r["sup"] < 0.02, r           # measured: <= 6.4 mm
+
+
+@pytest.mark.xfail(strict=True, reason="falls short: worst sup after tF 6.4 mm, worst |sigma(tF)| 6.1 mm "
+                                       "against 0.5 mm (stick-slip with the 90 N Stribeck peak; docs/bench_twin.md)")
+def test_twin_8_cases_meet_the_issues_target(twin_best):
+    assert max(abs(r["sigma_at_tf"]) for r in twin_best) <= 5e-4
+    assert max(r["sup"] for r in twin_best) <= 5e-4
+
+
+def test_todays_controller_faults_on_the_twin(tmp_path):
+    """The 'before' row, two of the 8 cases: no compensation, default gains."""
+    rows = _table(str(tmp_path), "before", [], [("sine", 2.0), ("constant", 5.0)])
+    assert all(r["faults"] for r in rows), rows
+
+
+def test_valve_compensation_holds_the_twin_valve(tmp_path):
+    """The twin's valve (60 Hz, dead band 20 mV, null offset 30 mV) and link delay (1 + 1) with
+    Coulomb friction only (no Stribeck peak): with the calibrated compensation and k = 300 the
+    sine cases meet the target, without the valve compensation they do not."""
+    plant = ["plant.static_friction=0.0"]
+    comp_on = ["controller.observer.k1=300", "controller.observer.k2=300",
+               "controller.compensation={valve_offset: 0.03, valve_dead_zone: 0.02, coulomb_friction: 60.0}"]
+    comp_valve_off = ["controller.observer.k1=300", "controller.observer.k2=300",
+                      "controller.compensation={coulomb_friction: 60.0}"]
+    cases = [("sine", 2.0), ("sine", 5.0)]
+    on = _table(str(tmp_path), "on", plant + comp_on, cases)
+    off = _table(str(tmp_path), "off", plant + comp_valve_off, cases)
+    for r in on:
+        assert r["faults"] == [] and abs(r["sigma_at_tf"]) <= 5e-4 and r["sup"] <= 5e-4, r
+    assert any(r["faults"] or r["sup"] > 5e-4 for r in off), off
