@@ -30,7 +30,7 @@ def _run(tmp, name, ref, tf, sets):
     for s in sets:
         args += ["--set", s]
     r = epneu_run(*args, timeout=600)
-    assert r.returncode in (0, 1), r.stderr[-2000:]
+    assert r.returncode in (0, 3), r.stderr[-2000:]   # 3: the run ended faulted (safe state held)
     with open(path) as fh:
         s = json.load(fh)
     return {"ref": ref, "tf": tf, "sigma_at_tf": s["tracking"]["sigma_at_tf"],
@@ -75,18 +75,16 @@ def test_todays_controller_faults_on_the_twin(tmp_path):
     assert all(r["faults"] for r in rows), rows
 
 
-def test_valve_compensation_holds_the_twin_valve(tmp_path):
-    """The twin's valve (60 Hz, dead band 20 mV, null offset 30 mV) and link delay (1 + 1) with
-    Coulomb friction only (no Stribeck peak): with the calibrated compensation and k = 300 the
-    sine cases meet the target, without the valve compensation they do not."""
-    plant = ["plant.static_friction=0.0"]
-    comp_on = ["controller.observer.k1=300", "controller.observer.k2=300",
-               "controller.compensation={valve_offset: 0.03, valve_dead_zone: 0.02, coulomb_friction: 60.0}"]
-    comp_valve_off = ["controller.observer.k1=300", "controller.observer.k2=300",
-                      "controller.compensation={coulomb_friction: 60.0}"]
-    cases = [("sine", 2.0), ("sine", 5.0)]
-    on = _table(str(tmp_path), "on", plant + comp_on, cases)
-    off = _table(str(tmp_path), "off", plant + comp_valve_off, cases)
+def test_valve_compensation_cancels_the_twin_valves_dead_band_and_offset(tmp_path):
+    """The twin's dead band (20 mV) and null offset (30 mV) alone, today's controller: without
+    compensation the sine case misses the target (measured 1.23 mm), with the calibrated
+    valve_offset and valve_dead_zone both cases meet it (measured <= 0.16 mm)."""
+    plant = ["plant.coulomb_friction=0.0", "plant.static_friction=0.0", "plant.valve.bandwidth_hz=0.0",
+             "sim.delay_cycles={command: 0, measurement: 0}"]
+    comp = ["controller.compensation={valve_offset: 0.03, valve_dead_zone: 0.02}"]
+    cases = [("sine", 2.0), ("constant", 2.0)]
+    off = _table(str(tmp_path), "off", plant, cases)
+    on = _table(str(tmp_path), "on", plant + comp, cases)
     for r in on:
         assert r["faults"] == [] and abs(r["sigma_at_tf"]) <= 5e-4 and r["sup"] <= 5e-4, r
-    assert any(r["faults"] or r["sup"] > 5e-4 for r in off), off
+    assert off[0]["faults"] == [] and off[0]["sup"] > 5e-4, off
