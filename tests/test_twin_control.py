@@ -1,8 +1,8 @@
 """The controller on the bench twin (issue 12 item 2): the 8 cases through `epneu-run --fast`
 (the installed console script, in subprocesses, two at a time), with configs/twin.yaml and
-the best controller measured (docs/bench_twin.md, "After"): the calibrated compensation
-(`controller.compensation` at the twin's true values), the Kalman estimator, observer gains
-k1 = k2 = 300.
+the best controller measured (docs/bench_twin.md, "After", "Tuned"): the calibrated
+compensation (`controller.compensation` at the twin's true values), the Kalman estimator with
+q_pneumatic 1e7, observer gains k1 = k2 = 200, tracking gain Q = diag(1e7, 1e5, 1e4).
 
 What holds is asserted; the issue's target (|sigma(tF)| <= 0.5 mm and sup after tF <= 0.5 mm
 in all 8) is not reached with the twin's Stribeck peak, and is a strict xfail with the
@@ -19,7 +19,8 @@ REFS = {"sine": "{kind: sine, amplitude: 0.04, omega: 1.0}", "constant": "{kind:
 TFS = (2.0, 3.0, 4.0, 5.0)
 COMPENSATION = ("{valve_offset: 0.03, valve_dead_zone: 0.02, coulomb_friction: 60.0, "
                 "static_friction: 90.0, stribeck_velocity: 0.01}")
-BEST = ["controller.observer.k1=300", "controller.observer.k2=300", "controller.estimator=kalman",
+BEST = ["controller.observer.k1=200", "controller.observer.k2=200", "controller.estimator=kalman",
+        "controller.kalman.q_pneumatic=1.0e7", "controller.tracking_q=[1.0e7, 1.0e5, 1.0e4]",
         f"controller.compensation={COMPENSATION}"]
 
 
@@ -52,17 +53,17 @@ def twin_best(tmp_path_factory):
 
 
 def test_twin_8_cases_run_to_the_end_without_a_fault(twin_best):
-    """With the compensation, the Kalman estimator and k = 300 the 8 runs stay in the
-    envelope (today's controller: 8 of 8 at the stroke limit / divergence watchdog)."""
+    """With the compensation and the tuned gains the 8 runs stay in the envelope (today's
+    controller: 8 of 8 stopped by the divergence watchdog)."""
     assert len(twin_best) == 8
     for r in twin_best:
         assert r["faults"] == [], r
         assert r["max_abs_u"] <= 10.0
         assert r["sigma_at_tf"] is not None and r["sup"] is not None
-        assert r["sup"] < 0.02, r           # measured: <= 6.4 mm
+        assert r["sup"] < 0.004, r          # measured: <= 1.61 mm
 
 
-@pytest.mark.xfail(strict=True, reason="falls short: worst sup after tF 6.4 mm, worst |sigma(tF)| 6.1 mm "
+@pytest.mark.xfail(strict=True, reason="falls short: worst sup after tF 1.61 mm, worst |sigma(tF)| 1.26 mm "
                                        "against 0.5 mm (stick-slip with the 90 N Stribeck peak; docs/bench_twin.md)")
 def test_twin_8_cases_meet_the_issues_target(twin_best):
     assert max(abs(r["sigma_at_tf"]) for r in twin_best) <= 5e-4
