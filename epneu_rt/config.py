@@ -318,18 +318,17 @@ class ModelOverrides(_Section):
         return [k for k in type(self).model_fields if k in self.model_fields_set]
 
 
-# --- controller.compensation (minimal: the keys epneu-calibrate writes; docs/calibration.md) ---
-# Placeholder definition for the calibration branch, no behaviour attached: the controller's
-# compensation (issue 12, item 2) owns this section; its definition replaces this one at merge.
-_Volt1 = Annotated[float, Field(ge=-1.0, le=1.0)]
-
-
 class CompensationSection(_Section):
-    valve_offset: _Volt1 = 0.0                                   # V, null offset the plant adds
-    valve_dead_zone: Annotated[float, Field(ge=0.0, le=1.0)] = 0.0   # V, dead band half-width
-    coulomb_friction: NonNeg = 0.0                               # N
-    static_friction: NonNeg = 0.0                                # N, breakaway
-    stribeck_velocity: NonNeg = 0.0                              # m/s
+    """``controller.compensation``: what the controller knows (from a calibration) of the bench's
+    valves and seals, and cancels (docs/control.md, "Compensation"). Every default is off."""
+
+    valve_offset: Annotated[float, Field(ge=-1.0, le=1.0)] = 0.0      # V: the command sent is u - valve_offset
+    valve_dead_zone: Annotated[float, Field(ge=0.0, le=1.0)] = 0.0    # V: dead band half-width, inverted
+    coulomb_friction: Annotated[float, Field(ge=0.0, le=5000.0)] = 0.0  # N: 0 = no friction compensation
+    static_friction: Annotated[float, Field(ge=0.0, le=5000.0)] = 0.0   # N: breakaway; <= coulomb: no peak
+    stribeck_velocity: Annotated[float, Field(gt=0.0, le=1.0)] = 0.01   # m/s
+    friction_smoothing: Annotated[float, Field(gt=0.0, le=1.0)] = 1.0e-3  # m/s: width of the smoothed sign
+    friction_velocity: Literal["nominal", "reference", "estimated"] = "nominal"  # whose velocity the friction follows
 
 
 class ControllerSection(_Section):
@@ -345,7 +344,7 @@ class ControllerSection(_Section):
     observer: ObserverSection = _sub(ObserverSection)
     sign_gain: NonNeg = 150.0              # ism_sign: gain of -G sign(s), m/s^3
     model: ModelOverrides = _sub(ModelOverrides)
-    compensation: CompensationSection = _sub(CompensationSection)   # epneu-calibrate's output
+    compensation: CompensationSection = _sub(CompensationSection)   # epneu-calibrate writes it
 
 
 class SineReference(_Section):

@@ -334,10 +334,11 @@ def test_several_config_files_errors_name_the_file(tmp_path):
 def test_compensation_keys_and_bounds():
     c = config.load()["controller"]["compensation"]
     assert dict(c) == {"valve_offset": 0.0, "valve_dead_zone": 0.0, "coulomb_friction": 0.0,
-                       "static_friction": 0.0, "stribeck_velocity": 0.0}
+                       "static_friction": 0.0, "stribeck_velocity": 0.01, "friction_smoothing": 1.0e-3,
+                       "friction_velocity": "nominal"}
     for key, value in [("valve_offset", 1.5), ("valve_offset", -1.5), ("valve_dead_zone", -0.001),
                        ("valve_dead_zone", 1.5), ("coulomb_friction", -1.0), ("static_friction", ".inf"),
-                       ("stribeck_velocity", -0.1)]:
+                       ("stribeck_velocity", -0.1), ("stribeck_velocity", 0.0)]:
         with pytest.raises(config.ConfigError) as ei:
             config.load(None, [f"controller.compensation.{key}={value}"])
         assert ei.value.key == f"controller.compensation.{key}"
@@ -489,7 +490,7 @@ def test_cli_friction_keys_merge(tmp_path):
     r = epneu_run("--config", "configs/twin.yaml", "--config", str(out), "--print-config")
     assert r.returncode == 0, r.stderr
     merged = yaml.safe_load(r.stdout)["controller"]["compensation"]
-    assert merged["coulomb_friction"] == comp["coulomb_friction"] and merged["stribeck_velocity"] == 0.0
+    assert merged["coulomb_friction"] == comp["coulomb_friction"] and merged["stribeck_velocity"] == 0.01   # not identified: the default
 
 
 @pytest.mark.parametrize("fault,kind", [("nan", "non_finite"), ("dropout", "sensor_stale"),
