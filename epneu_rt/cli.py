@@ -37,6 +37,8 @@ def parse_args(argv):
                    help="override a configuration key (value parsed as YAML); repeatable")
     p.add_argument("--no-record", action="store_true", help="do not record (record.enabled: false)")
     p.add_argument("--print-config", action="store_true", help="print the resolved configuration and exit")
+    p.add_argument("--serve", action="store_true",
+                   help="stay up as a bench service: safe idle loop, experiments on request (epneu-ctl)")
     p.add_argument("--quiet", action="store_true", help="only warnings and the summary")
     p.add_argument("--version", action="version", version=f"epneu-rt {__version__}")
     return p.parse_args(argv)
@@ -83,6 +85,10 @@ def _main(argv, stop) -> int:
     if args.print_config:
         print(config_mod.dump(cfg), end="")
         return EXIT_OK
+    if args.serve:   # the daemon as a bench service (epneu_rt/serve.py): its own exit codes, same meaning
+        from .serve import serve_main
+
+        return serve_main(cfg, args, stop, sys.modules[__name__])
     try:
         return run(cfg, args.summary, stop=stop)
     except ConfigError as exc:

@@ -524,6 +524,11 @@ class SafetySection(_Section):
         return self
 
 
+class ServeSection(_Section):
+    """``epneu-run --serve`` (epneu_rt/serve.py): the daemon as a bench service."""
+    socket: Str = "runs/control.sock"     # the control socket (unix stream, mode 0660); the unit: /run/epneu-rt/
+
+
 class Config(_Section):
     """The whole configuration. ``cfg["_base_dir"]`` / ``cfg.base_dir``: the directory
     relative file names resolve against (the config file's; not a key of the schema)."""
@@ -541,6 +546,7 @@ class Config(_Section):
     record: RecordSection = _sub(RecordSection)
     can: CanSection = _sub(CanSection)
     safety: SafetySection = _sub(SafetySection)
+    serve: ServeSection = _sub(ServeSection)
 
     _base_dir: Optional[str] = PrivateAttr(default=None)
 

@@ -1,0 +1,867 @@
+"""``epneu-run --config FILE --serve``: the daemon as a bench service.
+
+The daemon opens the bench once, drives the safe value, sends READY=1 and keeps the one 1 kHz
+loop (:class:`epneu_rt.runtime.loop.Runtime`) running for its whole life, as a sequence of
+*segments* on the same open backend:
+
+* an **idle** segment: a "controller" that writes the safe value (``safety.safe_voltage``)
+  every cycle, the supervisor checking every sample (pressures, stroke, position jumps, stale
+  or frozen sensors, non-finite values) and the systemd watchdog fed from its cycles; nothing
+  is recorded;
+* an **experiment** segment: the configured controller (with the request's overrides), its
+  own recorder (one MCAP per experiment, ``<record.path stem>-<UTC start>-e<NNN>.mcap``) and
+  its own summary beside it (``.summary.json``).
+
+States: (``starting`` until the first idle cycle) ``idle -> arming -> running -> stopping -> idle``; any fault -> ``faulted`` (outputs
+safe, the idle loop goes on) until an explicit ``reset``. A fault in an experiment stops it
+(log closed, summary written) and the daemon idles faulted.
+
+Requests come through :meth:`Server.handle` (``handle(request: dict) -> dict``: one JSON
+object in, one out), which any thread may call: the control socket's connection threads
+(:class:`ControlSocket`, a unix stream socket, ``serve.socket``, mode 0660) call it today;
+a Foxglove service (issue 16 item 4) can call the same function later. ``handle`` never
+touches the bench: it changes the state under a lock and asks the loop to end its segment
+(``Runtime.request_stop``); the main thread, which owns the loop, starts the next one. The
+work of a ``start`` runs in the calling thread (overrides validated by the same schema as
+``--set``, the controller built and designed on the latest idle sample) and in a worker
+process (the arming prediction, seconds of compiled simulation that would hold the GIL),
+while the idle loop keeps the bench safe. Refusals are replies (``ok: false`` and a
+``reason``) and never change the state.
+
+Transitions between segments keep the deadline grid: the next segment's first deadline is the
+next free slot of the same grid on CLOCK_MONOTONIC, so the gap is a whole number of missed
+cycles, counted (``status``'s ``transitions``, each experiment summary's ``serve``); the
+outputs hold the safe value through it (the segment that ends drives it; an experiment
+starts from the idle loop's 0 V). The backend sees one continuous time across segments.
+"""
+from __future__ import annotations
+
+import gc
+import json
+import logging
+import math
+import multiprocessing
+import os
+import socket
+import stat
+import sys
+import threading
+import time
+from concurrent.futures import ProcessPoolExecutor
+from datetime import datetime, timezone
+
+from . import arming
+from . import config as config_mod
+from .assemble import build_backend, build_controller
+from .control.controller import _Base
+from .errors import ArmingError, ConfigError, DesignError
+from .record import jsonable
+from .runtime.clocks import TimerClock, TriggerClock
+from .runtime.locks import InstanceLock, LockHeld, output_lock_path
+from .runtime.loop import Runtime
+
+log = logging.getLogger("epneu_rt.serve")
+
+EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_FAULT = 0, 1, 2, 3
+REQUESTS = ("status", "start", "stop", "reset", "shutdown")
+#: keys an experiment may not override: they were fixed when the daemon opened the bench
+#: (``loop.duration`` is the exception: an experiment's length)
+DAEMON_KEYS = ("hal", "can", "sim", "serve", "safety", "loop", "record.path")
+#: between the design the prediction checked and the one the experiment starts from (the
+#: latest idle sample), the piston may have moved at most this much (m)
+MAX_ARMING_MOVE = 2.0e-3
+MAX_REQUEST_BYTES = 65536
+RESET_SETTLE_CYCLES = 50       # a reset reports the state after this many fresh idle cycles
+
+
+class Refused(Exception):
+    """A request refused: the reason goes back in the reply; the state does not change."""
+
+
+class IdleController(_Base):
+    """The idle segment's "controller": the safe value (0 V) every cycle. It keeps the latest
+    sample for the next experiment's design (``m_last``)."""
+
+    kind = "idle"
+
+    def __init__(self, cfg):   # no design: nothing of _Base.__init__ is needed
+        self.period = 1.0 / cfg["loop"]["rate_hz"]
+        self.tf = float(cfg["controller"]["tf"])
+        self.u_max = float(cfg["limits"]["u_max"])
+        self._reset_signals()
+        self.m_last = None
+
+    def step(self, t, m):
+        self.m_last = m
+        self.y_hat = m.position
+        return 0.0
+
+
+class ShiftedBackend:
+    """The daemon's open backend as each segment's Runtime sees it: a segment's loop time
+    starts at 0, the backend sees the daemon's own continuous time (``offset`` + t)."""
+
+    def __init__(self, backend):
+        self.b = backend
+        self.offset = 0.0
+
+    def read(self, now):
+        return self.b.read(now + self.offset)
+
+    def write(self, u_P, u_N, now):
+        self.b.write(u_P, u_N, now + self.offset)
+
+    def after_cycle(self, now):
+        self.b.after_cycle(now + self.offset)
+
+    def safe_state(self):
+        self.b.safe_state()
+
+    def wait_for_sample(self, timeout):
+        return self.b.wait_for_sample(timeout)
+
+    def sync(self, timeout):
+        return self.b.sync(timeout)
+
+    def stats(self):
+        return self.b.stats()
+
+
+class GridClock(TimerClock):
+    """The timer clock of a segment: its first deadline is the next free slot of the
+    daemon's deadline grid (:meth:`Server._segment_starts`), not ``now + 2 periods``."""
+
+    def __init__(self, period, n_max, busy_wait, server, segment):
+        TimerClock.__init__(self, period, n_max, busy_wait)
+        self.server = server
+        self.segment = segment
+
+    def start(self):
+        self.k = 0
+        self.streak = 0
+        self.t_start = self.server._segment_starts(self.segment, self.period)
+
+
+class ServeTriggerClock(TriggerClock):
+    """One cycle per sensor frame (``loop.trigger: sensor_frame``); a segment's start is
+    registered the same way (its gap is measured on the wall clock)."""
+
+    def __init__(self, backend, period, timeout, n_max, server, segment):
+        TriggerClock.__init__(self, backend, period, timeout, n_max)
+        self.server = server
+        self.segment = segment
+
+    def start(self):
+        self.k = 0
+        self.server._segment_starts(self.segment, self.period)
+
+
+class Segment:
+    """One stretch of the loop: the idle loop or an experiment."""
+
+    def __init__(self, kind, runtime, exp=None):
+        self.kind, self.rt, self.exp = kind, runtime, exp
+        self.n0 = 0                 # its first cycle's index on the daemon's grid
+        self.missed_before = 0      # cycles missed in the transition into it
+        self.started = threading.Event()
+        self.clock = None
+
+
+class Experiment:
+    def __init__(self, n, stamp, cfg, sets, duration, mcap, summary):
+        self.n, self.stamp, self.cfg, self.sets, self.duration = n, stamp, cfg, sets, duration
+        self.id = f"e{n:03d}"
+        self.mcap, self.summary_path = mcap, summary
+        self.rt = None
+        self.recorder = None
+        self.lock = None
+        self.pred = None
+        self.segment = None
+        self.done = threading.Event()
+        self.segment_started = threading.Event()
+        self.idle_after = None
+        self.result = None          # the reply's summary of how it ended
+        self.wall0 = 0.0
+
+
+def _warm():
+    """Run in the prediction worker once at start-up: import what the prediction needs."""
+    from . import arming as _a  # noqa: F401
+    return os.getpid()
+
+
+def _predict(data, base_dir, initial):
+    """The arming prediction (worker process): ('ok', prediction) or ('refused', reason).
+    ``data``: the configuration as plain data (the typed one holds classes made at run time,
+    which do not pickle), validated again here."""
+    try:
+        cfg = config_mod.validate(data, base_dir=base_dir)
+        return "ok", arming.check_feasible(cfg, initial)
+    except ArmingError as exc:
+        return "refused", str(exc)
+    except DesignError as exc:
+        return "refused", f"cannot arm: {exc}"
+
+
+class Server:
+    """The bench service (module docstring). ``cli``: the ``epneu_rt.cli`` module, whose run
+    helpers (paths, recorder, summary) the experiments share with a plain ``epneu-run``."""
+
+    def __init__(self, cfg, args, cli, stop):
+        self.cfg, self.args, self.cli, self.stop = cfg, args, cli, stop
+        self.period = 1.0 / cfg["loop"]["rate_hz"]
+        self._lock = threading.RLock()
+        self._state = "starting"    # until the idle loop's first cycle
+        self._shutdown = None       # the reason, once asked
+        self._reset = False
+        self._next_exp = None       # an armed experiment waiting for the loop
+        self._exp = None            # the experiment running (or stopping)
+        self._last = None           # how the last experiment ended
+        self._carry = None          # a fault carried into the next idle segment
+        self._n = 0
+        self.current = None         # the Segment the loop runs
+        self._grid0 = None          # CLOCK_MONOTONIC of the grid's cycle 0
+        self._last_n = -1           # the grid index of the last cycle that ran
+        self.transitions = []       # (from, to, missed cycles)
+        self._prev_kind = None
+        self.cycles = 0             # every segment's cycles
+        self._finishers = []
+        self.backend = None
+        self.shift = None
+        self.notifier = None
+        self.pool = None
+        self.rt_setup = None
+        idle_cfg = config_mod.replace(cfg, {"safety": {"on_fault": "stay"}})
+        self.idle_cfg = idle_cfg
+
+    # --- requests ---------------------------------------------------------------------
+    def handle(self, request: dict) -> dict:
+        """One request (a dict: ``{"request": "status" | "start" | "stop" | "reset" |
+        "shutdown", ...}``), one reply (a dict with ``ok``, ``state`` and, when refused, a
+        ``reason``). Thread-safe; blocks while a ``start`` arms or a ``stop`` closes the log."""
+        try:
+            if not isinstance(request, dict):
+                raise Refused("a request is a JSON object, e.g. {\"request\": \"status\"}")
+            kind = request.get("request")
+            if kind not in REQUESTS:
+                raise Refused(f"unknown request {kind!r}; known: {', '.join(REQUESTS)}")
+            return getattr(self, "_req_" + kind)(request)
+        except Refused as exc:
+            return {"ok": False, "state": self.state(), "reason": str(exc)}
+        except Exception as exc:   # a bug answers, it does not take the daemon down
+            log.exception("request %r failed", request)
+            return {"ok": False, "state": self.state(), "reason": f"internal error: {type(exc).__name__}: {exc}"}
+
+    def state(self) -> str:
+        with self._lock:
+            seg = self.current
+            if self._state == "idle" and seg is not None and seg.kind == "idle" and seg.rt.sup.faulted:
+                return "faulted"
+            return self._state
+
+    def _fault(self):
+        seg = self.current
+        if seg is None or not seg.rt.sup.faulted:
+            return None
+        t, kind, detail = seg.rt.sup.fault
+        return {"t": t, "kind": kind, "detail": jsonable(detail)}
+
+    def _req_status(self, request) -> dict:
+        with self._lock:
+            seg, exp = self.current, self._exp
+            out = {"ok": True, "state": self.state(), "pid": os.getpid(), "cycles": self.cycles + (
+                seg.rt.cycles if seg is not None else 0), "fault": self._fault(),
+                "transitions": self._transitions(), "last": self._last, "experiment": None,
+                "time_s": self._daemon_time(seg)}
+            if exp is not None:
+                rt = exp.rt
+                out["experiment"] = {"id": exp.id, "mcap": exp.mcap, "summary": exp.summary_path,
+                                     "t": rt.cycles * rt.period, "duration": exp.cfg["loop"]["duration"],
+                                     "overrides": exp.sets, "faults": len(rt.sup.faults)}
+            return out
+
+    def _daemon_time(self, seg):
+        """The daemon's time (s) on its deadline grid: what the backend sees."""
+        if seg is None or seg.clock is None or self.shift is None:
+            return 0.0
+        return self.shift.offset + seg.clock.k * self.period
+
+    def _transitions(self) -> dict:
+        missed = [m for _, _, m in self.transitions]
+        return {"count": len(missed), "max_missed_cycles": max(missed) if missed else None,
+                "last_missed_cycles": missed[-1] if missed else None}
+
+    def _req_start(self, request) -> dict:
+        sets = request.get("set", [])
+        if sets is None:
+            sets = []
+        if not isinstance(sets, list) or not all(isinstance(s, str) for s in sets):
+            raise Refused("set: a list of \"dotted.key=value\" strings")
+        for s in sets:
+            key, eq, _ = s.partition("=")
+            key = key.strip()
+            if not eq or not key:
+                raise Refused(f"set: {s!r} is not dotted.key=value")
+            if key != "loop.duration" and any(key == d or key.startswith(d + ".") for d in DAEMON_KEYS):
+                raise Refused(f"{key}: fixed for the daemon's life (restart the service with a new configuration)")
+        duration = request.get("duration")
+        if duration is not None:
+            if isinstance(duration, bool) or not isinstance(duration, (int, float)) or not (
+                    math.isfinite(duration) and duration >= 0):
+                raise Refused(f"duration: a number of seconds >= 0 (0 = until stopped), got {duration!r}")
+        with self._lock:
+            st = self.state()
+            if self._shutdown:
+                raise Refused("the daemon is shutting down")
+            if st == "faulted":
+                f = self._fault()
+                raise Refused(f"faulted ({f['kind']} at t = {f['t']:.3f} s): reset first")
+            if st != "idle":
+                raise Refused(f"cannot start: the daemon is {st}"
+                              + (f" (experiment {self._exp.id})" if self._exp is not None else ""))
+            self._state = "arming"
+            n = self._n + 1    # taken only by an experiment that starts (one arms at a time)
+        exp = None
+        try:
+            exp = self._arm(n, sets, duration)
+            with self._lock:
+                seg = self.current
+                if self._shutdown:
+                    raise Refused("the daemon is shutting down")
+                if seg is None or seg.kind != "idle" or seg.rt.sup.faulted:
+                    raise Refused("a fault latched while arming: " + json.dumps(self._fault()))
+                self._next_exp = exp
+                self._n = n
+                seg.rt.request_stop("start")
+        except BaseException:
+            with self._lock:
+                if self._state == "arming":
+                    self._state = "idle"
+            if exp is not None:
+                self._discard(exp)
+            raise
+        exp.segment_started.wait(30.0)
+        if exp.segment is None:
+            exp.done.wait(30.0)
+            return {"ok": False, "state": self.state(), "reason": "the daemon shut down before the experiment started",
+                    **(exp.result or {})}
+        d = exp.rt.design
+        self.notifier.status(f"running experiment {exp.id}")
+        log.info("experiment %s started: %s (overrides %s)", exp.id, exp.mcap, exp.sets)
+        return {"ok": True, "state": self.state(), "experiment": exp.id, "mcap": exp.mcap,
+                "summary": exp.summary_path, "duration": exp.cfg["loop"]["duration"],
+                "design": {"tf": d["tf"], "x0": d["x0"]}, "arming": exp.pred,
+                "transition_missed_cycles": exp.segment.missed_before if exp.segment else None}
+
+    def _arm(self, n, sets, duration) -> Experiment:
+        """Validate, design, predict, open the log: everything before anything moves. The
+        idle loop keeps the bench safe meanwhile."""
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        base = self.cfg["record"]["path"]
+        root, ext = os.path.splitext(base)
+        mcap = f"{root}-{stamp}-e{n:03d}{ext or '.mcap'}"
+        summary = f"{root}-{stamp}-e{n:03d}.summary.json"
+        exp_sets = list(sets) + ([f"loop.duration={duration!r}"] if duration is not None else [])
+        ns = type(self.args)(**{**vars(self.args), "set": [*self.args.set, *exp_sets, f"record.path={json.dumps(mcap)}"],
+                                 "output": None})
+        try:
+            cfg = self.cli.load_config(ns)
+            self.cli.check_paths(cfg, summary)
+        except ConfigError as exc:
+            raise Refused(str(exc)) from None
+        for path in (mcap, summary):
+            if os.path.exists(path):
+                raise Refused(f"{path} exists already")
+        exp = Experiment(n, stamp, cfg, list(sets), duration, mcap if cfg["record"]["enabled"] else None, summary)
+        try:
+            ctl = build_controller(cfg)
+        except DesignError as exc:
+            raise Refused(f"config error: controller: {exc}") from None
+        m0 = self._latest_sample()
+        try:
+            design0 = ctl.arm(0.0, m0)
+        except DesignError as exc:
+            raise Refused(f"config error: controller: {exc}") from None
+        initial = arming.initial_plant(cfg, design0["x0"], 0.5 * (m0.p_P + m0.p_N))
+        verdict, pred = self.pool.submit(_predict, config_mod.as_dict(cfg), cfg.get("_base_dir"), initial).result(timeout=300)
+        if verdict != "ok":
+            raise Refused(pred)
+        exp.pred = pred
+        m1 = self._latest_sample()
+        design = ctl.arm(0.0, m1)   # the design the experiment starts from: the latest idle sample
+        moved = abs(design["x0"][0] - design0["x0"][0])
+        if moved > MAX_ARMING_MOVE:
+            raise Refused(f"the piston moved {moved * 1e3:.1f} mm while arming (limit "
+                          f"{MAX_ARMING_MOVE * 1e3:g} mm): start again")
+        log.info("experiment e%03d armed: tF=%.3g s x0=%s predicted over %.3g s: max|u|=%.3g V", n, design["tf"],
+                 [round(v, 6) for v in design["x0"]], pred["horizon_s"], pred["max_abs_u"])
+        try:
+            if cfg["record"]["enabled"]:
+                exp.lock = InstanceLock(output_lock_path(mcap), f"the output {mcap}").acquire()
+                exp.recorder = self.cli._start_recorder(cfg, design, pred)
+        except LockHeld as exc:
+            self._discard(exp)
+            raise Refused(str(exc)) from None
+        except Exception as exc:
+            self._discard(exp)
+            raise Refused(f"cannot record to {mcap}: {type(exc).__name__}: {exc}") from None
+        rt = Runtime(cfg, self.shift, ctl, exp.recorder, self.notifier)
+        rt.design, rt.m0 = design, m1
+        rt._armed_at = time.monotonic()
+        rt.exit_on_fault = True        # a fault ends the experiment; the daemon idles faulted
+        rt.rt = self.rt_setup
+        exp.rt = rt
+        exp.idle_after = self._new_idle()
+        return exp
+
+    def _latest_sample(self):
+        seg = self.current
+        m = seg.rt.ctl.m_last if seg is not None and seg.kind == "idle" else None
+        if m is None:
+            raise Refused("no sample from the bench yet")
+        return m
+
+    def _discard(self, exp):
+        """An experiment armed but never run: close and remove what it opened."""
+        if exp.recorder is not None:
+            try:
+                exp.recorder.close()
+            except Exception:
+                log.exception("closing the recorder of %s", exp.id)
+            exp.recorder = None
+            for p in (exp.mcap,):
+                try:
+                    os.unlink(p)
+                except OSError:
+                    pass
+        if exp.lock is not None:
+            exp.lock.release()
+            exp.lock = None
+
+    def _req_stop(self, request) -> dict:
+        with self._lock:
+            st, exp = self.state(), self._exp
+            if st != "running" or exp is None:
+                raise Refused(f"nothing to stop: the daemon is {st}")
+            exp.rt.request_stop("stop")
+        exp.done.wait(60.0)
+        return {"ok": True, "state": self.state(), **(exp.result or {"experiment": exp.id})}
+
+    def _req_reset(self, request) -> dict:
+        with self._lock:
+            st = self.state()
+            if st != "faulted":
+                raise Refused(f"nothing to reset: the daemon is {st}")
+            self._reset = True
+            old = self.current
+            old.rt.request_stop("reset")
+        # the reply tells whether the fault is gone: the new idle segment's first cycles
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline:
+            seg = self.current
+            if seg is not old and seg is not None and (seg.rt.cycles >= RESET_SETTLE_CYCLES or seg.rt.sup.faulted):
+                break
+            time.sleep(0.01)
+        st = self.state()
+        if st == "faulted":
+            return {"ok": False, "state": st, "fault": self._fault(),
+                    "reason": "the fault is still there after reset: " + json.dumps(self._fault())}
+        return {"ok": True, "state": st}
+
+    def _req_shutdown(self, request) -> dict:
+        self.request_stop("shutdown")
+        return {"ok": True, "state": self.state(), "shutdown": True}
+
+    def request_stop(self, reason="signal"):
+        """A stop signal or ``shutdown``: end the running experiment safely, then the daemon."""
+        with self._lock:
+            if self._shutdown is None:
+                self._shutdown = reason
+            seg = self.current
+        if seg is not None:
+            seg.rt.request_stop(reason)
+
+    # --- the loop (main thread) ---------------------------------------------------------
+    def _segment_starts(self, seg, period) -> float:
+        """A segment's clock starts: its first deadline on the grid, the backend's time
+        offset, the transition's missed cycles. Returns the first deadline (monotonic s)."""
+        now = time.monotonic()
+        if self._grid0 is None:
+            self._grid0 = now + 2.0 * period
+            n = 0
+        else:
+            n = max(self._last_n + 1, int(math.ceil((now + 0.5 * period - self._grid0) / period)))
+        seg.n0 = n
+        seg.missed_before = max(0, n - self._last_n - 1) if self._last_n >= 0 else 0
+        if self._prev_kind is not None:
+            self.transitions.append((self._prev_kind, seg.kind, seg.missed_before))
+        self._prev_kind = seg.kind
+        self.shift.offset = n * period
+        if self._state == "starting":
+            self._state = "idle"
+        seg.started.set()
+        if seg.exp is not None:
+            seg.exp.segment_started.set()
+        return self._grid0 + n * period
+
+    def _new_idle(self, carry=None) -> Segment:
+        """An idle segment, built ahead where it can be (the transition stays short)."""
+        rt = Runtime(self.idle_cfg, self.shift, IdleController(self.idle_cfg), None, self.notifier)
+        rt.exit_on_fault = False
+        rt._armed_at = time.monotonic()
+        rt.rt = self.rt_setup
+        seg = Segment("idle", rt)
+        if carry is not None:
+            self._carry_into(seg, carry)
+        return seg
+
+    @staticmethod
+    def _carry_into(seg, carry):
+        """A fault of the last experiment: the idle loop after it starts faulted (until reset)."""
+        t, kind, detail = carry
+        seg.rt.sup.latch(0.0, kind, **detail)
+
+    def _run_segment(self, seg) -> None:
+        rt = seg.rt
+        lc = rt.cfg["loop"]
+        n_max = int(round(rt.duration / rt.period)) if (seg.kind == "experiment" and rt.duration > 0) else None
+        if lc["trigger"] == "sensor_frame":
+            clock = ServeTriggerClock(self.shift, rt.period, rt.trigger_timeout, n_max, self, seg)
+        else:
+            clock = GridClock(rt.period, n_max, rt.busy_wait, self, seg)
+        rt.clock = seg.clock = clock
+        t0 = time.perf_counter()
+        try:
+            rt._loop(clock)
+        finally:
+            rt.loop_wall_s = time.perf_counter() - t0
+            rt.overruns = clock.overruns
+            rt.max_overrun_streak = clock.max_streak
+            rt._safe()
+            self._last_n = seg.n0 + clock.k - 1
+            if rt.stop_reason is None:
+                rt.stop_reason = "duration"
+
+    def loop(self) -> None:
+        """The main thread: segment after segment until shutdown. The next segment is built
+        before the current one ends (an experiment by its ``start``, the idle loop after an
+        experiment by that ``start`` too), so a transition does little more than swap them."""
+        import queue
+
+        finish_q = queue.SimpleQueue()
+        finisher = threading.Thread(target=self._finisher, args=(finish_q,), name="finish", daemon=True)
+        finisher.start()
+        self._finishers.append(finisher)
+        prev = None
+        after = None                 # the idle segment built for after the last experiment
+        exp = None
+        try:
+            while True:
+                with self._lock:
+                    exp, self._next_exp = self._next_exp, None
+                    if self._shutdown:
+                        if exp is not None:
+                            self._state = "stopping"
+                            self._exp = exp
+                        break
+                    if exp is not None:
+                        seg = exp.segment = Segment("experiment", exp.rt, exp)
+                        self._state = "running"
+                        self._exp = exp
+                    else:
+                        if self._reset:
+                            self._carry, self._reset = None, False
+                            after = None
+                        if after is not None:
+                            seg, after = after, None
+                        else:
+                            seg = self._new_idle(self._carry)
+                    self.current = seg
+                if exp is not None:
+                    exp.wall0 = time.perf_counter()
+                self._run_segment(seg)
+                if exp is not None:
+                    after = exp.idle_after
+                    f = seg.rt.sup.fault
+                    with self._lock:
+                        self._state = "stopping"
+                        if f is not None:
+                            self._carry = (f[0], f[1], dict(f[2], experiment=exp.id))
+                            self._carry_into(after, self._carry)
+                self.cycles += seg.rt.cycles
+                if prev is not None:
+                    del self.transitions[:-1000]
+                    log.info("transition %s -> %s: %d cycles missed", prev.kind, seg.kind, seg.missed_before)
+                prev = seg
+                if exp is not None:
+                    if self._shutdown:
+                        self._finish(exp)
+                    else:
+                        finish_q.put(exp)   # closed and summarised while the idle loop runs
+                    exp = None
+            if exp is not None:   # armed, never run: the shutdown came first
+                exp.wall0 = time.perf_counter()
+                exp.rt.stop_reason = self._shutdown
+                self._finish(exp)
+        finally:
+            finish_q.put(None)
+
+    def _finisher(self, q):
+        while True:
+            exp = q.get()
+            if exp is None:
+                return
+            try:
+                self._finish(exp)
+            except Exception:
+                log.exception("finishing experiment %s", exp.id)
+                exp.done.set()
+
+    def _finish(self, exp) -> None:
+        """An experiment's loop ended (outputs safe): close its log, write its summary."""
+        rt, cli = exp.rt, self.cli
+        wall = time.perf_counter() - exp.wall0
+        try:
+            rec_stats = exp.recorder.close() if exp.recorder is not None else {"path": None, "messages": 0}
+        except Exception as exc:
+            log.exception("closing the log of %s", exp.id)
+            rec_stats = {"path": exp.mcap, "messages": 0, "error": f"{type(exc).__name__}: {exc}"}
+        if exp.lock is not None:
+            exp.lock.release()
+        exp.segment_started.set()
+        seg = exp.segment
+        summary = cli.build_summary(exp.cfg, rt, rt.design, exp.pred, wall, rec_stats, self.backend.stats())
+        summary["serve"] = {"experiment": exp.id, "overrides": exp.sets, "duration": exp.cfg["loop"]["duration"],
+                            "transition_in_missed_cycles": seg.missed_before if seg is not None else None,
+                            "transition_out_missed_cycles": None}
+        try:
+            cli.print_summary(summary)
+        except OSError:
+            pass
+        error = None
+        try:
+            with open(exp.summary_path, "w", encoding="utf-8") as fh:
+                json.dump(jsonable(summary), fh, indent=2)
+                fh.write("\n")
+        except OSError as exc:
+            error = f"cannot write the summary {exp.summary_path}: {exc.strerror or exc}"
+            log.error("%s", error)
+        faults = summary["faults"]
+        exp.result = {"experiment": exp.id, "mcap": exp.mcap, "summary": exp.summary_path,
+                      "stop_reason": rt.stop_reason, "cycles": rt.cycles, "faults": len(faults),
+                      "fault": faults[0] if faults else None, "record": jsonable(rec_stats),
+                      "summary_error": error}
+        log.info("experiment %s ended (%s): %d cycles, %d faults", exp.id, rt.stop_reason, rt.cycles, len(faults))
+        with self._lock:
+            self._last = exp.result
+            if self._exp is exp:
+                self._exp = None
+            if self._state == "stopping":
+                self._state = "idle"
+        self.notifier.status("faulted" if self.state() == "faulted" else "idle")
+        exp.done.set()
+        gc.collect()
+
+
+class ControlSocket:
+    """The control socket: a unix stream socket, one JSON request per connection (a line),
+    one JSON reply (a line). Each connection is served by its own short-lived thread, which
+    only reads, calls ``handle`` and writes."""
+
+    def __init__(self, path: str, handle):
+        self.path = os.path.abspath(path)
+        self.handle = handle
+        self.lock = None
+        self.sock = None
+        self._thread = None
+        self._closing = False
+
+    def open(self) -> "ControlSocket":
+        folder = os.path.dirname(self.path)
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError("serve.socket", f"cannot create the folder {folder}: {exc.strerror or exc}") from None
+        # one daemon per socket: holding this lock makes any socket file there a stale one
+        self.lock = InstanceLock(os.path.join(folder, f".{os.path.basename(self.path)}.lock"),
+                                 f"the control socket {self.path}").acquire()
+        try:
+            st = os.lstat(self.path)
+        except FileNotFoundError:
+            st = None
+        if st is not None:
+            if not stat.S_ISSOCK(st.st_mode):
+                self.lock.release()
+                raise ConfigError("serve.socket", f"{self.path} exists and is not a socket")
+            os.unlink(self.path)   # stale: its daemon is gone (we hold the lock)
+            log.info("removed a stale control socket %s", self.path)
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        old = os.umask(0o117)      # created 0660: no window with wider permissions
+        try:
+            s.bind(self.path)
+        except OSError as exc:
+            s.close()
+            self.lock.release()
+            raise ConfigError("serve.socket", f"cannot bind {self.path}: {exc.strerror or exc}") from None
+        finally:
+            os.umask(old)
+        os.chmod(self.path, 0o660)
+        s.listen(16)
+        s.settimeout(0.25)
+        self.sock = s
+        self._thread = threading.Thread(target=self._accept, name="control-socket", daemon=True)
+        self._thread.start()
+        return self
+
+    def _accept(self):
+        while not self._closing:
+            try:
+                conn, _ = self.sock.accept()
+            except socket.timeout:
+                continue
+            except OSError:
+                if self._closing:
+                    return
+                time.sleep(0.05)
+                continue
+            threading.Thread(target=self._serve, args=(conn,), name="control-request", daemon=True).start()
+
+    def _serve(self, conn):
+        with conn:
+            try:
+                conn.settimeout(10.0)
+                buf = b""
+                while b"\n" not in buf and len(buf) <= MAX_REQUEST_BYTES:
+                    chunk = conn.recv(4096)
+                    if not chunk:
+                        break
+                    buf += chunk
+                if len(buf) > MAX_REQUEST_BYTES:
+                    reply = {"ok": False, "reason": f"request larger than {MAX_REQUEST_BYTES} bytes"}
+                else:
+                    try:
+                        request = json.loads(buf.split(b"\n", 1)[0].decode("utf-8"))
+                    except (ValueError, UnicodeDecodeError) as exc:
+                        reply = {"ok": False, "reason": f"not a JSON request: {exc}"}
+                    else:
+                        reply = self.handle(request)
+                conn.settimeout(10.0)
+                conn.sendall(json.dumps(jsonable(reply)).encode() + b"\n")
+            except OSError:
+                pass   # the client went away
+
+    def close(self):
+        self._closing = True
+        if self.sock is not None:
+            try:
+                self.sock.close()
+            finally:
+                self.sock = None
+                try:
+                    os.unlink(self.path)
+                except OSError:
+                    pass
+        if self._thread is not None:
+            self._thread.join(2.0)
+        if self.lock is not None:
+            self.lock.release()
+
+
+def serve_main(cfg, args, stop, cli) -> int:
+    """``epneu-run --serve``: exit 0 after ``shutdown`` or a stop signal (a running
+    experiment stopped safely, its log closed and its summary written), 2 bad configuration
+    or the socket or bench in use, 1 the bench could not be opened."""
+    from hal import HalError
+
+    from .runtime.sdnotify import Notifier
+
+    if cfg["loop"]["mode"] == "fast":
+        print("epneu-run: config error: loop.mode: --serve runs in real time (fast mode is for one run)",
+              file=sys.stderr)
+        return EXIT_CONFIG
+    server = Server(cfg, args, cli, stop)
+    try:
+        cli.check_paths(cfg, None)   # the experiments' logs go beside record.path
+        locks = cli.acquire_locks(cfg)
+    except ConfigError as exc:
+        print(f"epneu-run: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except LockHeld as exc:
+        print(f"epneu-run: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    control = None
+    try:
+        try:
+            control = ControlSocket(cfg["serve"]["socket"], server.handle).open()
+        except (ConfigError, LockHeld) as exc:
+            print(f"epneu-run: {exc}", file=sys.stderr)
+            return EXIT_CONFIG
+        return _serve(server, control, stop, HalError, Notifier)
+    finally:
+        if control is not None:
+            control.close()
+        for lock in locks:
+            lock.release()
+
+
+def _serve(server, control, stop, HalError, Notifier) -> int:
+    cfg = server.cfg
+    notifier = server.notifier = Notifier(unset_environment=True)   # before any child process
+    # the prediction's worker: spawned now, before the loop thread asks for SCHED_FIFO
+    server.pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        server.pool.submit(_warm).result(timeout=120)
+        backend = server.backend = build_backend(cfg)
+        server.shift = ShiftedBackend(backend)
+        try:
+            backend.open()
+            backend.safe_state()
+        except HalError as exc:
+            print(f"epneu-run: cannot open the bench ({cfg['hal']['backend']}): {exc}", file=sys.stderr)
+            return EXIT_ERROR
+        stop.attach(server)
+        try:
+            if stop.requested:
+                return EXIT_OK
+            from . import _build
+            from .realtime import RealtimeSetup
+
+            log.info("%s", _build.summary())
+            server.rt_setup = RealtimeSetup.from_loop_section(cfg["loop"])
+            if cfg["loop"]["cpu"] is not None:
+                try:
+                    os.sched_setaffinity(0, {cfg["loop"]["cpu"]})
+                except (OSError, AttributeError):
+                    pass
+            server.rt_setup.apply()   # this (the loop's) thread only: the socket threads stay SCHED_OTHER
+            sys.setswitchinterval(0.0005)   # a request thread holds the GIL at most 0.5 ms at a time
+            gc.collect()
+            gc.freeze()
+            gc.disable()   # no collector pauses in the loop; each experiment's end collects
+            try:
+                backend.sync(max(1.0, cfg["loop"]["trigger_timeout_s"]))
+            except HalError as exc:   # the first cycle's read reports the bench's state
+                log.warning("bench sync before the first cycle failed: %s", exc)
+            notifier.ready(status="idle")
+            log.info("serving on %s (pid %d): idle, outputs at %g V", control.path, os.getpid(),
+                     cfg["safety"]["safe_voltage"])
+            server.loop()
+        finally:
+            notifier.stopping()
+            for th in server._finishers:
+                th.join(30.0)
+            gc.enable()
+            if server.rt_setup is not None:
+                server.rt_setup.undo()
+            try:
+                backend.close()
+            except HalError as exc:
+                log.error("closing the bench: %s", exc)
+        tr = server._transitions()
+        log.info("shut down (%s): %d cycles, %d transitions, max %s cycles missed in one", server._shutdown,
+                 server.cycles, tr["count"], tr["max_missed_cycles"])
+        print(f"epneu-run --serve: stopped ({server._shutdown}): {server.cycles} cycles, "
+              f"{tr['count']} transitions (max {tr['max_missed_cycles']} cycles missed)", flush=True)
+        return EXIT_OK
+    finally:
+        server.pool.shutdown(wait=False, cancel_futures=True)
