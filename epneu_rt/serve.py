@@ -272,7 +272,9 @@ class Server:
             out = {"ok": True, "state": self.state(), "pid": os.getpid(), "cycles": self.cycles + (
                 seg.rt.cycles if seg is not None else 0), "fault": self._fault(),
                 "transitions": self._transitions(), "last": self._last, "experiment": None,
-                "time_s": self._daemon_time(seg)}
+                "time_s": self._daemon_time(seg),
+                "segment": None if seg is None or seg.clock is None else {
+                    "kind": seg.kind, "cycles": seg.rt.cycles, "overruns": seg.clock.overruns}}
             if exp is not None:
                 rt = exp.rt
                 out["experiment"] = {"id": exp.id, "mcap": exp.mcap, "summary": exp.summary_path,

@@ -120,11 +120,13 @@ def test_start_status_stop_refusals_and_two_experiments(daemon):
     r = d.ctl("status")
     assert r.returncode == 0 and r.stdout.startswith("idle"), r
     # bad overrides are refusals with a reason; nothing changes
-    for bad, word in (("controller.tf=abc", "controller.tf"), ("controller.no_such_key=1", "no_such_key"),
-                      ("hal.backend=socketcan", "hal.backend"), ("controller.tf=0.01", "tF = 0.1 s would be feasible"),
-                      ("reference={kind: constant, value: 0.09}", "refusing to arm"),
-                      ("nodot", "dotted.key=value")):
-        r = d.ctl("start", "--set", bad)
+    sine = "reference={kind: sine, amplitude: 0.05, omega: 3.0}"
+    for bad, word in ((["controller.tf=abc"], "controller.tf"), (["controller.no_such_key=1"], "no_such_key"),
+                      (["hal.backend=socketcan"], "hal.backend"),
+                      ([sine, "controller.tf=0.01"], "tF = 0.1 s would be feasible"),   # infeasible tF
+                      (["reference={kind: constant, value: 0.09}"], "refusing to arm"),
+                      (["nodot"], "dotted.key=value")):
+        r = d.ctl("start", *[a for b in bad for a in ("--set", b)])
         assert r.returncode == 2, (bad, r)
         assert word in r.stderr and r.stderr.startswith("refused"), (bad, r.stderr)
         assert d.status()["state"] == "idle"
