@@ -93,6 +93,18 @@ def test_execstart_runs_the_entry_point_with_the_system_config(unit):
     assert argv[1:3] == ["--config", "/etc/epneu-rt/bench.yaml"]
     # a service runs until stopped: --duration 0 overrides loop.duration (default 10 s)
     assert "--duration" in argv and float(argv[argv.index("--duration") + 1]) == 0
+    # the daemon as a bench service, its control socket in the unit's runtime directory
+    assert "--serve" in argv
+    sets = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
+    assert "serve.socket=/run/epneu-rt/control.sock" in sets
+
+
+def test_control_socket_directory(unit):
+    s = "Service"
+    assert last(unit, s, "RuntimeDirectory") == "epneu-rt"
+    mode = int(last(unit, s, "RuntimeDirectoryMode"), 8)
+    assert mode & 0o070 == 0o050 and mode & 0o007 == 0   # the group may enter (0660 socket), others not
+    assert last(unit, s, "Group") == "epneu"
 
 
 def test_restart_policy_matches_the_exit_codes(unit):
@@ -152,7 +164,8 @@ def test_install_section(unit):
 
 def test_readme_describes_install_and_watchdog():
     text = (ROOT / "systemd" / "README.md").read_text()
-    for needle in ("useradd", "/etc/epneu-rt/bench.yaml", "journalctl", "WatchdogSec", "loop: {duration: 0}"):
+    for needle in ("useradd", "/etc/epneu-rt/bench.yaml", "journalctl", "WatchdogSec", "loop: {duration: 0}",
+                   "epneu-ctl start", "epneu-ctl stop", "epneu-ctl reset", "usermod -aG epneu"):
         assert needle in text, needle
 
 
