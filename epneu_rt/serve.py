@@ -48,6 +48,7 @@ import sys
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from datetime import datetime, timezone
 
 from . import arming
@@ -79,8 +80,9 @@ class Refused(Exception):
 
 
 class IdleController(_Base):
-    """The idle segment's "controller": the safe value (0 V) every cycle. It keeps the latest
-    sample for the next experiment's design (``m_last``)."""
+    """The idle segment's "controller": u = 0 every cycle (both servo-distributors at 0 V,
+    their neutral; with a ``safety.safe_voltage`` other than 0 a fault's safe state differs
+    from idle's). It keeps the latest sample for the next experiment's design (``m_last``)."""
 
     kind = "idle"
 
@@ -291,7 +293,8 @@ class Server:
     def _transitions(self) -> dict:
         missed = [m for _, _, m in self.transitions]
         return {"count": len(missed), "max_missed_cycles": max(missed) if missed else None,
-                "last_missed_cycles": missed[-1] if missed else None}
+                "last_missed_cycles": missed[-1] if missed else None,
+                "recent": [list(t) for t in self.transitions[-10:]]}
 
     def _req_start(self, request) -> dict:
         sets = request.get("set", [])
@@ -385,12 +388,18 @@ class Server:
         except DesignError as exc:
             raise Refused(f"config error: controller: {exc}") from None
         initial = arming.initial_plant(cfg, design0["x0"], 0.5 * (m0.p_P + m0.p_N))
-        verdict, pred = self.pool.submit(_predict, config_mod.as_dict(cfg), cfg.get("_base_dir"), initial).result(timeout=300)
+        try:
+            verdict, pred = self.pool.submit(_predict, config_mod.as_dict(cfg), cfg.get("_base_dir"),
+                                             initial).result(timeout=300)
+        except BrokenProcessPool:   # the worker died (killed?): a new one for the next start
+            self.pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            raise Refused("the arming prediction's worker process died; start again") from None
         if verdict != "ok":
             raise Refused(pred)
         exp.pred = pred
         m1 = self._latest_sample()
         design = ctl.arm(0.0, m1)   # the design the experiment starts from: the latest idle sample
+        t_design = time.monotonic()   # the first cycle's delay counts from here (recorder start included)
         moved = abs(design["x0"][0] - design0["x0"][0])
         if moved > MAX_ARMING_MOVE:
             raise Refused(f"the piston moved {moved * 1e3:.1f} mm while arming (limit "
@@ -409,7 +418,7 @@ class Server:
             raise Refused(f"cannot record to {mcap}: {type(exc).__name__}: {exc}") from None
         rt = Runtime(cfg, self.shift, ctl, exp.recorder, self.notifier)
         rt.design, rt.m0 = design, m1
-        rt._armed_at = time.monotonic()
+        rt._armed_at = t_design
         rt.exit_on_fault = True        # a fault ends the experiment; the daemon idles faulted
         rt.rt = self.rt_setup
         exp.rt = rt
@@ -631,11 +640,14 @@ class Server:
         if exp.lock is not None:
             exp.lock.release()
         exp.segment_started.set()
-        seg = exp.segment
+        seg, after = exp.segment, exp.idle_after
+        if seg is not None and after is not None and not self._shutdown:
+            after.started.wait(5.0)    # the idle loop after it: its transition's missed cycles
         summary = cli.build_summary(exp.cfg, rt, rt.design, exp.pred, wall, rec_stats, self.backend.stats())
         summary["serve"] = {"experiment": exp.id, "overrides": exp.sets, "duration": exp.cfg["loop"]["duration"],
                             "transition_in_missed_cycles": seg.missed_before if seg is not None else None,
-                            "transition_out_missed_cycles": None}
+                            "transition_out_missed_cycles": (after.missed_before if seg is not None and after is not None
+                                                             and after.started.is_set() else None)}
         try:
             cli.print_summary(summary)
         except OSError:
