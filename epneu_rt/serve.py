@@ -69,8 +69,10 @@ REQUESTS = ("status", "start", "stop", "reset", "shutdown")
 #: (``loop.duration`` is the exception: an experiment's length)
 DAEMON_KEYS = ("hal", "can", "sim", "serve", "safety", "loop", "record.path")
 #: between the design the prediction checked and the one the experiment starts from (the
-#: latest idle sample), the piston may have moved at most this much (m)
+#: latest idle sample), the piston may have moved at most this much (m); else the prediction
+#: runs again from there, up to ARMING_ATTEMPTS times
 MAX_ARMING_MOVE = 2.0e-3
+ARMING_ATTEMPTS = 3
 MAX_REQUEST_BYTES = 65536
 RESET_SETTLE_CYCLES = 50       # a reset reports the state after this many fresh idle cycles
 
@@ -382,28 +384,27 @@ class Server:
             ctl = build_controller(cfg)
         except DesignError as exc:
             raise Refused(f"config error: controller: {exc}") from None
-        m0 = self._latest_sample()
+        # design on the latest idle sample, predict from it (worker process), design again on the
+        # then latest sample: the experiment starts from that one. If the piston moved more than
+        # MAX_ARMING_MOVE meanwhile (a load on it while idle), predict again from there.
+        m = self._latest_sample()
         try:
-            design0 = ctl.arm(0.0, m0)
+            design0 = ctl.arm(0.0, m)
         except DesignError as exc:
             raise Refused(f"config error: controller: {exc}") from None
-        initial = arming.initial_plant(cfg, design0["x0"], 0.5 * (m0.p_P + m0.p_N))
-        try:
-            verdict, pred = self.pool.submit(_predict, config_mod.as_dict(cfg), cfg.get("_base_dir"),
-                                             initial).result(timeout=300)
-        except BrokenProcessPool:   # the worker died (killed?): a new one for the next start
-            self.pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
-            raise Refused("the arming prediction's worker process died; start again") from None
-        if verdict != "ok":
-            raise Refused(pred)
+        for attempt in range(ARMING_ATTEMPTS):
+            pred = self._predict(cfg, arming.initial_plant(cfg, design0["x0"], 0.5 * (m.p_P + m.p_N)))
+            m = self._latest_sample()
+            design = ctl.arm(0.0, m)   # the design the experiment starts from: the latest idle sample
+            t_design = time.monotonic()   # the first cycle's delay counts from here (recorder start included)
+            moved = abs(design["x0"][0] - design0["x0"][0])
+            if moved <= MAX_ARMING_MOVE:
+                break
+            design0 = design
+        else:
+            raise Refused(f"the piston keeps moving while arming ({moved * 1e3:.1f} mm during the last "
+                          f"prediction, limit {MAX_ARMING_MOVE * 1e3:g} mm): start again")
         exp.pred = pred
-        m1 = self._latest_sample()
-        design = ctl.arm(0.0, m1)   # the design the experiment starts from: the latest idle sample
-        t_design = time.monotonic()   # the first cycle's delay counts from here (recorder start included)
-        moved = abs(design["x0"][0] - design0["x0"][0])
-        if moved > MAX_ARMING_MOVE:
-            raise Refused(f"the piston moved {moved * 1e3:.1f} mm while arming (limit "
-                          f"{MAX_ARMING_MOVE * 1e3:g} mm): start again")
         log.info("experiment e%03d armed: tF=%.3g s x0=%s predicted over %.3g s: max|u|=%.3g V", n, design["tf"],
                  [round(v, 6) for v in design["x0"]], pred["horizon_s"], pred["max_abs_u"])
         try:
@@ -417,13 +418,25 @@ class Server:
             self._discard(exp)
             raise Refused(f"cannot record to {mcap}: {type(exc).__name__}: {exc}") from None
         rt = Runtime(cfg, self.shift, ctl, exp.recorder, self.notifier)
-        rt.design, rt.m0 = design, m1
+        rt.design, rt.m0 = design, m
         rt._armed_at = t_design
         rt.exit_on_fault = True        # a fault ends the experiment; the daemon idles faulted
         rt.rt = self.rt_setup
         exp.rt = rt
         exp.idle_after = self._new_idle()
         return exp
+
+    def _predict(self, cfg, initial) -> dict:
+        """The arming prediction in the worker process (the idle loop goes on meanwhile)."""
+        try:
+            verdict, pred = self.pool.submit(_predict, config_mod.as_dict(cfg), cfg.get("_base_dir"),
+                                             initial).result(timeout=300)
+        except BrokenProcessPool:   # the worker died (killed?): a new one for the next start
+            self.pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            raise Refused("the arming prediction's worker process died; start again") from None
+        if verdict != "ok":
+            raise Refused(pred)
+        return pred
 
     def _latest_sample(self):
         seg = self.current

@@ -272,3 +272,15 @@ def test_a_fault_in_an_experiment_stops_it_and_the_daemon_idles_faulted(tmp_path
         assert read_cycles(os.path.join(tmp_path, e["mcap"])).faults
     finally:
         assert d.stop() == 0
+
+
+def test_serve_refuses_fast_mode_and_a_plain_run_still_runs_one_experiment(tmp_path):
+    d = Daemon(tmp_path)
+    r = subprocess.run([os.path.join(BIN, "epneu-run"), "--config", str(d.config), "--serve", "--fast"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=TIMEOUT)
+    assert r.returncode == 2 and "loop.mode" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    # the main job is unchanged: without --serve, one experiment and exit (no socket)
+    r = subprocess.run([os.path.join(BIN, "epneu-run"), "--config", str(d.config), "--fast", "--duration", "0.2"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=TIMEOUT)
+    assert r.returncode == 0 and "200 cycles" in r.stdout, r.stderr
+    assert not os.path.exists(d.sock)
