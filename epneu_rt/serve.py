@@ -169,6 +169,7 @@ class Segment:
         self.missed_before = 0      # cycles missed in the transition into it
         self.started = threading.Event()
         self.clock = None
+        self.counted = False        # its cycles are in Server.cycles
 
 
 class Experiment:
@@ -274,7 +275,7 @@ class Server:
         with self._lock:
             seg, exp = self.current, self._exp
             out = {"ok": True, "state": self.state(), "pid": os.getpid(), "cycles": self.cycles + (
-                seg.rt.cycles if seg is not None else 0), "fault": self._fault(),
+                seg.rt.cycles if seg is not None and not seg.counted else 0), "fault": self._fault(),
                 "transitions": self._transitions(), "last": self._last, "experiment": None,
                 "time_s": self._daemon_time(seg),
                 "segment": None if seg is None or seg.clock is None else {
@@ -612,7 +613,9 @@ class Server:
                         if f is not None:
                             self._carry = (f[0], f[1], dict(f[2], experiment=exp.id))
                             self._carry_into(after, self._carry)
-                self.cycles += seg.rt.cycles
+                with self._lock:
+                    self.cycles += seg.rt.cycles
+                    seg.counted = True
                 if prev is not None:
                     del self.transitions[:-1000]
                     log.info("transition %s -> %s: %d cycles missed", prev.kind, seg.kind, seg.missed_before)

@@ -284,3 +284,55 @@ def test_serve_refuses_fast_mode_and_a_plain_run_still_runs_one_experiment(tmp_p
                        cwd=tmp_path, capture_output=True, text=True, timeout=TIMEOUT)
     assert r.returncode == 0 and "200 cycles" in r.stdout, r.stderr
     assert not os.path.exists(d.sock)
+
+
+def test_ready_and_the_watchdog_fed_by_the_idle_loop(tmp_path):
+    """A real AF_UNIX datagram socket as systemd's $NOTIFY_SOCKET: READY=1 once the bench is
+    open, WATCHDOG=1 from idle cycles (no experiment has run), STATUS= per state, STOPPING=1."""
+    import threading
+
+    path = str(tmp_path / "notify.sock")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind(path)
+    srv.settimeout(0.2)
+    got, stop = [], threading.Event()
+
+    def collect():
+        while not stop.is_set():
+            try:
+                got.append(srv.recv(4096).decode())
+            except socket.timeout:
+                pass
+
+    th = threading.Thread(target=collect, daemon=True)
+    th.start()
+    d = Daemon(tmp_path)
+    env = dict(os.environ, NOTIFY_SOCKET=path, WATCHDOG_USEC="200000")
+    d.proc = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", str(d.config), "--serve"],
+                              cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        d.wait_up()
+
+        def pings_after(marker):
+            lines = [x for m in got for x in m.splitlines()]
+            return lines[lines.index(marker) + 1:].count("WATCHDOG=1") if marker in lines else 0
+
+        deadline = time.monotonic() + TIMEOUT
+        while pings_after("READY=1") < 5 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert pings_after("READY=1") >= 5, got     # idle cycles feed the watchdog
+        assert d.status()["last"] is None               # ... with no experiment run yet
+        assert d.ctl("start", "--duration", "0.3").returncode == 0
+        assert d.ctl("wait").returncode == 0
+        assert any("STATUS=running experiment e001" in m for m in got), got
+        n = pings_after("STATUS=running experiment e001")
+        deadline = time.monotonic() + TIMEOUT
+        while pings_after("STATUS=running experiment e001") < n + 3 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert pings_after("STATUS=running experiment e001") >= n + 3, got   # idle again, still fed
+    finally:
+        assert d.stop() == 0
+        stop.set()
+        th.join(5)
+        srv.close()
+    assert any("STOPPING=1" in m for m in got), got
