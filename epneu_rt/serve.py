@@ -185,6 +185,7 @@ class Experiment:
         self.done = threading.Event()
         self.segment_started = threading.Event()
         self.idle_after = None
+        self.predicted_x0 = None    # x(0) of the design the arming prediction checked
         self.result = None          # the reply's summary of how it ended
         self.wall0 = 0.0
 
@@ -227,6 +228,7 @@ class Server:
         self.current = None         # the Segment the loop runs
         self._grid0 = None          # CLOCK_MONOTONIC of the grid's cycle 0
         self._last_n = -1           # the grid index of the last cycle that ran
+        self._t_end = 0.0           # when it ran (monotonic s)
         self.transitions = []       # (from, to, missed cycles)
         self._prev_kind = None
         self.cycles = 0             # every segment's cycles
@@ -418,6 +420,19 @@ class Server:
         except Exception as exc:
             self._discard(exp)
             raise Refused(f"cannot record to {mcap}: {type(exc).__name__}: {exc}") from None
+        # the recorder's start takes a while (a process, seconds under emulation): the design the
+        # experiment starts from is made after it, on the latest idle sample, within
+        # MAX_ARMING_MOVE of the predicted one (the log's metadata holds the predicted design)
+        m = self._latest_sample()
+        predicted = design
+        design = ctl.arm(0.0, m)
+        t_design = time.monotonic()
+        moved = abs(design["x0"][0] - predicted["x0"][0])
+        if moved > MAX_ARMING_MOVE:
+            self._discard(exp)
+            raise Refused(f"the piston moved {moved * 1e3:.1f} mm while the log opened (limit "
+                          f"{MAX_ARMING_MOVE * 1e3:g} mm): start again")
+        exp.predicted_x0 = predicted["x0"]
         rt = Runtime(cfg, self.shift, ctl, exp.recorder, self.notifier)
         rt.design, rt.m0 = design, m
         rt._armed_at = t_design
@@ -514,6 +529,10 @@ class Server:
         if self._grid0 is None:
             self._grid0 = now + 2.0 * period
             n = 0
+        elif isinstance(seg.clock, TriggerClock):
+            # one cycle per sensor frame: no deadline grid; the gap is the wall time since the
+            # last cycle in periods, and the daemon's time goes on by that much
+            n = self._last_n + 1 + max(0, int((now - self._t_end) / period))
         else:
             n = max(self._last_n + 1, int(math.ceil((now + 0.5 * period - self._grid0) / period)))
         seg.n0 = n
@@ -522,6 +541,8 @@ class Server:
             self.transitions.append((self._prev_kind, seg.kind, seg.missed_before))
         self._prev_kind = seg.kind
         self.shift.offset = n * period
+        if seg.kind == "idle":
+            seg.rt._armed_at = now     # built ahead: its "design" is its start
         if self._state == "starting":
             self._state = "idle"
         seg.started.set()
@@ -564,6 +585,7 @@ class Server:
             rt.max_overrun_streak = clock.max_streak
             rt._safe()
             self._last_n = seg.n0 + clock.k - 1
+            self._t_end = time.monotonic()
             if rt.stop_reason is None:
                 rt.stop_reason = "duration"
 
@@ -661,6 +683,7 @@ class Server:
             after.started.wait(5.0)    # the idle loop after it: its transition's missed cycles
         summary = cli.build_summary(exp.cfg, rt, rt.design, exp.pred, wall, rec_stats, self.backend.stats())
         summary["serve"] = {"experiment": exp.id, "overrides": exp.sets, "duration": exp.cfg["loop"]["duration"],
+                            "predicted_x0": exp.predicted_x0,
                             "transition_in_missed_cycles": seg.missed_before if seg is not None else None,
                             "transition_out_missed_cycles": (after.missed_before if seg is not None and after is not None
                                                              and after.started.is_set() else None)}

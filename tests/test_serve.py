@@ -141,7 +141,9 @@ def test_start_status_stop_refusals_and_two_experiments(daemon):
     assert r.returncode == 0, r
     e1 = json.loads(r.stdout)
     assert e1["ok"] and e1["experiment"] == "e001" and e1["design"]["tf"] == 3.0 and e1["duration"] == 0.0
-    st = d.until(lambda s: s["experiment"] and s["experiment"]["t"] >= 0.3, "experiment 1 running")
+    # longer than the 5 s a first cycle may come after its design (the idle loop after it was
+    # built when this one armed: it must not count that as its own start delay)
+    st = d.until(lambda s: s["experiment"] and s["experiment"]["t"] >= 5.5, "experiment 1 running")
     assert st["state"] == "running" and st["experiment"]["id"] == "e001"
     # start while running: refused, the running experiment goes on
     r = d.ctl("start")
@@ -156,7 +158,8 @@ def test_start_status_stop_refusals_and_two_experiments(daemon):
     s1 = json.loads(open(stopped["summary"]).read())
     assert s1["serve"]["experiment"] == "e001" and s1["design"]["tf"] == 3.0
     assert s1["stop_reason"] == "stop" and s1["timing"]["cycles"] == stopped["cycles"] > 0
-    assert d.status()["state"] == "idle"
+    st = d.until(lambda s: s["segment"]["kind"] == "idle" and s["segment"]["cycles"] > 50, "idle again")
+    assert st["state"] == "idle" and st["fault"] is None, st
 
     # experiment 2: its own duration, `wait` until it ends
     r = d.ctl("start", "--duration", "0.5")
