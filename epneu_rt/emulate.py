@@ -45,7 +45,9 @@ def _check_args(args) -> str | None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="epneu-emulator", description="Bench emulator: the sim plant behind the bench's CAN frames.")
-    ap.add_argument("--config", help="YAML configuration (the daemon's; plant, sensors, can.*)")
+    ap.add_argument("--config", action="append", metavar="FILE",
+                    help="YAML configuration (the daemon's; plant, sensors, can.*); repeatable: later files "
+                         "merge over earlier ones, as in epneu-run")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key")
     ap.add_argument("--lockstep", action="store_true", help="wait for the command of cycle k before sample k+1")
     ap.add_argument("--duration", type=float, default=0.0, help="plant time to run, s (0 = until stopped)")
