@@ -12,8 +12,10 @@ import time
 
 import numpy as np
 import pytest
+from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
-from mcap.stream_reader import StreamReader
+from mcap.records import Chunk, MessageIndex
+from mcap.stream_reader import StreamReader, breakup_chunk
 
 from epneu_rt.record.fields import CYCLE_FIELDS, CYCLE_TOPIC, FAULT_TOPIC, FIELD_INDEX, FIELD_NAMES
 from epneu_rt.record import Recorder, RecordingError, read_cycles, rotated_name
@@ -63,39 +65,45 @@ def test_round_trip_nan_schema_metadata_faults(tmp_path):
     assert log.names == FIELD_NAMES
     assert log.data.shape == (len(rows), N)
     expected = np.array(rows, dtype=float)
-    expected[-1, FIELD_INDEX["sigma"]] = np.nan           # inf is written as null -> NaN
-    assert np.allclose(log.data, expected, rtol=1e-11, atol=0, equal_nan=True)
+    # exact, bit for bit: float64 fields as written, inf and NaN included
+    assert np.array_equal(log.data, expected, equal_nan=True)
     assert np.array_equal(log.column("seq"), np.arange(len(rows)))
-    assert math.isnan(log.column("y_true")[-1])
+    assert math.isnan(log.column("y_true")[-1]) and log.column("sigma")[-1] == math.inf
     assert log.metadata["config"] == {"controller": {"tf": 2.0, "tracking_q": None}, "x": [1, 2.5]}
     assert log.metadata["design"] == {"tf": 2.0, "K": [[1.0, 2.0, 3.0]], "bad": None}
     assert log.metadata["recording"]["start_unix_ns"] > 1.6e18
+    assert log.metadata["recording"]["encoding"] == "ros2msg/cdr"
     t0 = log.metadata["clock"]["t0_unix_ns"]
     assert abs(t0 / 1e9 - time.time()) < 120
     assert log.faults == [{"t": 1.2, "kind": "stale", "detail": {"cycles": 5, "value": None}}]
 
-    # the official readers: seeking reader with summary, CRC-validating stream reader
+    # the official readers: seeking reader with summary, ROS 2 decoding of the messages by
+    # mcap's own ros2msg/CDR decoder (not ours), CRC-validating stream reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from epneu_rt.record.fields import CYCLE_MSG_NAMES
     with open(path, "rb") as fh:
-        reader = make_reader(fh)
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
         assert summary.statistics.message_count == len(rows) + 1
         schemas = {s.name: s for s in summary.schemas.values()}
         chans = {c.topic: c for c in summary.channels.values()}
-        assert chans[CYCLE_TOPIC].message_encoding == "json"
+        assert chans[CYCLE_TOPIC].message_encoding == "cdr"
         assert chans[FAULT_TOPIC].message_encoding == "json"
         cyc = summary.schemas[chans[CYCLE_TOPIC].schema_id]
-        assert cyc.encoding == "jsonschema"
-        schema = json.loads(cyc.data)
-        assert schema["type"] == "object"
-        for name, typ, desc in CYCLE_FIELDS:
-            assert schema["properties"][name] == {"type": typ, "description": desc}
+        assert cyc.encoding == "ros2msg" and cyc.name == "epneu_rt/msg/Cycle"
+        text = cyc.data.decode()
+        for name, _typ, desc in CYCLE_FIELDS:
+            typ = {"seq": "int64", "flags": "uint32"}.get(name, "float64")
+            assert f"{typ} {CYCLE_MSG_NAMES.get(name, name)}  # {desc}" in text
         assert schemas["epneu_rt.Fault"].encoding == "jsonschema"
-        msgs = list(reader.iter_messages(topics=[CYCLE_TOPIC]))
-        assert len(msgs) == len(rows)
-        _, _, m = msgs[10]
+        decoded = [(m, d) for _s, ch, m, d in reader.iter_decoded_messages(topics=[CYCLE_TOPIC])]
+        assert len(decoded) == len(rows)
+        m, _ = decoded[10]
         assert m.log_time == m.publish_time == 10_000_000
-        d = json.loads(msgs[-1][2].data)
-        assert d["y_true"] is None and d["sigma"] is None and isinstance(d["seq"], int)
+        got = np.array([[getattr(d, CYCLE_MSG_NAMES.get(n, n)) for n in FIELD_NAMES] for _m, d in decoded])
+        assert np.array_equal(got, expected, equal_nan=True)
+        assert isinstance(decoded[5][1].seq, int) and decoded[5][1].flags == 5
         names = {m.name for m in reader.iter_metadata()}
         assert {"config", "design", "recording", "clock"} <= names
     with open(path, "rb") as fh:
@@ -275,8 +283,8 @@ def test_measure_figures(tmp_path, capsys):
 
 def test_public_names_and_jsonable():
     import epneu_rt.record as record
-    for name in ("Recorder", "RecordingError", "read_cycles", "CycleLog", "rotated_name", "cycle_schema",
-                 "jsonable"):
+    for name in ("Recorder", "RecordingError", "read_cycles", "open_cycles", "CycleStream", "CycleLog",
+                 "rotated_name", "cycle_schema", "jsonable"):
         assert name in record.__all__ and hasattr(record, name)
     nan, inf = float("nan"), float("inf")
     assert record.jsonable({"a": nan, "b": [1.5, -inf, (2, nan)], 3: {"c": (inf,)}, "d": None, "e": True}) == \
@@ -285,9 +293,10 @@ def test_public_names_and_jsonable():
     assert json.loads(json.dumps(record.jsonable({"x": np.float64("nan")}), allow_nan=False)) == {"x": None}
 
 
-def test_file_is_written_by_mcap_writer_with_chunked_zstd(tmp_path):
-    """The file comes from mcap's own Writer: library, zstd chunks no larger than chunk_size
-    (plus one message), schemas and channels inside the data section and in the summary."""
+def test_file_layout_chunked_zstd_indexed(tmp_path):
+    """zstd chunks no larger than chunk_size (plus one message) with their CRCs, a message index
+    per chunk that points at every message, schemas and channels in the data section and in the
+    summary, a data-section CRC: what mcap's readers and Foxglove rely on."""
     path = tmp_path / "w.mcap"
     st = write_rows(path, [make_row(i) for i in range(2000)], chunk_size=8192)
     assert st["messages"] == 2000
@@ -295,11 +304,33 @@ def test_file_is_written_by_mcap_writer_with_chunked_zstd(tmp_path):
         records = list(StreamReader(fh, validate_crcs=True).records)
     header = records[0]
     assert type(header).__name__ == "Header" and header.library == "epneu-rt"
+    kinds = [type(r).__name__ for r in records]
+    assert kinds.index("Schema") < kinds.index("Message") and kinds.index("Channel") < kinds.index("Message")
+    data_end = next(r for r in records if type(r).__name__ == "DataEnd")
+    assert data_end.data_section_crc != 0          # checked by StreamReader above
     with open(path, "rb") as fh:
-        summary = make_reader(fh).get_summary()
-    assert summary.statistics.chunk_count == len(summary.chunk_indexes) > 10
-    assert {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
-    assert max(ci.uncompressed_size for ci in summary.chunk_indexes) < 8192 + 1000
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert summary.statistics.chunk_count == len(summary.chunk_indexes) > 10
+        assert {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
+        assert max(ci.uncompressed_size for ci in summary.chunk_indexes) < 8192 + 1000
+        # the message indexes: every message found through them, at its log time
+        n = 0
+        for ci in summary.chunk_indexes:
+            assert ci.message_index_offsets and ci.message_index_length > 0
+            fh.seek(ci.message_index_offsets[1])
+            rs = ReadDataStream(fh)
+            assert rs.read1() == 0x07
+            rs.read8()
+            mi = MessageIndex.read(rs)
+            fh.seek(ci.chunk_start_offset + 9)
+            chunk = Chunk.read(ReadDataStream(fh))
+            msgs = [r for r in breakup_chunk(chunk, validate_crc=True) if type(r).__name__ == "Message"]
+            assert [ts for ts, _off in mi.records] == [m.log_time for m in msgs]
+            assert ci.message_start_time == msgs[0].log_time and ci.message_end_time == msgs[-1].log_time
+            n += len(msgs)
+        assert n == 2000
+        assert len(list(reader.iter_messages(log_time_order=False))) == 2000
     meta = read_cycles(path).metadata["recording"]
     assert meta["writer"] == "epneu_rt.record.writer" and meta["segment"] == 0
 

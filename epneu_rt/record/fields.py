@@ -28,6 +28,12 @@ CYCLE_FIELDS: tuple[tuple[str, str, str], ...] = (
     ("wakeup_us", "number", "wake-up latency after the deadline, us"),
 )
 FIELD_NAMES = tuple(f[0] for f in CYCLE_FIELDS)
+#: ROS 2 primitive type of each field in the binary (ros2msg/CDR) cycle message; float64 unless named
+CYCLE_TYPES: dict[str, str] = {name: {"seq": "int64", "flags": "uint32"}.get(name, "float64")
+                               for name in FIELD_NAMES}
+#: the field's name in the ROS 2 message where it differs: ROS 2 field names are lower case
+#: (``[a-z][a-z0-9_]*``), and ``u_n`` is already the nominal part
+CYCLE_MSG_NAMES: dict[str, str] = {"p_P": "p_p", "p_N": "p_n", "u_P": "u_cmd_p", "u_N": "u_cmd_n"}
 FIELD_INDEX = {name: i for i, name in enumerate(FIELD_NAMES)}
 
 FLAG_SATURATED = 1      # |u| hit limits.u_max

@@ -414,6 +414,29 @@ class RingReader:
             batches.append(list(self.row.iter_unpack(blob)))
         return batches
 
+    def take_arrays(self) -> list:
+        """As :meth:`take`, each batch a float64 numpy array ``(k, nfields)`` (a copy: the
+        slots are released at once) instead of tuples."""
+        import numpy as np  # the writer process only
+        mm, q, size = self.mm, self.q, self.row.size
+        head = _U64.unpack_from(mm, _HEAD)[0]
+        depth = head - self.tail
+        if depth <= 0:
+            return []
+        if depth > self.peak:
+            self.peak = depth
+            _U64.pack_into(mm, _PEAK, depth)
+        nf = size // 8
+        batches = []
+        while self.tail < head:
+            start = self.tail % q
+            k = min(head - self.tail, q - start, MAX_BATCH)
+            arr = np.frombuffer(mm, dtype="<f8", count=k * nf, offset=_SLOTS + start * size).reshape(k, nf).copy()
+            self.tail += k
+            _U64.pack_into(mm, _TAIL, self.tail)
+            batches.append(arr)
+        return batches
+
     def t0_unix_ns(self) -> int | None:
         """Wall-clock ns of loop time 0, once the loop has recorded its first row."""
         if _U64.unpack_from(self.mm, _T0SET)[0]:

@@ -1,5 +1,6 @@
 """The MCAP writer process: drains the shared-memory ring (:mod:`epneu_rt.record.ring`),
-JSON-encodes the rows and writes them through ``mcap.writer.Writer``.
+encodes each batch of rows as binary cycle messages (:mod:`epneu_rt.record.cdr`) and writes
+them in chunks through :class:`~epneu_rt.record.mcapfile.McapFile`.
 
 Started by :meth:`Recorder.start <epneu_rt.record.ring.Recorder.start>` as
 ``python -c "from epneu_rt.record.writer import main; main()"``.
@@ -17,18 +18,26 @@ Process
 File
 ----
 A standard chunked, zstd-compressed (when ``zstandard`` is installed, else uncompressed),
-fully indexed MCAP written by ``mcap``'s own ``Writer`` (summary with schemas, channels,
-statistics, chunk and metadata indexes). Header library ``epneu-rt``.
+fully indexed MCAP (summary with schemas, channels, statistics, chunk and metadata indexes;
+a message index after every chunk; chunk, data-section and summary CRCs). Header library
+``epneu-rt``.
 
-Channel :data:`~epneu_rt.record.fields.CYCLE_TOPIC`: message encoding ``json``, schema
-encoding ``jsonschema`` (:func:`cycle_schema`: an object with one property per
-:data:`~epneu_rt.record.fields.CYCLE_FIELDS` entry), so Foxglove can plot every field.
-``log_time`` = ``publish_time`` = the row's ``t`` in ns (loop time from 0; negative clamps to
-0); ``sequence`` counts the messages of both channels. Floats are written with
-:data:`FLOAT_DIGITS` (12) significant digits (``%.12g``: 3x faster than round-trip ``repr``;
-relative error <= 5e-13); integer fields (``seq``, ``flags``) exactly. NaN/inf are written as
-``null`` (read back as NaN). Channel :data:`~epneu_rt.record.fields.FAULT_TOPIC`:
-json/jsonschema, ``{"t", "kind", "detail"}``.
+Channel :data:`~epneu_rt.record.fields.CYCLE_TOPIC`: message encoding ``cdr``, schema
+``epneu_rt/msg/Cycle`` in encoding ``ros2msg`` (:func:`epneu_rt.record.cdr.definition`: one
+typed field per :data:`~epneu_rt.record.fields.CYCLE_FIELDS` entry), so Foxglove plots every
+field natively. Each message is the fixed 172-byte CDR layout of one row, every value exact
+(float64 bit for bit, NaN and inf included; ``seq`` int64, ``flags`` uint32): a batch of rows
+from the ring becomes one numpy structured array, no per-field formatting, no per-message
+Python call. ``log_time`` = ``publish_time`` = the row's ``t`` in ns (loop time from 0;
+negative clamps to 0); ``sequence`` counts the messages of both channels. Channel
+:data:`~epneu_rt.record.fields.FAULT_TOPIC`: json/jsonschema, ``{"t", "kind", "detail"}``,
+each fault alone in its chunk. (Logs written before this encoding carry one JSON message per
+cycle, ``json``/``jsonschema``; :mod:`epneu_rt.record.reader` reads both.)
+
+The encoding is one object (:class:`~epneu_rt.record.cdr.CycleEncoding`: schema name,
+encoding and data, message encoding, ``encode(rows)``); functions in :data:`BATCH_HOOKS`
+(a live view) are handed ``(log_times_ns, messages)`` of every batch written, the same
+message bytes the file gets.
 
 Metadata records (in every file): ``"recording"`` (``run_id``, ``start_unix_ns`` = wall clock
 at :meth:`Recorder.start`, ``first_file``, ``fields``, ..., ``segment``); each entry of the
@@ -36,11 +45,10 @@ recorder's ``metadata`` (e.g. ``"config"``, ``"design"``), every value JSON-enco
 the first row is recorded, ``"clock"`` with ``t0_unix_ns`` = wall-clock time of loop time
 ``t = 0``, so absolute time = ``t0_unix_ns + t*1e9``.
 
-Crash safety: the ``Writer`` puts the schemas and channels into the first chunk, so a file
-killed before its first chunk ended holds only the metadata. A chunk ends when it exceeds
-``chunk_size`` bytes (the ``Writer`` ends it; seen here as the file position moving) and
-in any case at least every :data:`FLUSH_PERIOD_S` (0.25 s) of wall time and every 0.25 s of
-log time (``Writer.flush()``); the file is flushed to the kernel at each chunk end. Fault
+Crash safety: schemas, channels and metadata come first, outside chunks, so a file killed
+before its first chunk ended still declares its channels. A chunk ends when it exceeds
+``chunk_size`` bytes and in any case at least every :data:`FLUSH_PERIOD_S` (0.25 s) of wall time and every 0.25 s of
+log time; the file is flushed to the kernel at each chunk end. Fault
 messages end a chunk at once. After a SIGKILL of the whole process group the file holds
 everything up to the last ended chunk and :func:`~epneu_rt.record.reader.read_cycles` reads it
 with ``truncated=True``. (No fsync: a power cut can lose what the kernel had not written back.)
@@ -50,13 +58,10 @@ of log time, split exactly at ``t_first + k*rotate_s``) start a new file, ``run.
 ``run.001.mcap``, ... (:func:`~epneu_rt.record.ring.rotated_name`), each a complete MCAP file
 with the schemas, channels and all metadata.
 
-Measured (2-vCPU Xeon VM shared with other jobs, load 4-6, Python 3.11, mcap 1.6, 64 KiB zstd
-chunks): ``Writer.add_message`` p50 2.8 us, mean 5.7 us with the chunk ends; a chunk end p50
-0.34 ms (max 2.3 ms), of which ~0.22 ms is zstd level 3 (``zstandard.compress``; the former
-hand-written writer used level 1, ~0.14 ms); ``%.12g`` formatting 6.5-11 us a row. Writer
-throughput 25-40 k rows/s with the producer flat out on the other core (the former writer:
-40-80 k rows/s on the same machine); at 1 kHz the writer uses ~5 % of a core (former: ~4 %).
-SIGKILL of the whole process group: 0.02-0.1 s of data lost at ~1 kHz, ~0.01 s at 15 kHz.
+Measured (2-vCPU VM shared with other jobs; figures and commands in docs/benchmarks.md):
+the former JSON writer (``%.12g`` formatting and ``mcap.writer.Writer.add_message`` per row)
+ran 25-40 k rows/s with the producer flat out on the other core and made fast runs
+writer-bound (81-96x real time); ``mcap``'s ``Writer`` alone costs ~9 us per message.
 """
 from __future__ import annotations
 
@@ -68,33 +73,40 @@ import select
 import signal
 import sys
 import time
-from typing import Sequence
+from typing import Callable, Sequence
 
-from mcap.writer import CompressionType, Writer
+import numpy as np
 
 from ..realtime import RealtimeSetup
+from .cdr import CycleEncoding
 from .fields import CYCLE_FIELDS, CYCLE_TOPIC, FAULT_TOPIC
+from .mcapfile import McapFile
 from .ring import (STATE_ERROR, STATE_FINISHED, STATE_RUNNING, RingReader, read_config_frame,
                    rotated_name, split_fault_frames)
 
 try:
-    import zstandard  # noqa: F401  (the Writer's zstd chunks need it)
-    COMPRESSION = CompressionType.ZSTD
+    import zstandard  # noqa: F401  (zstd chunks need it)
+    COMPRESSION = "zstd"
 except ImportError:  # pragma: no cover
-    COMPRESSION = CompressionType.NONE
+    COMPRESSION = ""
 
-__all__ = ["main", "cycle_schema", "FAULT_SCHEMA", "FLUSH_PERIOD_S", "FLOAT_DIGITS"]
+__all__ = ["main", "cycle_schema", "FAULT_SCHEMA", "FLUSH_PERIOD_S", "BATCH_HOOKS"]
 
 #: a chunk ends (and the file is flushed) at least this often, in wall time and in log time
 FLUSH_PERIOD_S = 0.25
-#: significant digits of floats in the JSON messages
-FLOAT_DIGITS = 12
+#: called with ``(log_times_ns, messages)`` after each batch of cycle messages is handed to the
+#: file (``messages``: the :class:`~epneu_rt.record.cdr.CycleEncoding` structured array;
+#: ``CycleEncoding.message_bytes(messages)`` gives one ``bytes`` each). A hook that raises is
+#: dropped with a warning; it never stops the file.
+BATCH_HOOKS: list[Callable[[np.ndarray, np.ndarray], None]] = []
 #: seconds between checks that the loop process is still our parent
 _PPID_CHECK_S = 0.2
 
 
 def cycle_schema(fields: Sequence[tuple[str, str, str]] = CYCLE_FIELDS) -> dict:
-    """The JSON Schema of a cycle message (one property per field)."""
+    """The JSON Schema of the former JSON cycle message (one property per field), as logs
+    written before the binary encoding carry it; today's cycle schema is
+    :func:`epneu_rt.record.cdr.definition`."""
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": "epneu_rt.Cycle",
@@ -116,61 +128,32 @@ FAULT_SCHEMA = {
 }
 
 
-class _Encoder:
-    """Row tuple -> JSON message bytes, one precompiled ``%`` format for the common case."""
-
-    def __init__(self, fields: Sequence[tuple[str, str, str]]):
-        self.names = [f[0] for f in fields]
-        if any("nan" in nm or "inf" in nm for nm in self.names):
-            raise ValueError("field names must not contain 'nan' or 'inf' (NaN detection)")
-        self.int_cols = {i for i, f in enumerate(fields) if f[1] == "integer"}
-        parts = ['"%s":%s' % (name, "%d" if i in self.int_cols else "%%.%dg" % FLOAT_DIGITS)
-                 for i, name in enumerate(self.names)]
-        self.fmt = ("{" + ",".join(parts) + "}").encode()
-
-    def encode(self, r: tuple) -> bytes:
-        try:
-            d = self.fmt % r
-        except (ValueError, OverflowError):     # %d of NaN/inf
-            return self.slow(r)
-        if b"nan" in d or b"inf" in d:           # field names contain neither (checked)
-            return self.slow(r)
-        return d
-
-    def slow(self, r: tuple) -> bytes:
-        items = []
-        for i, (name, v) in enumerate(zip(self.names, r)):
-            if not math.isfinite(v):
-                s = "null"
-            elif i in self.int_cols:
-                s = "%d" % v
-            else:
-                s = "%.*g" % (FLOAT_DIGITS, v)
-            items.append('"%s":%s' % (name, s))
-        return ("{" + ",".join(items) + "}").encode()
-
-
 class _Writer:
-    """The writer process's state: MCAP files (through mcap's Writer), rotation, counters."""
+    """The writer process's state: the encoding, MCAP files, rotation, counters."""
 
     def __init__(self, cfg: dict, ring: RingReader):
         self.cfg = cfg
         self.ring = ring
         self.fields = [tuple(f) for f in cfg["fields"]]
-        self.enc = _Encoder(self.fields)
+        self.enc = CycleEncoding(self.fields)
+        if self.enc.names != tuple(f[0] for f in self.fields):
+            raise ValueError("the cycle encoding's fields differ from the ring's")
         self.path = cfg["path"]
         self.chunk_size = cfg["chunk_size"]
         self.rotate_bytes = cfg["rotate_mb"] * 1e6
         self.rotate_s = cfg["rotate_s"]
-        self.recording = dict(cfg["recording"], float_digits=FLOAT_DIGITS, writer=__name__)
-        # rows encoded between two looks at the file position (~one chunk of messages)
-        self.step = max(1, self.chunk_size // 400)
+        self.recording = dict(cfg["recording"], writer=__name__,
+                              encoding=f"{self.enc.schema_encoding}/{self.enc.message_encoding}")
+        # rows handed to the file at a time: about one chunk (chunk ends, rotation and the
+        # log-time flush are looked at between two of them)
+        self.step = max(1, self.chunk_size // (31 + self.enc.size))
+        self.hooks = BATCH_HOOKS
         self.seq = 0
         self.messages = 0
         self.faults = 0
         self.files: list[str] = []
         self.fh = None
-        self.mcap: Writer | None = None
+        self.mcap: McapFile | None = None
         self.file_messages = 0
         self.file_t0 = None            # log time (s) at which the current file's segment began
         self.t0_unix_ns = None
@@ -185,12 +168,12 @@ class _Writer:
         idx = len(self.files)
         path = rotated_name(self.path, idx)
         fh = open(path, "wb")
-        w = Writer(fh, chunk_size=self.chunk_size, compression=COMPRESSION)
-        w.start(profile="", library="epneu-rt")
-        # ids 1 and 2, in this order (the Writer numbers them from 1)
-        w.register_schema("epneu_rt.Cycle", "jsonschema", json.dumps(cycle_schema(self.fields)).encode())
+        w = McapFile(fh, chunk_size=self.chunk_size, compression=COMPRESSION, library="epneu-rt")
+        # ids 1 and 2, in this order
+        enc = self.enc
+        w.register_schema(enc.schema_name, enc.schema_encoding, enc.schema_data)
         w.register_schema("epneu_rt.Fault", "jsonschema", json.dumps(FAULT_SCHEMA).encode())
-        w.register_channel(CYCLE_TOPIC, "json", 1)
+        w.register_channel(CYCLE_TOPIC, enc.message_encoding, 1)
         w.register_channel(FAULT_TOPIC, "json", 2)
         rec = dict(self.recording, segment=idx)
         w.add_metadata("recording", {k: json.dumps(v) for k, v in rec.items()})
@@ -205,7 +188,7 @@ class _Writer:
         self.ring.publish(files=len(self.files))
 
     def finish(self) -> None:
-        """Summary and footer of the current file, if any (the Writer leaves our file open)."""
+        """Summary and footer of the current file, if any."""
         if self.mcap is not None:
             self.mcap.finish()
             self.fh.close()
@@ -235,58 +218,70 @@ class _Writer:
             self.open_next()
 
     # -- rows -------------------------------------------------------------------------
-    def write_rows(self, rows: list[tuple]) -> None:
+    def write_rows(self, rows: np.ndarray) -> None:
+        """``rows``: float64 ``(k, nfields)``, oldest first."""
+        if not isinstance(rows, np.ndarray):
+            rows = np.asarray(rows, dtype=np.float64).reshape(-1, len(self.fields))
         # time rotation: split where t crosses the segment boundary
-        while rows:
+        while len(rows):
             if self.file_t0 is None:
-                self.file_t0 = rows[0][0]
+                self.file_t0 = float(rows[0, 0])
             cut = len(rows)
             if self.rotate_s > 0:
                 limit = self.file_t0 + self.rotate_s
-                if rows[-1][0] >= limit:
-                    cut = next(i for i, r in enumerate(rows) if r[0] >= limit)
+                if rows[-1, 0] >= limit:
+                    cut = int(np.argmax(rows[:, 0] >= limit))
             if cut:
                 self._write_part(rows[:cut])
             if cut == len(rows):
                 return
             rows = rows[cut:]
-            self.file_t0 += self.rotate_s * max(1, math.floor((rows[0][0] - self.file_t0) / self.rotate_s))
+            self.file_t0 += self.rotate_s * max(1, math.floor((rows[0, 0] - self.file_t0) / self.rotate_s))
             self.open_next()
 
-    def _write_part(self, rows: list[tuple]) -> None:
-        encode = self.enc.encode
+    def _write_part(self, rows: np.ndarray) -> None:
+        msgs = self.enc.encode(rows)
+        t = rows[:, 0]
+        # ns of loop time, rounded; negative (and NaN) clamp to 0
+        ns = np.where(t > 0, t * 1e9 + 0.5, 0.0).astype(np.uint64)
+        n = len(rows)
+        seqs = ((np.arange(1, n + 1, dtype=np.uint64) + np.uint64(self.seq)) & np.uint64(0xFFFFFFFF)).astype(np.uint32)
+        self.seq += n
         step = self.step
-        for i in range(0, len(rows), step):
-            part = rows[i:i + step]
-            fh = self.fh
-            pos = fh.tell()
-            add = self.mcap.add_message
-            seq = self.seq
-            for r in part:
-                t = r[0]
-                ns = int(t * 1e9 + 0.5) if t > 0 else 0
-                seq += 1
-                add(1, ns, encode(r), ns, seq & 0xFFFFFFFF)
-            self.seq = seq
-            self.messages += len(part)
-            self.file_messages += len(part)
-            self.last_t = part[-1][0]
+        for i in range(0, n, step):
+            k = min(n, i + step) - i
+            mcap = self.mcap
+            ended = mcap.chunks_ended
+            mcap.add_batch(1, ns[i:i + k], msgs[i:i + k], seqs[i:i + k])
+            self.messages += k
+            self.file_messages += k
+            self.last_t = float(t[i + k - 1])
             if self.last_flush_t is None:
-                self.last_flush_t = part[0][0]
-            if fh.tell() != pos:        # the Writer ended a chunk (chunk_size reached)
+                self.last_flush_t = float(t[i])
+            if mcap.chunks_ended != ended:      # a chunk ended (chunk_size reached)
                 self._chunk_ended()
             elif self.last_t - self.last_flush_t >= FLUSH_PERIOD_S:
                 self.flush()
+        self._publish(ns, msgs)
+
+    def _publish(self, ns: np.ndarray, msgs: np.ndarray) -> None:
+        for hook in list(self.hooks):
+            try:
+                hook(ns, msgs)
+            except Exception as exc:  # a live view must never cost the file its rows
+                logging.getLogger(__name__).warning("batch hook %r failed and is removed: %s", hook, exc)
+                self.hooks.remove(hook)
 
     def fault(self, ns: int, payload: bytes) -> None:
         self.seq += 1
+        self.mcap.flush()                  # alone in its chunk: the cycle chunks stay uniform
         self.mcap.add_message(2, ns, payload, ns, self.seq & 0xFFFFFFFF)
         self.faults += 1
         self.flush()
 
     def poll_ring(self) -> int:
         done = 0
-        for rows in self.ring.take():
+        for rows in self.ring.take_arrays():
             self.write_rows(rows)
             done += len(rows)
         if done:
