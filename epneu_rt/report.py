@@ -1,7 +1,8 @@
 """``epneu-report RUN.mcap [--out DIR]``: figures and a summary of a recorded run.
 
-Reads the log with :func:`epneu_rt.record.read_cycles` (a truncated log from a killed
-writer is fine; a rotated set is read from its first file) and writes into ``DIR`` (default:
+Streams the log with :func:`epneu_rt.record.open_cycles` (one pass, batch by batch, bounded
+memory on any log length; binary and former JSON logs; a truncated log from a killed writer
+is fine; a rotated set is read from its first file) and writes into ``DIR`` (default:
 ``<log folder>/<stem>_report/``):
 
 * ``position.png`` — position y (m) and reference y_ref vs time (s) (the paper's Fig. 3);
@@ -12,9 +13,14 @@ writer is fine; a rotated set is read from its first file) and writes into ``DIR
   (``metadata["design"]["tf"]``, else ``metadata["config"]["controller"]["tf"]``);
 * ``summary.json`` — the printed summary as JSON.
 
-The summary's figures are computed by :mod:`epneu_rt.runtime.metrics`, as in ``epneu-run``'s own
-summary: the tracking error is ``y_true - y_ref`` where ``y_true`` is known (simulation), else
+The summary's figures are those of :mod:`epneu_rt.runtime.metrics` (as in ``epneu-run``'s own
+summary), accumulated batch by batch (:class:`Analysis`; the same numbers as
+``metrics.tracking``/``metrics.control`` on the whole arrays, up to the summation order): the
+tracking error is ``y_true - y_ref`` where ``y_true`` is known (simulation), else
 ``y - y_ref``; ``|sigma(tF)|`` is the sample nearest tF, the sup/rms are over ``t >= tF``.
+The figures plot every sample of a log of up to :data:`MAX_PLOT_POINTS` cycles; a longer one
+is decimated as it streams by (:class:`Envelope`: each bucket's minimum and maximum, at their
+own times, so peaks survive).
 
 Exit status: 0 on success; 2, with one line on stderr, when the file is missing or unreadable.
 """
@@ -25,6 +31,7 @@ import json
 import math
 import os
 import sys
+from typing import Sequence
 
 import numpy as np
 
@@ -43,28 +50,101 @@ def _finite_or_none(x):
     return x if math.isfinite(x) else None
 
 
+class Envelope:
+    """Decimation for plotting, in constant memory, as the samples stream by.
+
+    Up to ``max_points`` samples: every one is kept. Beyond: buckets of ``w`` consecutive
+    samples (``w`` a power of two, doubled, merging neighbours, whenever there would be more
+    than ``max_points // 2`` buckets) each keep their minimum and maximum with their times
+    (NaN ignored; an all-NaN bucket gives a gap), so a peak anywhere survives; between
+    ``max_points // 4`` and ``max_points // 2`` buckets, at most ``max_points`` points."""
+
+    def __init__(self, max_points: int = MAX_PLOT_POINTS):
+        self.max_points = max(8, int(max_points))
+        self.max_b = self.max_points // 2
+        self.raw: list | None = []
+        self.n = 0
+        self.w = 0
+        self.b: list[tuple] = []          # (t_lo, v_lo, t_hi, v_hi) arrays, in time order
+        self.nb = 0
+        self.tail = (np.empty(0), np.empty(0))
+
+    def add(self, t: np.ndarray, v: np.ndarray) -> None:
+        self.n += len(t)
+        if self.raw is not None:
+            self.raw.append((t, v))
+            if self.n <= self.max_points:
+                return
+            t = np.concatenate([a for a, _ in self.raw])
+            v = np.concatenate([b for _, b in self.raw])
+            self.raw = None
+            self.w = 1
+            while len(t) / self.w > self.max_b // 2:
+                self.w *= 2
+        else:
+            t = np.concatenate([self.tail[0], t])
+            v = np.concatenate([self.tail[1], v])
+        w = self.w
+        k = len(t) // w
+        if k:
+            self.b.append(self._buckets(t[:k * w].reshape(k, w), v[:k * w].reshape(k, w)))
+            self.nb += k
+            while self.nb > self.max_b:
+                self._merge()
+        self.tail = (t[k * w:], v[k * w:])
+
+    @staticmethod
+    def _buckets(T: np.ndarray, V: np.ndarray) -> tuple:
+        nan = np.isnan(V)
+        ilo = np.argmin(np.where(nan, np.inf, V), axis=1)
+        ihi = np.argmax(np.where(nan, -np.inf, V), axis=1)
+        r = np.arange(len(T))
+        return T[r, ilo], V[r, ilo], T[r, ihi], V[r, ihi]
+
+    def _merge(self) -> None:
+        tl, vl, th, vh = (np.concatenate([b[i] for b in self.b]) for i in range(4))
+        m = len(tl) // 2 * 2
+        a, b = slice(0, m, 2), slice(1, m, 2)
+        lo_first = ~(vl[b] < vl[a]) | np.isnan(vl[b])      # keep a's minimum unless b's is lower
+        hi_first = ~(vh[b] > vh[a]) | np.isnan(vh[b])
+        nl = (np.where(lo_first, tl[a], tl[b]), np.where(lo_first, vl[a], vl[b]))
+        nh = (np.where(hi_first, th[a], th[b]), np.where(hi_first, vh[a], vh[b]))
+        # a NaN extreme of bucket a (an all-NaN bucket) gives way to b's
+        fix_l = np.isnan(nl[1])
+        nl = (np.where(fix_l, tl[b], nl[0]), np.where(fix_l, vl[b], nl[1]))
+        fix_h = np.isnan(nh[1])
+        nh = (np.where(fix_h, th[b], nh[0]), np.where(fix_h, vh[b], nh[1]))
+        parts = [(nl[0], nl[1], nh[0], nh[1])]
+        if m < len(tl):                  # an odd last bucket stays as it is
+            parts.append((tl[m:], vl[m:], th[m:], vh[m:]))
+        self.b = parts
+        self.nb = sum(len(p[0]) for p in parts)
+        self.w *= 2
+
+    def points(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.raw is not None:
+            if not self.raw:
+                return np.empty(0), np.empty(0)
+            return np.concatenate([a for a, _ in self.raw]), np.concatenate([b for _, b in self.raw])
+        parts = list(self.b)
+        if len(self.tail[0]):
+            parts.append(self._buckets(self.tail[0].reshape(1, -1), self.tail[1].reshape(1, -1)))
+        tl, vl, th, vh = (np.concatenate([p[i] for p in parts]) for i in range(4))
+        first = tl <= th
+        t = np.empty(2 * len(tl))
+        v = np.empty(2 * len(tl))
+        t[0::2] = np.where(first, tl, th)
+        v[0::2] = np.where(first, vl, vh)
+        t[1::2] = np.where(first, th, tl)
+        v[1::2] = np.where(first, vh, vl)
+        return t, v
+
+
 def _envelope(t: np.ndarray, y: np.ndarray, max_points: int = MAX_PLOT_POINTS):
-    """Decimate for plotting, keeping each bucket's min and max (peaks survive)."""
-    n = len(t)
-    if n <= max_points:
-        return t, y
-    b = max_points // 2
-    edges = np.linspace(0, n, b + 1).astype(int)
-    tt, yy = [], []
-    for lo, hi in zip(edges[:-1], edges[1:]):
-        if hi <= lo:
-            continue
-        seg = y[lo:hi]
-        fin = np.isfinite(seg)
-        if not fin.any():
-            tt += [t[lo]]
-            yy += [np.nan]
-            continue
-        i, j = np.nanargmin(seg), np.nanargmax(seg)
-        for k in sorted((i, j)):
-            tt.append(t[lo + k])
-            yy.append(seg[k])
-    return np.asarray(tt), np.asarray(yy)
+    """Decimate whole arrays for plotting (see :class:`Envelope`)."""
+    e = Envelope(max_points)
+    e.add(np.asarray(t, dtype=float), np.asarray(y, dtype=float))
+    return e.points()
 
 
 def _tf_from(metadata: dict):
@@ -76,6 +156,180 @@ def _tf_from(metadata: dict):
     ctl = cfg.get("controller") if isinstance(cfg, dict) else None
     tf = _finite_or_none(ctl.get("tf")) if isinstance(ctl, dict) else None
     return (tf, "config") if tf is not None else (None, None)
+
+
+#: the fields the report reads
+COLUMNS = ("t", "y", "y_true", "y_ref", "sigma", "u", "u_P", "p_N", "flags")
+#: the series plotted, each an :class:`Envelope`
+SERIES = ("y", "y_true", "y_ref", "u_P", "p_N_bar", "abs_sigma", "abs_error")
+
+
+class Analysis:
+    """The report's numbers and figure series, accumulated batch by batch in constant memory.
+
+    ``names``: the log's fields; ``metadata``: its metadata (tF, u_max). :meth:`add` takes
+    float arrays whose columns are :attr:`columns`; :meth:`summary` gives what
+    :func:`summarize` did on a whole log."""
+
+    def __init__(self, names: Sequence[str], metadata: dict, max_points: int = MAX_PLOT_POINTS):
+        self.names = tuple(names)
+        self.metadata = metadata
+        self.columns = tuple(c for c in COLUMNS if c in self.names)
+        self.ix = {c: i for i, c in enumerate(self.columns)}
+        self.tf, self.tf_source = _tf_from(metadata)
+        cfg = metadata.get("config") if isinstance(metadata.get("config"), dict) else {}
+        self.u_max = _finite_or_none((cfg.get("limits") or {}).get("u_max")) or 10.0
+        if all(c in self.names for c in ("y", "y_ref")):
+            self.e_source = "y_true - y_ref (y where y_true is NaN)" if "y_true" in self.names else "y - y_ref"
+        elif "sigma" in self.names:
+            self.e_source = "sigma"
+        else:
+            self.e_source = None
+        self.n = 0
+        self.t_first = self.t_second = self.t_last = None
+        self.finite = {c: 0 for c in self.columns}
+        self.env = {s: Envelope(max_points) for s in SERIES}
+        # control (metrics.control)
+        self.u_absmax = None
+        self.u_tv = 0.0
+        self.u_sat = 0
+        self.u_prev = None
+        # tracking (metrics.tracking)
+        self.near = {}                        # target time -> (|t - target|, |e|)
+        self.sup_after = None
+        self.sq_after = 0.0
+        self.n_after = 0
+        self.sup_all = None                   # nan-ignoring
+        self.flags = {bit: 0 for bit in FLAG_NAMES}
+
+    def col(self, batch, name):
+        i = self.ix.get(name)
+        return batch[:, i] if i is not None else None
+
+    def add(self, batch: np.ndarray) -> None:
+        k = len(batch)
+        if not k:
+            return
+        t = self.col(batch, "t")
+        if self.t_first is None:
+            self.t_first = float(t[0])
+            if k > 1:
+                self.t_second = float(t[1])
+        elif self.t_second is None:
+            self.t_second = float(t[0])
+        self.t_last = float(t[-1])
+        self.n += k
+        for c in self.columns:
+            self.finite[c] += int(np.count_nonzero(np.isfinite(batch[:, self.ix[c]])))
+        u = self.col(batch, "u")
+        if u is not None:
+            au = np.abs(u)
+            m = float(np.max(au))             # NaN if any: as np.max over the whole log
+            if self.u_absmax is None or m != m or (self.u_absmax == self.u_absmax and m > self.u_absmax):
+                self.u_absmax = m
+            d = np.abs(np.diff(u))
+            self.u_tv += float(np.sum(d))
+            if self.u_prev is not None:
+                self.u_tv += abs(float(u[0]) - self.u_prev)
+            self.u_prev = float(u[-1])
+            self.u_sat += int(np.count_nonzero(au >= self.u_max * (1 - 1e-12)))
+        e = self.error(batch)
+        if e is not None:
+            ae = np.abs(e)
+            if self.tf is not None:
+                for target in (self.tf, 0.5 * self.tf):
+                    dist = np.abs(t - target)
+                    j = int(np.argmin(dist))
+                    best = self.near.get(target)
+                    if best is None or dist[j] < best[0]:
+                        self.near[target] = (float(dist[j]), float(ae[j]))
+                after = t >= self.tf - 1e-9
+                if after.any():
+                    tail = e[after]
+                    m = float(np.max(np.abs(tail)))     # NaN propagates, as np.max
+                    if self.sup_after is None or m != m or (self.sup_after == self.sup_after and m > self.sup_after):
+                        self.sup_after = m
+                    self.sq_after += float(np.sum(tail ** 2))
+                    self.n_after += int(tail.size)
+            if not np.isnan(ae).all():           # np.nanmax: NaN ignored
+                m = float(np.nanmax(ae))
+                self.sup_all = m if self.sup_all is None else max(self.sup_all, m)
+        fl = self.col(batch, "flags")
+        if fl is not None:
+            f = np.nan_to_num(fl).astype(np.int64)
+            for bit in self.flags:
+                self.flags[bit] += int(np.count_nonzero(f & bit))
+        # figure series
+        env = self.env
+        for name, series in (("y", "y"), ("y_true", "y_true"), ("y_ref", "y_ref"), ("u_P", "u_P")):
+            c = self.col(batch, name)
+            if c is not None:
+                env[series].add(t, c)
+        pn = self.col(batch, "p_N")
+        if pn is not None:
+            env["p_N_bar"].add(t, pn / 1e5)
+        sg = self.col(batch, "sigma")
+        if sg is not None:
+            a = np.abs(sg)
+            env["abs_sigma"].add(t, np.where(a > 0, a, np.nan))
+        if e is not None and self.e_source != "sigma":
+            ae = np.abs(e)
+            env["abs_error"].add(t, np.where(ae > 0, ae, np.nan))
+
+    def error(self, batch):
+        """The tracking error of a batch (as :func:`tracking_error`)."""
+        if self.e_source is None:
+            return None
+        if self.e_source == "sigma":
+            return self.col(batch, "sigma")
+        y = self.col(batch, "y")
+        yt = self.col(batch, "y_true")
+        if yt is not None:
+            y = np.where(np.isfinite(yt), yt, y)
+        return y - self.col(batch, "y_ref")
+
+    def has(self, name: str) -> bool:
+        return self.finite.get(name, 0) > 0
+
+    def summary(self, files=(), truncated=False, faults=()) -> dict:
+        n = self.n
+        out: dict = {
+            "files": list(files),
+            "cycles": n,
+            "t_start": _finite_or_none(self.t_first) if n else None,
+            "t_end": _finite_or_none(self.t_last) if n else None,
+            "duration_s": _finite_or_none(self.t_last - self.t_first) if n > 1 else 0.0,
+            "truncated": bool(truncated),
+            "tf": self.tf,
+            "tf_source": self.tf_source,
+        }
+        if n and "u" in self.names:
+            c = {"max_abs_u": self.u_absmax, "total_variation_u": self.u_tv, "saturated_fraction": self.u_sat / n}
+        else:
+            c = {"max_abs_u": None, "total_variation_u": None, "saturated_fraction": None}
+        out.update({k: _finite_or_none(v) for k, v in c.items()})
+        out["tracking_error_source"] = self.e_source
+        keys = ("sigma_at_tf", "sigma_at_half_tf", "max_abs_sigma_after_tf", "rms_sigma_after_tf", "max_abs_sigma")
+        tr = {}
+        if n and self.tf is not None and self.e_source is not None:
+            dt = (self.t_second - self.t_first) if self.t_second is not None else 0.0
+
+            def at(target):
+                if target > self.t_last + 0.5 * dt or target not in self.near:
+                    return None
+                return self.near[target][1]
+
+            after = self.n_after > 0
+            tr = {"sigma_at_tf": at(self.tf), "sigma_at_half_tf": at(0.5 * self.tf),
+                  "max_abs_sigma_after_tf": self.sup_after if after else None,
+                  "rms_sigma_after_tf": math.sqrt(self.sq_after / self.n_after) if after else None,
+                  "max_abs_sigma": self.sup_all}
+        out.update({k: _finite_or_none(tr.get(k)) for k in keys})
+        if n and "flags" in self.names:
+            out["flag_counts"] = {name: self.flags[bit] for bit, name in FLAG_NAMES.items()}
+        out["faults"] = [{"t": _finite_or_none(f.get("t")), "kind": f.get("kind"), "detail": f.get("detail")}
+                         for f in faults if isinstance(f, dict)]
+        return out
 
 
 def _has(log, name: str) -> bool:
@@ -99,41 +353,17 @@ def tracking_error(log):
     return None, None
 
 
-def summarize(log) -> dict:
-    """The numbers the report prints (JSON-safe)."""
-    n = len(log)
-    t = log.column("t") if n else np.array([])
-    tf, tf_source = _tf_from(log.metadata)
-    out: dict = {
-        "files": list(getattr(log, "files", [])),
-        "cycles": n,
-        "t_start": _finite_or_none(t[0]) if n else None,
-        "t_end": _finite_or_none(t[-1]) if n else None,
-        "duration_s": _finite_or_none(t[-1] - t[0]) if n > 1 else 0.0,
-        "truncated": bool(log.truncated),
-        "tf": tf,
-        "tf_source": tf_source,
-    }
-    from .runtime import metrics
+def analyse_log(log, max_points: int = MAX_PLOT_POINTS) -> Analysis:
+    """:class:`Analysis` of a :class:`~epneu_rt.record.CycleLog` already in memory."""
+    a = Analysis(log.names, log.metadata, max_points)
+    if len(log):
+        a.add(np.column_stack([log.column(c) for c in a.columns]))
+    return a
 
-    cfg = log.metadata.get("config") if isinstance(log.metadata.get("config"), dict) else {}
-    u_max = _finite_or_none((cfg.get("limits") or {}).get("u_max")) or 10.0
-    if n and "u" in log.names:
-        c = metrics.control(log.column("u"), u_max)
-    else:
-        c = {"max_abs_u": None, "total_variation_u": None, "saturated_fraction": None}
-    out.update({k: _finite_or_none(v) for k, v in c.items()})
-    e, e_source = tracking_error(log)
-    out["tracking_error_source"] = e_source
-    keys = ("sigma_at_tf", "sigma_at_half_tf", "max_abs_sigma_after_tf", "rms_sigma_after_tf", "max_abs_sigma")
-    tr = metrics.tracking(t, e, tf) if (n and tf is not None and e is not None) else {}
-    out.update({k: _finite_or_none(tr.get(k)) for k in keys})
-    if n and "flags" in log.names:
-        flags = np.nan_to_num(log.column("flags")).astype(np.int64)
-        out["flag_counts"] = {name: int(np.count_nonzero(flags & bit)) for bit, name in FLAG_NAMES.items()}
-    out["faults"] = [{"t": _finite_or_none(f.get("t")), "kind": f.get("kind"), "detail": f.get("detail")}
-                     for f in log.faults if isinstance(f, dict)]
-    return out
+
+def summarize(log) -> dict:
+    """The numbers the report prints (JSON-safe), for a log in memory."""
+    return analyse_log(log).summary(getattr(log, "files", []), log.truncated, log.faults)
 
 
 def _fmt(x, scale=1.0, spec=".4g"):
@@ -170,17 +400,19 @@ def print_summary(s: dict, path: str, out_dir: str, stream=None) -> None:
     print("\n".join(lines), file=stream or sys.stdout)
 
 
-def make_figures(log, out_dir: str, tf: float | None) -> list[str]:
+def make_figures(a: "Analysis", out_dir: str, tf: float | None) -> list[str]:
+    """The three figures, from an :class:`Analysis` (see :func:`analyse_log` for a log in memory)."""
     import matplotlib
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
+    if not isinstance(a, Analysis):
+        a = analyse_log(a)
     os.makedirs(out_dir, exist_ok=True)
-    t = log.column("t") if len(log) else np.array([])
     written = []
 
-    def col(name):
-        return log.column(name) if name in log.names else np.full(len(t), np.nan)
+    def pts(series):
+        return a.env[series].points()
 
     def save(fig, name):
         p = os.path.join(out_dir, name)
@@ -190,11 +422,11 @@ def make_figures(log, out_dir: str, tf: float | None) -> list[str]:
 
     # Fig. 3 style: position
     fig, ax = plt.subplots(figsize=(8, 4.2))
-    y_name = "y" if _has(log, "y") else "y_true"
-    ax.plot(*_envelope(t, col(y_name)), "b-", lw=1.2, label=f"{y_name} (measured)" if y_name == "y" else "y_true")
-    if y_name == "y" and _has(log, "y_true"):
-        ax.plot(*_envelope(t, col("y_true")), "g:", lw=1.0, label="y_true (simulated plant)")
-    ax.plot(*_envelope(t, col("y_ref")), "r--", lw=1.2, label="y_ref")
+    y_name = "y" if a.has("y") else "y_true"
+    ax.plot(*pts(y_name), "b-", lw=1.2, label=f"{y_name} (measured)" if y_name == "y" else "y_true")
+    if y_name == "y" and a.has("y_true"):
+        ax.plot(*pts("y_true"), "g:", lw=1.0, label="y_true (simulated plant)")
+    ax.plot(*pts("y_ref"), "r--", lw=1.2, label="y_ref")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("position y (m)")
     ax.set_title("Position")
@@ -205,11 +437,11 @@ def make_figures(log, out_dir: str, tf: float | None) -> list[str]:
 
     # Fig. 4 style: control and pressure
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    a1.plot(*_envelope(t, col("u_P")), "b-", lw=1.0)
+    a1.plot(*pts("u_P"), "b-", lw=1.0)
     a1.set_ylabel("u_P (V)")
     a1.set_title("Control input and chamber N pressure")
     a1.grid(True, alpha=0.4)
-    a2.plot(*_envelope(t, col("p_N") / 1e5), "b-", lw=1.0)
+    a2.plot(*pts("p_N_bar"), "b-", lw=1.0)
     a2.set_ylabel("p_N (bar)")
     a2.set_xlabel("time (s)")
     a2.grid(True, alpha=0.4)
@@ -218,19 +450,16 @@ def make_figures(log, out_dir: str, tf: float | None) -> list[str]:
 
     # |sigma| on a log scale
     fig, ax = plt.subplots(figsize=(8, 4.2))
-    s = np.abs(col("sigma"))
-    s = np.where(s > 0, s, np.nan)
-    ts, ss = _envelope(t, s)
+    ts, ss = pts("abs_sigma")
     if np.isfinite(ss).any():
         ax.semilogy(ts, ss, "b-", lw=1.0, label="|sigma|")
     else:
         ax.set_yscale("log")
         ax.text(0.5, 0.5, "no finite nonzero sigma", transform=ax.transAxes, ha="center")
-    e, src = tracking_error(log)
-    if e is not None and src != "sigma" and np.isfinite(e).any():
-        ea = np.abs(e)
-        ax.semilogy(*_envelope(t, np.where(ea > 0, ea, np.nan)), color="0.6", lw=0.8,
-                    label=f"|tracking error| ({src.split(' (')[0]})")
+    src = a.e_source
+    te, ee = pts("abs_error")
+    if src is not None and src != "sigma" and np.isfinite(ee).any():
+        ax.semilogy(te, ee, color="0.6", lw=0.8, label=f"|tracking error| ({src.split(' (')[0]})")
     if tf is not None:
         ax.axvline(tf, color="r", ls="--", lw=1.2, label=f"tF = {tf:g} s")
     ax.set_xlabel("time (s)")
@@ -254,21 +483,24 @@ def main(argv=None) -> int:
     ap.add_argument("log", help="RUN.mcap (the first file of a rotated set)")
     ap.add_argument("--out", help="output folder (default: <stem>_report/ next to the log)")
     args = ap.parse_args(argv)
-    from .record import read_cycles
+    from .record import open_cycles
 
     path = args.log
     try:
-        log = read_cycles(path)
+        stream = open_cycles(path)
+        a = Analysis(stream.names, stream.metadata)
+        for batch in stream.batches(a.columns):
+            a.add(batch)
     except FileNotFoundError:
         print(f"epneu-report: {path}: no such file", file=sys.stderr)
         return EXIT_UNREADABLE
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, KeyError) as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(f"epneu-report: cannot read {path}: {msg}", file=sys.stderr)
         return EXIT_UNREADABLE
     out_dir = args.out or _default_out(path)
-    s = summarize(log)
-    make_figures(log, out_dir, s["tf"])
+    s = a.summary(stream.files, stream.truncated, stream.faults)
+    make_figures(a, out_dir, s["tf"])
     with open(os.path.join(out_dir, "summary.json"), "w", encoding="utf-8") as fh:
         json.dump({"log": os.path.abspath(path), **s}, fh, indent=2, default=str)
         fh.write("\n")

@@ -364,3 +364,109 @@ def test_writer_scheduling_through_realtime_setup(tmp_path):
         assert got["policy"] == os.SCHED_FIFO and got["prio"] == prio
     else:
         assert got["policy"] == os.SCHED_OTHER
+
+
+# --- the former JSON log, damage, bounded memory ---------------------------------------------
+JSON_LOG = os.path.join(os.path.dirname(__file__), "data", "json-log-v1.mcap")
+
+
+def test_a_json_log_written_by_the_previous_code_is_read():
+    """tests/data/json-log-v1.mcap: a real 0.6 s `epneu-run --fast` log with a fault, written by
+    the code before the binary encoding (one JSON message per cycle, schemas inside chunks).
+    Read back equal to an independent decoding of its JSON messages by mcap's own reader."""
+    log = read_cycles(JSON_LOG)
+    assert not log.truncated and log.names == FIELD_NAMES and len(log) == 600
+    with open(JSON_LOG, "rb") as fh:
+        reader = make_reader(fh)
+        chans = {c.topic: c for c in reader.get_summary().channels.values()}
+        assert chans[CYCLE_TOPIC].message_encoding == "json"
+        msgs = [json.loads(m.data) for _s, _c, m in reader.iter_messages(topics=[CYCLE_TOPIC], log_time_order=False)]
+    expected = np.array([[np.nan if d[n] is None else d[n] for n in FIELD_NAMES] for d in msgs])
+    assert np.array_equal(log.data, expected, equal_nan=True)
+    assert [f["kind"] for f in log.faults] == ["position_jump"] and log.faults[0]["t"] == pytest.approx(0.4)
+    assert log.metadata["design"]["tf"] == 2.0 and "clock" in log.metadata
+    # streamed in batches of any size: the same rows
+    from epneu_rt.record import open_cycles
+    s = open_cycles(JSON_LOG)
+    parts = list(s.batches(("t", "u_P"), rows=50))
+    assert len(parts) > 1 and s.cycles == 600
+    assert np.array_equal(np.concatenate(parts), log.data[:, [FIELD_INDEX["t"], FIELD_INDEX["u_P"]]])
+
+
+def _chunk_offsets(path):
+    with open(path, "rb") as fh:
+        return make_reader(fh).get_summary().chunk_indexes
+
+
+@pytest.mark.parametrize("where", ["chunk", "message_index"])
+def test_a_flipped_bit_anywhere_is_damage_not_data(tmp_path, where):
+    path = tmp_path / "run.mcap"
+    write_rows(path, [make_row(i) for i in range(3000)], chunk_size=8192)
+    ci = _chunk_offsets(path)[3]
+    data = bytearray(path.read_bytes())
+    if where == "chunk":          # inside the compressed records: the chunk CRC
+        pos = ci.chunk_start_offset + ci.chunk_length - 100
+    else:                         # a message index entry (read past unparsed): the data section CRC
+        pos = ci.message_index_offsets[1] + 20
+    data[pos] ^= 0x04
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="corrupt"):
+        read_cycles(bad)
+    # the same damage in a file cut short (no data section CRC left): a chunk is still caught
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(bytes(data[:ci.chunk_start_offset + ci.chunk_length + 4000]))
+    if where == "chunk":
+        with pytest.raises(ValueError, match="corrupt"):
+            read_cycles(cut)
+    else:
+        assert read_cycles(cut).truncated
+
+
+BOUNDED = textwrap.dedent("""
+    import json, resource, sys
+    import numpy as np
+    from epneu_rt.record import open_cycles
+    from epneu_rt.record.cdr import CycleEncoding
+    from epneu_rt.record.mcapfile import McapFile
+    path, n = sys.argv[1], int(sys.argv[2])
+    enc = CycleEncoding()
+    if sys.argv[3] == "write":
+        with open(path, "wb") as fh:                       # a long log, written block by block
+            f = McapFile(fh, chunk_size=65536)
+            f.register_schema(enc.schema_name, enc.schema_encoding, enc.schema_data)
+            f.register_channel("/epneu/cycle", "cdr", 1)
+            f.add_metadata("recording", {"run_id": '"r"'})
+            for i0 in range(0, n, 100000):
+                i = np.arange(i0, min(n, i0 + 100000))
+                rows = np.zeros((len(i), len(enc.names)))
+                rows[:, 0] = i * 1e-3
+                rows[:, 1] = i
+                rows[:, 2] = (i % 1000) * 1e-6
+                f.add_batch(1, (i * 1_000_000).astype(np.uint64), enc.encode(rows), i.astype(np.uint32))
+            f.finish()
+        sys.exit(0)
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss    # a fresh process: imports only
+    s = open_cycles(path)
+    count, total = 0, 0.0
+    for b in s.batches():
+        count += len(b)
+        total += float(b[:, 1].sum())
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    print(json.dumps({"count": count, "total": total, "base_kb": base, "peak_kb": peak, "truncated": s.truncated}))
+""")
+
+
+def test_the_reader_streams_a_long_log_in_bounded_memory(tmp_path):
+    """A 1.2 M-cycle log (20 min at 1 kHz: 200 MB as a float array) read in one pass: the reading
+    process grows by far less than the data (its peak RSS is checked, not any time)."""
+    n = 1_200_000
+    script = tmp_path / "bounded.py"
+    script.write_text(BOUNDED)
+    for mode in ("write", "read"):
+        out = subprocess.run([sys.executable, str(script), str(tmp_path / "long.mcap"), str(n), mode],
+                             capture_output=True, text=True, timeout=600, check=True).stdout
+    got = json.loads(out.strip().splitlines()[-1])
+    assert got["count"] == n and got["total"] == float(n * (n - 1) // 2) and not got["truncated"]
+    growth_mb = (got["peak_kb"] - got["base_kb"]) / 1024
+    assert growth_mb < 60, f"reading grew the process by {growth_mb:.0f} MB"
