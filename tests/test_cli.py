@@ -6,6 +6,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
@@ -23,18 +24,24 @@ def test_fast_10s_run_writes_10000_messages_and_matches_simulation(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "tracking:" in r.stdout
     s = json.loads(summ.read_text())
-    # the mcap reader reads it back: exactly one cycle message per cycle, every schema field
+    # the mcap reader reads it back: exactly one cycle message per cycle, every schema field,
+    # decoded by mcap's own ROS 2 decoder
+    from mcap_ros2.decoder import DecoderFactory
+
+    from epneu_rt.record.fields import CYCLE_MSG_NAMES
     with open(out, "rb") as fh:
-        reader = make_reader(fh)
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
         schemas = {c.schema_id: summary.schemas[c.schema_id] for c in summary.channels.values()
                    if c.topic == CYCLE_TOPIC}
-        msgs = [json.loads(m.data) for _, ch, m in reader.iter_messages(topics=[CYCLE_TOPIC])]
+        msgs = [d for _s, _c, _m, d in reader.iter_decoded_messages(topics=[CYCLE_TOPIC])]
     assert len(msgs) == 10000
     (schema,) = schemas.values()
-    assert schema.encoding == "jsonschema"
-    assert set(json.loads(schema.data)["properties"]) == set(FIELD_NAMES)
-    assert set(msgs[0]) == set(FIELD_NAMES)
+    assert schema.encoding == "ros2msg"
+    msg_names = [CYCLE_MSG_NAMES.get(n, n) for n in FIELD_NAMES]
+    assert all(hasattr(msgs[0], n) for n in msg_names)
+    log = read_cycles(str(out))
+    assert np.array_equal(log.data[-1], [getattr(msgs[-1], n) for n in msg_names], equal_nan=True)
     assert s["record"]["messages"] == 10000 and s["timing"]["cycles"] == 10000
     # the summary's tracking figures are the control core's simulation's for the same config
     ref = simulate(config.load("configs/sim.yaml"), duration=10.0)

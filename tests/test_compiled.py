@@ -16,9 +16,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from mcap.reader import make_reader
 
 from epneu_rt import _build
+from epneu_rt.record import read_cycles
 
 ROOT = Path(__file__).resolve().parents[1]
 HOT = ["hal.base", "hal.sim", "epneu_rt.sim.plant", "epneu_rt.sim.sensors", "epneu_rt.runtime.supervisor", "epneu_rt.control.estimators",
@@ -63,8 +63,8 @@ def _run(tmp: Path, name: str, pure: bool, sets: list[str]) -> tuple[dict, list[
     p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=120)
     assert p.returncode in (0, 3), p.stderr[-2000:]
     summary = json.loads(Path(f"{out}.json").read_text())
-    with open(f"{out}.mcap", "rb") as fh:
-        rows = [json.loads(m.data) for _, ch, m in make_reader(fh).iter_messages() if ch.topic == "/epneu/cycle"]
+    log = read_cycles(f"{out}.mcap")       # exact float64 values, as the loop computed them
+    rows = [dict(zip(log.names, r)) for r in log.data.tolist()]
     return summary, rows
 
 
@@ -93,7 +93,7 @@ def test_compiled_and_pure_runs_are_bit_identical(tmp_path, case):
     for rc, rp in zip(rows_c, rows_p):
         for k in rc:
             if k not in TIMING_FIELDS:
-                assert rc[k] == rp[k], (case, rc["t"], k, rc[k], rp[k])
+                assert rc[k] == rp[k] or (rc[k] != rc[k] and rp[k] != rp[k]), (case, rc["t"], k, rc[k], rp[k])
     assert s_c["tracking"] == s_p["tracking"]
     assert s_c["control"] == s_p["control"]
     assert [(f["t"], f["kind"]) for f in s_c["faults"]] == [(f["t"], f["kind"]) for f in s_p["faults"]]

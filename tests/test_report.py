@@ -103,3 +103,104 @@ def test_report_missing_or_unreadable(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "junk.mcap" in err
     assert not os.path.exists(tmp_path / "junk_report")
+
+
+def test_report_reads_a_json_log_of_the_previous_code(tmp_path, capsys):
+    """The JSON log written by the code before the binary encoding (tests/data)."""
+    from epneu_rt.runtime import metrics
+
+    path = os.path.join(os.path.dirname(__file__), "data", "json-log-v1.mcap")
+    out = tmp_path / "old"
+    assert main([path, "--out", str(out)]) == 0
+    s = _check_out(out, capsys)
+    log = read_cycles(path)
+    assert s["cycles"] == 600 and [f["kind"] for f in s["faults"]] == ["position_jump"]
+    c = metrics.control(log.column("u"), 10.0)
+    assert s["max_abs_u"] == c["max_abs_u"] and s["total_variation_u"] == pytest.approx(c["total_variation_u"], rel=1e-12)
+
+
+def _batches(data, rng):
+    i = 0
+    while i < len(data):
+        k = int(rng.integers(1, 5000))
+        yield data[i:i + k]
+        i += k
+
+
+@pytest.mark.parametrize("nan_in_tail", [False, True])
+def test_streamed_figures_equal_metrics_on_the_whole_arrays(nan_in_tail):
+    """Analysis, fed in batches of random sizes, gives metrics.tracking/control's numbers."""
+    import numpy as np
+
+    from epneu_rt.report import Analysis
+    from epneu_rt.runtime import metrics
+
+    rng = np.random.default_rng(7)
+    n = 50_000
+    t = np.arange(n) * 1e-3
+    cols = {"t": t, "y": 0.04 * np.sin(t) + 1e-4 * rng.standard_normal(n), "y_ref": 0.04 * np.sin(t),
+            "y_true": 0.04 * np.sin(t) + 1e-4 * rng.standard_normal(n), "sigma": 1e-3 * rng.standard_normal(n),
+            "u": np.clip(12 * rng.standard_normal(n), -10, 10), "u_P": rng.standard_normal(n),
+            "p_N": 5e5 + rng.standard_normal(n), "flags": rng.integers(0, 32, n).astype(float)}
+    cols["y_true"][100:200] = np.nan                     # y where y_true is unknown
+    if nan_in_tail:
+        cols["y"][30_000] = np.nan
+        cols["y_true"][30_000] = np.nan
+        cols["u"][40_000] = np.nan
+    a = Analysis(tuple(cols), {"design": {"tf": 2.0}, "config": {"limits": {"u_max": 10.0}}})
+    data = np.column_stack([cols[c] for c in a.columns])
+    for b in _batches(data, rng):
+        a.add(b)
+    s = a.summary()
+    e = np.where(np.isfinite(cols["y_true"]), cols["y_true"], cols["y"]) - cols["y_ref"]
+    tr = metrics.tracking(t, e, 2.0)
+    c = metrics.control(cols["u"], 10.0)
+
+    def same(x, y):
+        if y is None or not np.isfinite(y):
+            return x is None
+        return x == pytest.approx(y, rel=1e-12, abs=0)
+
+    for k in ("sigma_at_tf", "sigma_at_half_tf", "max_abs_sigma_after_tf", "rms_sigma_after_tf", "max_abs_sigma"):
+        assert same(s[k], tr[k]), (k, s[k], tr[k])
+    for k in ("max_abs_u", "total_variation_u", "saturated_fraction"):
+        assert same(s[k], c[k]), (k, s[k], c[k])
+    assert s["cycles"] == n and s["t_end"] == t[-1]
+    flags = cols["flags"].astype(np.int64)
+    assert s["flag_counts"]["after_tf"] == int(np.count_nonzero(flags & FLAG_AFTER_TF))
+
+
+def test_envelope_keeps_every_sample_or_every_peak_in_bounded_points():
+    import numpy as np
+
+    from epneu_rt.report import Envelope
+
+    rng = np.random.default_rng(3)
+    # short: every sample, as it came
+    t = np.arange(5000) * 1e-3
+    v = rng.standard_normal(5000)
+    e = Envelope(20000)
+    for b in _batches(np.column_stack([t, v]), rng):
+        e.add(b[:, 0], b[:, 1])
+    et, ev = e.points()
+    assert np.array_equal(et, t) and np.array_equal(ev, v)
+    # long: at most max_points, each an actual sample, the extremes and a lone spike kept
+    n = 1_000_003
+    t = np.arange(n) * 1e-3
+    v = np.sin(t) + 1e-3 * rng.standard_normal(n)
+    v[777_777] = 50.0
+    v[123_456] = -50.0
+    v[500_000:500_100] = np.nan
+    e = Envelope(20000)
+    for b in _batches(np.column_stack([t, v]), rng):
+        e.add(b[:, 0], b[:, 1])
+    et, ev = e.points()
+    assert 5000 <= len(et) <= 20000
+    fin = np.isfinite(ev)
+    idx = np.rint(et * 1e3).astype(int)
+    assert np.array_equal(v[idx[fin]], ev[fin])            # real samples at their own times
+    assert np.all(np.diff(et) >= 0)
+    assert ev[fin].max() == 50.0 and et[np.nanargmax(ev)] == t[777_777]
+    assert ev[fin].min() == -50.0 and et[np.nanargmin(ev)] == t[123_456]
+    # every stretch of the log is represented: no gap wider than a few buckets
+    assert np.max(np.diff(et)) < 4 * (t[-1] / 5000)

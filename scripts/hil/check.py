@@ -106,15 +106,20 @@ def main(argv=None) -> int:
     try:
         from mcap.reader import make_reader
 
+        from epneu_rt.record import open_cycles
         from epneu_rt.record.fields import CYCLE_TOPIC
-        from epneu_rt.record import read_cycles
 
+        # mcap's own reader counts the cycle messages from the summary (its statistics and the
+        # channels); ours streams u_P out of the chunks in bounded memory, CRCs checked
         with open(mcap_path, "rb") as fh:
-            n = sum(1 for _s, ch, _m in make_reader(fh).iter_messages() if ch.topic == CYCLE_TOPIC)
-        log = read_cycles(mcap_path)
-        u_P_rec = [float(x) for x in log.column("u_P")]
-        check("MCAP readable, one cycle message per cycle", n == cycles and len(log) == n and not log.truncated,
-              f"{n} messages, truncated={log.truncated}")
+            summ = make_reader(fh).get_summary()
+        cyc = [cid for cid, ch in summ.channels.items() if ch.topic == CYCLE_TOPIC]
+        n = sum(summ.statistics.channel_message_counts.get(cid, 0) for cid in cyc)
+        stream = open_cycles(mcap_path)
+        u_P_rec = [float(x) for b in stream.batches(("u_P",)) for x in b[:, 0]]
+        check("MCAP readable, one cycle message per cycle",
+              n == cycles and len(u_P_rec) == n and not stream.truncated,
+              f"{n} messages, {len(u_P_rec)} read, truncated={stream.truncated}")
         result["mcap"] = {"path": mcap_path, "size_bytes": os.path.getsize(mcap_path), "cycle_messages": n}
     except Exception as exc:  # noqa: BLE001 - report, do not crash the checker
         check("MCAP readable", False, f"{type(exc).__name__}: {exc}")
