@@ -470,3 +470,19 @@ def test_the_reader_streams_a_long_log_in_bounded_memory(tmp_path):
     assert got["count"] == n and got["total"] == float(n * (n - 1) // 2) and not got["truncated"]
     growth_mb = (got["peak_kb"] - got["base_kb"]) / 1024
     assert growth_mb < 60, f"reading grew the process by {growth_mb:.0f} MB"
+
+
+def test_the_writer_imports_this_package_not_one_in_the_working_directory(tmp_path):
+    """`python -c` puts the working directory first on sys.path: a writer started from another
+    checkout's folder imported that checkout's writer (a before/after benchmark run from one
+    tree measured the other's writer). The writer now starts in this package's own root."""
+    fake = tmp_path / "epneu_rt"
+    fake.mkdir()
+    (fake / "__init__.py").write_text("raise SystemExit('the epneu_rt of the working directory was imported')\n")
+    out = tmp_path / "x.mcap"
+    code = ("import sys; sys.path.remove('') if '' in sys.path else None\n"
+            "from epneu_rt.record import Recorder\n"
+            f"r = Recorder({str(out)!r}, metadata={{}}); r.start(); r.record((0.0,) * {N}); print(r.close()['messages'])")
+    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0 and p.stdout.strip() == "1", p.stderr
+    assert read_cycles(out).metadata["recording"]["encoding"] == "ros2msg/cdr"

@@ -213,10 +213,12 @@ class Recorder:
                               "chunk_size": self.chunk_size, "rotate_mb": self.rotate_mb,
                               "rotate_s": self.rotate_s},
             }
+            # cwd: `python -c` puts the working directory first on sys.path, so a writer
+            # started in another checkout's folder would import that checkout's epneu_rt
             self._proc = subprocess.Popen(
                 [sys.executable, "-c", WRITER_COMMAND],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, pass_fds=(fd,), env=env,
-                close_fds=True)
+                close_fds=True, cwd=src_root)
         finally:
             os.close(fd)
         self.writer_pid = self._proc.pid
