@@ -59,9 +59,10 @@ of log time, split exactly at ``t_first + k*rotate_s``) start a new file, ``run.
 with the schemas, channels and all metadata.
 
 Measured (2-vCPU VM shared with other jobs; figures and commands in docs/benchmarks.md):
-the former JSON writer (``%.12g`` formatting and ``mcap.writer.Writer.add_message`` per row)
-ran 25-40 k rows/s with the producer flat out on the other core and made fast runs
-writer-bound (81-96x real time); ``mcap``'s ``Writer`` alone costs ~9 us per message.
+1.2-1.7 us of CPU per row (zstd about half of it; 2.9 us per row in a fast run under load),
+against 11.7 us per row for the former JSON writer (``%.12g`` formatting and
+``mcap.writer.Writer.add_message`` per row), which made fast runs writer-bound;
+``mcap``'s ``Writer`` alone costs ~9 us per message.
 """
 from __future__ import annotations
 
