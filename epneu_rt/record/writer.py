@@ -47,9 +47,9 @@ the first row is recorded, ``"clock"`` with ``t0_unix_ns`` = wall-clock time of 
 
 Crash safety: schemas, channels and metadata come first, outside chunks, so a file killed
 before its first chunk ended still declares its channels. A chunk ends when it exceeds
-``chunk_size`` bytes and in any case at least every :data:`FLUSH_PERIOD_S` (0.25 s) of wall time and every 0.25 s of
-log time; the file is flushed to the kernel at each chunk end. Fault
-messages end a chunk at once. After a SIGKILL of the whole process group the file holds
+``chunk_size`` bytes and in any case at least every :data:`FLUSH_PERIOD_S` (0.25 s) of wall
+time and every 0.25 s of log time; the file is flushed to the kernel at each chunk end. A
+fault message is a chunk of its own. After a SIGKILL of the whole process group the file holds
 everything up to the last ended chunk and :func:`~epneu_rt.record.reader.read_cycles` reads it
 with ``truncated=True``. (No fsync: a power cut can lose what the kernel had not written back.)
 
@@ -62,7 +62,8 @@ Measured (2-vCPU VM shared with other jobs; figures and commands in docs/benchma
 1.2-1.7 us of CPU per row (zstd about half of it; 2.9 us per row in a fast run under load),
 against 11.7 us per row for the former JSON writer (``%.12g`` formatting and
 ``mcap.writer.Writer.add_message`` per row), which made fast runs writer-bound;
-``mcap``'s ``Writer`` alone costs ~9 us per message.
+``mcap``'s ``Writer`` alone costs ~9 us per message. SIGKILL of the whole process group:
+0.02-0.1 s of data lost at ~1 kHz, ~0.01 s at 15 kHz (``tests/test_recording.py`` prints it).
 """
 from __future__ import annotations
 
