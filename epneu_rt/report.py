@@ -140,13 +140,6 @@ class Envelope:
         return t, v
 
 
-def _envelope(t: np.ndarray, y: np.ndarray, max_points: int = MAX_PLOT_POINTS):
-    """Decimate whole arrays for plotting (see :class:`Envelope`)."""
-    e = Envelope(max_points)
-    e.add(np.asarray(t, dtype=float), np.asarray(y, dtype=float))
-    return e.points()
-
-
 def _tf_from(metadata: dict):
     design = metadata.get("design") or {}
     tf = _finite_or_none(design.get("tf")) if isinstance(design, dict) else None
@@ -330,10 +323,6 @@ class Analysis:
         out["faults"] = [{"t": _finite_or_none(f.get("t")), "kind": f.get("kind"), "detail": f.get("detail")}
                          for f in faults if isinstance(f, dict)]
         return out
-
-
-def _has(log, name: str) -> bool:
-    return name in log.names and bool(np.isfinite(log.column(name)).any())
 
 
 def tracking_error(log):
