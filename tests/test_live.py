@@ -321,16 +321,20 @@ def test_the_layout_plots_the_papers_signals():
 
     assert sorted(leaves(layout["layout"])) == sorted(panels)
     paths = {p["value"] for cfg in panels.values() for p in cfg.get("paths", [])}
-    for field in ("y", "y_ref", "u_P", "p_N"):
+    # the message's field names (ROS 2 lower case: u_P is u_cmd_p, p_N is p_n in the message)
+    for field in ("y", "y_ref", "u_cmd_p", "p_n"):
         assert f"{CYCLE_TOPIC}.{field}" in paths
+    # sigma through the user script (below), by its message name
+    assert any("(event.message as any).sigma" in s["sourceCode"] for s in layout["userNodes"].values())
     # |sigma| on a log scale: log10|sigma| from the layout's user script
     scripts = layout["userNodes"]
     assert any("Math.log10(Math.abs(" in s["sourceCode"] for s in scripts.values())
     assert any(p.startswith("/studio_script/") for p in paths)
-    from epneu_rt.record.fields import FIELD_NAMES
+    from epneu_rt.record.cdr import CycleEncoding
+    msg_names = CycleEncoding().msg_names
     for p in paths:
         if p.startswith(CYCLE_TOPIC + "."):
-            assert p.split(".", 1)[1] in FIELD_NAMES, p
+            assert p.split(".", 1)[1] in msg_names, p
 
 
 def test_status_and_status_line_from_rows():
@@ -343,7 +347,7 @@ def test_status_and_status_line_from_rows():
 
     out = io.StringIO()
     lv = LiveView(CYCLE_FIELDS, status_line=True, out=out)
-    assert lv.server is None and lv.tap("w") == "w"
+    assert lv.server is None
     rows = []
     for k in range(1000):
         r = [0.0] * len(CYCLE_FIELDS)

@@ -12,8 +12,10 @@ import time
 
 import numpy as np
 import pytest
+from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
-from mcap.stream_reader import StreamReader
+from mcap.records import Chunk, MessageIndex
+from mcap.stream_reader import StreamReader, breakup_chunk
 
 from epneu_rt.record.fields import CYCLE_FIELDS, CYCLE_TOPIC, FAULT_TOPIC, FIELD_INDEX, FIELD_NAMES
 from epneu_rt.record import Recorder, RecordingError, read_cycles, rotated_name
@@ -63,39 +65,45 @@ def test_round_trip_nan_schema_metadata_faults(tmp_path):
     assert log.names == FIELD_NAMES
     assert log.data.shape == (len(rows), N)
     expected = np.array(rows, dtype=float)
-    expected[-1, FIELD_INDEX["sigma"]] = np.nan           # inf is written as null -> NaN
-    assert np.allclose(log.data, expected, rtol=1e-11, atol=0, equal_nan=True)
+    # exact, bit for bit: float64 fields as written, inf and NaN included
+    assert np.array_equal(log.data, expected, equal_nan=True)
     assert np.array_equal(log.column("seq"), np.arange(len(rows)))
-    assert math.isnan(log.column("y_true")[-1])
+    assert math.isnan(log.column("y_true")[-1]) and log.column("sigma")[-1] == math.inf
     assert log.metadata["config"] == {"controller": {"tf": 2.0, "tracking_q": None}, "x": [1, 2.5]}
     assert log.metadata["design"] == {"tf": 2.0, "K": [[1.0, 2.0, 3.0]], "bad": None}
     assert log.metadata["recording"]["start_unix_ns"] > 1.6e18
+    assert log.metadata["recording"]["encoding"] == "ros2msg/cdr"
     t0 = log.metadata["clock"]["t0_unix_ns"]
     assert abs(t0 / 1e9 - time.time()) < 120
     assert log.faults == [{"t": 1.2, "kind": "stale", "detail": {"cycles": 5, "value": None}}]
 
-    # the official readers: seeking reader with summary, CRC-validating stream reader
+    # the official readers: seeking reader with summary, ROS 2 decoding of the messages by
+    # mcap's own ros2msg/CDR decoder (not ours), CRC-validating stream reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from epneu_rt.record.fields import CYCLE_MSG_NAMES
     with open(path, "rb") as fh:
-        reader = make_reader(fh)
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
         assert summary.statistics.message_count == len(rows) + 1
         schemas = {s.name: s for s in summary.schemas.values()}
         chans = {c.topic: c for c in summary.channels.values()}
-        assert chans[CYCLE_TOPIC].message_encoding == "json"
+        assert chans[CYCLE_TOPIC].message_encoding == "cdr"
         assert chans[FAULT_TOPIC].message_encoding == "json"
         cyc = summary.schemas[chans[CYCLE_TOPIC].schema_id]
-        assert cyc.encoding == "jsonschema"
-        schema = json.loads(cyc.data)
-        assert schema["type"] == "object"
-        for name, typ, desc in CYCLE_FIELDS:
-            assert schema["properties"][name] == {"type": typ, "description": desc}
+        assert cyc.encoding == "ros2msg" and cyc.name == "epneu_rt/msg/Cycle"
+        text = cyc.data.decode()
+        for name, _typ, desc in CYCLE_FIELDS:
+            typ = {"seq": "int64", "flags": "uint32"}.get(name, "float64")
+            assert f"{typ} {CYCLE_MSG_NAMES.get(name, name)}  # {desc}" in text
         assert schemas["epneu_rt.Fault"].encoding == "jsonschema"
-        msgs = list(reader.iter_messages(topics=[CYCLE_TOPIC]))
-        assert len(msgs) == len(rows)
-        _, _, m = msgs[10]
+        decoded = [(m, d) for _s, ch, m, d in reader.iter_decoded_messages(topics=[CYCLE_TOPIC])]
+        assert len(decoded) == len(rows)
+        m, _ = decoded[10]
         assert m.log_time == m.publish_time == 10_000_000
-        d = json.loads(msgs[-1][2].data)
-        assert d["y_true"] is None and d["sigma"] is None and isinstance(d["seq"], int)
+        got = np.array([[getattr(d, CYCLE_MSG_NAMES.get(n, n)) for n in FIELD_NAMES] for _m, d in decoded])
+        assert np.array_equal(got, expected, equal_nan=True)
+        assert isinstance(decoded[5][1].seq, int) and decoded[5][1].flags == 5
         names = {m.name for m in reader.iter_metadata()}
         assert {"config", "design", "recording", "clock"} <= names
     with open(path, "rb") as fh:
@@ -274,8 +282,8 @@ def test_measure_figures(tmp_path, capsys):
 
 def test_public_names_and_jsonable():
     import epneu_rt.record as record
-    for name in ("Recorder", "RecordingError", "read_cycles", "CycleLog", "rotated_name", "cycle_schema",
-                 "jsonable"):
+    for name in ("Recorder", "RecordingError", "read_cycles", "open_cycles", "CycleStream", "CycleLog",
+                 "rotated_name", "cycle_schema", "jsonable"):
         assert name in record.__all__ and hasattr(record, name)
     nan, inf = float("nan"), float("inf")
     assert record.jsonable({"a": nan, "b": [1.5, -inf, (2, nan)], 3: {"c": (inf,)}, "d": None, "e": True}) == \
@@ -284,9 +292,10 @@ def test_public_names_and_jsonable():
     assert json.loads(json.dumps(record.jsonable({"x": np.float64("nan")}), allow_nan=False)) == {"x": None}
 
 
-def test_file_is_written_by_mcap_writer_with_chunked_zstd(tmp_path):
-    """The file comes from mcap's own Writer: library, zstd chunks no larger than chunk_size
-    (plus one message), schemas and channels inside the data section and in the summary."""
+def test_file_layout_chunked_zstd_indexed(tmp_path):
+    """zstd chunks no larger than chunk_size (plus one message) with their CRCs, a message index
+    per chunk that points at every message, schemas and channels in the data section and in the
+    summary, a data-section CRC: what mcap's readers and Foxglove rely on."""
     path = tmp_path / "w.mcap"
     st = write_rows(path, [make_row(i) for i in range(2000)], chunk_size=8192)
     assert st["messages"] == 2000
@@ -294,11 +303,33 @@ def test_file_is_written_by_mcap_writer_with_chunked_zstd(tmp_path):
         records = list(StreamReader(fh, validate_crcs=True).records)
     header = records[0]
     assert type(header).__name__ == "Header" and header.library == "epneu-rt"
+    kinds = [type(r).__name__ for r in records]
+    assert kinds.index("Schema") < kinds.index("Message") and kinds.index("Channel") < kinds.index("Message")
+    data_end = next(r for r in records if type(r).__name__ == "DataEnd")
+    assert data_end.data_section_crc != 0          # checked by StreamReader above
     with open(path, "rb") as fh:
-        summary = make_reader(fh).get_summary()
-    assert summary.statistics.chunk_count == len(summary.chunk_indexes) > 10
-    assert {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
-    assert max(ci.uncompressed_size for ci in summary.chunk_indexes) < 8192 + 1000
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert summary.statistics.chunk_count == len(summary.chunk_indexes) > 10
+        assert {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
+        assert max(ci.uncompressed_size for ci in summary.chunk_indexes) < 8192 + 1000
+        # the message indexes: every message found through them, at its log time
+        n = 0
+        for ci in summary.chunk_indexes:
+            assert ci.message_index_offsets and ci.message_index_length > 0
+            fh.seek(ci.message_index_offsets[1])
+            rs = ReadDataStream(fh)
+            assert rs.read1() == 0x07
+            rs.read8()
+            mi = MessageIndex.read(rs)
+            fh.seek(ci.chunk_start_offset + 9)
+            chunk = Chunk.read(ReadDataStream(fh))
+            msgs = [r for r in breakup_chunk(chunk, validate_crc=True) if type(r).__name__ == "Message"]
+            assert [ts for ts, _off in mi.records] == [m.log_time for m in msgs]
+            assert ci.message_start_time == msgs[0].log_time and ci.message_end_time == msgs[-1].log_time
+            n += len(msgs)
+        assert n == 2000
+        assert len(list(reader.iter_messages(log_time_order=False))) == 2000
     meta = read_cycles(path).metadata["recording"]
     assert meta["writer"] == "epneu_rt.record.writer" and meta["segment"] == 0
 
@@ -332,3 +363,125 @@ def test_writer_scheduling_through_realtime_setup(tmp_path):
         assert got["policy"] == os.SCHED_FIFO and got["prio"] == prio
     else:
         assert got["policy"] == os.SCHED_OTHER
+
+
+# --- the former JSON log, damage, bounded memory ---------------------------------------------
+JSON_LOG = os.path.join(os.path.dirname(__file__), "data", "json-log-v1.mcap")
+
+
+def test_a_json_log_written_by_the_previous_code_is_read():
+    """tests/data/json-log-v1.mcap: a real 0.6 s `epneu-run --fast` log with a fault, written by
+    the code before the binary encoding (one JSON message per cycle, schemas inside chunks).
+    Read back equal to an independent decoding of its JSON messages by mcap's own reader."""
+    log = read_cycles(JSON_LOG)
+    assert not log.truncated and log.names == FIELD_NAMES and len(log) == 600
+    with open(JSON_LOG, "rb") as fh:
+        reader = make_reader(fh)
+        chans = {c.topic: c for c in reader.get_summary().channels.values()}
+        assert chans[CYCLE_TOPIC].message_encoding == "json"
+        msgs = [json.loads(m.data) for _s, _c, m in reader.iter_messages(topics=[CYCLE_TOPIC], log_time_order=False)]
+    expected = np.array([[np.nan if d[n] is None else d[n] for n in FIELD_NAMES] for d in msgs])
+    assert np.array_equal(log.data, expected, equal_nan=True)
+    assert [f["kind"] for f in log.faults] == ["position_jump"] and log.faults[0]["t"] == pytest.approx(0.4)
+    assert log.metadata["design"]["tf"] == 2.0 and "clock" in log.metadata
+    # streamed in batches of any size: the same rows
+    from epneu_rt.record import open_cycles
+    s = open_cycles(JSON_LOG)
+    parts = list(s.batches(("t", "u_P"), rows=50))
+    assert len(parts) > 1 and s.cycles == 600
+    assert np.array_equal(np.concatenate(parts), log.data[:, [FIELD_INDEX["t"], FIELD_INDEX["u_P"]]])
+
+
+def _chunk_offsets(path):
+    with open(path, "rb") as fh:
+        return make_reader(fh).get_summary().chunk_indexes
+
+
+@pytest.mark.parametrize("where", ["chunk", "message_index"])
+def test_a_flipped_bit_anywhere_is_damage_not_data(tmp_path, where):
+    path = tmp_path / "run.mcap"
+    write_rows(path, [make_row(i) for i in range(3000)], chunk_size=8192)
+    ci = _chunk_offsets(path)[3]
+    data = bytearray(path.read_bytes())
+    if where == "chunk":          # inside the compressed records: the chunk CRC
+        pos = ci.chunk_start_offset + ci.chunk_length - 100
+    else:                         # a message index entry (read past unparsed): the data section CRC
+        pos = ci.message_index_offsets[1] + 20
+    data[pos] ^= 0x04
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="corrupt"):
+        read_cycles(bad)
+    # the same damage in a file cut short (no data section CRC left): a chunk is still caught
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(bytes(data[:ci.chunk_start_offset + ci.chunk_length + 4000]))
+    if where == "chunk":
+        with pytest.raises(ValueError, match="corrupt"):
+            read_cycles(cut)
+    else:
+        assert read_cycles(cut).truncated
+
+
+BOUNDED = textwrap.dedent("""
+    import json, resource, sys
+    import numpy as np
+    from epneu_rt.record import open_cycles
+    from epneu_rt.record.cdr import CycleEncoding
+    from epneu_rt.record.mcapfile import McapFile
+    path, n = sys.argv[1], int(sys.argv[2])
+    enc = CycleEncoding()
+    if sys.argv[3] == "write":
+        with open(path, "wb") as fh:                       # a long log, written block by block
+            f = McapFile(fh, chunk_size=65536)
+            f.register_schema(enc.schema_name, enc.schema_encoding, enc.schema_data)
+            f.register_channel("/epneu/cycle", "cdr", 1)
+            f.add_metadata("recording", {"run_id": '"r"'})
+            for i0 in range(0, n, 100000):
+                i = np.arange(i0, min(n, i0 + 100000))
+                rows = np.zeros((len(i), len(enc.names)))
+                rows[:, 0] = i * 1e-3
+                rows[:, 1] = i
+                rows[:, 2] = (i % 1000) * 1e-6
+                f.add_batch(1, (i * 1_000_000).astype(np.uint64), enc.encode(rows), i.astype(np.uint32))
+            f.finish()
+        sys.exit(0)
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss    # a fresh process: imports only
+    s = open_cycles(path)
+    count, total = 0, 0.0
+    for b in s.batches():
+        count += len(b)
+        total += float(b[:, 1].sum())
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    print(json.dumps({"count": count, "total": total, "base_kb": base, "peak_kb": peak, "truncated": s.truncated}))
+""")
+
+
+def test_the_reader_streams_a_long_log_in_bounded_memory(tmp_path):
+    """A 1.2 M-cycle log (20 min at 1 kHz: 200 MB as a float array) read in one pass: the reading
+    process grows by far less than the data (its peak RSS is checked, not any time)."""
+    n = 1_200_000
+    script = tmp_path / "bounded.py"
+    script.write_text(BOUNDED)
+    for mode in ("write", "read"):
+        out = subprocess.run([sys.executable, str(script), str(tmp_path / "long.mcap"), str(n), mode],
+                             capture_output=True, text=True, timeout=600, check=True).stdout
+    got = json.loads(out.strip().splitlines()[-1])
+    assert got["count"] == n and got["total"] == float(n * (n - 1) // 2) and not got["truncated"]
+    growth_mb = (got["peak_kb"] - got["base_kb"]) / 1024
+    assert growth_mb < 60, f"reading grew the process by {growth_mb:.0f} MB"
+
+
+def test_the_writer_imports_this_package_not_one_in_the_working_directory(tmp_path):
+    """`python -c` puts the working directory first on sys.path: a writer started from another
+    checkout's folder imported that checkout's writer (a before/after benchmark run from one
+    tree measured the other's writer). The writer now starts in this package's own root."""
+    fake = tmp_path / "epneu_rt"
+    fake.mkdir()
+    (fake / "__init__.py").write_text("raise SystemExit('the epneu_rt of the working directory was imported')\n")
+    out = tmp_path / "x.mcap"
+    code = ("import sys; sys.path.remove('') if '' in sys.path else None\n"
+            "from epneu_rt.record import Recorder\n"
+            f"r = Recorder({str(out)!r}, metadata={{}}); r.start(); r.record((0.0,) * {N}); print(r.close()['messages'])")
+    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0 and p.stdout.strip() == "1", p.stderr
+    assert read_cycles(out).metadata["recording"]["encoding"] == "ros2msg/cdr"

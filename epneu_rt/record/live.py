@@ -8,8 +8,9 @@ Live view (``live`` in the configuration, docs/live.md): a Foxglove WebSocket se
 * every channel the writer puts in the MCAP file, advertised with the file's own schema
   (name, schema encoding, schema data) and message encoding, each message the same bytes
   with the same log time as in the file (``/epneu/cycle`` every cycle, ``/epneu/fault``).
-  :meth:`LiveView.tap` wraps the writer's ``mcap.writer.Writer``: whatever encoding the file
-  uses, the live channels follow it;
+  The writer registers them with :meth:`LiveView.channel` from its own encoding
+  (:class:`~epneu_rt.record.cdr.CycleEncoding`: ``ros2msg`` schema, ``cdr`` messages) and
+  hands each batch it wrote to :meth:`LiveView.publish` (the file first);
 * :data:`STATUS_TOPIC` once a second: state, latched faults, counters, the last second's
   timing percentiles (JSON);
 * :data:`RUN_TOPIC` at start and again whenever a client subscribes to it: the configuration,
@@ -37,6 +38,8 @@ import sys
 import threading
 import time
 from typing import Any, Sequence
+
+import numpy as np
 
 from .fields import FAULT_TOPIC, FLAG_FAULTED, FLAG_OVERRUN, FLAG_SAFE_STOP, FLAG_SATURATED, FLAG_STALE
 
@@ -99,12 +102,18 @@ def _finite(v) -> bool:
     return isinstance(v, (int, float)) and math.isfinite(v)
 
 
-def _pct(values: list) -> dict:
-    v = sorted(x for x in values if x == x)
-    if not v:
+def _pct(values) -> dict:
+    """p50/p99/max of ``values`` (a list of arrays or of numbers; NaN left out)."""
+    if isinstance(values, list) and values and isinstance(values[0], np.ndarray):
+        v = np.concatenate(values)
+    else:
+        v = np.asarray(values, dtype=np.float64)
+    v = np.sort(v[~np.isnan(v)])
+    if not v.size:
         return {"p50": None, "p99": None, "max": None}
-    n = len(v)
-    return {"p50": v[(n - 1) // 2], "p99": v[min(n - 1, int(math.ceil(0.99 * n)) - 1)], "max": v[-1]}
+    n = v.size
+    return {"p50": float(v[(n - 1) // 2]), "p99": float(v[min(n - 1, int(math.ceil(0.99 * n)) - 1)]),
+            "max": float(v[-1])}
 
 
 class _Watch:
@@ -124,40 +133,52 @@ class _Watch:
         self._reset_window()
 
     def _reset_window(self) -> None:
-        self.w_comp: list = []
+        self.w_comp: list = []      # arrays, one per batch of rows
         self.w_wake: list = []
+        self.w_n = 0
         self.w_sat = 0
         self.w_t0 = None
 
-    def rows(self, rows: list) -> None:
+    def rows(self, rows) -> None:
+        """A batch of rows: a float array ``(k, nfields)`` as the ring hands them over (or
+        any sequence of rows indexed by field). Counted with numpy, no per-row Python."""
+        if not isinstance(rows, np.ndarray):
+            if not len(rows):
+                return
+            rows = np.asarray(rows, dtype=np.float64)
+        if rows.ndim != 2 or not rows.shape[0]:
+            return
         fl, ic, iw = self.i_flags, self.i_comp, self.i_wake
-        if rows and rows[-1][fl] == rows[-1][fl] and int(rows[-1][fl]) & FLAG_SAFE_STOP:
+        last_f = rows[-1, fl]
+        if last_f == last_f and int(last_f) & FLAG_SAFE_STOP:
             # the final safe write (one row, the run's last): not a control cycle
             self.safe_stop = True
             rows = rows[:-1]
-        if not rows:
-            return
-        for r in rows:
-            f = int(r[fl]) if r[fl] == r[fl] else 0
-            if f:
-                if f & FLAG_OVERRUN:
-                    self.overruns += 1
-                if f & FLAG_STALE:
-                    self.stale += 1
-                if f & FLAG_SATURATED:
-                    self.w_sat += 1
-                if f & FLAG_FAULTED:
-                    self.faulted = True
-        comp = [r[ic] for r in rows]
-        wake = [r[iw] for r in rows]
-        self.w_comp += comp
-        self.w_wake += wake
-        self.max_comp = max(self.max_comp, max((c for c in comp if c == c), default=0.0))
-        self.max_wake = max(self.max_wake, max((w for w in wake if w == w), default=0.0))
+            if not rows.shape[0]:
+                return
+        f = rows[:, fl]
+        f = np.where(np.isfinite(f), f, 0.0).astype(np.int64)
+        if f.any():
+            self.overruns += int(np.count_nonzero(f & FLAG_OVERRUN))
+            self.stale += int(np.count_nonzero(f & FLAG_STALE))
+            self.w_sat += int(np.count_nonzero(f & FLAG_SATURATED))
+            if (f & FLAG_FAULTED).any():
+                self.faulted = True
+        comp = rows[:, ic].copy()
+        wake = rows[:, iw].copy()
+        self.w_comp.append(comp)
+        self.w_wake.append(wake)
+        self.w_n += comp.shape[0]
+        m = np.fmax.reduce(comp)        # NaN only when every value is NaN
+        if m == m:
+            self.max_comp = max(self.max_comp, float(m))
+        m = np.fmax.reduce(wake)
+        if m == m:
+            self.max_wake = max(self.max_wake, float(m))
         if self.w_t0 is None:
-            self.w_t0 = rows[0][self.i_t]
-        self.cycles += len(rows)
-        self.last = rows[-1]
+            self.w_t0 = float(rows[0, self.i_t])
+        self.cycles += rows.shape[0]
+        self.last = rows[-1].tolist()
 
     def fault(self, payload: bytes) -> None:
         self.fault_count += 1
@@ -180,7 +201,7 @@ class _Watch:
         """The /epneu/status message; starts a new percentile window."""
         last = self.last
         t = last[self.i_t] if last is not None else None
-        n = len(self.w_comp)
+        n = self.w_n
         msg = {
             "t": t, "state": self.state(stopped), "cycles": self.cycles, "overruns": self.overruns,
             "stale": self.stale, "faults": self.faults, "fault_count": self.fault_count,
@@ -238,43 +259,6 @@ class _SdkLog(logging.Handler):
                             "dropped (the log file keeps every row)", client)
         elif record.levelno >= logging.WARNING:
             log.log(record.levelno, "live view (foxglove-sdk): %s", msg)
-
-
-class _Tap:
-    """The writer's ``mcap.writer.Writer`` as the writer sees it, with every schema, channel
-    and message it writes also advertised and published live (same bytes, same log time)."""
-
-    def __init__(self, writer, live: "LiveView"):
-        self._w = writer
-        self._live = live
-        self._schemas: dict[int, tuple[str, str, bytes]] = {}
-        self._logs: dict[int, Any] = {}
-
-    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
-        sid = self._w.register_schema(name, encoding, data)
-        self._schemas[sid] = (name, encoding, bytes(data))
-        return sid
-
-    def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata=None) -> int:
-        cid = self._w.register_channel(topic, message_encoding, schema_id, metadata or {})
-        schema = self._schemas.get(schema_id, ("", "", b""))
-        log_fn = self._live.channel(topic, schema[0], schema[1], schema[2], message_encoding)
-        if log_fn is not None:
-            self._logs[cid] = log_fn
-        return cid
-
-    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0):
-        self._w.add_message(channel_id, log_time, data, publish_time, sequence)   # the file first
-        fn = self._logs.get(channel_id)
-        if fn is not None:
-            try:
-                fn(data, log_time)
-            except Exception as exc:        # never the file's problem
-                self._live.failed(exc)
-                self._logs.clear()
-
-    def __getattr__(self, name):
-        return getattr(self._w, name)
 
 
 class LiveView:
@@ -392,11 +376,18 @@ class LiveView:
         self._publish(self._run_log, msg, 0)
 
     # -- hooks from the writer ----------------------------------------------------------
-    def tap(self, writer):
-        """The MCAP writer to use: itself, or wrapped so that the live channels follow it."""
-        return _Tap(writer, self) if self.server is not None else writer
+    def publish(self, log_fn, payloads: Sequence[bytes], log_times: Sequence[int]) -> None:
+        """Messages the file got (same bytes, same log times, ns) on a channel from
+        :meth:`channel`. An SDK error switches the live view off; never the file's problem."""
+        if log_fn is None or self._dead:
+            return
+        try:
+            for data, ns in zip(payloads, log_times):
+                log_fn(data, ns)
+        except Exception as exc:
+            self.failed(exc)
 
-    def rows(self, rows: list) -> None:
+    def rows(self, rows) -> None:
         if self.watch is not None:
             self.watch.rows(rows)
 

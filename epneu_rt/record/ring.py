@@ -245,10 +245,12 @@ class Recorder:
                               "chunk_size": self.chunk_size, "rotate_mb": self.rotate_mb,
                               "rotate_s": self.rotate_s},
             }
+            # cwd: `python -c` puts the working directory first on sys.path, so a writer
+            # started in another checkout's folder would import that checkout's epneu_rt
             self._proc = subprocess.Popen(
                 [sys.executable, "-c", WRITER_COMMAND],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, pass_fds=(fd,), env=env,
-                close_fds=True)
+                close_fds=True, cwd=src_root)
         finally:
             os.close(fd)
         self.writer_pid = self._proc.pid
@@ -539,6 +541,29 @@ class RingReader:
             self.tail += k
             _U64.pack_into(mm, _TAIL, self.tail)
             batches.append(list(self.row.iter_unpack(blob)))
+        return batches
+
+    def take_arrays(self) -> list:
+        """As :meth:`take`, each batch a float64 numpy array ``(k, nfields)`` (a copy: the
+        slots are released at once) instead of tuples."""
+        import numpy as np  # the writer process only
+        mm, q, size = self.mm, self.q, self.row.size
+        head = _U64.unpack_from(mm, _HEAD)[0]
+        depth = head - self.tail
+        if depth <= 0:
+            return []
+        if depth > self.peak:
+            self.peak = depth
+            _U64.pack_into(mm, _PEAK, depth)
+        nf = size // 8
+        batches = []
+        while self.tail < head:
+            start = self.tail % q
+            k = min(head - self.tail, q - start, MAX_BATCH)
+            arr = np.frombuffer(mm, dtype="<f8", count=k * nf, offset=_SLOTS + start * size).reshape(k, nf).copy()
+            self.tail += k
+            _U64.pack_into(mm, _TAIL, self.tail)
+            batches.append(arr)
         return batches
 
     def t0_unix_ns(self) -> int | None:

@@ -124,22 +124,30 @@ def main(argv=None) -> int:
     try:
         from mcap.reader import make_reader
 
+        from epneu_rt.record import open_cycles
         from epneu_rt.record.fields import CYCLE_TOPIC
-        from epneu_rt.record import read_cycles
 
+        # mcap's own reader counts the cycle messages from the summary (its statistics and the
+        # channels); ours streams u_P out of the chunks in bounded memory, CRCs checked
         with open(mcap_path, "rb") as fh:
-            n = sum(1 for _s, ch, _m in make_reader(fh).iter_messages() if ch.topic == CYCLE_TOPIC)
+            summ = make_reader(fh).get_summary()
+        cyc = [cid for cid, ch in summ.channels.items() if ch.topic == CYCLE_TOPIC]
+        n = sum(summ.statistics.channel_message_counts.get(cid, 0) for cid in cyc)
         from epneu_rt.record.fields import FLAG_FAULTED, FLAG_SAFE_STOP
 
-        log = read_cycles(mcap_path)
-        flags = log.column("flags").astype(int)
-        stop = (flags & FLAG_SAFE_STOP) != 0
+        stream = open_cycles(mcap_path)
+        u_P_all, flag_all = [], []
+        for b in stream.batches(("u_P", "flags")):
+            u_P_all.extend(float(x) for x in b[:, 0])
+            flag_all.extend(int(x) for x in b[:, 1])
+        stop = [(f & FLAG_SAFE_STOP) != 0 for f in flag_all]
         # the control cycles that sent a command (a faulted cycle sends the safe value, flagged safe)
-        u_P_rec = [float(x) for x in log.column("u_P")[~stop & ((flags & FLAG_FAULTED) == 0)]]
+        u_P_rec = [u for u, f, s in zip(u_P_all, flag_all, stop) if not s and (f & FLAG_FAULTED) == 0]
+        n_stop = sum(stop)
         check("MCAP readable, one cycle message per cycle and the final safe write",
-              n == (cycles or 0) + 1 and len(log) == n and not log.truncated and stop[-1] and stop.sum() == 1
-              and log.column("u_P")[-1] == 0.0,
-              f"{n} messages, truncated={log.truncated}, stop rows {int(stop.sum())}")
+              n == (cycles or 0) + 1 and len(u_P_all) == n and not stream.truncated and bool(stop) and stop[-1]
+              and n_stop == 1 and u_P_all[-1] == 0.0,
+              f"{n} messages, {len(u_P_all)} read, truncated={stream.truncated}, stop rows {n_stop}")
         result["mcap"] = {"path": mcap_path, "size_bytes": os.path.getsize(mcap_path), "cycle_messages": n}
     except Exception as exc:  # noqa: BLE001 - report, do not crash the checker
         check("MCAP readable", False, f"{type(exc).__name__}: {exc}")
