@@ -485,3 +485,36 @@ def test_the_writer_imports_this_package_not_one_in_the_working_directory(tmp_pa
     p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert p.returncode == 0 and p.stdout.strip() == "1", p.stderr
     assert read_cycles(out).metadata["recording"]["encoding"] == "ros2msg/cdr"
+
+
+@pytest.mark.parametrize("chunk_size", [1, 172, 1000, 65536])
+def test_a_batch_of_room_messages_ends_its_chunk_exactly(tmp_path, chunk_size):
+    """The writer adds at most ``McapFile.room(size)`` messages at a time, so when a chunk ends
+    no message of the batch is left in the next chunk: the file then holds every message
+    counted (the ``durable`` accounting of a failed recording relies on it)."""
+    import io
+
+    from epneu_rt.record.cdr import CycleEncoding
+    from epneu_rt.record.mcapfile import McapFile
+
+    enc = CycleEncoding()
+    f = McapFile(io.BytesIO(), chunk_size=chunk_size, compression="")
+    f.register_schema(enc.schema_name, enc.schema_encoding, enc.schema_data)
+    f.register_channel(CYCLE_TOPIC, enc.message_encoding, 1)
+    rows = np.zeros((5000, len(enc.names)))
+    msgs = enc.encode(rows)
+    ns = np.arange(len(rows), dtype=np.uint64)
+    seq = np.arange(len(rows), dtype=np.uint32)
+    i = 0
+    for k in range(3):
+        room = f.room(enc.size)
+        assert room >= 1
+        if room > 1:                 # one short: the chunk stays open
+            f.add_batch(1, ns[i:i + room - 1], msgs[i:i + room - 1], seq[i:i + room - 1])
+            assert f.chunks_ended == k and f.pending_bytes > 0
+            i += room - 1
+            assert f.room(enc.size) == 1
+        f.add_batch(1, ns[i:i + 1], msgs[i:i + 1], seq[i:i + 1])
+        i += 1
+        assert f.chunks_ended == k + 1 and f.pending_bytes == 0
+    assert f.stats.message_count == i

@@ -36,8 +36,10 @@ cycle, ``json``/``jsonschema``; :mod:`epneu_rt.record.reader` reads both.)
 
 The encoding is one object (:class:`~epneu_rt.record.cdr.CycleEncoding`: schema name,
 encoding and data, message encoding, ``encode(rows)``); functions in :data:`BATCH_HOOKS`
-(a live view) are handed ``(log_times_ns, messages)`` of every batch written, the same
-message bytes the file gets.
+are handed ``(log_times_ns, messages)`` of every batch written, the same message bytes the
+file gets. The live view (:mod:`epneu_rt.record.live`, off unless configured) gets the file's
+two channels registered from the same encoding and each batch's message bytes with their log
+times after the file got them (faults too), and the rows for its status.
 
 Metadata records (in every file): ``"recording"`` (``run_id``, ``start_unix_ns`` = wall clock
 at :meth:`Recorder.start`, ``first_file``, ``fields``, ..., ``segment``); each entry of the
