@@ -89,3 +89,26 @@ def test_valve_compensation_cancels_the_twin_valves_dead_band_and_offset(tmp_pat
     for r in on:
         assert r["faults"] == [] and abs(r["sigma_at_tf"]) <= 5e-4 and r["sup"] <= 5e-4, r
     assert off[0]["faults"] == [] and off[0]["sup"] > 5e-4, off
+
+
+def test_the_hil_overlay_is_the_twin_and_its_tuned_controller(tmp_path):
+    """configs/twin-overlay.yaml (what scripts/hil-vcan merges over bench.yaml for the emulator
+    and the daemon) carries exactly configs/twin.yaml's plant, sensors and link, and the tuned
+    controller above; the HIL's single case with it on the sim backend stays within the HIL's
+    twin bounds (2 mm at tF and after)."""
+    from epneu_rt import config
+
+    twin = config.load("configs/twin.yaml", BEST)
+    hil = config.load(["configs/bench.yaml", "configs/twin-overlay.yaml"])
+    for section in ("plant", "sensors"):
+        assert config.as_dict(hil)[section] == config.as_dict(twin)[section], section
+    assert config.as_dict(hil)["sim"]["delay_cycles"] == config.as_dict(twin)["sim"]["delay_cycles"]
+    tc, hc = config.as_dict(twin)["controller"], config.as_dict(hil)["controller"]
+    for key in ("model", "compensation", "observer", "kalman", "estimator", "tracking_q"):
+        assert hc[key] == tc[key], key
+    r = epneu_run("--config", "configs/twin.yaml", "--config", "configs/twin-overlay.yaml", "--fast",
+                  "--duration", "4", "--no-record", "--quiet", "--summary", str(tmp_path / "s.json"), timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["faults"] == []
+    assert abs(s["tracking"]["sigma_at_tf"]) <= 2.0e-3 and s["tracking"]["max_abs_sigma_after_tf"] <= 2.0e-3
