@@ -4,7 +4,8 @@ The daemon opens the bench once, drives the safe value, sends READY=1 and keeps 
 loop (:class:`epneu_rt.runtime.loop.Runtime`) running for its whole life, as a sequence of
 *segments* on the same open backend:
 
-* an **idle** segment: a "controller" that writes the safe value (``safety.safe_voltage``)
+* an **idle** segment: a "controller" that writes 0 V to both valves (u = 0; serve mode
+  refuses a ``safety.safe_voltage`` other than 0, where that would not be the safe state)
   every cycle, the supervisor checking every sample (pressures, stroke, position jumps, stale
   or frozen sensors, non-finite values) and the systemd watchdog fed from its cycles; nothing
   is recorded;
@@ -830,6 +831,14 @@ def serve_main(cfg, args, stop, cli) -> int:
 
     if cfg["loop"]["mode"] == "fast":
         print("epneu-run: config error: loop.mode: --serve runs in real time (fast mode is for one run)",
+              file=sys.stderr)
+        return EXIT_CONFIG
+    if cfg["safety"]["safe_voltage"] != 0.0:
+        # idle writes u = 0, i.e. u_P = u_N = 0 V: the safe state only where 0 V is the valves'
+        # closed centre. A valve whose neutral is elsewhere would be driven open between
+        # experiments, so refuse it until idle writes the safe value itself.
+        print("epneu-run: config error: safety.safe_voltage: --serve idles at 0 V on both valves; "
+              f"a safe value of {cfg['safety']['safe_voltage']:g} V is not supported in serve mode",
               file=sys.stderr)
         return EXIT_CONFIG
     server = Server(cfg, args, cli, stop)

@@ -282,6 +282,12 @@ def test_serve_refuses_fast_mode_and_a_plain_run_still_runs_one_experiment(tmp_p
     r = subprocess.run([os.path.join(BIN, "epneu-run"), "--config", str(d.config), "--serve", "--fast"],
                        cwd=tmp_path, capture_output=True, text=True, timeout=TIMEOUT)
     assert r.returncode == 2 and "loop.mode" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    # idle writes 0 V to both valves: a safe value elsewhere is refused before the bench opens
+    r = subprocess.run([os.path.join(BIN, "epneu-run"), "--config", str(d.config), "--serve",
+                        "--set", "safety.safe_voltage=0.5"], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=TIMEOUT)
+    assert r.returncode == 2 and "safety.safe_voltage" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not os.path.exists(d.sock)
     # the main job is unchanged: without --serve, one experiment and exit (no socket)
     r = subprocess.run([os.path.join(BIN, "epneu-run"), "--config", str(d.config), "--fast", "--duration", "0.2"],
                        cwd=tmp_path, capture_output=True, text=True, timeout=TIMEOUT)
