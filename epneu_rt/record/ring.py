@@ -521,31 +521,10 @@ class RingReader:
         self.tail = 0
         self.peak = 0
 
-    def take(self) -> list[list[tuple]]:
-        """The rows queued so far, oldest first, in batches of at most :data:`MAX_BATCH`.
-        Each batch's slots are released (tail advanced) as soon as they are copied."""
-        mm, q, size = self.mm, self.q, self.row.size
-        head = _U64.unpack_from(mm, _HEAD)[0]
-        depth = head - self.tail
-        if depth <= 0:
-            return []
-        if depth > self.peak:
-            self.peak = depth
-            _U64.pack_into(mm, _PEAK, depth)
-        batches = []
-        while self.tail < head:
-            start = self.tail % q
-            k = min(head - self.tail, q - start, MAX_BATCH)
-            off = _SLOTS + start * size
-            blob = mm[off:off + k * size]
-            self.tail += k
-            _U64.pack_into(mm, _TAIL, self.tail)
-            batches.append(list(self.row.iter_unpack(blob)))
-        return batches
-
     def take_arrays(self) -> list:
-        """As :meth:`take`, each batch a float64 numpy array ``(k, nfields)`` (a copy: the
-        slots are released at once) instead of tuples."""
+        """The rows queued so far, oldest first, in batches of at most :data:`MAX_BATCH`, each a
+        float64 numpy array ``(k, nfields)`` (a copy: each batch's slots are released, the tail
+        advanced, as soon as it is copied)."""
         import numpy as np  # the writer process only
         mm, q, size = self.mm, self.q, self.row.size
         head = _U64.unpack_from(mm, _HEAD)[0]
