@@ -804,16 +804,9 @@ def _check_output(key: str, path: str) -> str:
 
 
 def main(argv=None) -> int:
-    from .runtime.signals import StopRequest
+    from .runtime.signals import run_entry_point   # the stop handlers first of all
 
-    stop = StopRequest().install()
-    try:
-        return _main(argv, stop)
-    finally:
-        if argv is None:
-            stop.ignore_further()
-        else:
-            stop.restore()
+    return run_entry_point(_main, argv)
 
 
 def _main(argv, stop) -> int:

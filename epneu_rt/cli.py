@@ -65,17 +65,9 @@ def load_config(args) -> dict:
 
 
 def main(argv=None) -> int:
-    # first of all: a signal at any moment from here on leads to the stop path
-    from .runtime.signals import StopRequest
+    from .runtime.signals import run_entry_point   # the stop handlers first of all
 
-    stop = StopRequest().install()
-    try:
-        return _main(argv, stop)
-    finally:
-        if argv is None:   # the process's entry point: it exits next
-            stop.ignore_further()
-        else:
-            stop.restore()
+    return run_entry_point(_main, argv)
 
 
 def _main(argv, stop) -> int:
@@ -96,13 +88,7 @@ def _main(argv, stop) -> int:
         return serve_main(cfg, args, stop, sys.modules[__name__])
     try:
         return run(cfg, args.summary, stop=stop)
-    except ConfigError as exc:
-        print(f"epneu-run: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    except ArmingError as exc:
-        print(f"epneu-run: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    except LockHeld as exc:
+    except (ConfigError, ArmingError, LockHeld) as exc:
         print(f"epneu-run: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     except RecordingError as exc:   # the writer could not start: nothing moved (outputs safe)

@@ -845,10 +845,7 @@ def serve_main(cfg, args, stop, cli) -> int:
     try:
         cli.check_paths(cfg, None)   # the experiments' logs go beside record.path
         locks = cli.acquire_locks(cfg)
-    except ConfigError as exc:
-        print(f"epneu-run: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    except LockHeld as exc:
+    except (ConfigError, LockHeld) as exc:
         print(f"epneu-run: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     control = None

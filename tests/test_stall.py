@@ -84,11 +84,12 @@ def test_a_real_100ms_sigstop_in_realtime_recovers(tmp_path):
     log = read_cycles(str(out))
     t, e = log.column("t"), np.abs(log.column("y_true") - log.column("y_ref"))
     gaps = np.diff(t)
-    k = int(np.argmax(gaps))
-    assert gaps[k] >= 0.09, f"no stall seen in the log (largest gap {gaps[k]:.3f} s)"
+    big = np.flatnonzero(gaps >= 0.09)
+    assert big.size, f"no stall seen in the log (largest gap {gaps.max():.3f} s)"
+    k = int(big[0])             # the SIGSTOP's gap (loop time never runs ahead of wall time)
     t_gap_end = t[k + 1]
-    if t_gap_end + 1.0 > t[-1] - 0.2:
-        pytest.skip(f"the stall landed too late in the run to watch a second after it (t = {t_gap_end:.2f} s)")
-    assert e[t > t_gap_end + 1.0].max() <= 0.5e-3
+    assert t_gap_end + 1.5 <= t[-1], f"the stall at t = {t_gap_end:.2f} s leaves no second to watch"
+    window = (t > t_gap_end + 1.0) & (t <= t_gap_end + 2.5)   # recovered within 1 s, and stays
+    assert e[window].max() <= 0.5e-3
     assert np.abs(log.column("y_true")).max() < 0.045        # nowhere near the end stop
     assert not s["backend"]["end_stop_hit"]

@@ -75,3 +75,18 @@ class StopRequest:
         if signum not in self._ignored_seen:  # a handler must not log every time
             self._ignored_seen.add(signum)
             log.warning("%s ignored (stop with SIGTERM or SIGINT)", signal.Signals(signum).name)
+
+
+def run_entry_point(body, argv=None) -> int:
+    """A command's ``main``: the stop handlers go in first of all (a signal at any moment from
+    here on leads to the stop path), then ``body(argv, stop)``. ``argv is None`` means the
+    process's entry point, which exits next: late signals are ignored from then on; an
+    in-process caller (a test) gets its handlers back."""
+    stop = StopRequest().install()
+    try:
+        return body(argv, stop)
+    finally:
+        if argv is None:
+            stop.ignore_further()
+        else:
+            stop.restore()

@@ -85,8 +85,8 @@ def _finite(v: float) -> float:
     return v
 
 
-class Uniform(_Model):
-    dist: Literal["uniform"]
+class _Interval(_Model):
+    """A distribution on [low, high]: both finite, high above low."""
     low: float
     high: float
 
@@ -96,6 +96,10 @@ class Uniform(_Model):
         if not self.high > self.low:
             raise ValueError(f"high ({self.high:g}) must be above low ({self.low:g})")
         return self
+
+
+class Uniform(_Interval):
+    dist: Literal["uniform"]
 
     def centre(self):
         return 0.5 * (self.low + self.high)
@@ -121,17 +125,9 @@ class Normal(_Model):
         return [float(x) for x in rng.normal(self.mean, self.std, n)]
 
 
-class LogUniform(_Model):
+class LogUniform(_Interval):
     dist: Literal["log-uniform"]
     low: Annotated[float, Field(gt=0.0)]
-    high: float
-
-    @model_validator(mode="after")
-    def _order(self):
-        _finite(self.low), _finite(self.high)
-        if not self.high > self.low:
-            raise ValueError(f"high ({self.high:g}) must be above low ({self.low:g})")
-        return self
 
     def centre(self):
         return math.sqrt(self.low * self.high)
