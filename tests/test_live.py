@@ -21,7 +21,7 @@ from epneu_rt.errors import ConfigError
 from epneu_rt.record.fields import CYCLE_TOPIC, FAULT_TOPIC
 from epneu_rt.record.live import RUN_TOPIC, STATUS_TOPIC
 
-websockets_sync = pytest.importorskip("websockets.sync.client")
+import websockets.sync.client as websockets_sync  # noqa: E402  (a test dependency: never skipped)
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager")
 
 URL = re.compile(r"live view: (ws://\S+)")

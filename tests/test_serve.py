@@ -255,14 +255,14 @@ def test_sigterm_while_running_stops_the_experiment_safely(tmp_path):
 
 
 def test_a_fault_in_an_experiment_stops_it_and_the_daemon_idles_faulted(tmp_path):
-    # the valves stick at 2 V from t = 4 s of the daemon's life: an experiment started before
+    # the valves stick at 2 V from t = 12 s of the daemon's life: an experiment started before
     # that diverges and latches; the log is closed and the daemon stays faulted until reset
-    d = Daemon(tmp_path, {"sim": {"faults": [{"kind": "valve_stuck", "start": 4.0, "duration": 1.0e6}]}}).start()
+    # (12 s leaves a loaded machine ample time to start the daemon and arm the experiment)
+    d = Daemon(tmp_path, {"sim": {"faults": [{"kind": "valve_stuck", "start": 12.0, "duration": 1.0e6}]}}).start()
     try:
         d.wait_up()
         r = d.ctl("--json", "start", "--duration", "0")
-        if r.returncode != 0:   # the machine was slow enough for the fault to come first
-            pytest.skip(f"the fault latched before the experiment: {r.stdout} {r.stderr}")
+        assert r.returncode == 0, f"the experiment did not start before the fault: {r.stdout} {r.stderr}"
         e = json.loads(r.stdout)
         r = d.ctl("--json", "wait")
         assert r.returncode == 3, r
