@@ -1,4 +1,11 @@
-# epneu-rt embedded default: plant-in-the-loop, the paper's scenario with the bench's sensors.
+# epneu-rt's main job (the README's): plant-in-the-loop on the bench twin (issue 12). The paper's
+# scenario (sine reference 0.04 m, F_ext = 500 sin 0.5t, tF = 2 s) on a plant with the bench's
+# non-idealities: dry friction with a Stribeck peak, a 60 Hz servo-valve spool with dead band and
+# null offset, the volts-to-flow scale, one loop period of link delay each way. Every plant value
+# is justified in docs/bench_twin.md ("The twin's values"). It is configs/twin.yaml (the twin with
+# the paper's gains) merged with configs/twin-tuned.yaml (the controller that holds on it);
+# tests/test_twin_control.py checks that the three stay one.
+# The idealised plant of the paper's figures: configs/ideal.yaml (the embedded default).
 # Every key not written here takes its default (epneu_rt/config.py; `epneu-run --print-config`).
 hal:
   backend: sim
@@ -13,12 +20,31 @@ loop:
 controller:
   kind: ismc
   tf: 2.0
-  q: [1.0, 1.0, 1.0]                   # the paper's Q = I for the nominal (predefined-time) design
-  tracking_q: [1.0e6, 1.0e4, 1.0e2]    # 2-DOF tracking gain around the nominal trajectory
-  psi_form: estimated_acceleration     # Psi's friction term from the estimated acceleration
-  estimator: auto                      # Levant differentiator on the position (sensors are not ideal)
+  # The controller that holds issue 12's target on this plant: configs/twin-tuned.yaml's setting
+  # (docs/bench_twin.md, "The main job"), written out here so the main job is one file. The
+  # idealised plant and the paper's own gains: configs/ideal.yaml.
+  q: [1.522700e+01, 1.958334e+00, 2.046652e+01]
+  tracking_q: [1.230469e+05, 1.778279e+07, 5.057365e+03]
+  psi_form: estimated_acceleration
+  estimator: kalman
+  kalman: {q_force_rate: 1.279276e+08, r_position: 7.558856e-07, r_pressure: 5.122083e+01, q_pneumatic: 5.986363e+07}
   differentiator: {L: 10.0}
-  observer: {k1: 100.0, k2: 100.0, G: [0.0, 0.0, 1.0], rho: 40.0, discretisation: implicit}
+  observer: {k1: 3.913589e+02, k2: 7.972576e+02, G: [0.0, 0.0, 1.0], rho: 40.0, discretisation: implicit}
+  # valve and friction compensation, as the search set it (not the twin's true values: on a real
+  # bench, epneu-calibrate measures them, docs/calibration.md)
+  compensation:
+    valve_offset: 2.022650e-02
+    valve_dead_zone: 2.615159e-02
+    coulomb_friction: 4.786809e+01
+    static_friction: 7.331167e+01
+    stribeck_velocity: 2.614295e-03
+    friction_smoothing: 1.004496e-04
+    friction_velocity: reference
+  # the controller's model knows the volts-to-flow scale (plant.valve.flow_scale 0.1): the psi
+  # polynomials of config.PLANT_DEFAULTS times 0.1 (docs/control.md, "Volts to flow")
+  model:
+    psi_plus: [-1.4579792314360335e-31, 2.6014001735092323e-25, -1.8035953344294996e-19, 5.734009783600964e-14, -8.311349484453076e-09, 0.001915318911257092]
+    psi_minus: [8.508654124852792e-32, -1.8326419778185164e-25, 1.5211174401527206e-19, -6.081583102202712e-14, 1.3914788351421264e-08, -0.0008740230327859086]
 reference: {kind: sine, amplitude: 0.04, omega: 1.0}
 disturbance:
   - {kind: sine, amplitude: 500.0, omega: 0.5}   # F_ext = 500 sin(0.5 t), N
@@ -27,6 +53,23 @@ sensors:
   position_resolution: 1.0e-6   # m
   pressure_noise: 300.0         # Pa (standard deviation)
   seed: 0
+  position_offset: 0.0          # m: a zeroed encoder (an offset is one-for-one in the error)
+  pressure_offset: 0.0          # Pa
 limits: {u_max: 10.0}
+plant:
+  # friction of the 80 mm cylinder's seals, on top of eq. (1)'s viscous b_v = 50 N s/m
+  coulomb_friction: 60.0        # N  (2.2 % of the 2720 N full force)
+  static_friction: 90.0         # N  breakaway, the Stribeck peak (1.5 x Coulomb)
+  stribeck_velocity: 0.01       # m/s
+  valve:
+    flow_scale: 0.1             # u of the flow polynomials normalised: +-1 for +-10 V (docs/control.md)
+    bandwidth_hz: 60.0          # second-order spool dynamics
+    damping: 0.7
+    dead_zone: 0.02             # V, symmetric (0.2 % of 10 V)
+    offset: 0.03                # V, null offset (0.3 % of 10 V)
+  start: equilibrium            # at rest under F_ext(0), pressures balancing it
+sim:
+  substeps: 4
+  delay_cycles: {command: 1, measurement: 1}   # one loop period each way (CAN frames)
 record:
   path: runs/sim.mcap

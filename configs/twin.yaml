@@ -1,7 +1,9 @@
 # The bench twin (issue 12, part 1): configs/ideal.yaml's scenario on a plant with the bench's
 # non-idealities. Every value is chosen and justified in docs/bench_twin.md; the volts-to-flow
-# scale is settled in docs/control.md ("Volts to flow"). Today's controller does not hold on this
-# plant yet (docs/bench_twin.md, "Robustness before"): configs/sim.yaml stays the default.
+# scale is settled in docs/control.md ("Volts to flow"). The controller here is the paper's gains
+# with the model's flow scale, which do not hold on this plant (docs/bench_twin.md, "Robustness
+# before"); the main job, configs/sim.yaml, is this file with configs/twin-tuned.yaml merged over
+# it (the controller that holds). scripts/twin-probe and scripts/twin-search start from here.
 hal:
   backend: sim
 loop:
@@ -25,9 +27,9 @@ controller:
   model:
     psi_plus: [-1.4579792314360335e-31, 2.6014001735092323e-25, -1.8035953344294996e-19, 5.734009783600964e-14, -8.311349484453076e-09, 0.001915318911257092]
     psi_minus: [8.508654124852792e-32, -1.8326419778185164e-25, 1.5211174401527206e-19, -6.081583102202712e-14, 1.3914788351421264e-08, -0.0008740230327859086]
-  # The setting that meets issue 12's target here (0.429 mm worst after tF, no fault) is the
-  # overlay configs/twin-tuned.yaml: `--config configs/twin.yaml --config configs/twin-tuned.yaml`
-  # (docs/bench_twin.md, "Fourth attempt"; its costs are stated in it). The former tuned setting
+  # The setting that meets issue 12's target here is the overlay configs/twin-tuned.yaml
+  # (`--config configs/twin.yaml --config configs/twin-tuned.yaml`, i.e. configs/sim.yaml;
+  # docs/bench_twin.md, "The main job"). The former tuned setting
   # (docs/bench_twin.md, "After", "Tuned"; what the HIL's twin overlay runs): no fault in the 8
   # cases, up to 1.6 mm after tF, TV 570-2170 V in 10 s. To run it:
   #   --set controller.observer.k1=200 --set controller.observer.k2=200 --set controller.estimator=kalman

@@ -2,7 +2,7 @@
 
 One schema (pydantic v2 models below) holds every key: its default, its bounds, its
 choices, which keys may be null, and the checks that involve several keys. A file only
-states what differs from the defaults (the embedded default is ``configs/sim.yaml``'s
+states what differs from the defaults (the embedded default is ``configs/ideal.yaml``'s
 content). Validation collects *all* problems: :class:`ConfigError`'s ``str`` is one line
 per problem, ``config error: dotted.key: problem`` (list items as ``sim.faults[0].kind``).
 
@@ -433,7 +433,7 @@ class PlantSection(_Section):
     static_friction: NonNeg = 0.0          # N; <= coulomb_friction means no stiction
     stribeck_velocity: Pos = 0.01          # m/s
     valve: ValveSection = _sub(ValveSection)
-    start: Literal["equilibrium", "unbalanced"] = "unbalanced"
+    start: Literal["equilibrium", "unbalanced"] = "equilibrium"
 
     @model_validator(mode="after")
     def _cross(self):

@@ -3,12 +3,12 @@
 #
 #     epneu-sweep specs/eight-cases.yaml          # -> runs/sweeps/eight-cases/
 #
-# Each run is `epneu-run --config configs/sim.yaml --fast --no-record --set ...` (10 s,
+# Each run is `epneu-run --config configs/ideal.yaml --fast --no-record --set ...` (10 s,
 # F_ext = 500 sin 0.5t, 1 ms ZOH). The old script ran epneu_rt.simulate without the
 # arming check; here every run is armed as the daemon arms it (a refused run is a row, exit 2).
 name: eight-cases
 description: 8-case table, exact states, three controllers
-base: ../configs/sim.yaml
+base: ../configs/ideal.yaml
 overrides:
   sensors.ideal: true          # exact states
   safety.enabled: false        # a diverging case runs to the end instead of latching a fault

@@ -7,7 +7,7 @@
 #     epneu-sweep specs/mismatch.yaml             # -> runs/sweeps/mismatch/
 name: mismatch
 description: ±20 % mass/friction mismatch x 8 cases, realistic sensors
-base: ../configs/sim.yaml
+base: ../configs/ideal.yaml
 grid:
   controller.estimator:
     levant_L10: auto

@@ -4,7 +4,7 @@
 #     epneu-sweep specs/monte-carlo.yaml          # -> runs/sweeps/monte-carlo/
 name: monte-carlo
 description: 200 draws of tF, plant mass ±5 % (1 sigma), sensor seed
-base: ../configs/sim.yaml
+base: ../configs/ideal.yaml
 overrides:
   controller.model: {mass: 3.4, friction: 50.0}   # the controller keeps the nominal model
 draws:

@@ -6,7 +6,7 @@
 #     epneu-sweep specs/output-feedback.yaml      # -> runs/sweeps/output-feedback/
 name: output-feedback
 description: output-feedback candidates x 8 cases, realistic sensors
-base: ../configs/sim.yaml
+base: ../configs/ideal.yaml
 overrides:
   safety.enabled: false        # as the study: a diverging candidate runs on (the table says so)
 grid:

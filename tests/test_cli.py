@@ -19,7 +19,7 @@ from epneu_rt.simulate import simulate
 
 def test_fast_10s_run_writes_10000_messages_and_matches_simulation(tmp_path):
     out, summ = tmp_path / "run.mcap", tmp_path / "s.json"
-    r = epneu_run("--config", "configs/sim.yaml", "--fast", "--duration", "10",
+    r = epneu_run("--config", "configs/ideal.yaml", "--fast", "--duration", "10",
                   "--output", str(out), "--summary", str(summ))
     assert r.returncode == 0, r.stderr
     assert "tracking:" in r.stdout
@@ -45,7 +45,7 @@ def test_fast_10s_run_writes_10000_messages_and_matches_simulation(tmp_path):
     assert s["record"]["messages"] == 10001 and s["timing"]["cycles"] == 10000
     assert s["record"]["rows"] == 10001 and s["record"]["stop_rows"] == 1 and s["record"]["lost"] == 0
     # the summary's tracking figures are the control core's simulation's for the same config
-    ref = simulate(config.load("configs/sim.yaml"), duration=10.0)
+    ref = simulate(config.load("configs/ideal.yaml"), duration=10.0)
     for k in ("sigma_at_tf", "sigma_at_half_tf", "max_abs_sigma_after_tf", "rms_sigma_after_tf"):
         assert s["tracking"][k] == pytest.approx(ref.tracking[k], rel=1e-9), k
     assert s["control"]["total_variation_u"] == pytest.approx(ref.control["total_variation_u"], rel=1e-9)
@@ -71,8 +71,8 @@ def test_set_changes_take_effect(tmp_path):
 
 def test_sigterm_during_realtime_run_leaves_readable_file(tmp_path):
     out, summ = tmp_path / "rt.mcap", tmp_path / "s.json"
-    # the main job's configuration (overruns counted: this VM stalls 10-20 ms now and then)
-    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml",
+    # the paper's scenario on the ideal plant (overruns counted: this VM stalls 10-20 ms now and then)
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml",
                           "--duration", "30", "--output", str(out),
                           "--summary", str(summ)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True)

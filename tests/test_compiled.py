@@ -56,7 +56,7 @@ def _run(tmp: Path, name: str, pure: bool, sets: list[str]) -> tuple[dict, list[
     if pure:
         env[_build.PURE_ENV] = "1"
     out = tmp / f"{name}-{'pure' if pure else 'compiled'}"
-    cmd = [sys.executable, "-m", "epneu_rt.cli", "--config", str(ROOT / "configs/sim.yaml"), "--fast",
+    cmd = [sys.executable, "-m", "epneu_rt.cli", "--config", str(ROOT / "configs/ideal.yaml"), "--fast",
            "--duration", "3", "--quiet", "--output", f"{out}.mcap", "--summary", f"{out}.json"]
     for s in sets:
         cmd += ["--set", s]
@@ -69,7 +69,7 @@ def _run(tmp: Path, name: str, pure: bool, sets: list[str]) -> tuple[dict, list[
 
 
 CASES = {
-    # the main job: bench sensors, Levant differentiator, ISMC with the 2-DOF gain
+    # the paper's scenario, ideal plant: bench sensors, Levant differentiator, ISMC with the 2-DOF gain
     "default": [],
     # [18]'s controller, a smooth step, ideal sensors (exact states)
     "ism_sign": ["controller.kind=ism_sign", "sensors.ideal=true",

@@ -15,9 +15,9 @@ def test_defaults_validate_and_match_table_I():
 
 
 def test_embedded_default_file_is_the_default():
-    """configs/sim.yaml restates the defaults: loading it changes nothing but record.path/mode."""
+    """configs/ideal.yaml restates the defaults: loading it changes nothing but record.path/mode."""
     a = config.build()
-    b = config.load("configs/sim.yaml")
+    b = config.load("configs/ideal.yaml")
     for k in ("controller", "reference", "disturbance", "sensors", "plant", "limits", "hal"):
         assert a[k] == b[k], k
 
@@ -114,8 +114,9 @@ def test_more_errors_name_the_key(over, key):
 
 def test_new_bench_twin_keys_default_to_effect_off():
     p = config.build()["plant"]
+    # a bench at rest under a load is in equilibrium: the start's default (issue 12)
     assert (p["coulomb_friction"], p["static_friction"], p["stribeck_velocity"], p["start"]) == (0.0, 0.0, 0.01,
-                                                                                              "unbalanced")
+                                                                                              "equilibrium")
     assert p["valve"] == {"bandwidth_hz": 0.0, "damping": 0.7, "dead_zone": 0.0, "offset": 0.0, "flow_scale": 1.0}
     cfg = config.build()
     assert cfg["sim"]["delay_cycles"] == {"command": 0, "measurement": 0}

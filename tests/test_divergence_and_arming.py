@@ -14,7 +14,7 @@ from epneu_rt.record import read_cycles
 
 def _run(tmp_path, *sets, record=False):
     summ = tmp_path / "s.json"
-    args = ["--config", "configs/sim.yaml", "--fast", "--summary", str(summ), "--quiet"]
+    args = ["--config", "configs/ideal.yaml", "--fast", "--summary", str(summ), "--quiet"]
     args += ["--output", str(tmp_path / "r.mcap")] if record else ["--no-record"]
     for s in sets:
         args += ["--set", s]
@@ -23,7 +23,7 @@ def _run(tmp_path, *sets, record=False):
 
 
 def test_default_cases_never_trip_the_watchdog(tmp_path):
-    # the main job and the slowest constant case: tracking errors of ~0.1 mm stay far inside
+    # the paper's scenario (ideal plant) and the slowest constant case: errors of ~0.1 mm stay far inside
     for sets in ([], ["controller.tf=5", "reference={kind: constant, value: 0.04}"]):
         r, s = _run(tmp_path, *sets)
         assert r.returncode == 0 and s["faults"] == [], (sets, r.stderr)

@@ -45,14 +45,14 @@ def test_an_output_folder_that_cannot_be_created(tmp_path):
 
 def test_a_second_daemon_on_the_same_output_is_refused_naming_the_holder(tmp_path):
     out = tmp_path / "same.mcap"
-    first = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "30",
+    first = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", "30",
                               "--output", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                              text=True)
     try:
         for line in first.stderr:          # the lock is taken before arming
             if "armed:" in line:
                 break
-        r = epneu_run("--config", "configs/sim.yaml", "--fast", "--duration", "0.1", "--quiet", "--output", str(out))
+        r = epneu_run("--config", "configs/ideal.yaml", "--fast", "--duration", "0.1", "--quiet", "--output", str(out))
         assert r.returncode == 2
         line = _one_line(r)
         assert f"PID {first.pid}" in line and str(out) in line
@@ -61,7 +61,7 @@ def test_a_second_daemon_on_the_same_output_is_refused_naming_the_holder(tmp_pat
         first.communicate(timeout=60)
     assert first.returncode == 0
     # the lock goes with its holder: the same output can be used again
-    r = epneu_run("--config", "configs/sim.yaml", "--fast", "--duration", "0.1", "--quiet", "--output", str(out))
+    r = epneu_run("--config", "configs/ideal.yaml", "--fast", "--duration", "0.1", "--quiet", "--output", str(out))
     assert r.returncode == 0, r.stderr
 
 
@@ -91,7 +91,7 @@ def test_a_first_cycle_long_after_arming_is_a_fault(tmp_path):
     import signal as sig
 
     summ = tmp_path / "s.json"
-    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "1",
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", "1",
                           "--no-record", "--summary", str(summ)],
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     for line in p.stderr:

@@ -29,7 +29,7 @@ URL = re.compile(r"live view: (ws://\S+)")
 
 def _start(tmp_path, *extra, duration="4"):
     out = tmp_path / "run.mcap"
-    args = [os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", duration,
+    args = [os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", duration,
             "--output", str(out), "--set", "live.port=0", *extra]
     p = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     return p, out
@@ -173,7 +173,7 @@ def test_a_busy_port_warns_and_the_run_records_every_row(tmp_path):
     port = blocker.getsockname()[1]
     try:
         out = tmp_path / "run.mcap"
-        r = subprocess.run([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "1.5",
+        r = subprocess.run([os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", "1.5",
                             "--output", str(out), "--set", f"live.port={port}", "--summary",
                             str(tmp_path / "s.json")], cwd=ROOT, capture_output=True, text=True, timeout=300)
     finally:
@@ -267,7 +267,7 @@ def test_fast_mode_serves_nothing_unless_asked(tmp_path):
     blocker.listen(1)
     port = blocker.getsockname()[1]
     try:
-        base = [os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--fast", "--duration", "1",
+        base = [os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--fast", "--duration", "1",
                 "--output", str(tmp_path / "f.mcap"), "--set", f"live.port={port}"]
         off = subprocess.run(base, cwd=ROOT, capture_output=True, text=True, timeout=300)
         on = subprocess.run(base + ["--set", "live.enabled=true"], cwd=ROOT, capture_output=True, text=True,
@@ -280,7 +280,7 @@ def test_fast_mode_serves_nothing_unless_asked(tmp_path):
 
 
 def test_fast_mode_when_asked_serves_a_free_port(tmp_path):
-    r = subprocess.run([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--fast", "--duration",
+    r = subprocess.run([os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--fast", "--duration",
                         "1", "--output", str(tmp_path / "f.mcap"), "--set", "live.enabled=true",
                         "--set", "live.port=0"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
@@ -288,12 +288,12 @@ def test_fast_mode_when_asked_serves_a_free_port(tmp_path):
 
 
 def test_live_configuration():
-    c = config.load("configs/sim.yaml")
+    c = config.load("configs/ideal.yaml")
     assert dict(c.live) == {"enabled": "auto", "bind": "127.0.0.1", "port": 8765, "services": "auto"}
     for ok in ("live.enabled=true", "live.enabled=false", "live.enabled=auto", "live.bind=0.0.0.0",
                "live.services=true", "live.services=false", "live.services=auto",
                "live.bind=::1", "live.bind=bench-pc.lab", "live.port=0", "live.port=65535"):
-        config.load("configs/sim.yaml", [ok])
+        config.load("configs/ideal.yaml", [ok])
     bad = {"live.enabled='true'": "live.enabled", "live.enabled=1": "live.enabled",
            "live.enabled=on_realtime": "live.enabled", "live.port=65536": "live.port",
            "live.port=-1": "live.port", "live.port=8765.5": "live.port", "live.bind=''": "live.bind",
@@ -301,17 +301,17 @@ def test_live_configuration():
            "live.portt=1": "live.portt", "live.services=yes_please": "live.services"}
     for item, key in bad.items():
         with pytest.raises(ConfigError) as e:
-            config.load("configs/sim.yaml", [item])
+            config.load("configs/ideal.yaml", [item])
         assert f"{key}:" in str(e.value), (item, str(e.value))
     with pytest.raises(ConfigError, match="live.enabled: true needs record.enabled"):
-        config.load("configs/sim.yaml", ["live.enabled=true", "record.enabled=false"])
+        config.load("configs/ideal.yaml", ["live.enabled=true", "record.enabled=false"])
 
 
 def test_bad_live_configuration_exits_2_naming_the_key(run_cli):
-    r = run_cli("--config", "configs/sim.yaml", "--set", "live.port=70000", "--duration", "0.1")
+    r = run_cli("--config", "configs/ideal.yaml", "--set", "live.port=70000", "--duration", "0.1")
     assert r.returncode == 2
     assert "live.port" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    r = run_cli("--config", "configs/sim.yaml", "--set", "live.services=sometimes", "--duration", "0.1")
+    r = run_cli("--config", "configs/ideal.yaml", "--set", "live.services=sometimes", "--duration", "0.1")
     assert r.returncode == 2
     assert "live.services" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 

@@ -12,7 +12,7 @@ from conftest import BIN, ROOT
 
 
 def _run(on_tty: bool, duration="40"):
-    args = [os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--fast", "--no-record",
+    args = [os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--fast", "--no-record",
             "--duration", duration, "--quiet"]
     if not on_tty:
         r = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600)
@@ -48,7 +48,7 @@ def test_nothing_when_stdout_is_not_a_terminal():
 
 def _run_realtime(on_tty: bool):
     with tempfile.TemporaryDirectory() as d:
-        args = [os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "6", "--quiet",
+        args = [os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", "6", "--quiet",
                 "--set", "live.enabled=false", "--output", os.path.join(d, "run.mcap")]
         if not on_tty:
             r = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600)

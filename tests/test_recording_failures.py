@@ -125,7 +125,7 @@ def _writer_pid(daemon_pid, deadline):
 
 def _start_realtime(tmp_path, duration, *sets):
     out, summ = tmp_path / "rt.mcap", tmp_path / "s.json"
-    cmd = [os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", str(duration),
+    cmd = [os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", str(duration),
            "--output", str(out), "--summary", str(summ)]
     for s in sets:
         cmd += ["--set", s]

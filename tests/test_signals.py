@@ -20,7 +20,7 @@ STAGES = ["hot path:", "armed:"]
 
 def _run_until(tmp_path, marker: str, sig: int, extra_delay: float = 0.0, *args):
     out, summ = tmp_path / "r.mcap", tmp_path / "s.json"
-    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "30",
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", "30",
                           "--output", str(out), "--summary", str(summ), *args],
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen = []
@@ -56,7 +56,7 @@ def test_stop_signal_during_set_up(tmp_path, delay):
     """Sent right after the process started (its entry point installs the handlers first
     thing): during configuration, opening the bench, arming, the prediction."""
     out, summ = tmp_path / "r.mcap", tmp_path / "s.json"
-    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "30",
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", "30",
                           "--output", str(out), "--summary", str(summ)],
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     # the interpreter starts before the entry point can install anything (a signal then ends
@@ -86,7 +86,7 @@ def test_stop_signal_while_the_recorder_starts(tmp_path, delay):
 
 def test_a_second_signal_changes_nothing(tmp_path):
     out, summ = tmp_path / "r.mcap", tmp_path / "s.json"
-    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "30",
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", "30",
                           "--output", str(out), "--summary", str(summ)],
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
@@ -104,7 +104,7 @@ def test_a_second_signal_changes_nothing(tmp_path):
 @pytest.mark.parametrize("sig", [signal.SIGUSR1, signal.SIGUSR2])
 def test_user_signals_do_not_kill_the_daemon(tmp_path, sig):
     out, summ = tmp_path / "r.mcap", tmp_path / "s.json"
-    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "2",
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", "2",
                           "--output", str(out), "--summary", str(summ)],
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     for line in p.stderr:

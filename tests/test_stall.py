@@ -14,9 +14,9 @@ from conftest import epneu_run
 from epneu_rt.record import read_cycles
 
 
-def _stall_run(tmp_path, duration_s, *extra):
+def _stall_run(tmp_path, duration_s, *extra, config="configs/ideal.yaml"):
     out, summ = tmp_path / "stall.mcap", tmp_path / "s.json"
-    r = epneu_run("--config", "configs/sim.yaml", "--fast", "--quiet", "--output", str(out),
+    r = epneu_run("--config", config, "--fast", "--quiet", "--output", str(out),
                   "--summary", str(summ), "--set", f"sim.faults=[{{kind: stall, start: 3.0, duration: {duration_s}}}]",
                   "--set", "loop.overrun_policy=count", *extra, timeout=300)
     return r, json.loads(summ.read_text()), read_cycles(str(out))
@@ -35,6 +35,25 @@ def test_a_100ms_stall_recovers_within_a_second(tmp_path, estimator):
     # the default (Levant) never leaves 0.5 mm; the Kalman variant peaks at ~1 mm meanwhile
     assert e[(t >= 3.1) & (t <= 4.1)].max() <= (0.5e-3 if estimator == "levant" else 2e-3)
     assert np.abs(log.column("y_true")).max() < 0.045       # nowhere near the end stop
+    assert not s["backend"]["end_stop_hit"]
+
+
+def test_a_100ms_stall_on_the_bench_twin_recovers_within_a_second(tmp_path):
+    """The main job (configs/sim.yaml: the twin, its controller, one period of link delay each
+    way). During the stall the valves hold a command of a few volts (the searched setting's
+    command is busy), so the carriage leaves the reference by ~10 mm; within 1 s of the stall's
+    end it is back within 0.5 mm. Before: the delayed link handed the pre-stall sample over, the
+    Kalman filter read the jump as one period's (v_hat -7.8 m/s) and the speed limit tripped;
+    and with the former searched setting ("A", a slow position pole) the error was still 5.6 mm
+    1 s after (docs/bench_twin.md, "The main job")."""
+    r, s, log = _stall_run(tmp_path, 0.1, config="configs/sim.yaml")
+    assert r.returncode == 0 and s["faults"] == [], r.stderr
+    assert s["timing"]["overruns"] == 100
+    t, e = log.column("t"), np.abs(log.column("y_true") - log.column("y_ref"))
+    assert not ((t > 3.0) & (t < 3.1)).any()
+    assert e[(t >= 3.1) & (t <= 3.2)].max() > 2e-3          # the stall did push it off
+    assert e[t > 4.1].max() <= 0.5e-3
+    assert np.abs(log.column("y_true")).max() < 0.060       # away from the 72 mm end stop
     assert not s["backend"]["end_stop_hit"]
 
 
@@ -63,7 +82,7 @@ def test_a_real_100ms_sigstop_in_realtime_recovers(tmp_path):
     from conftest import BIN, ROOT
 
     out, summ = tmp_path / "rt.mcap", tmp_path / "s.json"
-    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "6",
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", "6",
                           "--set", "loop.overrun_policy=count", "--output", str(out), "--summary", str(summ)],
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen, deadline = [], time.monotonic() + 120

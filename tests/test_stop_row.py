@@ -61,7 +61,7 @@ def test_after_the_duration(tmp_path):
 
 def test_after_sigterm_in_a_realtime_run(tmp_path):
     out, summ = tmp_path / "t.mcap", tmp_path / "t.json"
-    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--duration", "30",
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", "30",
                           "--output", str(out), "--summary", str(summ)],
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60

@@ -20,7 +20,7 @@ from epneu_rt.sweep import spec as spec_mod
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-SIM = ROOT / "configs" / "sim.yaml"
+SIM = ROOT / "configs" / "ideal.yaml"
 
 COLLECT = ["tracking.max_abs_sigma_after_tf", "tracking.sigma_at_tf", "tracking.sigma_at_half_tf",
            "tracking.rms_sigma_after_tf", "control.max_abs_u", "control.total_variation_u", "design.tf",
@@ -403,8 +403,9 @@ def test_an_interrupted_sweep_keeps_its_rows_and_resume_finishes_it(tmp_path):
     assert {x["run_id"]: x["summary_json"] for x in rows}.items() <= {x["run_id"]: x["summary_json"] for x in after}.items()
 
 
-@pytest.mark.parametrize("name,runs,base", [("eight-cases", 24, "sim"), ("mismatch", 64, "sim"),
-                                           ("monte-carlo", 200, "sim"), ("output-feedback", 136, "sim"),
+# the paper's scenario on the idealised plant (the figures docs/sweeps.md quotes were measured there)
+@pytest.mark.parametrize("name,runs,base", [("eight-cases", 24, "ideal"), ("mismatch", 64, "ideal"),
+                                           ("monte-carlo", 200, "ideal"), ("output-feedback", 136, "ideal"),
                                            ("twin-robustness", 104, "ideal")])
 def test_the_project_specs_are_valid(name, runs, base):
     """specs/: every key names a configuration key, every grid value builds (as epneu-run would)."""

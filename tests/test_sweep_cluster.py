@@ -18,7 +18,7 @@ from epneu_rt.sweep import results
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-SIM = ROOT / "configs" / "sim.yaml"
+SIM = ROOT / "configs" / "ideal.yaml"
 
 SPEC = f"""
 name: cluster

@@ -51,8 +51,13 @@ def test_every_effect_off_is_todays_plant_and_world():
     for over in ({"plant": {"coulomb_friction": 1.0}}, {"plant": {"static_friction": 1.0}},
                  {"plant": {"valve": {"bandwidth_hz": 60.0}}}, {"plant": {"valve": {"dead_zone": 0.01}}},
                  {"plant": {"valve": {"offset": 0.01}}}, {"plant": {"valve": {"flow_scale": 0.1}}},
-                 {"plant": {"start": "equilibrium"}}):
+                 {"disturbance": [{"kind": "constant", "amplitude": 300.0}]}):
         assert type(plant_from_config(config.build(over))) is TwinPlant, over
+    # the start: the default (equilibrium) with no load at t = 0 (500 sin 0.5t) is the fast path's
+    # start; under a load at t = 0 only `unbalanced` is (equal pressures, today's start)
+    assert PlantEffects.from_config(cfg).start == "equilibrium"
+    loaded = {"disturbance": [{"kind": "constant", "amplitude": 300.0}], "plant": {"start": "unbalanced"}}
+    assert type(plant_from_config(config.build(loaded))) is Plant
     assert isinstance(world_from_config(config.build({"sim": {"delay_cycles": {"command": 1}}})), DelayedWorld)
 
 
@@ -61,7 +66,7 @@ def test_twin_with_effects_off_reproduces_the_plant():
     dist = [{"kind": "sine", "amplitude": 500.0, "omega": 0.5}, {"kind": "constant", "amplitude": 40.0}]
     cfg = config.build({"disturbance": dist})
     a = Plant(BenchParams.from_config(cfg["plant"]), Disturbance(cfg["disturbance"]), 4)
-    b = twin(dist=dist)
+    b = twin(dist=dist, start="unbalanced")    # Plant's start: equal pressures under the 40 N
     u = lambda t: 0.08 * math.sin(3.0 * t) - 0.01
     ya, yb = run_open_loop(a, u, 1.0), run_open_loop(b, u, 1.0)
     assert np.abs(ya[:, 0] - yb[:, 0]).max() < 1e-12
@@ -197,7 +202,8 @@ def test_dead_zone_blocks_small_commands():
 
 
 def test_null_offset_is_a_command_bias():
-    a, b = twin(valve_offset=0.02), twin()
+    # (the equilibrium start would balance the offset's opening: compare from the same pressures)
+    a, b = twin(valve_offset=0.02, start="unbalanced"), twin(start="unbalanced")
     ya = run_open_loop(a, lambda t: 0.01 * math.sin(5 * t), 0.5)
     yb = run_open_loop(b, lambda t: 0.01 * math.sin(5 * t) + 0.02, 0.5)
     assert np.array_equal(ya, yb)
@@ -223,7 +229,7 @@ def test_equilibrium_start_balances_the_load():
     # zero net mass flow at command 0
     assert p._net_flow(0.5 * (p.p_P + p.p_N), 0.5 * (p.p_P - p.p_N), 0.0) == pytest.approx(0.0, abs=1e-12)
     run_open_loop(p, lambda t: 0.0, 0.05)
-    unbalanced = twin(dist=dist)   # today's start: equal pressures
+    unbalanced = twin(dist=dist, start="unbalanced")   # the start before issue 12: equal pressures
     run_open_loop(unbalanced, lambda t: 0.0, 0.05)
     assert abs(p.y) < 1e-5 < abs(unbalanced.y)
 
@@ -239,7 +245,7 @@ def test_equilibrium_start_without_load_is_the_u0_pressure():
 def test_equilibrium_start_with_friction_is_stuck():
     p = twin(dist=[{"kind": "constant", "amplitude": 300.0}], start="equilibrium", **FRICTION)
     assert p.stuck
-    p2 = twin(dist=[{"kind": "constant", "amplitude": 300.0}], **FRICTION)   # unbalanced: 300 N > 80 N
+    p2 = twin(dist=[{"kind": "constant", "amplitude": 300.0}], start="unbalanced", **FRICTION)   # 300 N > 80 N
     assert not p2.stuck and p2.direction == -1.0
 
 
@@ -300,6 +306,27 @@ def test_measurement_delay_returns_the_sample_of_n_periods_ago():
     assert all(s[1] == truth[0] for s in seen[:4])
 
 
+def test_measurement_delay_across_a_gap_gives_the_current_content():
+    """A stall of the loop: no reads for 100 ms while the world moves on. The link kept
+    delivering meanwhile, so the first read after the gap is not the last sample read before
+    it (that made the Kalman filter see a 100 ms jump as one period's: v_hat -7.8 m/s, a
+    speed_limit fault on the twin); then the delay resumes from there."""
+    cfg = config.build({"sensors": {"ideal": True}})
+    T = 1e-3
+    w = DelayedWorld(_world(cfg), T, measurement=1)
+    w.reset()
+    for k in range(10):
+        w.sample(k)
+        w.advance(T, 0.2)
+    before = w.sample(10).position
+    w.advance(0.1, 0.2)                     # the gap: 100 periods, no read
+    m = w.sample(11)
+    assert m.position == w.plant.y != before
+    w.advance(T, 0.2)
+    m2 = w.sample(12)                        # one period behind again: the sample read after the gap
+    assert m2.position == m.position != w.plant.y and m2.seq == 12
+
+
 def test_delay_config_runs_through_the_loop(tmp_path):
     from epneu_rt.cli import run
 
@@ -329,7 +356,7 @@ def test_sensor_offsets():
 def test_config_keys_and_defaults():
     cfg = config.build()
     assert cfg["plant"]["coulomb_friction"] == 0.0 and cfg["plant"]["static_friction"] == 0.0
-    assert cfg["plant"]["stribeck_velocity"] == 0.01 and cfg["plant"]["start"] == "unbalanced"
+    assert cfg["plant"]["stribeck_velocity"] == 0.01 and cfg["plant"]["start"] == "equilibrium"
     assert cfg["plant"]["valve"] == {"bandwidth_hz": 0.0, "damping": 0.7, "dead_zone": 0.0, "offset": 0.0,
                                      "flow_scale": 1.0}
     assert cfg["sim"]["delay_cycles"] == {"command": 0, "measurement": 0}
@@ -344,12 +371,16 @@ def test_config_keys_and_defaults():
     assert config.build(sets=["plant.valve.bandwidth_hz=60"])["plant"]["valve"]["bandwidth_hz"] == 60.0
 
 
-def test_ideal_config_is_todays_sim_config():
-    a, b = (config.as_dict(config.load(str(ROOT / f"configs/{n}.yaml"))) for n in ("ideal", "sim"))
-    for c in (a, b):
+def test_main_job_is_the_twin_with_the_tuned_controller():
+    """configs/sim.yaml (the README's main job) is configs/twin.yaml with configs/twin-tuned.yaml
+    merged over it, written out as one file: the three must not drift apart."""
+    merged = config.as_dict(config.load([str(ROOT / "configs/twin.yaml"), str(ROOT / "configs/twin-tuned.yaml")]))
+    main = config.as_dict(config.load(str(ROOT / "configs/sim.yaml")))
+    for c in (merged, main):
         c.pop("_base_dir", None)
         c["record"].pop("path")
-    assert a == b
+    assert main == merged
+    assert main["plant"]["coulomb_friction"] > 0 and main["plant"]["valve"]["bandwidth_hz"] > 0
 
 
 def test_twin_config_runs_every_effect():

@@ -1,10 +1,10 @@
 """The controller on the bench twin (issue 12 item 2): the 8 cases through `epneu-run --fast`
-(the installed console script, in subprocesses, two at a time), with configs/twin.yaml and
+(the installed console script, in subprocesses, two at a time), with
 
-* configs/twin-tuned.yaml merged over it: setting "A" of the measured search
-  (docs/bench_twin.md, "Fourth attempt"), which meets the issue's target (|sigma(tF)| <= 0.5 mm
+* configs/sim.yaml, the main job: the twin with configs/twin-tuned.yaml's controller
+  (docs/bench_twin.md, "The main job"), which meets the issue's target (|sigma(tF)| <= 0.5 mm
   and sup after tF <= 0.5 mm in all 8, no fault, |u| <= 10 V);
-* the former tuned setting (docs/bench_twin.md, "After", "Tuned"; what the HIL's twin overlay
+* configs/twin.yaml with the former tuned setting (docs/bench_twin.md, "After", "Tuned"; what the HIL's twin overlay
   runs): the calibrated compensation, the Kalman estimator with q_pneumatic 1e7, observer
   gains k1 = k2 = 200, tracking gain Q = diag(1e7, 1e5, 1e4): no fault, up to 1.61 mm.
 
@@ -67,23 +67,22 @@ def test_twin_8_cases_run_to_the_end_without_a_fault(twin_best):
 
 
 @pytest.fixture(scope="module")
-def twin_searched(tmp_path_factory):
-    return _table(str(tmp_path_factory.mktemp("twin-a")), "searched", [], EIGHT,
-                  configs=("configs/twin.yaml", "configs/twin-tuned.yaml"))
+def twin_main(tmp_path_factory):
+    return _table(str(tmp_path_factory.mktemp("twin-main")), "main", [], EIGHT, configs=("configs/sim.yaml",))
 
 
-def test_twin_8_cases_meet_the_issues_target_with_the_searched_setting(twin_searched, twin_best):
-    """Measured: worst |sigma(tF)| 0.365 mm, worst sup after tF 0.429 mm, max |u| 7.71 V; TV(u)
-    1940-4210 V (the former tuned setting 570-2170 V: the price, stated in the overlay)."""
-    assert len(twin_searched) == 8
-    for r in twin_searched:
+def test_main_job_meets_the_issues_target_in_the_8_cases(twin_main, twin_best):
+    """configs/sim.yaml's 8 cases (docs/bench_twin.md, "The main job", gives the measured table;
+    the former tuned setting's TV(u) is 570-2170 V)."""
+    assert len(twin_main) == 8
+    for r in twin_main:
         assert r["faults"] == [], r
         assert r["max_abs_u"] <= 10.0, r
         assert abs(r["sigma_at_tf"]) <= 5e-4 and r["sup"] <= 5e-4, r
     # and well under half the former tuned setting's worst case
-    assert max(r["sup"] for r in twin_searched) < 0.5 * max(r["sup"] for r in twin_best)
-    print("\ntwin, searched setting: ref tF |sigma(tF)| mm, sup after tF mm, max|u| V, TV(u) V")
-    for r in twin_searched:
+    assert max(r["sup"] for r in twin_main) < 0.5 * max(r["sup"] for r in twin_best)
+    print("\nthe main job (configs/sim.yaml): ref tF |sigma(tF)| mm, sup after tF mm, max|u| V, TV(u) V")
+    for r in twin_main:
         print(f"  {r['ref']:8s} {r['tf']:g}  {abs(r['sigma_at_tf']) * 1e3:.3f}  {r['sup'] * 1e3:.3f}  "
               f"{r['max_abs_u']:.2f}  {r['tv_u']:.0f}")
 

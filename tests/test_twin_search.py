@@ -117,3 +117,25 @@ def test_max_tv_is_a_soft_cap_on_the_score_not_on_the_objective():
     capped = dict(s, score=s["obj"] + ts.TV_WEIGHT * (3500.0 - 3000.0))
     assert math.isclose(ts.score(capped), 4.5e-4)                 # 500 V over: +0.05 mm
     assert ts.best([capped, dict(s, obj=4.2e-4, score=4.2e-4, cases=[["x", 1, 0, 0, 0]])], 1)[0]["obj"] == 4.2e-4
+
+
+def test_stall_variant_measures_the_recovery_from_a_second_after_the_stall():
+    """`--stall 3.0,0.1` (twin-probe): the loop skips 100 cycles at 3 s with the command held;
+    "sup" is the worst error from 4.1 s on, the recovery the issue asks for (item 4). The same
+    case without the stall measures from tF, with it the stall's excursion (several mm)
+    is left out by design, but a run that does not recover shows."""
+    ts = _search()
+    pr = ts.probe()
+    o = pr.parser().parse_args(["--safety", "--exit-on-fault", "--stall", "3.0,0.1"])
+    row = pr.run_case(("sine", 2.0, o))
+    assert not row["fault"], row
+    # the tuned setting, stalled: back to its own level of tracking (its worst after tF
+    # without a stall is 1.6 mm) one second after the stall
+    assert 0.0 < row["sup"] < 2.5e-3
+    o2 = pr.parser().parse_args(["--safety", "--exit-on-fault", "--stall", "3.0,0.1", "--set",
+                                 "tracking_q=[1.0e+05, 1.0e+07, 10.0]"])
+    slow = pr.run_case(("sine", 2.0, o2))      # a slow position pole: still off a second later
+    o3 = pr.parser().parse_args(["--safety", "--exit-on-fault", "--set", "tracking_q=[1.0e+05, 1.0e+07, 10.0]"])
+    unstalled = pr.run_case(("sine", 2.0, o3))
+    # measured: 2.68 mm stalled against 0.69 mm without the stall (and 1.43 mm for the tuned one)
+    assert not slow["fault"] and slow["sup"] > 2.0 * unstalled["sup"] and slow["sup"] > row["sup"]

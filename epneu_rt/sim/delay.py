@@ -4,7 +4,9 @@
 see, at time t, the command that was written at t - N T). ``measurement``: the controller
 gets the sample taken N periods ago (with a new sequence number: the frame is new, its
 content old). Both are kept by time, not by call count, so an overrun that the sim
-backend integrates in pieces, or a read at another time (arming), shifts nothing. Before
+backend integrates in pieces, or a read at another time (arming), shifts nothing. Across a gap
+in the reads (a stall of the loop) the reader gets the current content, not the last sample
+read before the gap (see :meth:`DelayedWorld.sample`). Before
 the first N periods the valves see 0 V and the reader the first sample (the bench at rest).
 """
 from __future__ import annotations
@@ -91,8 +93,15 @@ class DelayedWorld(WorldWrapper):
             k += 1
         if k:
             del samples[:k]
-        old = samples[0][1]
+        t_old, old = samples[0]
         if old is m:
+            return m
+        if t_old < due - self.period - self._eps:
+            # a gap (the loop stalled): the sensors kept sampling and the link kept delivering
+            # while nobody read, so the newest frame held is ~d_meas old, not the last one read
+            # before the gap. The world was not sampled meanwhile: the freshest content stands
+            # in for it (d_meas younger than the true frame, against a whole gap older).
+            del samples[:-1]
             return m
         # the old content, a new frame: new seq; the true position stays the current one
         return Measurement(old.t, m.seq, old.position, old.p_P, old.p_N, old.velocity, old.acceleration,

@@ -14,12 +14,17 @@ plant.valve.damping                its damping ratio                            
 plant.valve.dead_zone              symmetric dead band on the spool position, V                0
 plant.valve.offset                 null offset added to the command, V                         0
 plant.valve.flow_scale             multiplies the psi * u term (volts to flow)                 1.0
-plant.start                        ``unbalanced`` (equal pressures) or ``equilibrium``         unbalanced
+plant.start                        ``equilibrium`` (at rest under F_ext(0)) or ``unbalanced``  (see below)
 sim.delay_cycles.command           loop periods between a command and the valves acting on it  0
 sim.delay_cycles.measurement       loop periods between a sample and the controller seeing it  0
 sensors.position_offset            added to the position reading, m                            0
 sensors.pressure_offset            added to both pressure readings, Pa                         0
 =================================  ==========================================================  ===========
+
+``plant.start`` is not an effect with an off value: ``equilibrium`` (the default) starts at rest
+with pressures that balance F_ext(0); ``unbalanced`` starts with both pressures at the u = 0
+equilibrium of phi whatever the load (the plant before issue 12). Without a load at t = 0 the two
+are the same start, so the fast path (today's :class:`Plant`) runs either.
 """
 from __future__ import annotations
 
@@ -38,7 +43,7 @@ class PlantEffects:
     valve_dead_zone: float = 0.0
     valve_offset: float = 0.0
     flow_scale: float = 1.0
-    start: str = "unbalanced"
+    start: str = "equilibrium"
 
     @classmethod
     def from_config(cls, cfg) -> "PlantEffects":
@@ -55,10 +60,14 @@ class PlantEffects:
 
     @property
     def off(self) -> bool:
-        """Every effect at its off value: the world runs today's :class:`Plant` (fast path)."""
+        """Every effect at its off value (the start aside: :meth:`fast_path` decides that)."""
         return (self.coulomb_friction == 0.0 and self.static_friction == 0.0 and self.valve_bandwidth_hz == 0.0
-                and self.valve_dead_zone == 0.0 and self.valve_offset == 0.0 and self.flow_scale == 1.0
-                and self.start == "unbalanced")
+                and self.valve_dead_zone == 0.0 and self.valve_offset == 0.0 and self.flow_scale == 1.0)
+
+    def fast_path(self, load_at_start: float) -> bool:
+        """Today's :class:`Plant` is this plant: every effect off, and the start is its start
+        (``unbalanced``, or ``equilibrium`` with no load at t = 0: equal pressures either way)."""
+        return self.off and (self.start == "unbalanced" or load_at_start == 0.0)
 
 
 def delay_cycles(cfg) -> tuple[int, int]:
@@ -71,12 +80,3 @@ OFF_PLANT = {"coulomb_friction": 0.0, "static_friction": 0.0,
              "valve": {"bandwidth_hz": 0.0, "damping": 0.7, "dead_zone": 0.0, "offset": 0.0, "flow_scale": 1.0},
              "start": "unbalanced"}
 
-
-def idealised(cfg: dict) -> dict:
-    """A copy of ``cfg`` with every twin effect off (plant, sensor offsets, link delay): what a
-    prediction from the controller's own model (arming) must run, whatever the bench twin is."""
-    c = dict(cfg)
-    c["plant"] = {**cfg["plant"], **{k: (dict(v) if isinstance(v, dict) else v) for k, v in OFF_PLANT.items()}}
-    c["sensors"] = {**cfg["sensors"], "position_offset": 0.0, "pressure_offset": 0.0}
-    c["sim"] = {**cfg["sim"], "delay_cycles": {"command": 0, "measurement": 0}}
-    return c

@@ -48,11 +48,12 @@ class SimWorld:
 
 def plant_from_config(cfg: dict) -> Plant:
     """The configured plant: today's :class:`Plant` when every effect of the twin is at its
-    off value (the fast path, bit for bit the idealised plant), else :class:`TwinPlant`."""
+    off value and the start is the same (the fast path, bit for bit the idealised plant; see
+    :meth:`PlantEffects.fast_path`), else :class:`TwinPlant`."""
     params = BenchParams.from_config(cfg["plant"])
     dist = Disturbance(cfg["disturbance"])
     fx = PlantEffects.from_config(cfg)
-    if fx.off:
+    if fx.fast_path(dist.force(0.0)):
         return Plant(params, dist, cfg["sim"]["substeps"])
     return TwinPlant(params, dist, cfg["sim"]["substeps"], fx)
 
