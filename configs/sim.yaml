@@ -23,22 +23,22 @@ controller:
   # The controller that holds issue 12's target on this plant: configs/twin-tuned.yaml's setting
   # (docs/bench_twin.md, "The main job"), written out here so the main job is one file. The
   # idealised plant and the paper's own gains: configs/ideal.yaml.
-  q: [1.522700e+01, 1.958334e+00, 2.046652e+01]
-  tracking_q: [1.230469e+05, 1.778279e+07, 5.057365e+03]
+  q: [1.000000e+00, 1.000000e+00, 1.000000e+00]       # the paper's Q = I for the nominal design
+  tracking_q: [1.000000e+08, 1.778279e+07, 1.199290e+03]
   psi_form: estimated_acceleration
   estimator: kalman
-  kalman: {q_force_rate: 1.279276e+08, r_position: 7.558856e-07, r_pressure: 5.122083e+01, q_pneumatic: 5.986363e+07}
+  kalman: {q_force_rate: 1.279276e+08, r_position: 1.344176e-06, r_pressure: 3.841020e+01, q_pneumatic: 2.524429e+08}
   differentiator: {L: 10.0}
-  observer: {k1: 3.913589e+02, k2: 7.972576e+02, G: [0.0, 0.0, 1.0], rho: 40.0, discretisation: implicit}
+  observer: {k1: 3.564103e+02, k2: 3.772234e+02, G: [0.0, 0.0, 1.0], rho: 40.0, discretisation: implicit}
   # valve and friction compensation, as the search set it (not the twin's true values: on a real
   # bench, epneu-calibrate measures them, docs/calibration.md)
   compensation:
-    valve_offset: 2.022650e-02
+    valve_offset: 1.741400e-02
     valve_dead_zone: 2.615159e-02
     coulomb_friction: 4.786809e+01
-    static_friction: 7.331167e+01
-    stribeck_velocity: 2.614295e-03
-    friction_smoothing: 1.004496e-04
+    static_friction: 5.831167e+01
+    stribeck_velocity: 2.891377e-03
+    friction_smoothing: 1.439455e-04
     friction_velocity: reference
   # the controller's model knows the volts-to-flow scale (plant.valve.flow_scale 0.1): the psi
   # polynomials of config.PLANT_DEFAULTS times 0.1 (docs/control.md, "Volts to flow")

@@ -57,6 +57,21 @@ def test_a_100ms_stall_on_the_bench_twin_recovers_within_a_second(tmp_path):
     assert not s["backend"]["end_stop_hit"]
 
 
+def test_a_long_stall_on_the_bench_twin_goes_safe_on_the_first_cycle_after_it(tmp_path):
+    """The main job stalled for 2 s: the valves hold a command of volts meanwhile, so the
+    carriage reaches the end stop during the stall (a stopped loop cannot act; on a bench the
+    servo-distributor's own command timeout is the guard, which the twin does not model:
+    docs/bench_twin.md, "The main job"). The first cycle after the stall latches the fault and
+    writes 0 V, and the log stays readable."""
+    r, s, log = _stall_run(tmp_path, 2.0, config="configs/sim.yaml")
+    assert r.returncode == 3
+    first = s["faults"][0]
+    assert first["t"] == pytest.approx(5.0)
+    t = log.column("t")
+    assert (log.column("u_P")[t >= 5.0] == 0.0).all() and (log.column("u_N")[t >= 5.0] == 0.0).all()
+    assert not ((t > 3.0) & (t < 5.0)).any() and len(t) == s["record"]["rows"]
+
+
 def test_a_long_stall_goes_safe_on_the_first_cycle_after_it(tmp_path):
     r, s, log = _stall_run(tmp_path, 2.0)
     assert r.returncode == 3
@@ -68,12 +83,15 @@ def test_a_long_stall_goes_safe_on_the_first_cycle_after_it(tmp_path):
     assert np.abs(log.column("y_true")).max() < 0.070       # faulted before the stroke limit
 
 
-def test_a_real_100ms_sigstop_in_realtime_recovers(tmp_path):
+def test_a_real_100ms_sigstop_in_realtime_recovers(tmp_path, config="configs/ideal.yaml"):
     """The same gap for real: the realtime daemon is stopped for 100 ms (SIGSTOP, SIGCONT),
     as a VM or a debugger stalls it. The loop's clock skips the missed deadlines (policy
     `count`), the sim world integrates the gap with the command held, and the estimators and
     the observer re-synchronise. Nothing here depends on this machine's speed: the gap is
-    found in the log, and the checks are on the tracking error after it."""
+    found in the log, and the checks are on the tracking error after it. On the idealised plant
+    only: on the twin the recovery depends on the command held at the stall's moment, which a
+    SIGSTOP on a loaded machine does not fix (the twin's stalls are tested in simulated time
+    above, at fixed times; docs/bench_twin.md, "The main job", gives the spread)."""
     import os
     import signal
     import subprocess
@@ -82,7 +100,7 @@ def test_a_real_100ms_sigstop_in_realtime_recovers(tmp_path):
     from conftest import BIN, ROOT
 
     out, summ = tmp_path / "rt.mcap", tmp_path / "s.json"
-    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", "6",
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", config, "--duration", "6",
                           "--set", "loop.overrun_policy=count", "--output", str(out), "--summary", str(summ)],
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen, deadline = [], time.monotonic() + 120

@@ -4,9 +4,9 @@
 * configs/sim.yaml, the main job: the twin with configs/twin-tuned.yaml's controller
   (docs/bench_twin.md, "The main job"), which meets the issue's target (|sigma(tF)| <= 0.5 mm
   and sup after tF <= 0.5 mm in all 8, no fault, |u| <= 10 V);
-* configs/twin.yaml with the former tuned setting (docs/bench_twin.md, "After", "Tuned"; what the HIL's twin overlay
-  runs): the calibrated compensation, the Kalman estimator with q_pneumatic 1e7, observer
-  gains k1 = k2 = 200, tracking gain Q = diag(1e7, 1e5, 1e4): no fault, up to 1.61 mm.
+* configs/twin.yaml with the former tuned setting (docs/bench_twin.md, "After", "Tuned"): the
+  calibrated compensation, the Kalman estimator with q_pneumatic 1e7, observer gains
+  k1 = k2 = 200, tracking gain Q = diag(1e7, 1e5, 1e4): no fault, up to 1.61 mm.
 
 Simulated time and seeded noise: the figures are the same on any machine."""
 import concurrent.futures
@@ -108,24 +108,23 @@ def test_valve_compensation_cancels_the_twin_valves_dead_band_and_offset(tmp_pat
     assert off[0]["faults"] == [] and off[0]["sup"] > 5e-4, off
 
 
-def test_the_hil_overlay_is_the_twin_and_its_tuned_controller(tmp_path):
+def test_the_hil_overlay_is_the_twin_and_the_main_jobs_controller(tmp_path):
     """configs/twin-overlay.yaml (what scripts/hil-vcan merges over bench.yaml for the emulator
-    and the daemon) carries exactly configs/twin.yaml's plant, sensors and link, and the tuned
-    controller above; the HIL's single case with it on the sim backend stays within the HIL's
-    twin bounds (2 mm at tF and after)."""
+    and the daemon) carries exactly the main job's (configs/sim.yaml's) plant, sensors, link and
+    controller; the HIL's single case with it on the sim backend meets the HIL's twin bounds
+    (issue 12's 0.5 mm at tF and after; measured 0.012 / 0.377 mm)."""
     from epneu_rt import config
 
-    twin = config.load("configs/twin.yaml", BEST)
-    hil = config.load(["configs/bench.yaml", "configs/twin-overlay.yaml"])
+    main = config.as_dict(config.load("configs/sim.yaml"))
+    hil = config.as_dict(config.load(["configs/bench.yaml", "configs/twin-overlay.yaml"]))
     for section in ("plant", "sensors"):
-        assert config.as_dict(hil)[section] == config.as_dict(twin)[section], section
-    assert config.as_dict(hil)["sim"]["delay_cycles"] == config.as_dict(twin)["sim"]["delay_cycles"]
-    tc, hc = config.as_dict(twin)["controller"], config.as_dict(hil)["controller"]
-    for key in ("model", "compensation", "observer", "kalman", "estimator", "tracking_q"):
-        assert hc[key] == tc[key], key
+        assert hil[section] == main[section], section
+    assert hil["sim"]["delay_cycles"] == main["sim"]["delay_cycles"]
+    for key in ("model", "compensation", "observer", "kalman", "estimator", "tracking_q", "q", "psi_form"):
+        assert hil["controller"][key] == main["controller"][key], key
     r = epneu_run("--config", "configs/twin.yaml", "--config", "configs/twin-overlay.yaml", "--fast",
                   "--duration", "4", "--no-record", "--quiet", "--summary", str(tmp_path / "s.json"), timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["faults"] == []
-    assert abs(s["tracking"]["sigma_at_tf"]) <= 2.0e-3 and s["tracking"]["max_abs_sigma_after_tf"] <= 2.0e-3
+    assert abs(s["tracking"]["sigma_at_tf"]) <= 0.5e-3 and s["tracking"]["max_abs_sigma_after_tf"] <= 0.5e-3
