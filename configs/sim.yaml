@@ -4,7 +4,7 @@
 # null offset, the volts-to-flow scale, one loop period of link delay each way. Every plant value
 # is justified in docs/bench_twin.md ("The twin's values"). It is configs/twin.yaml (the twin with
 # the paper's gains) merged with configs/twin-tuned.yaml (the controller that holds on it);
-# tests/test_twin_control.py checks that the three stay one.
+# tests/test_twin.py checks that the three stay one (and tests/test_twin_control.py its 8 cases).
 # The idealised plant of the paper's figures: configs/ideal.yaml (the embedded default).
 # Every key not written here takes its default (epneu_rt/config.py; `epneu-run --print-config`).
 hal:

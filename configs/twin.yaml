@@ -30,7 +30,7 @@ controller:
   # The setting that meets issue 12's target here is the overlay configs/twin-tuned.yaml
   # (`--config configs/twin.yaml --config configs/twin-tuned.yaml`, i.e. configs/sim.yaml;
   # docs/bench_twin.md, "The main job"). The former tuned setting
-  # (docs/bench_twin.md, "After", "Tuned"; what the HIL's twin overlay runs): no fault in the 8
+  # (docs/bench_twin.md, "After", "Tuned"; the HIL's twin ran it until 2026-12-18): no fault in the 8
   # cases, up to 1.6 mm after tF, TV 570-2170 V in 10 s. To run it:
   #   --set controller.observer.k1=200 --set controller.observer.k2=200 --set controller.estimator=kalman
   #   --set controller.kalman.q_pneumatic=1.0e7 --set 'controller.tracking_q=[1.0e7, 1.0e5, 1.0e4]'

@@ -3,7 +3,7 @@
 A spec::
 
     name: eight-cases                     # optional; default: the file's stem
-    base: ../configs/ideal.yaml             # relative to the spec file; omitted: the embedded default
+    base: ../configs/ideal.yaml           # relative to the spec file; omitted: the embedded default
     overrides:                            # dotted key -> YAML value, applied to every run
       sensors.ideal: true
     grid:                                 # cartesian product; a list, or a mapping label -> value
