@@ -9,7 +9,8 @@
 # 5.1 V, TV(u) 1880-3105 V in 10 s (tests/test_twin_control.py). What it costs:
 # * the margin is thin: 0.008 mm under the target at constant tF = 4 s, and neighbouring plants
 #   (+-10 N of friction, a 40 Hz valve) and other noise seeds are measured in the doc;
-# * its command is busy: TV(u) 4-8 times [18]'s (`kind: ism_sign`, 394-787 V on the same twin).
+# * its command is busy: TV(u) 2.6-3.1 times [18]'s (`kind: ism_sign` with the same estimator and
+#   compensation on the same twin: 686-1044 V, and 0.94-3.79 mm after tF).
 # Its compensation is the search's, not the twin's true values (48/58 N, 17/26 mV): calibrate a
 # real bench (epneu-calibrate) and search again rather than copy these numbers.
 controller:
