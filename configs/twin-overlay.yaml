@@ -1,26 +1,13 @@
 # The bench twin as a fragment to merge over another configuration, e.g. the CAN rehearsal:
 #   epneu-emulator --config configs/bench.yaml --config configs/twin-overlay.yaml --set can.channel=vcan0
-#   epneu-run      --config configs/bench.yaml --config configs/twin-overlay.yaml --set can.channel=vcan0
+#   epneu-run      --config configs/bench.yaml --config configs/twin-overlay.yaml \
+#                  --config configs/twin-tuned.yaml --set can.channel=vcan0
 # (scripts/hil-vcan does this: HIL_PLANT=twin, the default). The plant, sensor and link keys are
 # configs/twin.yaml's (values justified in docs/bench_twin.md); the emulator's world uses them,
-# the daemon's CAN backend ignores them. The controller keys are what the daemon needs on that
-# plant: configs/twin-tuned.yaml's setting (the main job's, configs/sim.yaml) and the model's
-# flow scale (tests/test_twin_control.py checks both against configs/sim.yaml).
+# the daemon's CAN backend ignores them. The controller's model here knows the twin's flow scale;
+# the controller setting for the twin is configs/twin-tuned.yaml (the main job's, configs/sim.yaml;
+# tests/test_twin_control.py checks the merge against configs/sim.yaml).
 controller:
-  q: [1.000000e+00, 1.000000e+00, 1.000000e+00]
-  tracking_q: [1.000000e+08, 1.778279e+07, 1.199290e+03]
-  psi_form: estimated_acceleration
-  estimator: kalman
-  kalman: {q_force_rate: 1.279276e+08, r_position: 1.344176e-06, r_pressure: 3.841020e+01, q_pneumatic: 2.524429e+08}
-  observer: {k1: 3.564103e+02, k2: 3.772234e+02, discretisation: implicit}
-  compensation:
-    valve_offset: 1.741400e-02
-    valve_dead_zone: 2.615159e-02
-    coulomb_friction: 4.786809e+01
-    static_friction: 5.831167e+01
-    stribeck_velocity: 2.891377e-03
-    friction_smoothing: 1.439455e-04
-    friction_velocity: reference
   model:
     psi_plus: [-1.4579792314360335e-31, 2.6014001735092323e-25, -1.8035953344294996e-19, 5.734009783600964e-14, -8.311349484453076e-09, 0.001915318911257092]
     psi_minus: [8.508654124852792e-32, -1.8326419778185164e-25, 1.5211174401527206e-19, -6.081583102202712e-14, 1.3914788351421264e-08, -0.0008740230327859086]

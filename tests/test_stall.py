@@ -83,7 +83,7 @@ def test_a_long_stall_goes_safe_on_the_first_cycle_after_it(tmp_path):
     assert np.abs(log.column("y_true")).max() < 0.070       # faulted before the stroke limit
 
 
-def test_a_real_100ms_sigstop_in_realtime_recovers(tmp_path, config="configs/ideal.yaml"):
+def test_a_real_100ms_sigstop_in_realtime_recovers(tmp_path):
     """The same gap for real: the realtime daemon is stopped for 100 ms (SIGSTOP, SIGCONT),
     as a VM or a debugger stalls it. The loop's clock skips the missed deadlines (policy
     `count`), the sim world integrates the gap with the command held, and the estimators and
@@ -100,7 +100,7 @@ def test_a_real_100ms_sigstop_in_realtime_recovers(tmp_path, config="configs/ide
     from conftest import BIN, ROOT
 
     out, summ = tmp_path / "rt.mcap", tmp_path / "s.json"
-    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", config, "--duration", "6",
+    p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", "6",
                           "--set", "loop.overrun_policy=count", "--output", str(out), "--summary", str(summ)],
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen, deadline = [], time.monotonic() + 120

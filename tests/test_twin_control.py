@@ -110,19 +110,21 @@ def test_valve_compensation_cancels_the_twin_valves_dead_band_and_offset(tmp_pat
 
 def test_the_hil_overlay_is_the_twin_and_the_main_jobs_controller(tmp_path):
     """configs/twin-overlay.yaml (what scripts/hil-vcan merges over bench.yaml for the emulator
-    and the daemon) carries exactly the main job's (configs/sim.yaml's) plant, sensors, link and
-    controller; the HIL's single case with it on the sim backend meets the HIL's twin bounds
-    (issue 12's 0.5 mm at tF and after; measured 0.012 / 0.377 mm)."""
+    and the daemon) and configs/twin-tuned.yaml (the daemon's controller) carry exactly the main
+    job's (configs/sim.yaml's) plant, sensors, link and controller; the HIL's single case with
+    them on the sim backend meets the HIL's twin bounds (issue 12's 0.5 mm at tF and after;
+    measured 0.012 / 0.377 mm)."""
     from epneu_rt import config
 
     main = config.as_dict(config.load("configs/sim.yaml"))
-    hil = config.as_dict(config.load(["configs/bench.yaml", "configs/twin-overlay.yaml"]))
+    hil = config.as_dict(config.load(["configs/bench.yaml", "configs/twin-overlay.yaml", "configs/twin-tuned.yaml"]))
     for section in ("plant", "sensors"):
         assert hil[section] == main[section], section
     assert hil["sim"]["delay_cycles"] == main["sim"]["delay_cycles"]
     for key in ("model", "compensation", "observer", "kalman", "estimator", "tracking_q", "q", "psi_form"):
         assert hil["controller"][key] == main["controller"][key], key
-    r = epneu_run("--config", "configs/twin.yaml", "--config", "configs/twin-overlay.yaml", "--fast",
+    r = epneu_run("--config", "configs/twin.yaml", "--config", "configs/twin-overlay.yaml",
+                  "--config", "configs/twin-tuned.yaml", "--fast",
                   "--duration", "4", "--no-record", "--quiet", "--summary", str(tmp_path / "s.json"), timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     s = json.loads((tmp_path / "s.json").read_text())
