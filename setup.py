@@ -23,15 +23,20 @@ from setuptools.command.build_ext import build_ext as _build_ext
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
-# The modules of the cycle: read (hal.sim, plant, sensors) -> supervise -> estimate, control
-# (estimators, controller, model, design, reference) -> loop bookkeeping (loop, metrics).
+# The modules of the cycle: read (hal.sim, plant, sensors, the world and the link's delay) ->
+# supervise -> estimate, control (estimators, kalman, controller, model, design, reference) ->
+# loop bookkeeping (loop, metrics).
 HOT_MODULES = [
     "hal.base",
     "epneu_rt.sim.plant",
     "epneu_rt.sim.sensors",
+    "epneu_rt.sim.world",
+    "epneu_rt.sim.wrapper",
+    "epneu_rt.sim.delay",
     "hal.sim",
     "epneu_rt.runtime.supervisor",
     "epneu_rt.control.estimators",
+    "epneu_rt.control.kalman",
     "epneu_rt.control.controller",
     "epneu_rt.control.model",
     "epneu_rt.control.design",

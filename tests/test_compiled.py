@@ -21,7 +21,8 @@ from epneu_rt import _build
 from epneu_rt.record import read_cycles
 
 ROOT = Path(__file__).resolve().parents[1]
-HOT = ["hal.base", "hal.sim", "epneu_rt.sim.plant", "epneu_rt.sim.sensors", "epneu_rt.runtime.supervisor", "epneu_rt.control.estimators",
+HOT = ["hal.base", "hal.sim", "epneu_rt.sim.plant", "epneu_rt.sim.sensors", "epneu_rt.sim.world", "epneu_rt.sim.wrapper",
+       "epneu_rt.sim.delay", "epneu_rt.runtime.supervisor", "epneu_rt.control.estimators", "epneu_rt.control.kalman",
        "epneu_rt.control.controller", "epneu_rt.control.model", "epneu_rt.control.design", "epneu_rt.control.reference",
        "epneu_rt.runtime.metrics", "epneu_rt.runtime.clocks", "epneu_rt.runtime.loop"]
 TIMING_FIELDS = {"compute_us", "wakeup_us"}   # wall-clock figures: differ between any two runs
@@ -50,13 +51,13 @@ def test_the_installed_hot_path_is_compiled():
         assert st["modules"][mod] == "compiled"
 
 
-def _run(tmp: Path, name: str, pure: bool, sets: list[str]) -> tuple[dict, list[dict]]:
+def _run(tmp: Path, name: str, pure: bool, sets: list[str], config: str = "configs/ideal.yaml") -> tuple[dict, list[dict]]:
     env = dict(os.environ)
     env.pop(_build.PURE_ENV, None)
     if pure:
         env[_build.PURE_ENV] = "1"
     out = tmp / f"{name}-{'pure' if pure else 'compiled'}"
-    cmd = [sys.executable, "-m", "epneu_rt.cli", "--config", str(ROOT / "configs/ideal.yaml"), "--fast",
+    cmd = [sys.executable, "-m", "epneu_rt.cli", "--config", str(ROOT / config), "--fast",
            "--duration", "3", "--quiet", "--output", f"{out}.mcap", "--summary", f"{out}.json"]
     for s in sets:
         cmd += ["--set", s]
@@ -78,7 +79,12 @@ CASES = {
     "kalman": ["controller.estimator=kalman"],
     # a fault mid-run: the supervisor's path and the safe state
     "fault": ["sim.faults=[{kind: spike, start: 1.5, duration: 0.01, value: 0.01}]"],
+    # the main job (the bench twin: friction, valve, delayed link; Kalman filter, compensation)
+    "twin": [],
+    # ... with a 100 ms stall: the link's gap and the estimator's resync
+    "twin_stall": ["sim.faults=[{kind: stall, start: 1.5, duration: 0.1}]"],
 }
+CONFIGS = {"twin": "configs/sim.yaml", "twin_stall": "configs/sim.yaml"}   # the rest: configs/ideal.yaml
 
 
 @pytest.mark.skipif(_build.pure_requested(), reason="EPNEU_PURE_PYTHON set: nothing compiled to compare")
@@ -86,10 +92,12 @@ CASES = {
 def test_compiled_and_pure_runs_are_bit_identical(tmp_path, case):
     if not _build.compiled():
         pytest.fail(f"hot path not compiled ({_build.status()['reason']}): nothing to compare")
-    s_c, rows_c = _run(tmp_path, case, False, CASES[case])
-    s_p, rows_p = _run(tmp_path, case, True, CASES[case])
+    config = CONFIGS.get(case, "configs/ideal.yaml")
+    s_c, rows_c = _run(tmp_path, case, False, CASES[case], config)
+    s_p, rows_p = _run(tmp_path, case, True, CASES[case], config)
     assert s_c["build"]["compiled"] and not s_p["build"]["compiled"]
-    assert len(rows_c) == len(rows_p) == 3001       # 3000 cycles and the final safe write
+    # 3000 cycles and the final safe write; the stall's 100 periods run no cycle
+    assert len(rows_c) == len(rows_p) == (2901 if case == "twin_stall" else 3001)
     for rc, rp in zip(rows_c, rows_p):
         for k in rc:
             if k not in TIMING_FIELDS:

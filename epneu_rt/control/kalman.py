@@ -135,8 +135,29 @@ class KalmanEstimator:
         return got
 
     def _use(self, dt):
-        self._Ad, self._K, self.P_prior = self._gains(dt)
+        """Take the gains for ``dt`` into the scalars that :meth:`step` reads."""
+        Ad, K, self.P_prior = self._gains(dt)
+        self._Ad, self._K = Ad, K
+        a0, a1 = Ad[0], Ad[1]
+        self._a00, self._a01, self._a02, self._a03, self._a04, self._a05 = a0
+        self._a10, self._a11, self._a12, self._a13, self._a14, self._a15 = a1
+        self._a23, self._a45 = Ad[2][3], Ad[4][5]
+        self._k00, self._k01 = K[0]
+        self._k10, self._k11 = K[1]
+        self._k20, self._k21 = K[2]
+        self._k30, self._k31 = K[3]
+        self._k40, self._k41 = K[4]
+        self._k50, self._k51 = K[5]
         self._dt_used = dt
+
+    @property
+    def x(self) -> list:
+        """The state (y, v, P, dP/dt, F, dF/dt), a priori for the next sample (a copy)."""
+        return [self._x0, self._x1, self._x2, self._x3, self._x4, self._x5]
+
+    @x.setter
+    def x(self, value) -> None:
+        self._x0, self._x1, self._x2, self._x3, self._x4, self._x5 = (float(v) for v in value)
 
     @property
     def gain(self):
@@ -152,7 +173,7 @@ class KalmanEstimator:
         a0 = 0.0 if math.isnan(m.acceleration) else m.acceleration
         P = self.S * dp
         self.x = [m.position, v, P, 0.0, P - self.bv * v - self.M * a0, 0.0]
-        self.force = self.x[4]
+        self.force = self._x4
         self._use(self.period)
 
     def resync(self, m) -> None:
@@ -160,34 +181,34 @@ class KalmanEstimator:
         with the velocity and the acceleration held (the external force moves with the
         pneumatic force, so the acceleration estimate does not jump; the filter corrects it
         from there). Its random-walk model cannot predict over a gap; the rates are dropped."""
-        x = self.x
         P = self.S * (m.p_P - m.p_N)
-        x[0] = m.position
-        x[4] += P - x[2]
-        x[2] = P
-        x[3] = 0.0
-        x[5] = 0.0
+        self._x0 = m.position
+        self._x4 += P - self._x2
+        self._x2 = P
+        self._x3 = 0.0
+        self._x5 = 0.0
 
     def step(self, m, dt):
         """Correct with this sample (y, pressures), return (y, v, a) at t_k, predict to t_k + dt."""
         if abs(dt - self._dt_used) > 0.05 * self._dt_used:
             self._use(dt if dt > 0.0 else self.period)
-        x = self.x
-        e0 = m.position - x[0]
-        e1 = self.S * (m.p_P - m.p_N) - x[2]
-        K = self._K
-        y = x[0] + K[0][0] * e0 + K[0][1] * e1
-        v = x[1] + K[1][0] * e0 + K[1][1] * e1
-        P = x[2] + K[2][0] * e0 + K[2][1] * e1
-        dP = x[3] + K[3][0] * e0 + K[3][1] * e1
-        F = x[4] + K[4][0] * e0 + K[4][1] * e1
-        dF = x[5] + K[5][0] * e0 + K[5][1] * e1
-        A = self._Ad
-        a0, a1 = A[0], A[1]
+        e0 = m.position - self._x0
+        e1 = self.S * (m.p_P - m.p_N) - self._x2
+        y = self._x0 + self._k00 * e0 + self._k01 * e1
+        v = self._x1 + self._k10 * e0 + self._k11 * e1
+        P = self._x2 + self._k20 * e0 + self._k21 * e1
+        dP = self._x3 + self._k30 * e0 + self._k31 * e1
+        F = self._x4 + self._k40 * e0 + self._k41 * e1
+        dF = self._x5 + self._k50 * e0 + self._k51 * e1
         # block structure: rows 0, 1 couple everything; P and F blocks are [[1, dt], [0, 1]]
-        self.x = [a0[0] * y + a0[1] * v + a0[2] * P + a0[3] * dP + a0[4] * F + a0[5] * dF,
-                  a1[0] * y + a1[1] * v + a1[2] * P + a1[3] * dP + a1[4] * F + a1[5] * dF,
-                  P + A[2][3] * dP, dP, F + A[4][5] * dF, dF]
+        self._x0 = (self._a00 * y + self._a01 * v + self._a02 * P + self._a03 * dP + self._a04 * F
+                    + self._a05 * dF)
+        self._x1 = (self._a10 * y + self._a11 * v + self._a12 * P + self._a13 * dP + self._a14 * F
+                    + self._a15 * dF)
+        self._x2 = P + self._a23 * dP
+        self._x3 = dP
+        self._x4 = F + self._a45 * dF
+        self._x5 = dF
         self.force = F
         return y, v, (P - self.bv * v - F) / self.M
 

@@ -71,16 +71,18 @@ class DelayedWorld(WorldWrapper):
         if k:
             del cmds[:k]
         end = t0 + duration
+        now = t0            # the world's time, read again only after it moved
         while True:
-            uv, nxt = self._seen_at(world.t)
+            uv, nxt = self._seen_at(now)
             if nxt >= end - self._eps:
                 # the rest in one piece (the whole period, as given, when nothing changes in it)
-                world.advance(duration if world.t == t0 else end - world.t, uv)
+                world.advance(duration if now == t0 else end - now, uv)
                 return
-            world.advance(nxt - world.t, uv)
+            world.advance(nxt - now, uv)
+            now = world.t
 
     # --- measurement side --------------------------------------------------------------------
-    def sample(self, seq: int):
+    def sample(self, seq):
         m = self.world.sample(seq)
         if self.d_meas == 0.0:
             return m

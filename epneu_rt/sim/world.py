@@ -1,3 +1,5 @@
+# cython: annotation_typing=False
+# (Cython: the annotations below are documentation; a configuration is a Mapping, not a dict)
 """The simulated bench: plant, external force and sensors, behind the protocol the ``sim``
 HAL backend takes (:class:`hal.sim.World`).
 
@@ -39,7 +41,7 @@ class SimWorld:
             self.plant.reset(*self.initial)
         self.sensors = SensorModel(self.sensors_section)
 
-    def sample(self, seq: int):
+    def sample(self, seq):
         return self.sensors.sample(self.plant, seq)
 
     def stats(self) -> dict:
