@@ -12,7 +12,8 @@ from mcap.reader import make_reader
 
 from conftest import BIN, ROOT, epneu_run
 from epneu_rt import config
-from epneu_rt.record.fields import CYCLE_TOPIC, FIELD_NAMES, FLAG_SAFE_STOP
+from epneu_rt.record.cdr import CycleEncoding
+from epneu_rt.record.fields import CYCLE_TOPIC, FIELD_INDEX, FIELD_NAMES, FLAG_SAFE_STOP
 from epneu_rt.record import read_cycles
 from epneu_rt.simulate import simulate
 
@@ -28,7 +29,6 @@ def test_fast_10s_run_writes_10000_messages_and_matches_simulation(tmp_path):
     # decoded by mcap's own ROS 2 decoder
     from mcap_ros2.decoder import DecoderFactory
 
-    from epneu_rt.record.fields import CYCLE_MSG_NAMES
     with open(out, "rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
@@ -38,10 +38,15 @@ def test_fast_10s_run_writes_10000_messages_and_matches_simulation(tmp_path):
     assert len(msgs) == 10001           # a message per cycle, then the final safe write
     (schema,) = schemas.values()
     assert schema.encoding == "ros2msg"
-    msg_names = [CYCLE_MSG_NAMES.get(n, n) for n in FIELD_NAMES]
-    assert all(hasattr(msgs[0], n) for n in msg_names)
+    enc = CycleEncoding()
+    assert all(hasattr(msgs[0], n) for n in enc.msg_names)
     log = read_cycles(str(out))
-    assert np.array_equal(log.data[-1], [getattr(msgs[-1], n) for n in msg_names], equal_nan=True)
+    assert log.names == FIELD_NAMES
+    # the stored fields as mcap's decoder reads them; the derived ones from them
+    assert np.array_equal([log.data[-1][FIELD_INDEX[n]] for n in enc.stored],
+                          [getattr(msgs[-1], n) for n in enc.msg_names], equal_nan=True)
+    assert log.data[-1][FIELD_INDEX["u_N"]] == msgs[-1].u_cmd_p      # the final safe write: both safe
+    assert log.data[-2][FIELD_INDEX["u_N"]] == -msgs[-2].u_cmd_p
     assert s["record"]["messages"] == 10001 and s["timing"]["cycles"] == 10000
     assert s["record"]["rows"] == 10001 and s["record"]["stop_rows"] == 1 and s["record"]["lost"] == 0
     # the summary's tracking figures are the control core's simulation's for the same config

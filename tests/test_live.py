@@ -339,6 +339,10 @@ def test_the_layout_plots_the_papers_signals(name):
     scripts = layout["userNodes"]
     assert any("Math.log10(Math.abs(" in s["sourceCode"] for s in scripts.values())
     assert any(p.startswith("/studio_script/") for p in paths)
+    # u_N, which the message does not store, from the same script: -u_P, u_P in the safe state
+    assert "/studio_script/epneu_sigma.u_cmd_n" in paths
+    assert any("u_cmd_n: safe ? uP : -uP" in s["sourceCode"] and "(8 | 32)" in s["sourceCode"]
+               for s in scripts.values())
     from epneu_rt.record.cdr import CycleEncoding
     msg_names = CycleEncoding().msg_names
     for p in paths:

@@ -17,7 +17,8 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, MessageIndex
 from mcap.stream_reader import StreamReader, breakup_chunk
 
-from epneu_rt.record.fields import CYCLE_FIELDS, CYCLE_TOPIC, FAULT_TOPIC, FIELD_INDEX, FIELD_NAMES
+from epneu_rt.record.fields import (CYCLE_FIELDS, CYCLE_TOPIC, FAULT_TOPIC, FIELD_INDEX, FIELD_NAMES, FLAG_FAULTED,
+                                    FLAG_SAFE_STOP)
 from epneu_rt.record import Recorder, RecordingError, read_cycles, rotated_name
 
 N = len(FIELD_NAMES)
@@ -27,6 +28,27 @@ def make_row(i: int, dt: float = 1e-3) -> tuple:
     vals = [i * dt, i] + [math.sin(0.01 * i + k) * 10.0 ** (k % 7 - 3) for k in range(N - 2)]
     vals[FIELD_INDEX["flags"]] = i % 32
     return tuple(vals)
+
+
+def logged(rows) -> np.ndarray:
+    """The rows as the log gives them back (epneu_rt/record/fields.py, written out here on its
+    own): the signals rounded to float32, the timing to whole microseconds, ``t`` from the
+    message's log time (ns), ``u``, ``u_N`` and ``u_d`` rebuilt from u_P, flags and delta_hat."""
+    a = np.array(rows, dtype=float)
+    out = a.copy()
+    col = FIELD_INDEX
+    for name in ("y", "y_true", "y_ref", "sigma", "sigma_dot", "sigma_ddot", "v_hat", "p_P", "p_N", "u_P",
+                 "u_n", "delta_hat", "sigma_star"):
+        out[:, col[name]] = a[:, col[name]].astype(np.float32)
+    for name in ("compute_us", "wakeup_us"):       # uint32: a negative time (never measured) is 0
+        out[:, col[name]] = np.clip(np.rint(a[:, col[name]]), 0.0, 2.0 ** 32 - 1)
+    out[:, col["t"]] = np.floor(a[:, col["t"]] * 1e9 + 0.5) / 1e9
+    safe = (a[:, col["flags"]].astype(np.int64) & (FLAG_FAULTED | FLAG_SAFE_STOP)) != 0
+    u_P = out[:, col["u_P"]]
+    out[:, col["u"]] = np.where(safe, 0.0, u_P)
+    out[:, col["u_N"]] = np.where(safe, u_P, -u_P)
+    out[:, col["u_d"]] = -out[:, col["delta_hat"]]
+    return out
 
 
 def write_rows(path, rows, **kw) -> dict:
@@ -64,9 +86,19 @@ def test_round_trip_nan_schema_metadata_faults(tmp_path):
     assert not log.truncated
     assert log.names == FIELD_NAMES
     assert log.data.shape == (len(rows), N)
+    # as the message stores them (float32 signals, whole-us timing; t, u, u_N, u_d derived),
+    # inf and NaN included; flags (i % 32) put every other row group in the safe state
+    assert np.array_equal(log.data, logged(rows), equal_nan=True)
+    # ... i.e. each within its rounding of the loop's value
     expected = np.array(rows, dtype=float)
-    # exact, bit for bit: float64 fields as written, inf and NaN included
-    assert np.array_equal(log.data, expected, equal_nan=True)
+    signals = [FIELD_INDEX[n] for n in FIELD_NAMES if n not in ("t", "seq", "u", "u_N", "u_d", "flags",
+                                                                 "compute_us", "wakeup_us")]
+    assert np.allclose(log.data[:, signals], expected[:, signals], rtol=2.0 ** -24, atol=0.0, equal_nan=True)
+    for name in ("seq", "flags"):
+        assert np.array_equal(log.column(name), expected[:, FIELD_INDEX[name]])
+    for name in ("compute_us", "wakeup_us"):
+        assert np.max(np.abs(log.column(name) - np.maximum(expected[:, FIELD_INDEX[name]], 0.0))) <= 0.5
+    assert np.max(np.abs(log.column("t") - expected[:, 0])) < 1e-12
     assert np.array_equal(log.column("seq"), np.arange(len(rows)))
     assert math.isnan(log.column("y_true")[-1]) and log.column("sigma")[-1] == math.inf
     assert log.metadata["config"] == {"controller": {"tf": 2.0, "tracking_q": None}, "x": [1, 2.5]}
@@ -93,16 +125,22 @@ def test_round_trip_nan_schema_metadata_faults(tmp_path):
         cyc = summary.schemas[chans[CYCLE_TOPIC].schema_id]
         assert cyc.encoding == "ros2msg" and cyc.name == "epneu_rt/msg/Cycle"
         text = cyc.data.decode()
+        from epneu_rt.record.fields import CYCLE_DERIVED, CYCLE_TYPES
         for name, _typ, desc in CYCLE_FIELDS:
-            typ = {"seq": "int64", "flags": "uint32"}.get(name, "float64")
-            assert f"{typ} {CYCLE_MSG_NAMES.get(name, name)}  # {desc}" in text
+            if name in CYCLE_DERIVED:       # not stored: named with its rule
+                assert f"# @derived {name} {CYCLE_DERIVED[name]}: " in text
+                assert f" {CYCLE_MSG_NAMES.get(name, name)}  #" not in text
+            else:
+                assert f"{CYCLE_TYPES[name]} {CYCLE_MSG_NAMES.get(name, name)}  # {desc}" in text
+        assert "float64" not in text and text.count("float32 ") == 13
         assert schemas["epneu_rt.Fault"].encoding == "jsonschema"
         decoded = [(m, d) for _s, ch, m, d in reader.iter_decoded_messages(topics=[CYCLE_TOPIC])]
         assert len(decoded) == len(rows)
         m, _ = decoded[10]
         assert m.log_time == m.publish_time == 10_000_000
-        got = np.array([[getattr(d, CYCLE_MSG_NAMES.get(n, n)) for n in FIELD_NAMES] for _m, d in decoded])
-        assert np.array_equal(got, expected, equal_nan=True)
+        stored = [n for n in FIELD_NAMES if n not in CYCLE_DERIVED]
+        got = np.array([[getattr(d, CYCLE_MSG_NAMES.get(n, n)) for n in stored] for _m, d in decoded])
+        assert np.array_equal(got, log.data[:, [FIELD_INDEX[n] for n in stored]], equal_nan=True)
         assert isinstance(decoded[5][1].seq, int) and decoded[5][1].flags == 5
         names = {m.name for m in reader.iter_metadata()}
         assert {"config", "design", "recording", "clock"} <= names
@@ -392,6 +430,28 @@ def test_a_json_log_written_by_the_previous_code_is_read():
     assert np.array_equal(np.concatenate(parts), log.data[:, [FIELD_INDEX["t"], FIELD_INDEX["u_P"]]])
 
 
+F64_LOG = os.path.join(os.path.dirname(__file__), "data", "cdr-f64-log-v2.mcap")
+
+
+def test_a_float64_binary_log_written_by_the_previous_code_is_read_exactly():
+    """tests/data/cdr-f64-log-v2.mcap: a real 0.6 s `epneu-run --fast` log with a fault, written
+    by the code before the float32 layout (every field stored, float64). Read back equal, bit
+    for bit, to mcap's own ROS 2 decoding of its messages: nothing derived, nothing rounded."""
+    from mcap_ros2.decoder import DecoderFactory
+
+    from epneu_rt.record.fields import CYCLE_MSG_NAMES
+    log = read_cycles(F64_LOG)
+    assert not log.truncated and log.names == FIELD_NAMES and len(log) == 601
+    with open(F64_LOG, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        text = next(s for s in reader.get_summary().schemas.values() if s.name == "epneu_rt/msg/Cycle").data.decode()
+        msgs = [d for _s, _c, _m, d in reader.iter_decoded_messages(topics=[CYCLE_TOPIC])]
+    assert "float64 t " in text and "@derived" not in text
+    expected = np.array([[getattr(d, CYCLE_MSG_NAMES.get(n, n)) for n in FIELD_NAMES] for d in msgs], dtype=float)
+    assert np.array_equal(log.data, expected, equal_nan=True)
+    assert [f["kind"] for f in log.faults] == ["position_jump"]
+
+
 def _chunk_offsets(path):
     with open(path, "rb") as fh:
         return make_reader(fh).get_summary().chunk_indexes
@@ -518,3 +578,37 @@ def test_a_batch_of_room_messages_ends_its_chunk_exactly(tmp_path, chunk_size):
         i += 1
         assert f.chunks_ended == k + 1 and f.pending_bytes == 0
     assert f.stats.message_count == i
+
+
+@pytest.mark.parametrize("kind", ["ismc", "ism_sign"])
+def test_the_fields_the_message_derives_follow_from_the_loops_rows(kind):
+    """The log does not store t, u, u_N, u_d (epneu_rt/record/fields.py): the loop's own float64
+    rows must satisfy the rules the reader rebuilds them by, exactly, through a fault (safe
+    state) and the final safe write."""
+    from epneu_rt import config
+    from epneu_rt.assemble import build_backend, build_controller
+    from epneu_rt.runtime.loop import Runtime
+    from epneu_rt.simulate import MemoryRecorder
+
+    cfg = config.load("configs/ideal.yaml", [f"controller.kind={kind}", "loop.mode=fast", "loop.duration=3.0",
+                                             "sim.faults=[{kind: spike, start: 2.5, duration: 0.01, value: 0.01}]"])
+    backend = build_backend(cfg)
+    rec = MemoryRecorder(backend.world.plant)
+    rt = Runtime(cfg, backend, build_controller(cfg), recorder=rec)
+    rt.arm()
+    try:
+        rt.run()
+    finally:
+        backend.close()
+    a = np.array([r for r, *_ in rec.rows], dtype=float)
+    col = FIELD_INDEX
+    safe = (a[:, col["flags"]].astype(np.int64) & (FLAG_FAULTED | FLAG_SAFE_STOP)) != 0
+    assert safe.sum() > 100 and not safe[:2000].any()       # the fault latched, the run went on safe
+    u_P = a[:, col["u_P"]]
+    assert np.array_equal(a[:, col["u"]], np.where(safe, 0.0, u_P))
+    assert np.array_equal(a[:, col["u_N"]], np.where(safe, u_P, -u_P))
+    assert np.all(a[:, col["u_d"]] == -a[:, col["delta_hat"]])
+    k = np.arange(len(a))
+    assert np.array_equal(np.floor(a[:-1, col["t"]] * 1e9 + 0.5), k[:-1] * 1_000_000)    # t = k T, in ns
+    if kind == "ism_sign":
+        assert set(np.unique(np.abs(a[~safe, col["u_d"]]))) <= {0.0, 150.0}

@@ -68,7 +68,8 @@ def test_report_normal_log(log_path, tmp_path, capsys):
     assert s["total_variation_u"] > 7.0
     # tracking error as in epneu-run's summary: y_true - y_ref (= 1.01 sigma here)
     assert s["tracking_error_source"].startswith("y_true - y_ref")
-    assert s["sigma_at_tf"] == pytest.approx(1.01 * abs(cycle_row(2000)[FIELD_INDEX["sigma"]]), rel=1e-6)
+    # y_true and y_ref are float32 in the log: each within 1.9e-9 m of the loop's (|y| < 0.0625 m)
+    assert s["sigma_at_tf"] == pytest.approx(1.01 * abs(cycle_row(2000)[FIELD_INDEX["sigma"]]), abs=4e-9)
     assert s["max_abs_sigma_after_tf"] < 1.01 * (0.01 * math.exp(-6) + 1e-6) + 1e-12
     assert s["saturated_fraction"] == 0.0
     assert [f["kind"] for f in s["faults"]] == ["stale"]

@@ -42,7 +42,7 @@ cdef class ISMC(_Base):
 
 
 cdef class ISMSign(_Base):
-    cdef public double gain, _x3_0, _int_un, _un_prev
+    cdef public double gain, _x3_0, _int_un, _un_prev, s
 
     @cython.locals(s=double)
     cpdef double _robust_term(self, double x1, double x2, double x3, double dt) except? -1.0

@@ -286,17 +286,22 @@ class ISMSign(_Base):
         self._x3_0 = x0[2]
         self._int_un = 0.0
         self._un_prev = 0.0
+        self.s = 0.0
 
     def _on_gap(self, x1, x2, x3):
         # keep s where it was: its integral of u_n over the gap is not known
-        self._x3_0 = x3 - self._int_un - self.delta_hat
+        self._x3_0 = x3 - self._int_un - self.s
 
     def _robust_term(self, x1, x2, x3, dt):
         self._int_un += dt * self._un_prev
         self._un_prev = self.u_n
         s = x3 - self._x3_0 - self._int_un
-        self.delta_hat = s  # recorded: the sliding variable
-        return -self.gain if s > 0.0 else (self.gain if s < 0.0 else 0.0)
+        self.s = s      # the integral sliding variable (m/s^2)
+        u_1 = -self.gain if s > 0.0 else (self.gain if s < 0.0 else 0.0)
+        # what stands in for the disturbance estimate: u_d = -delta_hat as for ismc (eq. 15),
+        # so the log's u_d is derived from delta_hat for both kinds (epneu_rt/record/fields.py)
+        self.delta_hat = -u_1
+        return u_1
 
 
 KINDS = {"ismc": ISMC, "ism_sign": ISMSign}

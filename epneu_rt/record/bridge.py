@@ -93,7 +93,7 @@ class Bridge:
     def __init__(self, opts: dict):
         self.control = opts["control"]
         self.ppid = int(opts.get("ppid") or os.getppid())
-        self.enc = CycleEncoding(CYCLE_FIELDS)
+        self.enc = CycleEncoding()
         services = self._services() if opts.get("services") else None
         self.lv = LiveView([list(f) for f in CYCLE_FIELDS],
                            server={"bind": opts["bind"], "port": opts["port"]},

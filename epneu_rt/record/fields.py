@@ -21,16 +21,39 @@ CYCLE_FIELDS: tuple[tuple[str, str, str], ...] = (
     ("u_N", "number", "command to servo-distributor N, V"),
     ("u_n", "number", "nominal (predefined-time LQ) part of u-bar, m/s^3"),
     ("u_d", "number", "disturbance-rejection part of u-bar, m/s^3"),
-    ("delta_hat", "number", "observer's estimate of the jerk disturbance, m/s^3"),
+    ("delta_hat", "number", "observer's estimate of the jerk disturbance, m/s^3 (ism_sign: -u_d)"),
     ("sigma_star", "number", "nominal trajectory sigma*(t), m"),
     ("flags", "integer", "bit mask, see FLAG_*"),
     ("compute_us", "number", "read-to-write compute time of this cycle, us"),
     ("wakeup_us", "number", "wake-up latency after the deadline, us"),
 )
 FIELD_NAMES = tuple(f[0] for f in CYCLE_FIELDS)
-#: ROS 2 primitive type of each field in the binary (ros2msg/CDR) cycle message; float64 unless named
-CYCLE_TYPES: dict[str, str] = {name: {"seq": "int64", "flags": "uint32"}.get(name, "float64")
-                               for name in FIELD_NAMES}
+
+# --- the cycle message (MCAP file and live view) ---------------------------------------------
+# The loop's row keeps every value in float64; the message stores what a log needs, in fewer
+# bytes (issue 14: <= 250 MB/h at 1 kHz; docs/benchmarks.md, "Size"): the signals as float32
+# (7 significant digits: 2.4 nm on a 40 mm position, 0.03 Pa on 5 bar, 1 uV on a command, far
+# below every sensor's and DAC's resolution), the timing figures in whole microseconds (the
+# loop's own histograms have 1 us bins), the integers last (their constant bytes compress with
+# the next message's header). What is exactly derivable from the rest is not stored; the
+# reader rebuilds it (epneu_rt/record/cdr.py, DERIVED):
+#   t    = the message's log time (integer ns of loop time, exact for t = k T)
+#   u    = u_P, or 0 in the safe state (flags faulted or safe_stop), as the loop sets it
+#   u_N  = -u_P, or u_P in the safe state (both at safety.safe_voltage)
+#   u_d  = -delta_hat: eq. (15) for ismc; ism_sign records its switching term's -u_d there too
+#: ROS 2 primitive type of each field the cycle message stores, in message order
+CYCLE_TYPES: dict[str, str] = {
+    **{name: "float32" for name in ("y", "y_true", "y_ref", "sigma", "sigma_dot", "sigma_ddot", "v_hat", "p_P",
+                                    "p_N", "u_P", "u_n", "delta_hat", "sigma_star")},
+    "compute_us": "uint32", "wakeup_us": "uint32", "flags": "uint32", "seq": "int64"}
+#: row fields the message does not store -> the reader's rule (epneu_rt.record.cdr.DERIVED)
+CYCLE_DERIVED: dict[str, str] = {"t": "log_time", "u": "applied_u_P", "u_N": "mirrored_u_P",
+                                 "u_d": "negated_delta_hat"}
+#: the message's layout: ``(stored, derived)``, the ``(row field, ROS 2 type)`` pairs in message
+#: order and row field -> rule
+MESSAGE_LAYOUT: tuple = (tuple((n, t) for n, t in CYCLE_TYPES.items() if n not in CYCLE_DERIVED),
+                         dict(CYCLE_DERIVED))
+
 #: the field's name in the ROS 2 message where it differs: ROS 2 field names are lower case
 #: (``[a-z][a-z0-9_]*``), and ``u_n`` is already the nominal part
 CYCLE_MSG_NAMES: dict[str, str] = {"p_P": "p_p", "p_N": "p_n", "u_P": "u_cmd_p", "u_N": "u_cmd_n"}

@@ -243,7 +243,7 @@ class _File:
                     self.cycles += len(arr)
                     yield arr
             elif isinstance(rec, Message):
-                pending.append((rec.channel_id, rec.data))
+                pending.append((rec.channel_id, rec.data, rec.log_time))
                 if len(pending) >= 4096:
                     yield from self._messages(pending, names, columns)
                     pending = []
@@ -271,7 +271,7 @@ class _File:
                     recs = np.frombuffer(data, dtype=rdt)
                     if (np.all(recs["opcode"] == Opcode.MESSAGE) and np.all(recs["length"] == rdt.itemsize - 9)
                             and np.all(recs["channel_id"] == cid)):
-                        return c.decode(recs["data"], columns)
+                        return c.decode(recs["data"], columns, recs["log_time"])
         # anything else: record by record
         got = list(self._messages(list(self._walk(data)), names, columns))
         if not got:
@@ -279,7 +279,7 @@ class _File:
         return got[0] if len(got) == 1 else np.concatenate(got)
 
     def _walk(self, data: bytes):
-        """(channel id, payload) of the messages of a chunk; schemas and channels noted."""
+        """(channel id, payload, log time) of the messages of a chunk; schemas and channels noted."""
         pos, end = 0, len(data)
         while pos < end:
             if end - pos < 9:
@@ -291,23 +291,23 @@ class _File:
             if op == Opcode.MESSAGE:
                 if length < 22:
                     raise self._corrupt("short message record")
-                cid = _MSG_HDR.unpack_from(data, body)[0]
-                yield cid, data[body + 22:body + length]
+                cid, _seq, log_time, _pub = _MSG_HDR.unpack_from(data, body)
+                yield cid, data[body + 22:body + length], log_time
             elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
                 stream = ReadDataStream(io.BytesIO(data[body:body + length]))
                 self._note(Schema.read(stream) if op == Opcode.SCHEMA else Channel.read(stream))
             pos = body + length
 
     def _messages(self, msgs, names, columns):
-        """Rows of loose (channel id, payload) pairs, in order; faults collected."""
-        run_codec, run = None, []
+        """Rows of loose (channel id, payload, log time) messages, in order; faults collected."""
+        run_codec, run, times = None, [], []
         out = []
 
         def flush():
             if run:
-                out.append(self._decode(run_codec, run, names, columns))
+                out.append(self._decode(run_codec, run, names, columns, times))
 
-        for cid, payload in msgs:
+        for cid, payload, log_time in msgs:
             c = self.codec(cid)
             if c is None:
                 ch = self.channels.get(cid)
@@ -319,14 +319,15 @@ class _File:
                 continue
             if c is not run_codec:
                 flush()
-                run_codec, run = c, []
+                run_codec, run, times = c, [], []
             run.append(payload)
+            times.append(log_time)
         flush()
         for arr in out:
             if len(arr):
                 yield arr
 
-    def _decode(self, codec, payloads, names, columns):
+    def _decode(self, codec, payloads, names, columns, log_times):
         import numpy as np
         if codec == "json":
             decoded = json.loads(b"[" + b",".join(payloads) + b"]")
@@ -345,7 +346,7 @@ class _File:
         bad = next((len(p) for p in payloads if len(p) != size), None)
         if bad is not None:
             raise ValueError(f"{self.path}: cycle message of {bad} bytes, the schema's are {size}")
-        return codec.decode(codec.from_bytes(b"".join(payloads)), columns)
+        return codec.decode(codec.from_bytes(b"".join(payloads)), columns, np.array(log_times, dtype=np.uint64))
 
 
 def _chain(first, rest):

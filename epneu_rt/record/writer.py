@@ -24,12 +24,13 @@ a message index after every chunk; chunk, data-section and summary CRCs). Header
 
 Channel :data:`~epneu_rt.record.fields.CYCLE_TOPIC`: message encoding ``cdr``, schema
 ``epneu_rt/msg/Cycle`` in encoding ``ros2msg`` (:func:`epneu_rt.record.cdr.definition`: one
-typed field per :data:`~epneu_rt.record.fields.CYCLE_FIELDS` entry), so Foxglove plots every
-field natively. Each message is the fixed 172-byte CDR layout of one row, every value exact
-(float64 bit for bit, NaN and inf included; ``seq`` int64, ``flags`` uint32): a batch of rows
-from the ring becomes one numpy structured array, no per-field formatting, no per-message
-Python call. ``log_time`` = ``publish_time`` = the row's ``t`` in ns (loop time from 0;
-negative clamps to 0); ``sequence`` counts the messages of both channels. Channel
+typed field per stored field of :data:`~epneu_rt.record.fields.MESSAGE_LAYOUT`), so Foxglove
+plots every field natively. Each message is the fixed 76-byte CDR layout of one row (the
+signals float32, the timing in whole microseconds; ``t``, ``u``, ``u_N`` and ``u_d`` are not
+stored but derived by the reader, see :mod:`epneu_rt.record.cdr`): a batch of rows from the
+ring becomes one numpy structured array, no per-field formatting, no per-message Python call.
+``log_time`` = ``publish_time`` = the row's ``t`` in ns (loop time from 0; the loop's t is
+never negative); ``sequence`` counts the messages of both channels. Channel
 :data:`~epneu_rt.record.fields.FAULT_TOPIC`: json/jsonschema, ``{"t", "kind", "detail"}``,
 each fault alone in its chunk. (Logs written before this encoding carry one JSON message per
 cycle, ``json``/``jsonschema``; :mod:`epneu_rt.record.reader` reads both.)
@@ -149,9 +150,10 @@ class _Writer:
         self.cfg = cfg
         self.ring = ring
         self.fields = [tuple(f) for f in cfg["fields"]]
-        self.enc = CycleEncoding(self.fields)
-        if self.enc.names != tuple(f[0] for f in self.fields):
-            raise ValueError("the cycle encoding's fields differ from the ring's")
+        self.row_names = tuple(f[0] for f in self.fields)
+        self.enc = CycleEncoding()
+        if set(self.enc.names) != set(self.row_names):
+            raise ValueError("the cycle message's fields (stored and derived) differ from the ring's")
         self.path = cfg["path"]
         self.chunk_size = cfg["chunk_size"]
         self.rotate_bytes = cfg["rotate_mb"] * 1e6
@@ -311,7 +313,7 @@ class _Writer:
             self.open_next()
 
     def _write_part(self, rows: np.ndarray) -> None:
-        msgs = self.enc.encode(rows)
+        msgs = self.enc.encode(rows, self.row_names)
         t = rows[:, 0]
         # ns of loop time, rounded; negative (and NaN) clamp to 0
         ns = np.where(t > 0, t * 1e9 + 0.5, 0.0).astype(np.uint64)
