@@ -159,7 +159,8 @@ class _Writer:
         self.rotate_bytes = cfg["rotate_mb"] * 1e6
         self.rotate_s = cfg["rotate_s"]
         self.recording = dict(cfg["recording"], writer=__name__,
-                              encoding=f"{self.enc.schema_encoding}/{self.enc.message_encoding}")
+                              encoding=f"{self.enc.schema_encoding}/{self.enc.message_encoding}",
+                              zstd_level=cfg.get("zstd_level", 3))
         # rows handed to the file at a time: about one chunk (chunk ends, rotation and the
         # log-time flush are looked at between two of them)
         self.step = max(1, self.chunk_size // (31 + self.enc.size))
@@ -194,7 +195,8 @@ class _Writer:
         # the file is the current one from here on: a failure below abandons this file
         self.fh, self.durable_pos = fh, 0
         self.files.append(path)
-        w = McapFile(fh, chunk_size=self.chunk_size, compression=COMPRESSION, library="epneu-rt")
+        w = McapFile(fh, chunk_size=self.chunk_size, compression=COMPRESSION, library="epneu-rt",
+                     level=self.cfg.get("zstd_level", 3))
         # ids 1 and 2, in this order
         enc = self.enc
         fault_schema = json.dumps(FAULT_SCHEMA).encode()
