@@ -13,9 +13,10 @@ per-message encoder, and it needs the compiled ``FileDescriptorSet`` in the file
 
 The definition is generated from :data:`~epneu_rt.record.fields.MESSAGE_LAYOUT` (one
 ``type name`` line per stored field, its unit and meaning from
-:data:`~epneu_rt.record.fields.CYCLE_FIELDS` as a comment), stored in the file as the channel's schema, and the reader lays the
-numpy dtype out from the schema it finds in the file (:func:`parse_definition`), not from
-the code's field list: a log stays readable when fields are added later.
+:data:`~epneu_rt.record.fields.CYCLE_FIELDS` as a comment), stored in the file as the
+channel's schema, and the reader lays the numpy dtype out from the schema it finds in the
+file (:func:`parse_definition`), not from the code's field list: a log stays readable when
+fields are added later.
 
 Field names: ROS 2 wants ``[a-z][a-z0-9_]*``, so four fields have another name in the message
 (:data:`~epneu_rt.record.fields.CYCLE_MSG_NAMES`: ``p_P`` -> ``p_p``, ``p_N`` -> ``p_n``,

@@ -71,7 +71,8 @@ of log time, split exactly at ``t_first + k*rotate_s``) start a new file, ``run.
 with the schemas, channels and all metadata.
 
 Measured (2-vCPU VM shared with other jobs; figures and commands in docs/benchmarks.md):
-1.2-1.7 us of CPU per row (zstd about half of it; 2.9 us per row in a fast run under load),
+1.2-1.7 us of CPU per row at zstd level 3, a fast run's (zstd about half of it; 2.9 us per row
+in a fast run under load; a realtime run's level 15 adds ~10 us a row, ~1 % of a core at 1 kHz),
 against 11.7 us per row for the former JSON writer (``%.12g`` formatting and
 ``mcap.writer.Writer.add_message`` per row), which made fast runs writer-bound;
 ``mcap``'s ``Writer`` alone costs ~9 us per message. SIGKILL of the whole process group:
