@@ -612,3 +612,28 @@ def test_the_fields_the_message_derives_follow_from_the_loops_rows(kind):
     assert np.array_equal(np.floor(a[:-1, col["t"]] * 1e9 + 0.5), k[:-1] * 1_000_000)    # t = k T, in ns
     if kind == "ism_sign":
         assert set(np.unique(np.abs(a[~safe, col["u_d"]]))) <= {0.0, 150.0}
+
+
+def test_a_cycle_schema_with_a_bad_derivation_is_refused_naming_it():
+    """A schema read from a file: an unknown rule, or a rule whose inputs the message does not
+    store, is a clear error (the reader adds the file and schema names), never a wrong column."""
+    from epneu_rt.record.cdr import CycleEncoding
+
+    base = CycleEncoding().text
+    with pytest.raises(ValueError, match="derived field 'u': unknown rule 'guess'"):
+        CycleEncoding(text=base.replace("# @derived u applied_u_P", "# @derived u guess"))
+    no_flags = "\n".join(line for line in base.splitlines() if not line.startswith("uint32 flags"))
+    with pytest.raises(ValueError, match=r"derived field 'u' \(applied_u_P\) needs flags, not stored"):
+        CycleEncoding(text=no_flags)
+
+
+def test_integer_fields_are_rounded_and_clamped_never_wrapped():
+    from epneu_rt.record.cdr import CycleEncoding
+
+    enc = CycleEncoding()
+    rows = np.zeros((4, N))
+    rows[:, FIELD_INDEX["compute_us"]] = [3.4, 3.6, -2.0, 1e12]
+    rows[:, FIELD_INDEX["seq"]] = [float("nan"), 1e30, -1.0, 7.0]
+    got = enc.decode(enc.encode(rows), ("compute_us", "seq"), np.arange(4, dtype=np.uint64))
+    assert got[:, 0].tolist() == [3.0, 4.0, 0.0, 2.0 ** 32 - 1]
+    assert got[0, 1] == -1.0 and 9.2e18 < got[1, 1] < 2.0 ** 63 and got[2:, 1].tolist() == [-1.0, 7.0]

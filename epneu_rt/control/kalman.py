@@ -137,7 +137,6 @@ class KalmanEstimator:
     def _use(self, dt):
         """Take the gains for ``dt`` into the scalars that :meth:`step` reads."""
         Ad, K, self.P_prior = self._gains(dt)
-        self._Ad, self._K = Ad, K
         a0, a1 = Ad[0], Ad[1]
         self._a00, self._a01, self._a02, self._a03, self._a04, self._a05 = a0
         self._a10, self._a11, self._a12, self._a13, self._a14, self._a15 = a1

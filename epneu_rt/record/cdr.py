@@ -70,7 +70,6 @@ DERIVED: dict[str, tuple[tuple[str, ...], str]] = {
     "negated_delta_hat": (("delta_hat",), "-delta_hat (eq. 15)"),
 }
 _SAFE_FLAGS = FLAG_FAULTED | FLAG_SAFE_STOP
-_UNITS = {"uint32": " (whole us, rounded)"}
 
 
 def definition(layout: tuple | None = None, fields: Sequence[tuple[str, str, str]] = CYCLE_FIELDS) -> str:
@@ -81,7 +80,7 @@ def definition(layout: tuple | None = None, fields: Sequence[tuple[str, str, str
     desc = {name: d for name, _json_type, d in fields}
     lines = ["# One control cycle of epneu-rt (epneu_rt/record/fields.py); CDR little-endian."]
     for name, typ in stored:
-        note = _UNITS.get(typ, "") if name.endswith("_us") else ""
+        note = " (whole us, rounded)" if typ == "uint32" and name.endswith("_us") else ""
         lines.append(f"{typ} {CYCLE_MSG_NAMES.get(name, name)}  # {desc.get(name, '')}{note}")
     for name, rule in derived.items():
         if rule not in DERIVED:
@@ -185,7 +184,7 @@ class CycleEncoding:
         self._src_cache: dict = {}
 
     def _sources(self, row_names: tuple) -> list:
-        """(message field, row column, numpy kind, integer range) of each stored field."""
+        """(message field, row column, integer range or None) of each stored field."""
         got = self._src_cache.get(row_names)
         if got is None:
             missing = [n for n in self.stored if n not in row_names]
@@ -195,7 +194,11 @@ class CycleEncoding:
             for name in self.stored:
                 msg = self._msg[name]
                 dt = self.dtype[msg]
-                rng = (float(np.iinfo(dt).min), float(np.iinfo(dt).max)) if dt.kind in _INT_KINDS else None
+                rng = None
+                if dt.kind in _INT_KINDS:     # as floats that cast back in range (int64's max does not)
+                    info = np.iinfo(dt)
+                    rng = (float(info.min), float(np.nextafter(float(info.max), 0.0)) if info.max >= 2 ** 53
+                           else float(info.max))
                 got.append((msg, row_names.index(name), rng))
             self._src_cache[row_names] = got
         return got

@@ -32,7 +32,7 @@ FIELD_NAMES = tuple(f[0] for f in CYCLE_FIELDS)
 # --- the cycle message (MCAP file and live view) ---------------------------------------------
 # The loop's row keeps every value in float64; the message stores what a log needs, in fewer
 # bytes (issue 14: <= 250 MB/h at 1 kHz; docs/benchmarks.md, "Size"): the signals as float32
-# (7 significant digits: 2.4 nm on a 40 mm position, 0.03 Pa on 5 bar, 1 uV on a command, far
+# (7 significant digits: 2.4 nm on a 40 mm position, 0.03 Pa on 5 bar, 0.6 uV on a command, far
 # below every sensor's and DAC's resolution), the timing figures in whole microseconds (the
 # loop's own histograms have 1 us bins), the integers last (their constant bytes compress with
 # the next message's header). What is exactly derivable from the rest is not stored; the

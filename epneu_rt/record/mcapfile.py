@@ -37,7 +37,7 @@ try:
 except ImportError:  # pragma: no cover - a dependency of mcap
     zstandard = None
 
-__all__ = ["McapFile", "MAGIC", "MESSAGE_HEADER", "REALTIME_ZSTD_LEVEL"]
+__all__ = ["McapFile", "MAGIC", "MESSAGE_HEADER", "FAST_ZSTD_LEVEL", "REALTIME_ZSTD_LEVEL"]
 
 MAGIC = b"\x89MCAP0\r\n"
 #: an MCAP message record before its data: opcode, record length, channel, sequence, times
@@ -45,10 +45,10 @@ MESSAGE_HEADER = [("opcode", "u1"), ("length", "<u8"), ("channel_id", "<u2"), ("
                   ("log_time", "<u8"), ("publish_time", "<u8")]
 _MSG_HDR_SIZE = 31
 _MESSAGE_INDEX_HDR = struct.Struct("<BQHI")
-#: zstd level of the chunks: 3 where the writer must keep up with a fast run (~0.5 us a
-#: message); REALTIME_ZSTD_LEVEL where rows come at the loop's rate (a 1 kHz writer idles):
-#: 3.4 % smaller logs for ~11 us a message, ~1 % of a core (docs/benchmarks.md, "Size")
-_ZSTD_LEVEL = 3
+#: zstd level of the chunks: FAST_ZSTD_LEVEL where the writer must keep up with a fast run
+#: (~0.5 us a message); REALTIME_ZSTD_LEVEL where rows come at the loop's rate (a 1 kHz writer
+#: idles): 3.4 % smaller logs for ~11 us a message, ~1 % of a core (docs/benchmarks.md)
+FAST_ZSTD_LEVEL = 3
 REALTIME_ZSTD_LEVEL = 15
 
 
@@ -66,7 +66,7 @@ class McapFile:
     :meth:`finish`. ``chunks_ended`` counts them (a caller sees a chunk end as a change)."""
 
     def __init__(self, fh: IO[bytes], *, chunk_size: int = 65536, compression: str = "zstd",
-                 library: str = "epneu-rt", profile: str = "", level: int = _ZSTD_LEVEL):
+                 library: str = "epneu-rt", profile: str = "", level: int = FAST_ZSTD_LEVEL):
         if compression == "zstd" and zstandard is None:  # pragma: no cover
             compression = ""
         if compression not in ("zstd", ""):

@@ -57,7 +57,7 @@ from typing import Any
 
 from ..errors import EpneuError
 from .fields import CYCLE_FIELDS, FIELD_NAMES
-from .mcapfile import REALTIME_ZSTD_LEVEL
+from .mcapfile import FAST_ZSTD_LEVEL, REALTIME_ZSTD_LEVEL
 
 __all__ = ["Recorder", "RecordingError", "rotated_name", "jsonable", "RingReader"]
 
@@ -234,7 +234,7 @@ class Recorder:
                 "queue_size": self.queue_size, "chunk_size": self.chunk_size,
                 "rotate_mb": self.rotate_mb, "rotate_s": self.rotate_s,
                 # a fast run's writer must keep up with the loop; a realtime one has time to spare
-                "zstd_level": 3 if self.block_when_full else REALTIME_ZSTD_LEVEL,
+                "zstd_level": FAST_ZSTD_LEVEL if self.block_when_full else REALTIME_ZSTD_LEVEL,
                 "fields": [list(f) for f in CYCLE_FIELDS], "ppid": os.getpid(),
                 "parent_cpus": parent_cpus, "writer_priority": self.writer_priority,
                 "live": self.live, "status_line": self.status_line,

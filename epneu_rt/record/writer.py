@@ -96,7 +96,7 @@ from ..realtime import RealtimeSetup
 from . import live as _live
 from .cdr import CycleEncoding
 from .fields import CYCLE_FIELDS, CYCLE_TOPIC, FAULT_TOPIC
-from .mcapfile import McapFile
+from .mcapfile import FAST_ZSTD_LEVEL, McapFile
 from .ring import (STATE_ERROR, STATE_FINISHED, STATE_RUNNING, RingReader, read_config_frame,
                    rotated_name, split_fault_frames)
 
@@ -159,9 +159,10 @@ class _Writer:
         self.chunk_size = cfg["chunk_size"]
         self.rotate_bytes = cfg["rotate_mb"] * 1e6
         self.rotate_s = cfg["rotate_s"]
+        self.zstd_level = cfg.get("zstd_level", FAST_ZSTD_LEVEL)
         self.recording = dict(cfg["recording"], writer=__name__,
                               encoding=f"{self.enc.schema_encoding}/{self.enc.message_encoding}",
-                              zstd_level=cfg.get("zstd_level", 3))
+                              zstd_level=self.zstd_level)
         # rows handed to the file at a time: about one chunk (chunk ends, rotation and the
         # log-time flush are looked at between two of them)
         self.step = max(1, self.chunk_size // (31 + self.enc.size))
@@ -197,7 +198,7 @@ class _Writer:
         self.fh, self.durable_pos = fh, 0
         self.files.append(path)
         w = McapFile(fh, chunk_size=self.chunk_size, compression=COMPRESSION, library="epneu-rt",
-                     level=self.cfg.get("zstd_level", 3))
+                     level=self.zstd_level)
         # ids 1 and 2, in this order
         enc = self.enc
         fault_schema = json.dumps(FAULT_SCHEMA).encode()
