@@ -25,7 +25,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 # The modules of the cycle: read (hal.sim, plant, sensors, the world and the link's delay) ->
 # supervise -> estimate, control (estimators, kalman, controller, model, design, reference) ->
-# loop bookkeeping (loop, metrics).
+# loop bookkeeping (loop, metrics) -> record (the ring's producer).
 HOT_MODULES = [
     "hal.base",
     "epneu_rt.sim.plant",
@@ -44,6 +44,7 @@ HOT_MODULES = [
     "epneu_rt.runtime.metrics",
     "epneu_rt.runtime.clocks",
     "epneu_rt.runtime.loop",
+    "epneu_rt.record.producer",
 ]
 
 

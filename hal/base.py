@@ -199,10 +199,12 @@ class BenchBackend:
         """Acquire the device and drive the outputs to the safe value. Required."""
         raise NotImplementedError(f"backend {self.name!r} has no _open()")
 
+    @cython.annotation_typing(False)  # compiled: C-dispatched hooks (hal/base.pxd), the objects as given
     def _read(self, now: float) -> Measurement:
         """The latest measurement (may be the same sample as last time). Required."""
         raise NotImplementedError(f"backend {self.name!r} has no _read()")
 
+    @cython.annotation_typing(False)  # compiled: C-dispatched hooks (hal/base.pxd), the objects as given
     def _write(self, u_P: float, u_N: float, now: float) -> None:
         """Command the two servo-distributors, in volts (finite: the template checked). Required."""
         raise NotImplementedError(f"backend {self.name!r} has no _write()")
@@ -215,6 +217,7 @@ class BenchBackend:
         """Release the device (only called while open, after _safe_state()). Required."""
         raise NotImplementedError(f"backend {self.name!r} has no _close()")
 
+    @cython.annotation_typing(False)  # compiled: C-dispatched hooks (hal/base.pxd), the objects as given
     def _after_cycle(self, now: float) -> None:
         """Work once the cycle's command is out (see :meth:`after_cycle`). Default: nothing."""
 

@@ -23,6 +23,8 @@ from __future__ import annotations
 import math
 from typing import Protocol
 
+import cython
+
 from .base import BenchBackend, HalConfigError, Measurement
 
 
@@ -49,18 +51,57 @@ class World(Protocol):
     def stats(self) -> dict: ...
 
 
+class WorldBase:
+    """An optional base for a world's class: compiled (hal/sim.pxd), the backend's calls into a
+    world derived from it are C calls with C doubles, not Python calls. ``now()`` is the
+    world's time (``t``). Any other object with the :class:`World` protocol works as well
+    (through :class:`ProtocolWorld`); Python subclasses may override the methods as usual."""
+
+    @cython.annotation_typing(False)
+    def now(self) -> float:
+        return self.t
+
+    @cython.annotation_typing(False)
+    def advance(self, duration: float, u: float) -> None:
+        raise NotImplementedError(f"{type(self).__name__} has no advance()")
+
+    @cython.annotation_typing(False)
+    def sample(self, seq: int) -> Measurement:
+        raise NotImplementedError(f"{type(self).__name__} has no sample()")
+
+
+class ProtocolWorld(WorldBase):
+    """A world that is not a :class:`WorldBase`, seen as one: its own methods, called."""
+
+    def __init__(self, world):
+        self.world = world
+
+    def now(self):
+        return self.world.t
+
+    @cython.annotation_typing(False)
+    def advance(self, duration, u):
+        self.world.advance(duration, u)
+
+    @cython.annotation_typing(False)
+    def sample(self, seq):
+        return self.world.sample(seq)
+
+
+def as_world_base(world) -> WorldBase:
+    """``world`` itself if it is a :class:`WorldBase`, else a :class:`ProtocolWorld` over it."""
+    return world if isinstance(world, WorldBase) else ProtocolWorld(world)
+
+
 class SimBackend(BenchBackend):
     """The HAL over a simulated world. ``period``: the loop period (s) the world is
     advanced by in ``after_cycle``."""
 
     name = "sim"
     supports_fast = True
-    # The attributes of the cycle as slots: compiled, BenchBackend is a C type, and a subclass's
-    # instance dict is then a plain dict, slower to read than CPython's inline attribute values
-    # (~90 ns a cycle here). A __dict__ stays (added where the base has none): callers may
-    # still set attributes, e.g. replace a method on the instance.
-    __slots__ = ("world", "_period", "_max_gap", "_u", "samples", "commands", "_ahead", "_seq", "_next") + (
-        () if BenchBackend.__dictoffset__ else ("__dict__",))
+    # Compiled, the class is a C type (hal/sim.pxd): the cycle's state is C fields and the
+    # world (a WorldBase) is called in C. It keeps an instance dict: callers may still set
+    # attributes, e.g. replace a method on the instance.
 
     def __init__(self, world: World, period: float):
         if not (isinstance(period, (int, float)) and math.isfinite(period) and period > 0):
@@ -69,6 +110,7 @@ class SimBackend(BenchBackend):
             if not callable(getattr(world, attr, None)):
                 raise HalConfigError(f"sim backend: the world has no {attr}() ({type(world).__name__})")
         self.world = world
+        self._world = as_world_base(world)   # the same world, as the C calls see it
         self._period = float(period)
         self._max_gap = 1.5 * self._period
         self._u = 0.0       # the command held (V); 0 = the safe value, also before open()
@@ -88,37 +130,40 @@ class SimBackend(BenchBackend):
 
     def _advance_to(self, target: float) -> None:
         """Integrate the world to ``target`` with the command held (ZOH)."""
-        world = self.world
-        gap = target - world.t
+        world = self._world
+        gap = target - world.now()
         if gap < 1e-9:  # already there (after_cycle did it); float residue is not a step
             return
         if gap > self._max_gap:
             n = int(math.ceil(gap / self._period))
-            end = world.t + gap
+            end = world.now() + gap
             piece = gap / n
             for _ in range(n - 1):
                 world.advance(piece, self._u)
-            world.advance(end - world.t, self._u)
+            world.advance(end - world.now(), self._u)
         else:
             world.advance(gap, self._u)
 
+    @cython.annotation_typing(False)
     def _after_cycle(self, now: float) -> None:
         # the command written at `now` holds over the coming period; the world, not the loop,
         # integrates it, and the sensors sample the result
         self._advance_to(now + self._period)
         if self._ahead:
-            self._next = self.world.sample(self._seq + 1)
+            self._next = self._world.sample(self._seq + 1)
 
+    @cython.annotation_typing(False)
     def _read(self, now: float) -> Measurement:
         m = self._next
         self._next = None
-        if m is None or now - self.world.t > 1e-9:   # no sample ready for `now` (arming, a late cycle)
+        if m is None or now - self._world.now() > 1e-9:   # no sample ready for `now` (arming, a late cycle)
             self._advance_to(now)
-            m = self.world.sample(self._seq + 1)
+            m = self._world.sample(self._seq + 1)
         self._seq = m.seq
         self.samples += 1
         return m
 
+    @cython.annotation_typing(False)
     def _write(self, u_P: float, u_N: float, now: float) -> None:
         # eq. (1) has one input u = u_P = -u_N; a mismatched pair is averaged
         self._u = 0.5 * (u_P - u_N)

@@ -3,11 +3,13 @@ between the loop's process and the MCAP writer process (:mod:`epneu_rt.record.wr
 
 Hot path
 --------
-:meth:`Recorder.record` ``struct.pack_into``-s one row (all fields as float64) into a fixed
-slot of a shared-memory ring (an anonymous ``memfd``/temporary-file ``mmap``) and bumps a head counter. It
-does no file I/O, formats no string, takes no lock and never blocks: when the ring is full the
-row is dropped and counted (``stats()["dropped"]``). Measured (2-vCPU Xeon VM, Python 3.11):
-p50 0.55-1.5 us, p99 2.3-4.7 us, timer read included (``tests/test_recording.py`` prints it).
+The loop hands each row to :attr:`Recorder.sink`, a
+:class:`~epneu_rt.record.producer.RingProducer` (compiled with the hot path): ``put(t, seq,
+..., wakeup_us)`` stores the row's 21 values as float64 into a fixed slot of a shared-memory
+ring (an anonymous ``memfd``/temporary-file ``mmap``) and bumps a head counter.
+:meth:`Recorder.record` takes the same row as a tuple. Neither does file I/O, formats a
+string, takes a lock or blocks: when the ring is full the row is dropped and counted
+(``stats()["dropped"]``); in simulated time (``block_when_full``) it waits for the writer first.
 
 Ring layout
 -----------
@@ -198,7 +200,9 @@ class Recorder:
         #: the first recording failure seen: {"reason", "unix"} (None while the recording is whole)
         self.failure: dict | None = None
         self._dropped_at_failure = 0
-        self._lost_after = 0
+        self._lost_after = lambda: 0
+        #: the loop's end of the ring (a RingProducer, epneu_rt/record/producer.py), once started
+        self.sink = None
         self._tail_seen = -1
         self._tail_since = 0.0
         self._stuck = None          # set by the blocking record() when it gave up waiting
@@ -290,68 +294,36 @@ class Recorder:
         return buf
 
     def _install_hot_path(self) -> None:
-        mm = self._mm
-        pack_row = self._row.pack_into
-        pack_u64 = _U64.pack_into
-        pack_i64 = _I64.pack_into
-        unpack_u64 = _U64.unpack_from
-        q = self.queue_size
-        slot = self._row.size
-        time_ns = time.time_ns
-        head = 0
-        tail = 0
-        dropped = 0
-        rec = self
+        from .producer import RingProducer   # compiled with the hot path (imports this module)
 
-        def record(row):
-            nonlocal head, tail, dropped
-            if head - tail >= q:
-                tail = unpack_u64(mm, _TAIL)[0]
-                if head - tail >= q:
-                    dropped += 1
-                    return
-            pack_row(mm, _SLOTS + (head % q) * slot, *row)
-            if head == 0:
-                pack_i64(mm, _T0, time_ns() - int(row[0] * 1e9))
-                pack_u64(mm, _T0SET, 1)
-            head += 1
-            pack_u64(mm, _HEAD, head)
-
-        def get_dropped():
-            return dropped
-
-        def get_offered():
-            return head + dropped
-
+        on_full = None
         if self.block_when_full:
-            proc = self._proc
+            mm, proc, rec = self._mm, self._proc, self
             sleep = time.sleep
             monotonic = time.monotonic
+            unpack_u64 = _U64.unpack_from
+            q = self.queue_size
 
-            def record_blocking(row):
+            def on_full(head):
                 # simulated time (fast mode): wait for the writer instead of dropping, unless it
                 # died or took nothing for STUCK_S (then the row is dropped; check() reports it)
-                nonlocal tail
-                since = None
-                while head - tail >= q:
+                since = seen = None
+                while True:
                     tail = unpack_u64(mm, _TAIL)[0]
                     if head - tail < q or proc.poll() is not None or rec._stuck is not None:
-                        break
-                    if since is None:
-                        since, seen = monotonic(), tail
-                    elif tail != seen:
+                        return tail
+                    if since is None or tail != seen:
                         since, seen = monotonic(), tail
                     elif monotonic() - since >= STUCK_S:
                         rec._stuck = f"the writer is stuck: it took no row for {STUCK_S:g} s with the ring full"
-                        break
+                        return tail
                     sleep(0.0005)
-                record(row)
 
-            self.record = record_blocking
-        else:
-            self.record = record          # instance attribute: no bound-method creation per call
-        self._dropped = get_dropped
-        self._offered = get_offered
+        self.sink = RingProducer(self._mm, self.queue_size, self.nfields, on_full)
+        self.record = self.sink.record    # instance attribute: no bound-method creation per call
+        self._dropped = lambda: self.sink.dropped
+        self._offered = lambda: self.sink.head + self.sink.dropped
+        self._lost_after = lambda: self.sink.lost
 
     # -- failures (the loop's slow path) ---------------------------------------------
     def check(self) -> str | None:
@@ -397,10 +369,8 @@ class Recorder:
         self.failure = {"reason": reason, "unix": time.time()}
         self._dropped_at_failure = self._dropped()
 
-        def record_lost(row):
-            self._lost_after += 1
-
-        self.record = record_lost
+        if self.sink is not None:
+            self.sink.failed = True       # from now on the rows are only counted (lost)
 
     def record(self, row: tuple) -> None:
         """HOT PATH: queue one row (``len(row) == len(FIELD_NAMES)``, numbers; NaN allowed).
@@ -491,7 +461,7 @@ class Recorder:
         st = {"path": self.path, "files": [rotated_name(self.path, i) for i in range(max(1, nfiles))],
               "messages": _U64.unpack_from(mm, _MSGS)[0],
               # every row the loop handed over, and where each went
-              "rows": self._offered() + self._lost_after,
+              "rows": self._offered() + self._lost_after(),
               "written": _U64.unpack_from(mm, _DURABLE)[0],
               "dropped": self._dropped_at_failure if self.failure is not None else dropped,
               "lost": 0,

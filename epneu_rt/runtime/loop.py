@@ -24,8 +24,8 @@ Modes: ``realtime`` (wall clock; SCHED_FIFO, mlockall and CPU affinity when perm
 warning when not) and ``fast`` (simulated time, sim backend only: no sleeping, the backend's
 world advances one period per cycle).
 
-The hot path does no file I/O and no string formatting: the recorder takes a tuple (its
-writer runs elsewhere), timing goes into fixed histograms, faults are formatted only when
+The hot path does no file I/O and no string formatting: the recorder's sink takes the row
+as one typed call (its writer runs elsewhere), timing goes into fixed histograms, faults are formatted only when
 they happen.
 """
 from __future__ import annotations
@@ -40,6 +40,7 @@ from hal.base import HalError, Measurement
 from ..realtime import RealtimeSetup
 from ..record import fields as F
 from ..record import jsonable
+from ..record.producer import sink_for
 from .clocks import SimClock, TimerClock, TriggerClock
 from .metrics import OnlineStats
 from .supervisor import Supervisor
@@ -54,6 +55,10 @@ START_DELAY_WARN_S = 1.0
 
 #: s of loop time between two looks at the recorder (its writer failed, died, stuck?)
 RECORD_CHECK_S = 0.1
+
+# the flag bits the cycle sets, as C constants of the compiled build (loop.pxd)
+_FLAG_OVERRUN, _FLAG_STALE, _FLAG_FAULTED = F.FLAG_OVERRUN, F.FLAG_STALE, F.FLAG_FAULTED
+_FLAG_SATURATED, _FLAG_AFTER_TF = F.FLAG_SATURATED, F.FLAG_AFTER_TF
 
 HIST_BINS = 20000  # 1 us bins up to 20 ms; beyond goes into the last bin (max is kept exactly)
 
@@ -105,7 +110,9 @@ class Runtime:
         self.hal = backend
         self.ctl = controller
         self.rec = recorder
+        self.sink = None                # where the loop puts each row: the recorder's (_loop() sets it)
         self.notifier = notifier
+        self._watchdog = None           # notifier.watchdog while it has one (_loop() sets it)
         lc = cfg["loop"]
         self.mode = lc["mode"]
         self.period = 1.0 / lc["rate_hz"]
@@ -209,6 +216,11 @@ class Runtime:
         sup = self.sup
         check_every = self.rec_check_every
         check_in = check_every
+        # where the rows go (the recorder's sink), and the watchdog's ping or None where there is
+        # none (fixed when the notifier is made): here, for run() and a serving daemon's segments
+        self.sink = sink_for(self.rec)
+        nt = self.notifier
+        self._watchdog = nt.watchdog if nt is not None and getattr(nt, "watchdog_enabled", True) else None
         clock.start()
         while not self._stop:
             k = clock.next()
@@ -246,12 +258,13 @@ class Runtime:
         hal, ctl, sup = self.hal, self.ctl, self.sup
         safe = self.safe_v
         u = 0.0
+        m = None
         try:
-            m = hal.read(t)
-            if not isinstance(m, Measurement):  # the contract; the compiled stages take nothing else
-                raise TypeError(f"read() returned {type(m).__name__}, not hal.base.Measurement")
+            got = hal.read(t)
+            if not isinstance(got, Measurement):  # the contract; the compiled stages take nothing else
+                raise TypeError(f"read() returned {type(got).__name__}, not hal.base.Measurement")
+            m = got
         except Exception as exc:  # a backend bug must not take the daemon down with valves open
-            m = None
             self._fault_from(t, exc)
         if not sup.faulted and m is not None and sup.check_measurement(t, m) is not None:
             self._latched_by_supervisor()
@@ -267,7 +280,7 @@ class Runtime:
             u_P = u_N = safe
             u = 0.0
             ctl.applied(0.0)
-            flags |= F.FLAG_FAULTED
+            flags |= _FLAG_FAULTED
         else:
             u_P, u_N = u, -u
         try:
@@ -279,24 +292,24 @@ class Runtime:
         self.wakeup.add(wake_us)
         self.cycles += 1
         if ctl.saturated:
-            flags |= F.FLAG_SATURATED
+            flags |= _FLAG_SATURATED
         if ctl.after_tf:
-            flags |= F.FLAG_AFTER_TF
+            flags |= _FLAG_AFTER_TF
         if m is None:
             m_seq, y, y_true, pP, pN = -1, math.nan, math.nan, math.nan, math.nan
         else:
             m_seq, y, y_true, pP, pN = m.seq, m.position, m.true_position, m.p_P, m.p_N
             if self._last_seq == m_seq:
-                flags |= F.FLAG_STALE
+                flags |= _FLAG_STALE
             self._last_seq = m_seq
         self._last_m = m
         self.stats.add(k, t, (y_true if y_true == y_true else y) - ctl.y_ref, u)
-        if self.rec is not None:
-            self.rec.record((t, m_seq, y, y_true, ctl.y_ref, ctl.sigma, ctl.sigma_dot, ctl.sigma_ddot,
-                             ctl.v_hat, pP, pN, u, u_P, u_N, ctl.u_n, ctl.u_d, ctl.delta_hat,
-                             ctl.sigma_star, flags, compute_us, wake_us))
-        if self.notifier is not None and not (flags & F.FLAG_OVERRUN):
-            self.notifier.watchdog()
+        if self.sink is not None:      # one typed call: no tuple (epneu_rt/record/producer.py)
+            self.sink.put(t, m_seq, y, y_true, ctl.y_ref, ctl.sigma, ctl.sigma_dot, ctl.sigma_ddot, ctl.v_hat,
+                          pP, pN, u, u_P, u_N, ctl.u_n, ctl.u_d, ctl.delta_hat, ctl.sigma_star, flags,
+                          compute_us, wake_us)
+        if self._watchdog is not None and not (flags & _FLAG_OVERRUN):
+            self._watchdog()
         try:
             hal.after_cycle(t)
         except Exception as exc:
@@ -334,7 +347,7 @@ class Runtime:
         the last cycle's time (the write follows that cycle within its period). Not a control
         cycle: ``cycles`` does not count it, the record's ``rows`` do. Only for recorders that
         ask for it (``stop_row = True``: the MCAP log; not the in-memory table of ``simulate``)."""
-        if self.rec is None or self._last_t < 0.0 or not getattr(self.rec, "stop_row", False):
+        if self.sink is None or self._last_t < 0.0 or not getattr(self.rec, "stop_row", False):
             return
         ctl, m = self.ctl, self._last_m
         nan = math.nan
@@ -344,9 +357,9 @@ class Runtime:
             m_seq, y, y_true, pP, pN = m.seq, m.position, m.true_position, m.p_P, m.p_N
         flags = F.FLAG_SAFE_STOP | F.FLAG_STALE | (F.FLAG_FAULTED if self.sup.faulted else 0)
         safe = self.safe_v
-        self.rec.record((self._last_t, m_seq, y, y_true, ctl.y_ref, ctl.sigma, ctl.sigma_dot,
-                         ctl.sigma_ddot, ctl.v_hat, pP, pN, 0.0, safe, safe, ctl.u_n, ctl.u_d,
-                         ctl.delta_hat, ctl.sigma_star, flags, write_us, 0.0))
+        self.sink.put(self._last_t, m_seq, y, y_true, ctl.y_ref, ctl.sigma, ctl.sigma_dot, ctl.sigma_ddot,
+                      ctl.v_hat, pP, pN, 0.0, safe, safe, ctl.u_n, ctl.u_d, ctl.delta_hat, ctl.sigma_star, flags,
+                      write_us, 0.0)
         self.stop_rows += 1
 
     def _sync(self):

@@ -58,15 +58,20 @@ class Supervisor:
         self.max_sat_cycles = max(1, int(round(s["max_saturated_s"] * cfg["loop"]["rate_hz"])))
         self.max_obs = s["max_observer_output"]
         self.jump_slack = 3e-6 + cfg["sensors"]["position_resolution"]
+        # the watchdog's constants, read per cycle as C fields rather than module globals
+        self._window_s, self._growth, self._min_peak, self._envelope_min = (
+            DIVERGENCE_WINDOW_S, DIVERGENCE_GROWTH, DIVERGENCE_MIN_PEAK, ENVELOPE_MIN)
         self.fault = None          # (t, kind, detail) of the first fault, latched
         self.faults = []           # every latched fault (the first one decides)
         self.reset()
 
     def reset(self):
-        self._seq = None
+        self._have_seq = False     # a sample seen yet (its seq in _seq)
+        self._seq = 0
         self._same_seq = 0
         self._same_val = 0
-        self._last = None          # (t, y, pP, pN)
+        self._have_last = False    # the last new sample's (t, y, pP, pN) in _last_*
+        self._last_t = self._last_y = self._last_pP = self._last_pN = 0.0
         self._sat = 0
         self._win_end = DIVERGENCE_WINDOW_S
         self._win_peak = 0.0       # peak |sigma - sigma*| in the current window
@@ -94,25 +99,28 @@ class Supervisor:
         y, pP, pN = m.position, m.p_P, m.p_N
         if not (isfinite(y) and isfinite(pP) and isfinite(pN)):
             return self.latch(t, "non_finite", position=y, p_P=pP, p_N=pN)
-        if m.seq == self._seq:
+        if self._have_seq and m.seq == self._seq:
             self._same_seq += 1
             if self._same_seq >= self.stale_cycles:
                 return self.latch(t, "sensor_stale", seq=m.seq, cycles=self._same_seq)
             return None
+        self._have_seq = True
         self._seq = m.seq
         self._same_seq = 0
-        last = self._last
-        self._last = (m.t, y, pP, pN)
-        if last is not None:
-            if y == last[1] and pP == last[2] and pN == last[3]:
+        have_last, last_t, last_y, last_pP, last_pN = (self._have_last, self._last_t, self._last_y,
+                                                       self._last_pP, self._last_pN)
+        self._have_last = True
+        self._last_t, self._last_y, self._last_pP, self._last_pN = m.t, y, pP, pN
+        if have_last:
+            if y == last_y and pP == last_pP and pN == last_pN:
                 self._same_val += 1
                 if self._same_val >= self.stale_cycles:
                     return self.latch(t, "sensor_stuck", position=y, p_P=pP, p_N=pN, cycles=self._same_val)
             else:
                 self._same_val = 0
-            dt = m.t - last[0]
-            if abs(y - last[1]) > self.v_max * max(dt, 0.0) + self.jump_slack:
-                return self.latch(t, "position_jump", position=y, previous=last[1], dt=dt)
+            dt = m.t - last_t
+            if abs(y - last_y) > self.v_max * max(dt, 0.0) + self.jump_slack:
+                return self.latch(t, "position_jump", position=y, previous=last_y, dt=dt)
         if abs(y) > self.y_lim:
             return self.latch(t, "stroke_limit", position=y, limit=self.y_lim)
         if not (self.p_min <= pP <= self.p_max and self.p_min <= pN <= self.p_max):
@@ -143,14 +151,14 @@ class Supervisor:
         """The divergence watchdog on e = sigma - sigma* (see the module table)."""
         e = abs(ctl.sigma - ctl.sigma_star)
         room = self.y_lim - abs(ctl.y_ref)
-        envelope = 0.5 * room if 0.5 * room > ENVELOPE_MIN else ENVELOPE_MIN
+        envelope = 0.5 * room if 0.5 * room > self._envelope_min else self._envelope_min
         if e > envelope:
             return self.latch(t, "tracking_divergence", error=e, envelope=envelope, y_ref=ctl.y_ref)
         if e > self._win_peak:
             self._win_peak = e
         if t >= self._win_end:
             peak, prev = self._win_peak, self._prev_peak
-            if prev >= 0.0 and peak > DIVERGENCE_GROWTH * prev and peak > DIVERGENCE_MIN_PEAK:
+            if prev >= 0.0 and peak > self._growth * prev and peak > self._min_peak:
                 self._growing += 1
                 if self._growing >= DIVERGENCE_WINDOWS:
                     return self.latch(t, "tracking_divergence", error=e, peak=peak, previous_peak=prev,
@@ -159,5 +167,5 @@ class Supervisor:
                 self._growing = 0
             self._prev_peak = peak
             self._win_peak = 0.0
-            self._win_end = t + DIVERGENCE_WINDOW_S
+            self._win_end = t + self._window_s
         return None

@@ -11,9 +11,13 @@ the first N periods the valves see 0 V and the reader the first sample (the benc
 """
 from __future__ import annotations
 
+import math
+
 from hal.base import Measurement
 
 from .wrapper import WorldWrapper
+
+_INF = math.inf
 
 
 class DelayedWorld(WorldWrapper):
@@ -31,71 +35,94 @@ class DelayedWorld(WorldWrapper):
         self.reset_link()
 
     def reset_link(self) -> None:
-        self._cmds: list[tuple[float, float]] = []     # (time written, command)
-        self._samples: list[tuple[float, Measurement]] = []
+        # the link's contents as parallel lists (no tuple per cycle): commands by the time
+        # they were written, samples by the time they were taken
+        self._cmd_t: list[float] = []
+        self._cmd_u: list[float] = []
+        self._smp_t: list[float] = []
+        self._smp_m: list[Measurement] = []
+        self._u_seen = 0.0
+        self._next_change = _INF
 
     def reset(self) -> None:
         self.world.reset()
         self.reset_link()
 
     # --- command side ----------------------------------------------------------------------
-    def _seen_at(self, s: float) -> tuple[float, float]:
-        """(command the valves see at time s, time it changes next (inf: not yet known))."""
-        cmds = self._cmds
+    def _seen_at(self, s: float) -> None:
+        """Sets ``_u_seen``, the command the valves see at time s, and ``_next_change``, the
+        time it changes next (inf: not yet known)."""
+        cmd_t = self._cmd_t
         due = s - self.d_cmd + self._eps
-        u, nxt = 0.0, float("inf")
-        for tw, uc in cmds:
+        u, nxt = 0.0, _INF
+        for k in range(len(cmd_t)):
+            tw = cmd_t[k]
             if tw <= due:
-                u = uc
+                u = self._cmd_u[k]
             else:
                 nxt = tw + self.d_cmd
                 break
-        return u, nxt
+        self._u_seen = u
+        self._next_change = nxt
 
     def advance(self, duration: float, u: float) -> None:
+        world = self.inner
         if self.d_cmd == 0.0:
-            self.world.advance(duration, u)
+            world.advance(duration, u)
             return
-        world = self.world
-        t0 = world.t
-        cmds = self._cmds
-        if cmds and abs(cmds[-1][0] - t0) <= self._eps:
-            cmds[-1] = (t0, u)      # written again at the same time: the later one counts
+        t0 = world.now()
+        cmd_t, cmd_u = self._cmd_t, self._cmd_u
+        if cmd_t and abs(cmd_t[-1] - t0) <= self._eps:
+            cmd_t[-1] = t0          # written again at the same time: the later one counts
+            cmd_u[-1] = u
         else:
-            cmds.append((t0, u))
+            cmd_t.append(t0)
+            cmd_u.append(u)
         # forget what no valve will see again (keep the last one at or before t0 - delay)
         due = t0 - self.d_cmd + self._eps
         k = 0
-        while k + 1 < len(cmds) and cmds[k + 1][0] <= due:
+        while k + 1 < len(cmd_t) and cmd_t[k + 1] <= due:
             k += 1
-        if k:
-            del cmds[:k]
+        if k == 1:          # the usual case: one period gone
+            cmd_t.pop(0)
+            cmd_u.pop(0)
+        elif k:
+            del cmd_t[:k]
+            del cmd_u[:k]
         end = t0 + duration
         now = t0            # the world's time, read again only after it moved
         while True:
-            uv, nxt = self._seen_at(now)
+            self._seen_at(now)
+            uv, nxt = self._u_seen, self._next_change
             if nxt >= end - self._eps:
                 # the rest in one piece (the whole period, as given, when nothing changes in it)
                 world.advance(duration if now == t0 else end - now, uv)
                 return
             world.advance(nxt - now, uv)
-            now = world.t
+            now = world.now()
 
     # --- measurement side --------------------------------------------------------------------
     def sample(self, seq):
-        m = self.world.sample(seq)
+        world = self.inner
+        m = world.sample(seq)
         if self.d_meas == 0.0:
             return m
-        now = self.world.t
-        samples = self._samples
-        samples.append((now, m))
+        now = world.now()
+        smp_t, smp_m = self._smp_t, self._smp_m
+        smp_t.append(now)
+        smp_m.append(m)
         due = now - self.d_meas + self._eps
         k = 0
-        while k + 1 < len(samples) and samples[k + 1][0] <= due:
+        while k + 1 < len(smp_t) and smp_t[k + 1] <= due:
             k += 1
-        if k:
-            del samples[:k]
-        t_old, old = samples[0]
+        if k == 1:
+            smp_t.pop(0)
+            smp_m.pop(0)
+        elif k:
+            del smp_t[:k]
+            del smp_m[:k]
+        t_old = smp_t[0]
+        old = smp_m[0]
         if old is m:
             return m
         if t_old < due - self.period - self._eps:
@@ -103,7 +130,8 @@ class DelayedWorld(WorldWrapper):
             # while nobody read, so the newest frame held is ~d_meas old, not the last one read
             # before the gap. The world was not sampled meanwhile: the freshest content stands
             # in for it (d_meas younger than the true frame, against a whole gap older).
-            del samples[:-1]
+            del smp_t[:-1]
+            del smp_m[:-1]
             return m
         # the old content, a new frame: new seq; the true position stays the current one
         return Measurement(old.t, m.seq, old.position, old.p_P, old.p_N, old.velocity, old.acceleration,

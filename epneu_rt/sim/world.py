@@ -9,6 +9,8 @@ use the same world, so all three give the same numbers for the same configuratio
 """
 from __future__ import annotations
 
+from hal.sim import WorldBase
+
 from ..control.model import BenchParams
 from .delay import DelayedWorld
 from .effects import PlantEffects, delay_cycles
@@ -17,7 +19,7 @@ from .plant import Disturbance, Plant, TwinPlant
 from .sensors import SensorModel
 
 
-class SimWorld:
+class SimWorld(WorldBase):
     """Plant + sensors. ``sample_ahead``: the sample for the next cycle may be taken as soon
     as the plant has been integrated (the sensors draw their noise in sample order)."""
 
@@ -28,11 +30,16 @@ class SimWorld:
         self.initial = initial          # (y, v, p_P, p_N) at reset; None = at rest, equilibrium
         self.sensors_section = sensors
         self.sensors = SensorModel(sensors)
-        self.advance = plant.advance    # the hot call, bound once
 
     @property
     def t(self) -> float:
         return self.plant.t
+
+    def now(self) -> float:
+        return self.plant.t
+
+    def advance(self, duration: float, u: float) -> None:
+        self.plant.advance(duration, u)
 
     def reset(self) -> None:
         if self.initial is None:

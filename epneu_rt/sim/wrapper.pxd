@@ -1,4 +1,10 @@
 # Types for the compiled build of wrapper.py (setup.py; the code is the .py's). A C base, so
 # that DelayedWorld (compiled) can derive from it; FaultyWorld (pure Python) still does.
-cdef class WorldWrapper:
+from hal.sim cimport WorldBase
+
+
+cdef class WorldWrapper(WorldBase):
     cdef public object world
+    cdef public WorldBase inner
+
+    cpdef double now(self) except? -1.0

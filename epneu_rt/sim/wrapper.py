@@ -1,11 +1,18 @@
 """The base of the world wrappers (fault injection, the link's delay): a world seen through
-something, with the inner world's time, plant, initial state and counters passed through."""
+something, with the inner world's time, plant, initial state and counters passed through.
+``inner`` is the same world as ``world``, as C calls see it (hal.sim.WorldBase)."""
 from __future__ import annotations
 
+from hal.sim import WorldBase, as_world_base
 
-class WorldWrapper:
+
+class WorldWrapper(WorldBase):
     def __init__(self, world):
         self.world = world
+        self.inner = as_world_base(world)
+
+    def now(self) -> float:
+        return self.inner.now()
 
     @property
     def t(self) -> float:
