@@ -117,6 +117,13 @@ FLUSH_PERIOD_S = 0.25
 BATCH_HOOKS: list[Callable[[np.ndarray, np.ndarray], None]] = []
 #: seconds between checks that the loop process is still our parent
 _PPID_CHECK_S = 0.2
+#: the writer waits IDLE_WAIT_S for stdin (a fault frame, EOF) between looks at the ring unless
+#: its last look took at least BEHIND_ROWS rows (then it looks again at once). In fast mode the
+#: loop hands over ~130 rows a millisecond: taking them in batches of a few hundred costs less
+#: per row, and a writer that spins on the ring slows the loop's CPU (a shared core or
+#: hyperthread, the ring's cache lines). In real time (1 row/ms) it is the same 2 ms wait.
+IDLE_WAIT_S = 0.002
+BEHIND_ROWS = 1024
 
 
 def cycle_schema(fields: Sequence[tuple[str, str, str]] = CYCLE_FIELDS) -> dict:
@@ -442,7 +449,7 @@ def main() -> None:  # pragma: no cover - runs in the writer process (tested end
                 if w.poll_ring() == 0:
                     break
                 continue
-            r, _, _ = select.select([stdin], [], [], 0 if got else 0.002)
+            r, _, _ = select.select([stdin], [], [], 0 if got >= BEHIND_ROWS else IDLE_WAIT_S)
             if r:
                 chunk = os.read(stdin, 1 << 16)
                 if not chunk:
