@@ -115,3 +115,32 @@ def test_user_signals_do_not_kill_the_daemon(tmp_path, sig):
     assert p.returncode == 0, err
     assert json.loads(summ.read_text())["stop_reason"] == "duration"
     assert f"{signal.Signals(sig).name} ignored" in err
+
+
+def test_the_compiled_loop_runs_a_stop_signal_s_handler_within_a_cycle():
+    """The compiled cycle runs no Python bytecode, where Python runs pending signal handlers:
+    the loop runs them itself once a cycle (PyErr_CheckSignals). An in-process fast run with
+    nothing else to run bytecode (no recorder, no progress, no notifier) for 600 s of loop time
+    (several seconds of wall time here); another process sends SIGTERM a second into the
+    loop: the run ends then, with that reason, not after its 600 s."""
+    from epneu_rt import config
+    from epneu_rt.assemble import build_backend, build_controller
+    from epneu_rt.runtime.loop import Runtime
+    from epneu_rt.runtime.signals import StopRequest
+
+    cfg = config.build(config.merge({"loop": {"duration": 600.0, "mode": "fast"}}, {}))
+    rt = Runtime(cfg, build_backend(cfg), build_controller(cfg))
+    stop = StopRequest().install()
+    try:
+        stop.attach(rt)
+        rt.arm()
+        killer = subprocess.Popen([sys.executable, "-c",
+                                   f"import os, signal, time; time.sleep(1.0); os.kill({os.getpid()}, signal.SIGTERM)"])
+        try:
+            rt.run()
+        finally:
+            killer.wait(timeout=60)
+            rt.hal.close()
+    finally:
+        stop.restore()
+    assert rt.stop_reason == "SIGTERM" and 0 < rt.cycles < 600_000, (rt.stop_reason, rt.cycles)

@@ -35,6 +35,8 @@ import logging
 import math
 import time
 
+import cython
+
 from hal.base import HalError, Measurement
 
 from ..realtime import RealtimeSetup
@@ -44,6 +46,12 @@ from ..record.producer import sink_for
 from .clocks import SimClock, TimerClock, TriggerClock
 from .metrics import OnlineStats
 from .supervisor import Supervisor
+
+if cython.compiled:  # the compiled cycle runs no bytecode, where Python would run pending handlers
+    from cython.cimports.cpython.exc import PyErr_CheckSignals
+else:
+    def PyErr_CheckSignals():
+        return 0
 
 log = logging.getLogger("epneu_rt.runtime.loop")
 
@@ -252,6 +260,9 @@ class Runtime:
                 check_in = check_every
                 if self.rec is not None:
                     self._check_recorder(t)
+            # a stop signal's handler (StopRequest) runs here, once a cycle and in the order the
+            # signals came: the loop ends after this cycle, with the first signal as the reason
+            PyErr_CheckSignals()
 
     def _cycle(self, t, k, t0, wake_us, flags=0):
         """read -> supervise -> control -> saturate -> write -> record. Never raises."""
