@@ -30,16 +30,27 @@ def make_row(i: int, dt: float = 1e-3) -> tuple:
     return tuple(vals)
 
 
+def significant(x: np.ndarray, bits: int) -> np.ndarray:
+    """x rounded to ``bits`` significant bits (to nearest even) as float32, written out here on
+    its own: the mantissa from frexp, scaled to an integer of ``bits`` bits, rounded."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        m, e = np.frexp(x)                  # x = m 2^e, 0.5 <= |m| < 1
+        r = np.ldexp(np.rint(m * 2.0 ** bits), e - bits)
+        return np.where(np.isfinite(x), r, x).astype(np.float32)
+
+
 def logged(rows) -> np.ndarray:
     """The rows as the log gives them back (epneu_rt/record/fields.py, written out here on its
-    own): the signals rounded to float32, the timing to whole microseconds, ``t`` from the
+    own): the signals rounded to float32 (nine of them to 16 significant bits), the timing to
+    whole microseconds, ``t`` from the
     message's log time (ns), ``u``, ``u_N`` and ``u_d`` rebuilt from u_P, flags and delta_hat."""
     a = np.array(rows, dtype=float)
     out = a.copy()
     col = FIELD_INDEX
-    for name in ("y", "y_true", "y_ref", "sigma", "sigma_dot", "sigma_ddot", "v_hat", "p_P", "p_N", "u_P",
-                 "u_n", "delta_hat", "sigma_star"):
+    for name in ("y", "y_true", "y_ref", "sigma_star"):
         out[:, col[name]] = a[:, col[name]].astype(np.float32)
+    for name in ("sigma", "sigma_dot", "sigma_ddot", "v_hat", "p_P", "p_N", "u_P", "u_n", "delta_hat"):
+        out[:, col[name]] = significant(a[:, col[name]], 16)
     for name in ("compute_us", "wakeup_us"):       # uint32: a negative time (never measured) is 0
         out[:, col[name]] = np.clip(np.rint(a[:, col[name]]), 0.0, 2.0 ** 32 - 1)
     out[:, col["t"]] = np.floor(a[:, col["t"]] * 1e9 + 0.5) / 1e9
@@ -93,7 +104,14 @@ def test_round_trip_nan_schema_metadata_faults(tmp_path):
     expected = np.array(rows, dtype=float)
     signals = [FIELD_INDEX[n] for n in FIELD_NAMES if n not in ("t", "seq", "u", "u_N", "u_d", "flags",
                                                                  "compute_us", "wakeup_us")]
-    assert np.allclose(log.data[:, signals], expected[:, signals], rtol=2.0 ** -24, atol=0.0, equal_nan=True)
+    bits = {n: 24 for n in FIELD_NAMES} | {n: 16 for n in ("sigma", "sigma_dot", "sigma_ddot", "v_hat", "p_P", "p_N",
+                                                            "u_P", "u_n", "delta_hat")}
+    for j in signals:
+        b = bits[FIELD_NAMES[j]]
+        assert np.allclose(log.data[:, j], expected[:, j], rtol=2.0 ** -b, atol=0.0, equal_nan=True), FIELD_NAMES[j]
+    # the 16-bit fields really are rounded (their low 8 float32 mantissa bits zero), the others not
+    low = lambda name: log.column(name).astype(np.float32).view(np.uint32) & np.uint32(0xFF)
+    assert not low("p_P").any() and not low("u_P").any() and low("y").any() and low("y_ref").any()
     for name in ("seq", "flags"):
         assert np.array_equal(log.column(name), expected[:, FIELD_INDEX[name]])
     for name in ("compute_us", "wakeup_us"):
@@ -133,6 +151,7 @@ def test_round_trip_nan_schema_metadata_faults(tmp_path):
             else:
                 assert f"{CYCLE_TYPES[name]} {CYCLE_MSG_NAMES.get(name, name)}  # {desc}" in text
         assert "float64" not in text and text.count("float32 ") == 13
+        assert text.count("# @significant_bits ") == 9 and "# @significant_bits p_p 16: " in text
         assert schemas["epneu_rt.Fault"].encoding == "jsonschema"
         decoded = [(m, d) for _s, ch, m, d in reader.iter_decoded_messages(topics=[CYCLE_TOPIC])]
         assert len(decoded) == len(rows)
@@ -637,3 +656,43 @@ def test_integer_fields_are_rounded_and_clamped_never_wrapped():
     got = enc.decode(enc.encode(rows), ("compute_us", "seq"), np.arange(4, dtype=np.uint64))
     assert got[:, 0].tolist() == [3.0, 4.0, 0.0, 2.0 ** 32 - 1]
     assert got[0, 1] == -1.0 and 9.2e18 < got[1, 1] < 2.0 ** 63 and got[2:, 1].tolist() == [-1.0, 7.0]
+
+
+def test_significant_bits_round_once_to_nearest_even_and_keep_nan_and_inf():
+    from epneu_rt.record.cdr import round_significant_bits
+
+    x = np.array([1.0, 1 + 2.0 ** -16, 1 + 3 * 2.0 ** -16, 1 + 2.0 ** -17 + 2.0 ** -40, 500003.3, -2.5e-3, 0.0,
+                  -0.0, math.nan, math.inf, -math.inf, 1e39])
+    got = round_significant_bits(x, 16)
+    assert got.dtype == np.float32
+    # 1 + 2^-16 is half way between two 16-bit values: to the even one; 1 + 3 2^-16 up; a value
+    # rounded from float64 in one step (a float32 cast first would have lost the 2^-40)
+    assert got[:4].tolist() == [1.0, 1.0, 1 + 2.0 ** -14, 1.0]
+    assert got[4] == 500000.0 and got[5] == np.float32(significant(np.array([-2.5e-3]), 16)[0])
+    assert got[6] == 0.0 and math.copysign(1.0, got[7]) == -1.0
+    assert math.isnan(got[8]) and got[9] == math.inf and got[10] == -math.inf and got[11] == math.inf
+    rng = np.random.default_rng(5)
+    y = rng.normal(size=20000) * 10.0 ** rng.integers(-9, 9, 20000)
+    r = round_significant_bits(y, 16)
+    assert np.array_equal(r, significant(y, 16))                   # the independent model
+    assert np.max(np.abs(r.astype(float) - y) / np.abs(y)) <= 2.0 ** -16
+    assert not (r.view(np.uint32) & np.uint32(0xFF)).any()
+    assert np.array_equal(round_significant_bits(y, 24), y.astype(np.float32))
+
+
+def test_a_cycle_schema_with_bad_significant_bits_is_refused_naming_it():
+    from epneu_rt.record.cdr import CycleEncoding, definition, parse_significant_bits
+
+    base = CycleEncoding().text
+    assert parse_significant_bits(base)["u_cmd_p"] == 16 and "y" not in parse_significant_bits(base)
+    with pytest.raises(ValueError, match="'flags': only a stored float32 field"):
+        CycleEncoding(text=base + "# @significant_bits flags 8: no\n")
+    with pytest.raises(ValueError, match="significant bits of 'y' must be 1..24, got 30"):
+        CycleEncoding(text=base + "# @significant_bits y 30: no\n")
+    # a schema without the lines (every log before them) keeps every float32 bit
+    plain = CycleEncoding(text=definition(significant_bits={}))
+    assert plain.significant_bits == {} and "@significant_bits" not in plain.text
+    rows = np.zeros((1, N))
+    rows[0, FIELD_INDEX["p_P"]] = 500003.3
+    assert plain.decode(plain.encode(rows), ("p_P",))[0, 0] == np.float32(500003.3)
+    assert CycleEncoding().decode(CycleEncoding().encode(rows), ("p_P",))[0, 0] == 500000.0

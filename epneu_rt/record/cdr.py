@@ -27,7 +27,9 @@ What is stored (:data:`~epneu_rt.record.fields.MESSAGE_LAYOUT`, the reasons in
 epneu_rt/record/fields.py): the signals as float32 (the loop's float64 rounded to nearest; NaN
 and inf kept), ``compute_us``/``wakeup_us`` as uint32 whole microseconds (rounded, clamped at
 0 and 2^32 - 1), ``flags`` uint32, ``seq`` int64 (NaN stored as -1: never produced by the
-loop). The row fields that follow exactly from the rest are not stored: the definition names
+loop). Float32 fields named in a ``# @significant_bits <field> <bits>`` line are then rounded
+to that many significant bits (:data:`~epneu_rt.record.fields.CYCLE_SIGNIFICANT_BITS`; the
+values stay ordinary float32, so every reader reads them as they are). The row fields that follow exactly from the rest are not stored: the definition names
 each with its rule in a comment line, ``# @derived <field> <rule>: <what it is>``
 (:data:`DERIVED`), and :meth:`CycleEncoding.decode` rebuilds them, so a decoded row has every
 field of the loop's row. ``t`` comes from the message's log time. Logs written with the former
@@ -40,13 +42,14 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from .fields import (CYCLE_FIELDS, CYCLE_MSG_NAMES, FIELD_NAMES, FLAG_FAULTED, FLAG_SAFE_STOP,
-                     MESSAGE_LAYOUT)
+from .fields import (CYCLE_FIELDS, CYCLE_MSG_NAMES, CYCLE_SIGNIFICANT_BITS, FIELD_NAMES, FLAG_FAULTED,
+                     FLAG_SAFE_STOP, MESSAGE_LAYOUT)
 
 _FROM_MSG = {v: k for k, v in CYCLE_MSG_NAMES.items()}
 
 __all__ = ["SCHEMA_NAME", "SCHEMA_ENCODING", "MESSAGE_ENCODING", "ENCAPSULATION", "CycleEncoding",
-           "DERIVED", "definition", "parse_definition", "parse_derived", "payload_dtype"]
+           "DERIVED", "definition", "parse_definition", "parse_derived", "parse_significant_bits",
+           "round_significant_bits", "payload_dtype"]
 
 SCHEMA_NAME = "epneu_rt/msg/Cycle"
 SCHEMA_ENCODING = "ros2msg"
@@ -72,11 +75,17 @@ DERIVED: dict[str, tuple[tuple[str, ...], str]] = {
 _SAFE_FLAGS = FLAG_FAULTED | FLAG_SAFE_STOP
 
 
-def definition(layout: tuple | None = None, fields: Sequence[tuple[str, str, str]] = CYCLE_FIELDS) -> str:
+def definition(layout: tuple | None = None, fields: Sequence[tuple[str, str, str]] = CYCLE_FIELDS,
+               significant_bits: dict[str, int] | None = None) -> str:
     """The ROS 2 ``.msg`` text of a cycle message: one ``type name  # description`` per stored
-    field, then one ``# @derived field rule: ...`` line per derived one. ``layout``:
-    ``(stored, derived)`` as :data:`~epneu_rt.record.fields.MESSAGE_LAYOUT` (the default)."""
+    field, then one ``# @derived field rule: ...`` line per derived one and one ``#
+    @significant_bits field bits: ...`` line per float32 field stored with fewer bits.
+    ``layout``: ``(stored, derived)`` as :data:`~epneu_rt.record.fields.MESSAGE_LAYOUT` (the
+    default); ``significant_bits``: field -> bits (default
+    :data:`~epneu_rt.record.fields.CYCLE_SIGNIFICANT_BITS`, for the float32 fields it names)."""
     stored, derived = MESSAGE_LAYOUT if layout is None else layout
+    if significant_bits is None:
+        significant_bits = CYCLE_SIGNIFICANT_BITS
     desc = {name: d for name, _json_type, d in fields}
     lines = ["# One control cycle of epneu-rt (epneu_rt/record/fields.py); CDR little-endian."]
     for name, typ in stored:
@@ -86,6 +95,13 @@ def definition(layout: tuple | None = None, fields: Sequence[tuple[str, str, str
         if rule not in DERIVED:
             raise ValueError(f"no derivation rule {rule!r}")
         lines.append(f"# @derived {name} {rule}: {DERIVED[rule][1]}")
+    for name, typ in stored:
+        bits = significant_bits.get(name)
+        if typ == "float32" and bits is not None and bits < 24:
+            if not 1 <= bits:
+                raise ValueError(f"significant bits of {name!r} must be 1..24, got {bits!r}")
+            lines.append(f"# @significant_bits {CYCLE_MSG_NAMES.get(name, name)} {bits}: the value rounded to "
+                         f"{bits} significant bits, relative error <= 2^-{bits}")
     return "\n".join(lines) + "\n"
 
 
@@ -124,6 +140,38 @@ def parse_derived(text: str) -> dict[str, str]:
                 raise ValueError(f"derived field {m.group(1)!r}: unknown rule {m.group(2)!r}")
             out[m.group(1)] = m.group(2)
     return out
+
+
+_BITS_LINE = re.compile(r"^\s*#\s*@significant_bits\s+([A-Za-z][A-Za-z0-9_]*)\s+(\d+)\b")
+
+
+def parse_significant_bits(text: str) -> dict[str, int]:
+    """``{message field: bits}`` of a definition's ``# @significant_bits`` lines (none: every
+    bit of each field is kept, as in the logs written before them)."""
+    out = {}
+    for raw in text.splitlines():
+        m = _BITS_LINE.match(raw)
+        if m:
+            bits = int(m.group(2))
+            if not 1 <= bits <= 24:
+                raise ValueError(f"significant bits of {m.group(1)!r} must be 1..24, got {bits}")
+            out[m.group(1)] = bits
+    return out
+
+
+def round_significant_bits(x: np.ndarray, bits: int) -> np.ndarray:
+    """float64 values -> float32 values of ``bits`` (<= 24) significant bits: one rounding, to
+    nearest even, on the float64 bit pattern (the carry into the exponent is the right result),
+    so the relative error is at most 2^-bits; then exact as float32 (a value that rounds
+    beyond float32's range becomes +-inf, as in a plain cast). NaN and inf are kept."""
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    drop = 53 - bits
+    u = x.view(np.uint64)
+    half = np.uint64((1 << (drop - 1)) - 1)
+    keep = np.uint64((0xFFFFFFFFFFFFFFFF << drop) & 0xFFFFFFFFFFFFFFFF)
+    r = ((u + half + ((u >> np.uint64(drop)) & np.uint64(1))) & keep).view(np.float64)
+    with np.errstate(over="ignore"):
+        return np.where(np.isfinite(x), r, x).astype(np.float32)
 
 
 def payload_dtype(fields: Iterable[tuple[str, str]]) -> np.dtype:
@@ -167,6 +215,7 @@ class CycleEncoding:
         self.msg_names = tuple(n for n, _ in self.fields)
         self.stored = tuple(_FROM_MSG.get(n, n) for n in self.msg_names)
         self.derived = parse_derived(text)
+        bits = parse_significant_bits(text)
         if (len(set(self.msg_names)) != len(self.msg_names) or len(set(self.stored)) != len(self.stored)
                 or set(self.derived) & set(self.stored)):
             raise ValueError("duplicate field names in the cycle schema")
@@ -179,6 +228,13 @@ class CycleEncoding:
         self.names = tuple(n for n in FIELD_NAMES if n in known) + tuple(
             n for n in (*self.stored, *self.derived) if n not in FIELD_NAMES)
         self._msg = dict(zip(self.stored, self.msg_names))
+        types = dict(self.fields)
+        for msg in bits:
+            if types.get(msg) != "float32":
+                raise ValueError(f"@significant_bits for {msg!r}: only a stored float32 field can have them")
+        #: stored field (the code's name) -> significant bits, where fewer than float32's 24
+        self.significant_bits = {_FROM_MSG.get(m, m): b for m, b in bits.items() if b < 24}
+        self._bits = {m: b for m, b in bits.items() if b < 24}
         self.dtype = payload_dtype(self.fields)
         self.size = self.dtype.itemsize
         self._src_cache: dict = {}
@@ -212,7 +268,11 @@ class CycleEncoding:
             for msg, j, rng in self._sources(tuple(row_names)):
                 col = rows[:, j]
                 if rng is None:
-                    out[msg] = col                    # float64 -> float32: rounded to nearest
+                    bits = self._bits.get(msg)
+                    if bits is None:
+                        out[msg] = col                # float64 -> float32: rounded to nearest
+                    else:                             # then to its significant bits
+                        out[msg] = round_significant_bits(col, bits)
                     continue
                 # integers: rounded, clamped to the type; NaN (never produced) -> -1 or 0
                 v = np.clip(np.rint(col), rng[0], rng[1])

@@ -32,8 +32,9 @@ FIELD_NAMES = tuple(f[0] for f in CYCLE_FIELDS)
 # --- the cycle message (MCAP file and live view) ---------------------------------------------
 # The loop's row keeps every value in float64; the message stores what a log needs, in fewer
 # bytes (issue 14: <= 250 MB/h at 1 kHz; docs/benchmarks.md, "Size"): the signals as float32
-# (7 significant digits: 2.4 nm on a 40 mm position, 0.03 Pa on 5 bar, 0.6 uV on a command, far
-# below every sensor's and DAC's resolution), the timing figures in whole microseconds (the
+# (24 significant bits: 2.4 nm on a 40 mm position), nine of them rounded further to 16
+# significant bits (CYCLE_SIGNIFICANT_BITS: 7.6 Pa at 5 bar, 0.15 mV at 10 V, below every
+# sensor's and DAC's resolution), the timing figures in whole microseconds (the
 # loop's own histograms have 1 us bins), the integers last (their constant bytes compress with
 # the next message's header). What is exactly derivable from the rest is not stored; the
 # reader rebuilds it (epneu_rt/record/cdr.py, DERIVED):
@@ -46,6 +47,15 @@ CYCLE_TYPES: dict[str, str] = {
     **{name: "float32" for name in ("y", "y_true", "y_ref", "sigma", "sigma_dot", "sigma_ddot", "v_hat", "p_P",
                                     "p_N", "u_P", "u_n", "delta_hat", "sigma_star")},
     "compute_us": "uint32", "wakeup_us": "uint32", "flags": "uint32", "seq": "int64"}
+#: float32 fields stored with fewer significant bits than float32's 24 (the rest of the mantissa
+#: zero, rounded to nearest even; ``# @significant_bits`` lines in the schema). 16 bits: relative
+#: error <= 2^-16 = 1.5e-5, 7.6 Pa at 5 bar, 0.15 mV at 10 V - below a pressure sensor's and a
+#: 16-bit DAC's step (0.3 mV on +-10 V), and far below the noise of the estimates. The low byte
+#: of each is then zero: the noise the log cannot compress (issue 14: <= 250 MB/h). Positions
+#: (y, y_true, y_ref, sigma_star) keep every float32 bit: the report's tracking error is
+#: y_true - y_ref, tens of micrometres, and needs the nanometres float32 gives at 40 mm.
+CYCLE_SIGNIFICANT_BITS: dict[str, int] = {name: 16 for name in ("sigma", "sigma_dot", "sigma_ddot", "v_hat", "p_P",
+                                                                 "p_N", "u_P", "u_n", "delta_hat")}
 #: row fields the message does not store -> the reader's rule (epneu_rt.record.cdr.DERIVED)
 CYCLE_DERIVED: dict[str, str] = {"t": "log_time", "u": "applied_u_P", "u_N": "mirrored_u_P",
                                  "u_d": "negated_delta_hat"}
