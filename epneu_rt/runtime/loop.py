@@ -25,8 +25,9 @@ warning when not) and ``fast`` (simulated time, sim backend only: no sleeping, t
 world advances one period per cycle).
 
 The hot path does no file I/O and no string formatting: the recorder's sink takes the row
-as one typed call (its writer runs elsewhere), timing goes into fixed histograms, faults are formatted only when
-they happen.
+as one typed call (its writer runs elsewhere), timing goes into fixed histograms, faults are
+formatted only when they happen. The compiled cycle runs no Python bytecode, so the loop runs
+pending signal handlers itself, once a cycle (a stop signal ends the run after that cycle).
 """
 from __future__ import annotations
 
