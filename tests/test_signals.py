@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 
 import pytest
@@ -117,12 +118,12 @@ def test_user_signals_do_not_kill_the_daemon(tmp_path, sig):
     assert f"{signal.Signals(sig).name} ignored" in err
 
 
-def test_the_compiled_loop_runs_a_stop_signal_s_handler_within_a_cycle():
+def test_the_compiled_loop_runs_a_stop_signal_s_handler_within_a_cycle(tmp_path):
     """The compiled cycle runs no Python bytecode, where Python runs pending signal handlers:
     the loop runs them itself once a cycle (PyErr_CheckSignals). An in-process fast run with
-    nothing else to run bytecode (no recorder, no progress, no notifier) for 600 s of loop time
-    (several seconds of wall time here); another process sends SIGTERM a second into the
-    loop: the run ends then, with that reason, not after its 600 s."""
+    nothing else to run bytecode (no recorder, no notifier; the progress hook only at cycle 0,
+    where it writes a marker and removes itself) for 600 s of loop time; another process sends
+    SIGTERM once the marker is there: the run ends then, with that reason, not after its 600 s."""
     from epneu_rt import config
     from epneu_rt.assemble import build_backend, build_controller
     from epneu_rt.runtime.loop import Runtime
@@ -130,17 +131,29 @@ def test_the_compiled_loop_runs_a_stop_signal_s_handler_within_a_cycle():
 
     cfg = config.build(config.merge({"loop": {"duration": 600.0, "mode": "fast"}}, {}))
     rt = Runtime(cfg, build_backend(cfg), build_controller(cfg))
+    marker = tmp_path / "loop-running"
+
+    def first_cycle(k):
+        marker.write_text(str(k))
+        rt.progress = None          # from here on the loop runs no bytecode of ours
+
+    rt.progress = first_cycle
     stop = StopRequest().install()
     try:
         stop.attach(rt)
         rt.arm()
-        killer = subprocess.Popen([sys.executable, "-c",
-                                   f"import os, signal, time; time.sleep(1.0); os.kill({os.getpid()}, signal.SIGTERM)"])
+        killer = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+            import os, signal, time
+            while not os.path.exists({str(marker)!r}):
+                time.sleep(0.01)
+            time.sleep(0.2)
+            os.kill({os.getpid()}, signal.SIGTERM)""")])
         try:
             rt.run()
         finally:
-            killer.wait(timeout=60)
+            killer.wait(timeout=120)
             rt.hal.close()
     finally:
         stop.restore()
+    assert marker.read_text() == "0"
     assert rt.stop_reason == "SIGTERM" and 0 < rt.cycles < 600_000, (rt.stop_reason, rt.cycles)

@@ -97,9 +97,9 @@ def definition(layout: tuple | None = None, fields: Sequence[tuple[str, str, str
         lines.append(f"# @derived {name} {rule}: {DERIVED[rule][1]}")
     for name, typ in stored:
         bits = significant_bits.get(name)
+        if bits is not None and not 1 <= bits <= 24:
+            raise ValueError(f"significant bits of {name!r} must be 1..24, got {bits!r}")
         if typ == "float32" and bits is not None and bits < 24:
-            if not 1 <= bits:
-                raise ValueError(f"significant bits of {name!r} must be 1..24, got {bits!r}")
             lines.append(f"# @significant_bits {CYCLE_MSG_NAMES.get(name, name)} {bits}: the value rounded to "
                          f"{bits} significant bits, relative error <= 2^-{bits}")
     return "\n".join(lines) + "\n"
@@ -234,13 +234,13 @@ class CycleEncoding:
                 raise ValueError(f"@significant_bits for {msg!r}: only a stored float32 field can have them")
         #: stored field (the code's name) -> significant bits, where fewer than float32's 24
         self.significant_bits = {_FROM_MSG.get(m, m): b for m, b in bits.items() if b < 24}
-        self._bits = {m: b for m, b in bits.items() if b < 24}
         self.dtype = payload_dtype(self.fields)
         self.size = self.dtype.itemsize
         self._src_cache: dict = {}
 
     def _sources(self, row_names: tuple) -> list:
-        """(message field, row column, integer range or None) of each stored field."""
+        """(message field, row column, integer range or None, significant bits or None) of each
+        stored field."""
         got = self._src_cache.get(row_names)
         if got is None:
             missing = [n for n in self.stored if n not in row_names]
@@ -255,7 +255,7 @@ class CycleEncoding:
                     info = np.iinfo(dt)
                     rng = (float(info.min), float(np.nextafter(float(info.max), 0.0)) if info.max >= 2 ** 53
                            else float(info.max))
-                got.append((msg, row_names.index(name), rng))
+                got.append((msg, row_names.index(name), rng, self.significant_bits.get(name)))
             self._src_cache[row_names] = got
         return got
 
@@ -265,10 +265,9 @@ class CycleEncoding:
         out = np.zeros(rows.shape[0], self.dtype)    # zeros: the alignment padding is defined
         out["_cdr"] = _HEADER_VALUE
         with np.errstate(over="ignore", invalid="ignore"):
-            for msg, j, rng in self._sources(tuple(row_names)):
+            for msg, j, rng, bits in self._sources(tuple(row_names)):
                 col = rows[:, j]
                 if rng is None:
-                    bits = self._bits.get(msg)
                     if bits is None:
                         out[msg] = col                # float64 -> float32: rounded to nearest
                     else:                             # then to its significant bits

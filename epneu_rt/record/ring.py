@@ -194,13 +194,10 @@ class Recorder:
         self._mm: mmap.mmap | None = None
         self._closed = False
         self._final: dict | None = None
-        self._dropped = lambda: 0
-        self._offered = lambda: 0
         self.writer_pid: int | None = None
         #: the first recording failure seen: {"reason", "unix"} (None while the recording is whole)
         self.failure: dict | None = None
         self._dropped_at_failure = 0
-        self._lost_after = lambda: 0
         #: the loop's end of the ring (a RingProducer, epneu_rt/record/producer.py), once started
         self.sink = None
         self._tail_seen = -1
@@ -321,9 +318,6 @@ class Recorder:
 
         self.sink = RingProducer(self._mm, self.queue_size, self.nfields, on_full)
         self.record = self.sink.record    # instance attribute: no bound-method creation per call
-        self._dropped = lambda: self.sink.dropped
-        self._offered = lambda: self.sink.head + self.sink.dropped
-        self._lost_after = lambda: self.sink.lost
 
     # -- failures (the loop's slow path) ---------------------------------------------
     def check(self) -> str | None:
@@ -367,7 +361,7 @@ class Recorder:
 
     def _fail(self, reason: str) -> None:
         self.failure = {"reason": reason, "unix": time.time()}
-        self._dropped_at_failure = self._dropped()
+        self._dropped_at_failure = self._sink_counts()[1]
 
         if self.sink is not None:
             self.sink.failed = True       # from now on the rows are only counted (lost)
@@ -429,7 +423,7 @@ class Recorder:
                 # failed while finishing (the last chunk, the summary): the log is incomplete
                 self.failure = {"reason": f"the writer failed finishing {self.path}: {extra['error']}",
                                 "unix": time.time()}
-                self._dropped_at_failure = self._dropped()
+                self._dropped_at_failure = self._sink_counts()[1]
         self._final = self.stats()
         if isinstance(extra.get("written"), int) and self._mm is not None:
             self._final["written"] = extra["written"]
@@ -445,12 +439,18 @@ class Recorder:
         st["lost"] = max(0, st["rows"] - st["written"] - st["dropped"])
         st["messages"] = st["written"]
 
+    def _sink_counts(self) -> tuple[int, int]:
+        """(rows handed over, rows dropped because the ring was full), from the sink's counters:
+        rows = written to the ring (head) + dropped + lost after a failure."""
+        sink = self.sink
+        return (0, 0) if sink is None else (sink.head + sink.dropped + sink.lost, sink.dropped)
+
     def stats(self) -> dict:
         """Counters so far (live while running)."""
         if self._final is not None:
             return dict(self._final)
         mm = self._mm
-        dropped = self._dropped()
+        rows, dropped = self._sink_counts()
         if mm is None:
             return {"path": self.path, "files": [], "messages": 0, "rows": 0, "written": 0, "dropped": dropped,
                     "lost": 0, "peak_queue": 0, "fault_messages": 0, "failure": None}
@@ -461,7 +461,7 @@ class Recorder:
         st = {"path": self.path, "files": [rotated_name(self.path, i) for i in range(max(1, nfiles))],
               "messages": _U64.unpack_from(mm, _MSGS)[0],
               # every row the loop handed over, and where each went
-              "rows": self._offered() + self._lost_after(),
+              "rows": rows,
               "written": _U64.unpack_from(mm, _DURABLE)[0],
               "dropped": self._dropped_at_failure if self.failure is not None else dropped,
               "lost": 0,
