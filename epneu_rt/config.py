@@ -677,32 +677,84 @@ class DuplicateKey(yaml.YAMLError):
         super().__init__(f"duplicate key {key}")
 
 
-def _check_duplicates(node, prefix: str = "") -> None:
-    if isinstance(node, yaml.MappingNode):
-        seen = set()
-        for k, v in node.value:
-            name = k.value if isinstance(k, yaml.ScalarNode) else None
-            if name == "<<":
-                continue
-            sub = f"{prefix}.{name}" if prefix else str(name)
-            if name is not None:
-                if name in seen:
-                    raise DuplicateKey(sub, k.start_mark)
-                seen.add(name)
-            _check_duplicates(v, sub)
-    elif isinstance(node, yaml.SequenceNode):
-        for i, v in enumerate(node.value):
-            _check_duplicates(v, f"{prefix}[{i}]")
+#: the most values a YAML document may expand to, each aliased node counted every time it is
+#: used (a 290-byte alias bomb names 10^8); a configuration holds a few hundred
+MAX_VALUES = 100_000
 
 
-def yaml_load(text: str):
-    """YAML (1e6 is a float) -> Python data; a repeated key raises :class:`DuplicateKey`."""
+class TooLarge(yaml.YAMLError):
+    """The document expands to more than ``limit`` values (aliases, or a recursive alias)."""
+
+    def __init__(self, limit: int, recursive: bool = False):
+        self.limit, self.recursive = limit, recursive
+        super().__init__("a recursive YAML alias" if recursive else f"more than {limit} values")
+
+    def describe(self) -> str:
+        return ("holds a recursive alias (an anchor used inside itself)" if self.recursive else
+                f"expands to more than {self.limit} values (YAML aliases?)")
+
+
+def check_nodes(root, limit: int = MAX_VALUES) -> int:
+    """Walk a composed YAML node graph before it is built: refuse a mapping that repeats a
+    key (:class:`DuplicateKey`) and a document that expands to more than ``limit`` values
+    (:class:`TooLarge`). Each node is visited once (an alias is the same node object as its
+    anchor): its expanded size is kept and added again wherever it is used, so the walk costs
+    the document's own size, not what it expands to. Returns the number of nodes visited."""
+    size: dict[int, int] = {}          # id(node) -> values it expands to (node included)
+    on_path: set[int] = set()          # nodes being walked: seen again = a recursive alias
+    visited = 0
+    # explicit stack (deep nesting cannot hit Python's recursion limit): (node, prefix, children done)
+    stack = [(root, "", False)]
+    while stack:
+        node, prefix, done = stack.pop()
+        nid = id(node)
+        if done:
+            on_path.discard(nid)
+            if isinstance(node, yaml.MappingNode):
+                kids = [c for kv in node.value for c in kv]
+            elif isinstance(node, yaml.SequenceNode):
+                kids = node.value
+            else:
+                kids = ()
+            total = 1 + sum(size[id(c)] for c in kids)
+            if total > limit:
+                raise TooLarge(limit)
+            size[nid] = total
+            continue
+        if nid in size:
+            continue
+        if nid in on_path:
+            raise TooLarge(limit, recursive=True)
+        visited += 1
+        on_path.add(nid)
+        stack.append((node, prefix, True))
+        kids = []
+        if isinstance(node, yaml.MappingNode):
+            seen = set()
+            for k, v in node.value:
+                name = k.value if isinstance(k, yaml.ScalarNode) else None
+                sub = f"{prefix}.{name}" if prefix else str(name)
+                if name is not None and name != "<<":
+                    if name in seen:
+                        raise DuplicateKey(sub, k.start_mark)
+                    seen.add(name)
+                kids += [(k, sub), (v, sub)]
+        elif isinstance(node, yaml.SequenceNode):
+            kids = [(v, f"{prefix}[{i}]") for i, v in enumerate(node.value)]
+        stack.extend((c, sub, False) for c, sub in reversed(kids))   # popped in document order
+    return visited
+
+
+def yaml_load(text: str, limit: int = MAX_VALUES):
+    """YAML (1e6 is a float) -> Python data; a repeated key raises :class:`DuplicateKey`, a
+    document that expands to more than ``limit`` values :class:`TooLarge` (both before any
+    Python object is built)."""
     loader = _Loader(text)
     try:
         node = loader.get_single_node()
         if node is None:
             return None
-        _check_duplicates(node)
+        check_nodes(node, limit)
         return loader.construct_document(node)
     finally:
         loader.dispose()
@@ -747,6 +799,8 @@ def parse_set(item: str) -> tuple[list[str], Any]:
         value = yaml_load(text) if text.strip() else None
     except DuplicateKey as exc:
         raise ConfigError(f"{key}.{exc.key}", "duplicate key in the --set value") from None
+    except TooLarge as exc:
+        raise ConfigError(key, f"the --set value {exc.describe()}") from None
     except yaml.YAMLError as exc:
         raise ConfigError(key, f"value is not valid YAML ({_yaml_problem(exc)})") from None
     return key.split("."), value
@@ -758,27 +812,9 @@ def _nest(path: list[str], value: Any) -> dict:
     return value
 
 
-#: bounds on what a configuration file may be (a 417-byte alias bomb once expanded into
-#: millions of values and took a minute and 1.4 GB before its error)
+#: a configuration file's size bound (a 417-byte alias bomb once expanded into millions of
+#: values and took a minute and 1.4 GB before its error; aliases: :data:`MAX_VALUES`)
 MAX_FILE_BYTES = 1 << 20
-MAX_VALUES = 100_000
-
-
-def _too_many_values(data, limit: int) -> bool:
-    """True if ``data`` holds more than ``limit`` values, counting shared (aliased) ones each
-    time they appear; stops counting at the limit."""
-    count = 0
-    stack = [data]
-    while stack:
-        v = stack.pop()
-        count += 1
-        if count > limit:
-            return True
-        if isinstance(v, dict):
-            stack.extend(v.values())
-        elif isinstance(v, (list, tuple)):
-            stack.extend(v)
-    return False
 
 
 def load_file(path: str) -> dict:
@@ -800,13 +836,12 @@ def load_file(path: str) -> dict:
         data = yaml_load(text)
     except DuplicateKey as exc:
         raise ConfigError(exc.key, f"duplicate key in {path} at line {exc.mark.line + 1}") from None
+    except TooLarge as exc:
+        raise ConfigError("--config", f"{path} {exc.describe()}: not a configuration") from None
     except yaml.YAMLError as exc:
         raise ConfigError("--config", f"{path} is not valid YAML: {_yaml_problem(exc)}") from None
     if data is None:
         raise ConfigError("--config", f"{path} holds no configuration (empty, or only comments)")
-    if _too_many_values(data, MAX_VALUES):
-        raise ConfigError("--config", f"{path} expands to more than {MAX_VALUES} values (YAML aliases?): "
-                          "not a configuration")
     if not isinstance(data, dict):
         raise ConfigError("--config", f"{path} must hold a mapping at top level, got {type(data).__name__}")
     return data
