@@ -56,7 +56,6 @@ import datetime as _dt
 import json
 import logging
 import math
-import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -66,6 +65,7 @@ import numpy as np
 from . import __version__
 from . import config as config_mod
 from .errors import ConfigError
+from .runtime.outputs import check_output, write_replacing
 
 log = logging.getLogger("epneu_rt.calibrate")
 
@@ -787,22 +787,6 @@ def parse_args(argv):
     return p.parse_args(argv)
 
 
-def _check_output(key: str, path: str) -> str:
-    if not path or path.endswith(os.sep):
-        raise ConfigError(key, f"must name a file, got {path!r}")
-    path = os.path.abspath(path)
-    if os.path.isdir(path):
-        raise ConfigError(key, f"{path} is a directory, not a file")
-    folder = os.path.dirname(path)
-    try:
-        os.makedirs(folder, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(key, f"cannot create the folder {folder}: {exc.strerror or exc}") from None
-    if not os.access(folder, os.W_OK | os.X_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
-        raise ConfigError(key, f"cannot write {path} (permission denied or read-only file system)")
-    return path
-
-
 def main(argv=None) -> int:
     from .runtime.signals import run_entry_point   # the stop handlers first of all
 
@@ -819,8 +803,11 @@ def _main(argv, stop) -> int:
     try:
         cfg = config_mod.load(args.config, sets)
         plan.check(cfg)
-        out_path = _check_output("--output", args.output)
-        summary_path = _check_output("--summary", args.summary) if args.summary else None
+        # before anything moves: regular files only (never a device node or a FIFO), writable, room
+        out_path = check_output("--output", args.output)
+        summary_path = check_output("--summary", args.summary) if args.summary else None
+        if summary_path == out_path:
+            raise ConfigError("--summary", f"{summary_path} is also --output")
         model = ChamberModel.from_config(cfg)
     except ConfigError as exc:
         print(f"epneu-calibrate: {exc}", file=sys.stderr)
@@ -896,17 +883,17 @@ def _calibrate(cfg, plan, model, args, out_path, summary_path, stop) -> int:
     if rec_f is not None:
         info["friction_s"] = rec_f.t[-1] - rec_f.t[0]
         info["friction_min_speed"] = exp.friction["min_speed"]
-    text = render(fit, ws, info, ffit)
-    tmp = out_path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
-    os.replace(tmp, out_path)
-    if summary_path:
-        with open(summary_path, "w", encoding="utf-8") as fh:
-            json.dump({"info": info, "plan": asdict(plan), "fit": fit.as_dict(),
-                       "windows": [asdict(w) for w in ws],
-                       "friction": None if ffit is None else ffit.as_dict()}, fh, indent=1)
-            fh.write("\n")
+    try:
+        write_replacing("--output", out_path, render(fit, ws, info, ffit))
+        if summary_path:
+            write_replacing("--summary", summary_path, json.dumps(
+                {"info": info, "plan": asdict(plan), "fit": fit.as_dict(), "windows": [asdict(w) for w in ws],
+                 "friction": None if ffit is None else ffit.as_dict()}, indent=1) + "\n")
+    except OSError as exc:   # the disk filled during the experiment: one line, the bench is safe already
+        print(f"epneu-calibrate: cannot write the result ({exc.strerror or exc}); the fit: valve_offset = "
+              f"{fit.valve_offset * 1e3:+.2f} mV, valve_dead_zone = {fit.valve_dead_zone * 1e3:.2f} mV",
+              file=sys.stderr)
+        return EXIT_ERROR
     print(f"epneu-calibrate: valve_offset = {fit.valve_offset * 1e3:+.2f} mV (+-{2e3 * fit.se_offset:.2f}), "
           f"valve_dead_zone = {fit.valve_dead_zone * 1e3:.2f} mV (+-{2e3 * fit.se_dead_zone:.2f}), "
           f"flow gain {fit.k_plus:.3f}/{fit.k_minus:.3f}, {len(ws)} windows over {info['duration_s']:.1f} s"

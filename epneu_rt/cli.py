@@ -23,6 +23,7 @@ from . import config as config_mod
 from .errors import ArmingError, ConfigError, DesignError
 from .record import RecordingError, jsonable
 from .runtime.locks import InstanceLock, LockHeld, bench_lock_path, output_lock_path
+from .runtime.outputs import SUMMARY_MIN_FREE, check_output
 
 log = logging.getLogger("epneu_rt")
 
@@ -106,35 +107,8 @@ def check_paths(cfg: dict, summary_path: str | None) -> None:
     targets = [("--summary", summary_path)] if summary_path else []
     if cfg["record"]["enabled"]:
         targets.insert(0, ("record.path", cfg["record"]["path"]))
-    for key, path in targets:
-        if not path or path.endswith(os.sep):
-            raise ConfigError(key, f"must name a file, got {path!r}")
-        path = os.path.abspath(path)
-        if os.path.isdir(path):
-            raise ConfigError(key, f"{path} is a directory, not a file")
-        if os.path.exists(path) and not os.path.isfile(path):
-            raise ConfigError(key, f"{path} is not a regular file")
-        folder = os.path.dirname(path)
-        try:
-            os.makedirs(folder, exist_ok=True)
-        except OSError as exc:
-            raise ConfigError(key, f"cannot create the folder {folder}: {exc.strerror or exc}") from None
-        if not os.access(folder, os.W_OK | os.X_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
-            raise ConfigError(key, f"cannot write {path} (permission denied or read-only file system)")
-        # a file system already (nearly) full: refused now rather than found during the run
-        need = 2 * cfg["record"]["chunk_size"] if key == "record.path" else SUMMARY_MIN_FREE
-        try:
-            st = os.statvfs(folder)
-            free = st.f_bavail * st.f_frsize
-        except OSError:
-            free = None
-        if free is not None and free < need:
-            raise ConfigError(key, f"no space for {path}: {free} bytes free on its file system, "
-                                   f"at least {need} needed")
-
-
-#: bytes that must be free for the summary (a few kB) before the run starts
-SUMMARY_MIN_FREE = 65536
+    for key, path in targets:   # one check with epneu-calibrate's (runtime/outputs.py)
+        check_output(key, path, 2 * cfg["record"]["chunk_size"] if key == "record.path" else SUMMARY_MIN_FREE)
 
 
 def acquire_locks(cfg: dict) -> list:
