@@ -43,10 +43,7 @@ def parse_args(argv):
 
 
 def tasks_for(ls: LoadedSpec, runs, out: str) -> list[dict]:
-    base_text = None
-    if ls.base:
-        with open(ls.base, encoding="utf-8") as fh:
-            base_text = fh.read()
+    base_text = ls.base_text   # as read (bounded) and hashed by load_spec: the runs use what was checked
     mcap_dir = os.path.abspath(os.path.join(out, "mcap"))
     return [{"run_id": r.run_id, "base": ls.base, "base_text": base_text, "sets": r.sets,
              "mcap": os.path.join(mcap_dir, f"{r.run_id}.mcap") if ls.spec.keep_mcap else None} for r in runs]
@@ -70,6 +67,10 @@ def main(argv=None) -> int:
     except SpecError as exc:
         return refuse(str(exc))
     out = args.out or os.path.join("runs", "sweeps", ls.name)
+    if not args.out:   # the spec's name is one folder inside runs/sweeps (load_spec checked it): never outside
+        top = os.path.abspath(os.path.join("runs", "sweeps"))
+        if os.path.dirname(os.path.abspath(out)) != top:
+            return refuse(f"name: {ls.name!r} would write outside {top}")
     if os.path.exists(out) and not os.path.isdir(out):
         return refuse(f"--out: {out} is not a folder")
     try:

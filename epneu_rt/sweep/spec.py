@@ -40,6 +40,7 @@ import math
 import operator
 import os
 import re
+import stat
 import zlib
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal, Union
@@ -64,6 +65,14 @@ OPS = {"<=": operator.le, "<": operator.lt, ">=": operator.ge, ">": operator.gt,
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _KEY = r"[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*"
 _BOUND_RE = re.compile(rf"^\s*(?:({_NUM})\s*(<=|<)\s*)?({_KEY})\s*(<=|<|>=|>|==|!=)\s*({_NUM})\s*$")
+
+#: runs a spec may expand to unless it says ``max_runs``, and the most it may say: the runs
+#: are expanded in memory and handed to Dask as one graph before any runs (docs/sweeps.md:
+#: "Limits" has the measured cost per run); a million runs took 4.5 GB before the first one
+MAX_RUNS_DEFAULT = 10_000
+MAX_RUNS_LIMIT = 100_000
+#: a spec or its base is a small text file: larger (or a device, a FIFO) is refused unread
+MAX_FILE_BYTES = config_mod.MAX_FILE_BYTES
 
 
 class SpecError(Exception):
@@ -259,6 +268,16 @@ class Spec(_Model):
     bounds: list[str] = []
     keep_mcap: bool = False
     report: Report = Report()
+    max_runs: Annotated[int, Field(ge=1, le=MAX_RUNS_LIMIT)] = MAX_RUNS_DEFAULT
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v):
+        if v is not None:
+            problem = folder_name_problem(v)
+            if problem:
+                raise ValueError(problem)
+        return v
 
     @field_validator("grid", mode="before")
     @classmethod
@@ -393,6 +412,87 @@ def _first_error(exc: ValidationError) -> SpecError:
     return SpecError(key or "<spec>", msg)
 
 
+def folder_name_problem(name: str) -> str | None:
+    """Why ``name`` cannot name the sweep's folder under ``runs/sweeps`` (one path component:
+    no separator, not ``.`` or ``..``, no control character), or None."""
+    if not name or len(name) > 128:
+        return f"expected a folder name of 1 to 128 characters, got {_show(name)}"
+    if "/" in name or "\\" in name or name in (".", "..") or any(ord(c) < 32 or ord(c) == 127 for c in name):
+        return (f"{_show(name)} is not one folder name (no '/', '..' or control characters: the results go "
+                "to runs/sweeps/NAME)")
+    return None
+
+
+def _read_text(key: str, path: str) -> tuple[str, bytes]:
+    """(text, bytes) of a small regular file; :class:`SpecError` naming ``key`` for a device, a
+    FIFO, a directory or a file over :data:`MAX_FILE_BYTES`, found before reading (and the
+    read is bounded all the same: a file may grow). Never quotes the file's content."""
+    try:
+        with open(path, "rb", opener=lambda p, flags: os.open(p, flags | os.O_NONBLOCK)) as fh:
+            st = os.fstat(fh.fileno())    # the file opened, not a name that may change
+            if stat.S_ISDIR(st.st_mode):
+                raise SpecError(key, f"{path} is a directory, not a file")
+            if not stat.S_ISREG(st.st_mode):
+                raise SpecError(key, f"{path} is not a regular file (a device, a FIFO or a socket)")
+            if st.st_size > MAX_FILE_BYTES:
+                raise SpecError(key, f"{path} is larger than {MAX_FILE_BYTES // 1024} KiB ({st.st_size} bytes)")
+            raw = fh.read(MAX_FILE_BYTES + 1)
+    except OSError as exc:
+        raise SpecError(key, f"cannot read {path}: {exc.strerror or exc}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise SpecError(key, f"{path} is larger than {MAX_FILE_BYTES // 1024} KiB")
+    try:
+        return raw.decode("utf-8"), raw
+    except UnicodeDecodeError as exc:
+        raise SpecError(key, f"{path} is not UTF-8 text (at byte offset {exc.start})") from None
+
+
+def _check_base(path: str, text: str) -> None:
+    """The base is shaped as an epneu-rt configuration (a YAML mapping of configuration
+    sections), else one line that quotes nothing of it: a base named by mistake (or on
+    purpose: ``base: ../../etc/shadow``) must not have its first line echoed in an "unknown
+    key" error. Its keys and values are validated with the spec's settings (:func:`check`)."""
+    try:
+        data = config_mod.yaml_load(text)
+    except config_mod.DuplicateKey as exc:
+        raise SpecError("base", f"{path}: a duplicate key at line {exc.mark.line + 1}") from None
+    except config_mod.TooLarge as exc:
+        raise SpecError("base", f"{path} {exc.describe()}: not a configuration") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None) or getattr(exc, "mark", None)
+        where = f" (at line {mark.line + 1}, column {mark.column + 1})" if mark else ""
+        raise SpecError("base", f"{path} is not valid YAML{where}: not an epneu-rt configuration") from None
+    if data is None:
+        raise SpecError("base", f"{path} holds no configuration (empty, or only comments)")
+    sections = set(config_mod.DEFAULTS)
+    if not isinstance(data, dict) or not all(isinstance(k, str) and k in sections for k in data):
+        raise SpecError("base", f"{path} is not an epneu-rt configuration (expected a mapping of its sections: "
+                                f"{', '.join(config_mod.DEFAULTS)})")
+
+
+def count_runs(spec: Spec) -> int:
+    """The number of runs the spec expands to, from the lengths alone (nothing expanded)."""
+    n = spec.draws.n if spec.draws else 1
+    for vals in spec.grid.values():
+        n *= len(vals)
+    return n
+
+
+def _check_size(spec: Spec) -> None:
+    n = count_runs(spec)
+    if n <= spec.max_runs:
+        return
+    axes = " x ".join(str(len(v)) for v in spec.grid.values())
+    if spec.grid and spec.draws:
+        key, what = "grid", f"{axes} grid points x draws.n {spec.draws.n}"
+    elif spec.draws:
+        key, what = "draws.n", f"{spec.draws.n} draws"
+    else:
+        key, what = "grid", f"a {axes} grid"
+    raise SpecError(key, f"{what} = {n} runs, above max_runs = {spec.max_runs} (the spec may set max_runs up to "
+                         f"{MAX_RUNS_LIMIT}; split a larger study into several sweeps)")
+
+
 # --- loading ---------------------------------------------------------------------------------
 @dataclass
 class LoadedSpec:
@@ -401,17 +501,18 @@ class LoadedSpec:
     name: str
     base: str | None               # absolute path of the base configuration, or None
     base_digest: str               # sha256 of the base file's text (part of every run id)
+    base_text: str | None = None   # the base file's text as read (and hashed) once
 
 
 def load(path: str) -> LoadedSpec:
-    """Read and validate a spec file; :class:`SpecError` (one line) on any problem."""
-    try:
-        with open(path, encoding="utf-8") as fh:
-            text = fh.read()
-    except OSError as exc:
-        raise SpecError("SPEC", f"cannot read {path}: {exc.strerror or exc}") from None
+    """Read and validate a spec file; :class:`SpecError` (one line) on any problem. The spec and
+    its base are read only if they are small regular files; the number of runs is checked
+    against ``max_runs`` before anything is expanded or built."""
+    text, _ = _read_text("SPEC", path)
     try:
         data = config_mod.yaml_load(text)
+    except config_mod.TooLarge as exc:
+        raise SpecError("SPEC", f"{path} {exc.describe()}: not a sweep specification") from None
     except yaml.YAMLError as exc:
         raise SpecError("SPEC", f"{path} is not valid YAML: {config_mod._yaml_problem(exc)}") from None
     if not isinstance(data, dict):
@@ -420,19 +521,23 @@ def load(path: str) -> LoadedSpec:
         spec = Spec.model_validate(data)
     except ValidationError as exc:
         raise _first_error(exc) from None
-    name = spec.name or os.path.splitext(os.path.basename(path))[0]
-    base = None
+    name = spec.name
+    if name is None:
+        name = os.path.splitext(os.path.basename(path))[0]
+        problem = folder_name_problem(name)
+        if problem:
+            raise SpecError("name", f"the file's stem {problem}; set name:")
+    _check_size(spec)
+    base = base_text = None
     digest = hashlib.sha256(b"<embedded default>").hexdigest()
     if spec.base is not None:
         base = spec.base if os.path.isabs(spec.base) else os.path.join(os.path.dirname(os.path.abspath(path)),
                                                                        spec.base)
         base = os.path.normpath(base)
-        try:
-            with open(base, "rb") as fh:
-                digest = hashlib.sha256(fh.read()).hexdigest()
-        except OSError as exc:
-            raise SpecError("base", f"cannot read {base}: {exc.strerror or exc}") from None
-    loaded = LoadedSpec(spec, os.path.abspath(path), name, base, digest)
+        base_text, raw = _read_text("base", base)
+        digest = hashlib.sha256(raw).hexdigest()
+        _check_base(base, base_text)
+    loaded = LoadedSpec(spec, os.path.abspath(path), name, base, digest, base_text)
     check(loaded)
     return loaded
 
