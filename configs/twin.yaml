@@ -3,7 +3,7 @@
 # scale is settled in docs/control.md ("Volts to flow"). The controller here is the paper's gains
 # with the model's flow scale, which do not hold on this plant (docs/bench_twin.md, "Robustness
 # before"); the main job, configs/sim.yaml, is this file with configs/twin-tuned.yaml merged over
-# it (the controller that holds). scripts/twin-probe and scripts/twin-search start from here.
+# it (the controller that holds). research/twin-probe and research/twin-search start from here.
 hal:
   backend: sim
 loop:
@@ -21,7 +21,7 @@ controller:
   differentiator: {L: 10.0}
   observer: {k1: 100.0, k2: 100.0, G: [0.0, 0.0, 1.0], rho: 40.0, discretisation: implicit}
   # the controller's model knows the volts-to-flow scale (plant.valve.flow_scale 0.1): the psi
-  # polynomials of config.PLANT_DEFAULTS times 0.1 (`scripts/twin-table --model-knows-scale`).
+  # polynomials of config.PLANT_DEFAULTS times 0.1 (`research/twin-table --model-knows-scale`).
   # Without it the model's input gain is 10 times the plant's and the loop barely moves
   # (sigma ~ 40 mm, docs/bench_twin.md).
   model:

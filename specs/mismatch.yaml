@@ -1,7 +1,7 @@
 # Robustness to a wrong model: the controller's mass and friction off by ±20 % (the four sign
 # combinations) on the 8 cases, realistic sensors, for the two configurable finalists of the
 # output-feedback study (Levant L = 10, the default; and controller.estimator: kalman).
-# The spec form of scripts/study-output-feedback's mismatch part (its filtering_L10 finalist is
+# The spec form of research/study-output-feedback's mismatch part (its filtering_L10 finalist is
 # put in place by code, not by a configuration key, and is not in this spec).
 #
 #     epneu-sweep specs/mismatch.yaml             # -> runs/sweeps/mismatch/

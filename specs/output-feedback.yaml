@@ -1,7 +1,7 @@
 # The output-feedback study (docs/output_feedback.md) as a spec: every candidate that a
 # configuration key expresses, on the 8 cases, realistic sensors (1 um position quantum,
 # 300 Pa pressure noise), F_ext = 500 sin 0.5t. The two candidates that lost and exist only as
-# code (studies/: kalman_input, pressure_accel) stay in scripts/study-output-feedback.
+# code (research/estimators/: kalman_input, pressure_accel) stay in research/study-output-feedback.
 #
 #     epneu-sweep specs/output-feedback.yaml      # -> runs/sweeps/output-feedback/
 name: output-feedback

@@ -1,6 +1,6 @@
 # The bench twin's robustness table (docs/bench_twin.md, "before"): today's controller on each
 # plant effect alone, the 8 cases, realistic sensors, F_ext = 500 sin 0.5t, flow scale 1
-# (scripts/twin-table prints the same rows, plus the link delay, sensor offsets and the
+# (research/twin-table prints the same rows, plus the link delay, sensor offsets and the
 # combined twin, which sit in other sections of the configuration).
 #
 #     epneu-sweep specs/twin-robustness.yaml      # -> runs/sweeps/twin-robustness/

@@ -1,4 +1,4 @@
-"""scripts/twin-probe --slip (docs/bench_twin.md, "Second attempt"): on the twin, open loop and
+"""research/twin-probe --slip (docs/bench_twin.md, "Second attempt"): on the twin, open loop and
 without load, the first slip after breakaway is a creep of µm when the pneumatic force rises
 slowly and a jump of the order of 2 (F_s - F_c) / k_air ≈ 0.9 mm when it rises at a few
 hundred N/s - the cause of the ~1 mm stick-slip limit cycle of the closed loop, which ramps
@@ -8,11 +8,14 @@ import os
 import subprocess
 import sys
 
-from conftest import ROOT
+# research/ is not a package and has no conftest.py here (tests/ imports its own `conftest` by
+# name): the paths from this file
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+RESEARCH = os.path.join(ROOT, "research")
 
 
 def _slip_rows():
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "twin-probe"), "--slip"],
+    r = subprocess.run([sys.executable, os.path.join(RESEARCH, "twin-probe"), "--slip"],
                        capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-2000:]
     rows = []

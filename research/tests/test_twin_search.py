@@ -1,4 +1,4 @@
-"""scripts/twin-search (docs/bench_twin.md, "Fourth attempt"): its sampling, its candidates as
+"""research/twin-search (docs/bench_twin.md, "Fourth attempt"): its sampling, its candidates as
 --set lines the real configuration validator accepts with the intended values, its objective
 (a fault is +inf), its compass moves, and one real evaluation of the tuned setting through
 twin-probe's run_case (the figures of docs/bench_twin.md, "Tuned")."""
@@ -10,11 +10,14 @@ import os
 import numpy as np
 import yaml
 
-from conftest import ROOT
+# research/ is not a package and has no conftest.py here (tests/ imports its own `conftest` by
+# name): the paths from this file
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+RESEARCH = os.path.join(ROOT, "research")
 
 
 def _search():
-    path = os.path.join(ROOT, "scripts", "twin-search")
+    path = os.path.join(RESEARCH, "twin-search")
     loader = importlib.machinery.SourceFileLoader("twin_search", path)
     spec = importlib.util.spec_from_loader("twin_search", loader)
     mod = importlib.util.module_from_spec(spec)
