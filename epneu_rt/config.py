@@ -516,15 +516,18 @@ class LiveSection(_Section):
     """The live view (Foxglove WebSocket protocol, served by the recorder's writer process;
     docs/live.md). ``enabled``: ``auto`` = on in realtime runs that record, off in fast mode;
     ``true`` = on in any mode (needs ``record.enabled``); ``false`` = off. ``services``
-    (``epneu-run --serve`` only): ``auto`` = the control requests as Foxglove services when
-    ``bind`` is a loopback address, ``true`` = on any address, ``false`` = none."""
+    (``epneu-run --serve`` only): ``false`` (the default) = none; ``auto`` = the control
+    requests as Foxglove services when ``bind`` is a loopback address (any local user can reach
+    it: docs/live.md), ``true`` = on any address."""
 
     enabled: Annotated[Union[Literal["auto"], bool], BeforeValidator(_auto_or_bool)] = "auto"
     bind: Annotated[str, Field(min_length=1), AfterValidator(_host)] = "127.0.0.1"   # elsewhere: an explicit choice
     port: Int(ge=0, le=65535) = 8765       # 0 = any free port (the log names it)
-    # serve mode: the daemon's requests as Foxglove services. auto = when bound to a loopback
-    # address only; true = on any address (control over the network); false = never
-    services: Annotated[Union[Literal["auto"], bool], BeforeValidator(_auto_or_bool)] = "auto"
+    # serve mode: the daemon's requests as Foxglove services. false = never (the default: the
+    # protocol has no authentication and any local user reaches 127.0.0.1, where the control
+    # socket admits only its group); auto = when bound to a loopback address only; true = on
+    # any address (control over the network)
+    services: Annotated[Union[Literal["auto"], bool], BeforeValidator(_auto_or_bool)] = False
 
 
 _CanId = Int(ge=0, le=0x7FF)
@@ -582,6 +585,11 @@ class SafetySection(_Section):
 class ServeSection(_Section):
     """``epneu-run --serve`` (epneu_rt/serve.py): the daemon as a bench service."""
     socket: Str = "runs/control.sock"     # the control socket (unix stream, mode 0660); the unit: /run/epneu-rt/
+    # between experiments: "hold" = a low-gain position hold where the daemon found the piston
+    # (or where the last experiment left it), the supervisor on, through the calibrated valve
+    # offset (controller.compensation.valve_offset); "safe_value" = both valves at
+    # safety.safe_voltage (0 V), which lets a valve's null offset creep the piston to a stop
+    idle: Literal["hold", "safe_value"] = "hold"
 
 
 class Config(_Section):
