@@ -7,7 +7,9 @@
 
 One line per reply (``--json``: the daemon's raw JSON reply). Exit codes, as ``epneu-run``'s:
 0 done; 2 refused or bad input (the reason on stderr); 3 the daemon is faulted, or the
-experiment waited for / stopped ended with a fault; 1 no daemon at the socket.
+experiment waited for / stopped ended with a fault; 4 that experiment's log is incomplete (the
+recording failed, rows dropped or lost: ``stop``, ``wait``, and ``status`` for the running or
+last experiment), a fault's 3 first; 1 no daemon answered at the socket, or it stayed busy.
 """
 from __future__ import annotations
 
@@ -17,14 +19,27 @@ import os
 import sys
 import time
 
-from .serve_client import NoDaemon, request
+from .serve_client import Busy, NoDaemon, request
 
-EXIT_OK, EXIT_NO_DAEMON, EXIT_REFUSED, EXIT_FAULT = 0, 1, 2, 3
+EXIT_OK, EXIT_NO_DAEMON, EXIT_REFUSED, EXIT_FAULT, EXIT_INCOMPLETE = 0, 1, 2, 3, 4
 DEFAULT_SOCKET = "runs/control.sock"   # config.ServeSection.socket's default
 
 
 def _fmt_fault(f) -> str:
-    return f"{f['kind']} at t = {f['t']:.3f} s" if f else "none"
+    if not f:
+        return "none"
+    exp = (f.get("detail") or {}).get("experiment") if isinstance(f.get("detail"), dict) else None
+    return f"{f['kind']} at t = {f['t']:.3f} s" + (f" of experiment {exp}" if exp else "")
+
+
+def _fmt_log(r: dict) -> str:
+    """What a finished experiment's reply says about its log."""
+    if r.get("log_complete", True):
+        return ""
+    rec = r.get("record") or {}
+    fail = (rec.get("failure") or {}).get("reason") or rec.get("error")
+    return (f"; LOG INCOMPLETE ({rec.get('dropped', 0) or 0} rows dropped, {rec.get('lost', 0) or 0} lost"
+            + (f": {fail}" if fail else "") + ")")
 
 
 def line(kind: str, r: dict) -> str:
@@ -38,11 +53,18 @@ def line(kind: str, r: dict) -> str:
         if e:
             dur = f"/{e['duration']:g}" if e.get("duration") else ""
             out += f": experiment {e['id']} t = {e['t']:.1f}{dur} s, {e['mcap']}"
+            if e.get("record_failure"):
+                out += f"; RECORDING FAILED: {e['record_failure'].get('reason')} (log incomplete)"
         if st == "faulted":
             out += f": fault {_fmt_fault(r.get('fault'))} (epneu-ctl reset clears it)"
+        b = r.get("bench")
+        if b:
+            out += (f"; y = {b['position'] * 1e3:.2f} mm, p_P = {b['p_P'] / 1e5:.3f} bar, p_N = {b['p_N'] / 1e5:.3f}"
+                    f" bar, u_P = {b['u_P']:.3f} V, u_N = {b['u_N']:.3f} V")
         last = r.get("last")
         if last and not e:
-            out += f"; last experiment {last['experiment']} ({last['stop_reason']}, faults: {_fmt_fault(last.get('fault'))})"
+            out += (f"; last experiment {last['experiment']} ({last['stop_reason']}, faults: "
+                    f"{_fmt_fault(last.get('fault'))}{_fmt_log(last)})")
         tr = r.get("transitions") or {}
         live = r.get("live")
         out += f"; live view {live['url']}" + (" (services)" if live.get("services") else "") if live else ""
@@ -52,7 +74,8 @@ def line(kind: str, r: dict) -> str:
                 f"{r['duration']:g} s{' = until stopped' if not r['duration'] else ''}): {r['mcap']}")
     if kind in ("stop", "wait"):
         return (f"experiment {r.get('experiment')} ended ({r.get('stop_reason')}): {r.get('cycles')} cycles, "
-                f"faults: {_fmt_fault(r.get('fault'))}; log {r.get('mcap')}, summary {r.get('summary')}")
+                f"faults: {_fmt_fault(r.get('fault'))}; log {r.get('mcap')}, summary {r.get('summary')}"
+                + _fmt_log(r))
     if kind == "reset":
         return f"reset: {r['state']}"
     if kind == "shutdown":
@@ -82,11 +105,21 @@ def parse_args(argv):
     return p.parse_args(argv)
 
 
+def _incomplete(result) -> bool:
+    return bool(result) and result.get("log_complete") is False
+
+
 def _code(kind: str, r: dict) -> int:
     if not r.get("ok"):
         return EXIT_FAULT if r.get("state") == "faulted" else EXIT_REFUSED
     if r.get("state") == "faulted" or (kind in ("stop", "wait") and r.get("faults")):
         return EXIT_FAULT
+    if kind in ("stop", "wait") and _incomplete(r):
+        return EXIT_INCOMPLETE
+    if kind == "status":
+        e = r.get("experiment")
+        if (e and e.get("record_failure")) or (not e and _incomplete(r.get("last"))):
+            return EXIT_INCOMPLETE
     return EXIT_OK
 
 
@@ -122,6 +155,9 @@ def main(argv=None) -> int:
                 if args.duration is not None:
                     req["duration"] = args.duration
             r = request(args.socket, req)
+    except Busy as exc:
+        print(f"epneu-ctl: busy: {exc}", file=sys.stderr)
+        return EXIT_NO_DAEMON
     except NoDaemon as exc:
         print(f"epneu-ctl: {exc}", file=sys.stderr)
         return EXIT_NO_DAEMON
@@ -129,7 +165,14 @@ def main(argv=None) -> int:
         print(f"epneu-ctl: {args.socket}: {exc}", file=sys.stderr)
         return EXIT_NO_DAEMON
     text = json.dumps(r) if args.json else line(kind, r)
-    print(text, file=sys.stdout if (r.get("ok") or args.json) else sys.stderr, flush=True)
+    out = sys.stdout if (r.get("ok") or args.json) else sys.stderr
+    try:
+        print(text, file=out, flush=True)
+    except BrokenPipeError:   # `epneu-ctl status | true`: the reader left; the exit code still says it
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), out.fileno())   # no second error at exit's flush
+        except OSError:
+            pass
     return _code(kind, r)
 
 

@@ -45,8 +45,10 @@ import logging
 import math
 import multiprocessing
 import os
-import socket
+import queue
 import select
+import selectors
+import socket
 import stat
 import subprocess
 import sys
@@ -60,6 +62,7 @@ from . import arming
 from . import config as config_mod
 from .assemble import build_backend, build_controller
 from .control.controller import _Base
+from .control.hold import HoldController
 from .errors import ArmingError, ConfigError, DesignError
 from .record import jsonable
 from .runtime.clocks import TimerClock, TriggerClock
@@ -68,7 +71,7 @@ from .runtime.loop import Runtime
 
 log = logging.getLogger("epneu_rt.serve")
 
-EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_FAULT = 0, 1, 2, 3
+EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_FAULT, EXIT_INCOMPLETE = 0, 1, 2, 3, 4
 REQUESTS = ("status", "start", "stop", "reset", "shutdown")
 #: keys an experiment may not override: they were fixed when the daemon opened the bench
 #: (``loop.duration`` is the exception: an experiment's length)
@@ -82,12 +85,27 @@ MAX_REQUEST_BYTES = 65536
 RESET_SETTLE_CYCLES = 50       # a reset reports the state after this many fresh idle cycles
 
 
+def _incomplete(record: dict) -> bool:
+    """The log lost rows (epneu-run's exit 4): the recording failed, or rows were dropped or lost."""
+    return bool(record.get("failure") or record.get("error") or record.get("dropped") or record.get("lost"))
+
+
+def _release_removing(lock) -> None:
+    """An experiment's output lock: its file removed while still held, then released (one
+    ``.NAME.lock`` per experiment would otherwise stay beside each log)."""
+    try:
+        os.unlink(lock.path)
+    except OSError:
+        pass
+    lock.release()
+
+
 class Refused(Exception):
     """A request refused: the reason goes back in the reply; the state does not change."""
 
 
 class IdleController(_Base):
-    """The idle segment's "controller": u = 0 every cycle (both servo-distributors at 0 V,
+    """The idle segment's "controller" with ``serve.idle: safe_value``: u = 0 every cycle (both servo-distributors at 0 V,
     their neutral; with a ``safety.safe_voltage`` other than 0 a fault's safe state differs
     from idle's). It keeps the latest sample for the next experiment's design (``m_last``)."""
 
@@ -195,6 +213,24 @@ class Experiment:
         self.wall0 = 0.0
 
 
+def _die_with(parent_pid: int) -> None:
+    """The prediction worker's initializer: end when the daemon is gone, however it ended
+    (SIGKILL included). PR_SET_PDEATHSIG would follow the thread that spawned the worker, which
+    may be a request's; a thread that watches the parent's PID follows the process. The
+    multiprocessing resource tracker ends by itself once no process holds its pipe."""
+    def watch():
+        while os.getppid() == parent_pid:
+            time.sleep(0.2)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="die-with-the-daemon", daemon=True).start()
+
+
+def _prediction_pool() -> ProcessPoolExecutor:
+    return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_die_with, initargs=(os.getpid(),))
+
+
 def _warm():
     """Run in the prediction worker once at start-up: import what the prediction needs."""
     from . import arming as _a  # noqa: F401
@@ -261,6 +297,11 @@ class Server:
             return getattr(self, "_req_" + kind)(request)
         except Refused as exc:
             return {"ok": False, "state": self.state(), "reason": str(exc)}
+        except (RecursionError, OverflowError, MemoryError) as exc:
+            # a hostile value (nested too deeply, a number too large for a float): one line each way
+            log.warning("request refused: %s: %s", type(exc).__name__, str(exc)[:200])
+            return {"ok": False, "state": self.state(),
+                    "reason": f"a value in the request is out of range ({type(exc).__name__}: {str(exc)[:200]})"}
         except Exception as exc:   # a bug answers, it does not take the daemon down
             log.exception("request %r failed", request)
             return {"ok": False, "state": self.state(), "reason": f"internal error: {type(exc).__name__}: {exc}"}
@@ -288,12 +329,33 @@ class Server:
                 "time_s": self._daemon_time(seg), "live": self._live_status(),
                 "segment": None if seg is None or seg.clock is None else {
                     "kind": seg.kind, "cycles": seg.rt.cycles, "overruns": seg.clock.overruns}}
+            out["bench"] = self._bench_status(seg)
             if exp is not None:
                 rt = exp.rt
                 out["experiment"] = {"id": exp.id, "mcap": exp.mcap, "summary": exp.summary_path,
                                      "t": rt.cycles * rt.period, "duration": exp.cfg["loop"]["duration"],
-                                     "overrides": exp.sets, "faults": len(rt.sup.faults)}
+                                     "overrides": exp.sets, "faults": len(rt.sup.faults),
+                                     "record_failure": jsonable(rt.record_failure)}
             return out
+
+    def _bench_status(self, seg):
+        """The last sample (position m, pressures Pa) and the command written after it (V:
+        u and the valves' u_P, u_N; the safe value while faulted), or None before the first."""
+        if seg is None:
+            return None
+        rt = seg.rt
+        m = rt._last_m
+        if m is None:
+            return None
+        if rt.sup.faulted:
+            u, u_P = 0.0, rt.safe_v
+            u_N = u_P
+        else:
+            u = rt.ctl.u
+            u_P, u_N = u, -u
+        return {"t": m.t, "position": m.position, "p_P": m.p_P, "p_N": m.p_N, "u": u, "u_P": u_P, "u_N": u_N,
+                "idle": self.cfg["serve"]["idle"] if seg.kind == "idle" else None,
+                "hold_position": getattr(rt.ctl, "y_hold", None)}
 
     def _live_status(self):
         b = self.live
@@ -333,9 +395,15 @@ class Server:
                 raise Refused(f"{key}: fixed for the daemon's life (restart the service with a new configuration)")
         duration = request.get("duration")
         if duration is not None:
-            if isinstance(duration, bool) or not isinstance(duration, (int, float)) or not (
-                    math.isfinite(duration) and duration >= 0):
-                raise Refused(f"duration: a number of seconds >= 0 (0 = until stopped), got {duration!r}")
+            try:
+                ok = not isinstance(duration, bool) and isinstance(duration, (int, float)) and (
+                    math.isfinite(duration) and duration >= 0)
+            except OverflowError:   # an int of 400 digits
+                ok = False
+            if not ok:
+                shown = repr(duration) if not isinstance(duration, int) or abs(duration) < 10 ** 30 else \
+                    f"an integer of {len(str(abs(duration)))} digits"
+                raise Refused(f"duration: a number of seconds >= 0 (0 = until stopped), got {shown}")
         with self._lock:
             st = self.state()
             if self._shutdown:
@@ -396,6 +464,7 @@ class Server:
             self.cli.check_paths(cfg, summary)
         except ConfigError as exc:
             raise Refused(str(exc)) from None
+        self._check_daemon_bounds(cfg)
         for path in (mcap, summary):
             if os.path.exists(path):
                 raise Refused(f"{path} exists already")
@@ -408,6 +477,7 @@ class Server:
         # then latest sample: the experiment starts from that one. If the piston moved more than
         # MAX_ARMING_MOVE meanwhile (a load on it while idle), predict again from there.
         m = self._latest_sample()
+        self._check_start_position(cfg, m)
         try:
             design0 = ctl.arm(0.0, m)
         except DesignError as exc:
@@ -441,6 +511,11 @@ class Server:
         # experiment starts from is made after it, on the latest idle sample, within
         # MAX_ARMING_MOVE of the predicted one (the log's metadata holds the predicted design)
         m = self._latest_sample()
+        try:
+            self._check_start_position(cfg, m)
+        except Refused:
+            self._discard(exp)
+            raise
         predicted = design
         design = ctl.arm(0.0, m)
         t_design = time.monotonic()
@@ -459,13 +534,40 @@ class Server:
         exp.idle_after = self._new_idle()
         return exp
 
+    def _check_daemon_bounds(self, cfg) -> None:
+        """The daemon's own ``limits.*`` and ``record.on_error`` bound every experiment: a limit
+        may only be lowered, and ``record.on_error: continue`` (a run that goes on without its
+        log) only where the daemon's own configuration says ``continue``."""
+        own = self.cfg
+        for key, value in config_mod.as_dict(cfg)["limits"].items():
+            cap = own["limits"][key]
+            if isinstance(value, (int, float)) and value > cap:
+                raise Refused(f"limits.{key}: an experiment may only lower the daemon's limits "
+                              f"({value:g} asked, the daemon's configuration has {cap:g})")
+        if cfg["record"]["on_error"] != own["record"]["on_error"] and own["record"]["on_error"] == "safe":
+            raise Refused("record.on_error: the daemon's configuration has safe (a failed recording stops the "
+                          "experiment); an experiment cannot loosen it to continue")
+
+    @staticmethod
+    def _check_start_position(cfg, m) -> None:
+        """No experiment arms within ``safety.stroke_margin`` of the supervisor's stroke limit
+        (itself ``stroke_margin`` from the stop): the first cycles would fault, or the motion
+        start against the stop."""
+        s = cfg["safety"]
+        room = s["stroke_limit"] - 2.0 * s["stroke_margin"]
+        if not abs(m.position) <= room:
+            raise Refused(f"the piston is at {m.position * 1e3:.1f} mm, within safety.stroke_margin "
+                          f"({s['stroke_margin'] * 1e3:g} mm) of the stroke limit "
+                          f"({(s['stroke_limit'] - s['stroke_margin']) * 1e3:g} mm): move it towards the "
+                          f"centre (|y| <= {room * 1e3:g} mm) first")
+
     def _predict(self, cfg, initial) -> dict:
         """The arming prediction in the worker process (the idle loop goes on meanwhile)."""
         try:
             verdict, pred = self.pool.submit(_predict, config_mod.as_dict(cfg), cfg.get("_base_dir"),
                                              initial).result(timeout=300)
         except BrokenProcessPool:   # the worker died (killed?): a new one for the next start
-            self.pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            self.pool = _prediction_pool()
             raise Refused("the arming prediction's worker process died; start again") from None
         if verdict != "ok":
             raise Refused(pred)
@@ -492,7 +594,7 @@ class Server:
                 except OSError:
                     pass
         if exp.lock is not None:
-            exp.lock.release()
+            _release_removing(exp.lock)
             exp.lock = None
 
     def _req_stop(self, request) -> dict:
@@ -568,8 +670,11 @@ class Server:
         return self._grid0 + n * period
 
     def _new_idle(self, carry=None) -> Segment:
-        """An idle segment, built ahead where it can be (the transition stays short)."""
-        rt = Runtime(self.idle_cfg, self.shift, IdleController(self.idle_cfg), None, self.notifier)
+        """An idle segment, built ahead where it can be (the transition stays short). Its
+        controller: the position hold (``serve.idle: hold``) or 0 V (``safe_value``)."""
+        hold = self.idle_cfg["serve"]["idle"] == "hold"
+        ctl = HoldController(self.idle_cfg) if hold else IdleController(self.idle_cfg)
+        rt = Runtime(self.idle_cfg, self.shift, ctl, None, self.notifier)
         rt.exit_on_fault = False
         rt._armed_at = time.monotonic()
         rt.rt = self.rt_setup
@@ -580,9 +685,10 @@ class Server:
 
     @staticmethod
     def _carry_into(seg, carry):
-        """A fault of the last experiment: the idle loop after it starts faulted (until reset)."""
+        """A fault of the last experiment: the idle loop after it starts faulted (until reset),
+        with the fault's own time (the experiment's loop time; ``detail`` names the experiment)."""
         t, kind, detail = carry
-        seg.rt.sup.latch(0.0, kind, **detail)
+        seg.rt.sup.latch(t, kind, **detail)
 
     def _run_segment(self, seg) -> None:
         rt = seg.rt
@@ -601,6 +707,9 @@ class Server:
             rt.overruns = clock.overruns
             rt.max_overrun_streak = clock.max_streak
             rt._safe()
+            clock.segment = None   # no reference cycle (segment -> runtime -> clock -> segment): with
+            # the collector off in serve mode, a cycle would keep each segment (two 20 000-bin
+            # histograms, ~320 kB) for ever, one per reset (issue 25 item 5)
             self._last_n = seg.n0 + clock.k - 1
             self._t_end = time.monotonic()
             if rt.stop_reason is None:
@@ -693,7 +802,7 @@ class Server:
             log.exception("closing the log of %s", exp.id)
             rec_stats = {"path": exp.mcap, "messages": 0, "error": f"{type(exc).__name__}: {exc}"}
         if exp.lock is not None:
-            exp.lock.release()
+            _release_removing(exp.lock)
         exp.segment_started.set()
         seg, after = exp.segment, exp.idle_after
         if seg is not None and after is not None and not self._shutdown:
@@ -717,10 +826,14 @@ class Server:
             error = f"cannot write the summary {exp.summary_path}: {exc.strerror or exc}"
             log.error("%s", error)
         faults = summary["faults"]
+        code = cli.exit_code(summary)   # as epneu-run's: 3 a fault, 4 the log incomplete, 0
+        if error is not None and code == EXIT_OK:
+            code = EXIT_INCOMPLETE
         exp.result = {"experiment": exp.id, "mcap": exp.mcap, "summary": exp.summary_path,
                       "stop_reason": rt.stop_reason, "cycles": rt.cycles, "faults": len(faults),
-                      "fault": faults[0] if faults else None, "record": jsonable(rec_stats),
-                      "summary_error": error}
+                      "fault": faults[0] if faults else None, "record": jsonable(summary["record"]),
+                      "log_complete": not _incomplete(summary["record"]),
+                      "exit_code": code, "summary_error": error}
         log.info("experiment %s ended (%s): %d cycles, %d faults", exp.id, rt.stop_reason, rt.cycles, len(faults))
         with self._lock:
             self._last = exp.result
@@ -733,18 +846,53 @@ class Server:
         gc.collect()
 
 
+class _Conn:
+    """One client connection of the control socket: its request bytes, then its reply."""
+
+    __slots__ = ("sock", "inbuf", "out", "deadline", "since", "dispatched")
+
+    def __init__(self, sock, now):
+        self.sock, self.inbuf, self.out = sock, b"", None
+        self.since = now
+        self.deadline = now + ControlSocket.REQUEST_DEADLINE_S
+        self.dispatched = False
+
+
 class ControlSocket:
     """The control socket: a unix stream socket, one JSON request per connection (a line),
-    one JSON reply (a line). Each connection is served by its own short-lived thread, which
-    only reads, calls ``handle`` and writes."""
+    one JSON reply (a line).
+
+    One thread runs an event loop (``selectors``) over every connection: it accepts, reads
+    each request against a deadline (``REQUEST_DEADLINE_S``; a client that sends nothing is
+    closed), answers ``status`` itself at once, and hands the requests that wait (``start``
+    arms for seconds, ``stop`` closes the log, ``reset`` waits for fresh idle cycles) to
+    small fixed pools of threads: ``stop`` and ``shutdown`` have their own, so a flood of
+    other requests never delays them. At most ``MAX_CONNECTIONS`` are open at once: beyond,
+    the oldest that has not yet sent its request is closed; a pool whose queue is full
+    answers ``busy`` (the client retries briefly). Replies are written by the event loop,
+    against ``REPLY_DEADLINE_S``. Threads: 1 + ``WORKERS`` + ``STOP_WORKERS``, whatever comes."""
+
+    MAX_CONNECTIONS = 256
+    REQUEST_DEADLINE_S = 2.0
+    REPLY_DEADLINE_S = 5.0
+    WORKERS = 3
+    STOP_WORKERS = 2
+    QUEUE_LIMIT = 32             # waiting requests per pool; beyond: "busy"
+    STOP_REQUESTS = ("stop", "shutdown")
 
     def __init__(self, path: str, handle):
         self.path = os.path.abspath(path)
         self.handle = handle
         self.lock = None
         self.sock = None
+        self._ino = None             # the socket file we bound (dev, inode): only that one is ours to unlink
         self._thread = None
         self._closing = False
+        self._conns = {}             # fd -> _Conn
+        self._sel = None
+        self._wake_r = self._wake_w = None
+        self._replies = None         # (conn, reply) from the pools, written by the event loop
+        self._pools = {}
 
     def open(self) -> "ControlSocket":
         folder = os.path.dirname(self.path)
@@ -752,19 +900,16 @@ class ControlSocket:
             os.makedirs(folder, exist_ok=True)
         except OSError as exc:
             raise ConfigError("serve.socket", f"cannot create the folder {folder}: {exc.strerror or exc}") from None
-        # one daemon per socket: holding this lock makes any socket file there a stale one
+        # one daemon per socket: holding this lock makes a socket file there that nobody answers
+        # on a stale one (its daemon is gone); one that answers is never taken over (another
+        # program's, or a daemon whose lock file was deleted)
         self.lock = InstanceLock(os.path.join(folder, f".{os.path.basename(self.path)}.lock"),
                                  f"the control socket {self.path}").acquire()
         try:
-            st = os.lstat(self.path)
-        except FileNotFoundError:
-            st = None
-        if st is not None:
-            if not stat.S_ISSOCK(st.st_mode):
-                self.lock.release()
-                raise ConfigError("serve.socket", f"{self.path} exists and is not a socket")
-            os.unlink(self.path)   # stale: its daemon is gone (we hold the lock)
-            log.info("removed a stale control socket %s", self.path)
+            self._remove_stale()
+        except ConfigError:
+            self.lock.release()
+            raise
         s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
         old = os.umask(0o117)      # created 0660: no window with wider permissions
         try:
@@ -776,65 +921,261 @@ class ControlSocket:
         finally:
             os.umask(old)
         os.chmod(self.path, 0o660)
-        s.listen(16)
-        s.settimeout(0.25)
+        st = os.lstat(self.path)
+        self._ino = (st.st_dev, st.st_ino)
+        s.listen(socket.SOMAXCONN)   # the kernel's cap (4096): a burst of clients queues, not EAGAIN
+        s.setblocking(False)
         self.sock = s
-        self._thread = threading.Thread(target=self._accept, name="control-socket", daemon=True)
+        self._sel = selectors.DefaultSelector()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._replies = queue.SimpleQueue()
+        self._sel.register(s, selectors.EVENT_READ, "accept")
+        self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
+        for lane, n in (("stop", self.STOP_WORKERS), ("other", self.WORKERS)):
+            self._pools[lane] = _Pool(f"control-{lane}", n, self.QUEUE_LIMIT, self._work)
+        self._thread = threading.Thread(target=self._run, name="control-socket", daemon=True)
         self._thread.start()
         return self
 
-    def _accept(self):
+    def _remove_stale(self) -> None:
+        try:
+            st = os.lstat(self.path)
+        except FileNotFoundError:
+            return
+        if not stat.S_ISSOCK(st.st_mode):
+            raise ConfigError("serve.socket", f"{self.path} exists and is not a socket")
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        probe.settimeout(1.0)
+        try:
+            probe.connect(self.path)
+        except ConnectionRefusedError:
+            pass                   # nobody listens: stale
+        except OSError as exc:     # a full queue (EAGAIN), a timeout, no permission: someone may be there
+            raise ConfigError("serve.socket", f"{self.path} may be in use (probing it: {exc.strerror or exc}); "
+                                              "not taking it over") from None
+        else:
+            raise ConfigError("serve.socket", f"{self.path} is in use: a program answers on it (another "
+                                              "daemon whose lock file was removed?); not taking it over")
+        finally:
+            probe.close()
+        os.unlink(self.path)
+        log.info("removed a stale control socket %s", self.path)
+
+    # --- the event loop (its own thread) ---------------------------------------------
+    def _run(self):
+        sel = self._sel
         while not self._closing:
+            now = time.monotonic()
+            timeout = 0.25
+            for c in self._conns.values():
+                timeout = min(timeout, max(0.0, c.deadline - now))
             try:
-                conn, _ = self.sock.accept()
-            except socket.timeout:
-                continue
+                events = sel.select(timeout)
             except OSError:
                 if self._closing:
                     return
-                time.sleep(0.05)
+                time.sleep(0.01)
                 continue
-            threading.Thread(target=self._serve, args=(conn,), name="control-request", daemon=True).start()
+            for key, mask in events:
+                what = key.data
+                if what == "accept":
+                    self._accept()
+                elif what == "wake":
+                    self._drain_replies()
+                elif mask & selectors.EVENT_READ:
+                    self._read(what)
+                elif mask & selectors.EVENT_WRITE:
+                    self._write(what)
+            now = time.monotonic()
+            for c in [c for c in self._conns.values() if c.deadline < now]:
+                self._drop(c)      # sent nothing in time, or does not read its reply
 
-    def _serve(self, conn):
-        with conn:
+    def _accept(self):
+        for _ in range(64):          # a burst at a time: the other clients get their turn
             try:
-                conn.settimeout(10.0)
-                buf = b""
-                while b"\n" not in buf and len(buf) <= MAX_REQUEST_BYTES:
-                    chunk = conn.recv(4096)
-                    if not chunk:
-                        break
-                    buf += chunk
-                if len(buf) > MAX_REQUEST_BYTES:
-                    reply = {"ok": False, "reason": f"request larger than {MAX_REQUEST_BYTES} bytes"}
-                else:
-                    try:
-                        request = json.loads(buf.split(b"\n", 1)[0].decode("utf-8"))
-                    except (ValueError, UnicodeDecodeError) as exc:
-                        reply = {"ok": False, "reason": f"not a JSON request: {exc}"}
-                    else:
-                        reply = self.handle(request)
-                conn.settimeout(10.0)
-                conn.sendall(json.dumps(jsonable(reply)).encode() + b"\n")
-            except OSError:
-                pass   # the client went away
+                conn, _ = self.sock.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:          # EMFILE and the like: drop the oldest idle one and go on
+                self._evict()
+                return
+            conn.setblocking(False)
+            if len(self._conns) >= self.MAX_CONNECTIONS:
+                self._evict()
+            c = _Conn(conn, time.monotonic())
+            self._conns[conn.fileno()] = c
+            self._sel.register(conn, selectors.EVENT_READ, c)
+
+    def _evict(self):
+        """Room for a new client: close the oldest that has not sent its request yet."""
+        waiting = [c for c in self._conns.values() if not c.dispatched]
+        if waiting:
+            self._drop(min(waiting, key=lambda c: c.since))
+
+    def _drop(self, c):
+        self._conns.pop(c.sock.fileno(), None)
+        try:
+            self._sel.unregister(c.sock)
+        except (KeyError, ValueError, OSError):
+            pass
+        c.sock.close()
+
+    def _read(self, c):
+        try:
+            chunk = c.sock.recv(4096)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self._drop(c)
+            return
+        c.inbuf += chunk
+        if chunk and b"\n" not in c.inbuf and len(c.inbuf) <= MAX_REQUEST_BYTES:
+            return
+        self._sel.unregister(c.sock)   # no more reading: the reply is written when it comes
+        c.dispatched = True
+        c.deadline = time.monotonic() + 600.0   # the pools' own work sets the reply's deadline
+        if len(c.inbuf) > MAX_REQUEST_BYTES:
+            return self._reply(c, {"ok": False, "reason": f"request larger than {MAX_REQUEST_BYTES} bytes"})
+        try:
+            request = json.loads(c.inbuf.split(b"\n", 1)[0].decode("utf-8"))
+        except (ValueError, UnicodeDecodeError) as exc:
+            return self._reply(c, {"ok": False, "reason": f"not a JSON request: {exc}"})
+        except RecursionError:
+            return self._reply(c, {"ok": False, "reason": "not a JSON request: nested too deeply"})
+        kind = request.get("request") if isinstance(request, dict) else None
+        if kind not in ("start", "stop", "reset", "shutdown"):
+            return self._reply(c, self.handle(request))   # status (and the refusals): at once
+        pool = self._pools["stop" if kind in self.STOP_REQUESTS else "other"]
+        if not pool.put((c, request)):
+            self._reply(c, {"ok": False, "busy": True, "state": None,
+                            "reason": f"{pool.waiting()} requests waiting; try again"})
+
+    def _work(self, item):
+        """A pool's thread: the request's work, then the reply to the event loop."""
+        c, request = item
+        try:
+            reply = self.handle(request)
+        except BaseException as exc:   # handle answers for itself; this is the last resort
+            reply = {"ok": False, "reason": f"internal error: {type(exc).__name__}"}
+        self._replies.put((c, reply))
+        try:
+            self._wake_w.send(b"x")
+        except OSError:
+            pass                     # the wake-up pipe is full: the loop is awake anyway
+
+    def _drain_replies(self):
+        try:
+            while self._wake_r.recv(4096):
+                pass
+        except (BlockingIOError, InterruptedError, OSError):
+            pass
+        while True:
+            try:
+                c, reply = self._replies.get_nowait()
+            except Exception:
+                return
+            if c.sock.fileno() in self._conns:
+                self._reply(c, reply)
+
+    def _reply(self, c, reply):
+        try:
+            c.out = json.dumps(jsonable(reply)).encode() + b"\n"
+        except (RecursionError, OverflowError, ValueError, TypeError) as exc:
+            c.out = json.dumps({"ok": False, "reason": f"internal error: {type(exc).__name__}"}).encode() + b"\n"
+        c.deadline = time.monotonic() + self.REPLY_DEADLINE_S
+        try:
+            self._sel.register(c.sock, selectors.EVENT_WRITE, c)
+        except (KeyError, ValueError):
+            self._sel.modify(c.sock, selectors.EVENT_WRITE, c)
+        self._write(c)
+
+    def _write(self, c):
+        try:
+            n = c.sock.send(c.out)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self._drop(c)            # the client went away
+            return
+        c.out = c.out[n:]
+        if not c.out:
+            self._drop(c)
+
+    def threads(self) -> int:
+        """The threads the socket uses (the event loop and its pools): fixed."""
+        return 1 + sum(p.size for p in self._pools.values())
 
     def close(self):
         self._closing = True
+        if self._wake_w is not None:
+            try:
+                self._wake_w.send(b"x")
+            except OSError:
+                pass
+        if self._thread is not None:
+            self._thread.join(2.0)
+        for p in self._pools.values():
+            p.close()
+        for c in list(self._conns.values()):
+            self._drop(c)
         if self.sock is not None:
             try:
                 self.sock.close()
             finally:
                 self.sock = None
-                try:
-                    os.unlink(self.path)
-                except OSError:
-                    pass
-        if self._thread is not None:
-            self._thread.join(2.0)
+                self._unlink_ours()
+        for s in (self._wake_r, self._wake_w):
+            if s is not None:
+                s.close()
+        if self._sel is not None:
+            self._sel.close()
         if self.lock is not None:
             self.lock.release()
+
+    def _unlink_ours(self):
+        """Remove the socket file only if it is still the one this daemon bound."""
+        try:
+            st = os.lstat(self.path)
+            if (st.st_dev, st.st_ino) == self._ino:
+                os.unlink(self.path)
+        except OSError:
+            pass
+
+
+class _Pool:
+    """A fixed number of threads taking work from one bounded queue (``put`` says False when
+    it is full)."""
+
+    def __init__(self, name, size, limit, work):
+        self.size, self.limit, self.work = size, limit, work
+        self.q = queue.Queue()
+        self._busy = 0
+        self._lock = threading.Lock()
+        self.threads = [threading.Thread(target=self._run, name=f"{name}-{i}", daemon=True) for i in range(size)]
+        for th in self.threads:
+            th.start()
+
+    def waiting(self) -> int:
+        return self.q.qsize()
+
+    def put(self, item) -> bool:
+        if self.q.qsize() >= self.limit:
+            return False
+        self.q.put(item)
+        return True
+
+    def _run(self):
+        while True:
+            item = self.q.get()
+            if item is None:
+                return
+            self.work(item)
+
+    def close(self):
+        for _ in self.threads:
+            self.q.put(None)
 
 
 class LiveBridge:
@@ -960,7 +1301,7 @@ def _serve(server, control, stop, HalError, Notifier) -> int:
     cfg = server.cfg
     notifier = server.notifier = Notifier(unset_environment=True)   # before any child process
     # the prediction's worker: spawned now, before the loop thread asks for SCHED_FIFO
-    server.pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+    server.pool = _prediction_pool()
     try:
         server.pool.submit(_warm).result(timeout=120)
         backend = server.backend = build_backend(cfg)

@@ -289,7 +289,7 @@ def test_fast_mode_when_asked_serves_a_free_port(tmp_path):
 
 def test_live_configuration():
     c = config.load("configs/ideal.yaml")
-    assert dict(c.live) == {"enabled": "auto", "bind": "127.0.0.1", "port": 8765, "services": "auto"}
+    assert dict(c.live) == {"enabled": "auto", "bind": "127.0.0.1", "port": 8765, "services": False}
     for ok in ("live.enabled=true", "live.enabled=false", "live.enabled=auto", "live.bind=0.0.0.0",
                "live.services=true", "live.services=false", "live.services=auto",
                "live.bind=::1", "live.bind=bench-pc.lab", "live.port=0", "live.port=65535"):

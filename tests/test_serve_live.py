@@ -119,7 +119,7 @@ def _file_cycle_count(path):
 
 
 def test_state_cycles_and_the_requests_as_foxglove_services(tmp_path):
-    d = Daemon(tmp_path).start().wait_up()
+    d = Daemon(tmp_path, {"live": {"port": 0, "services": "auto"}}).start().wait_up()
     c = None
     try:
         live = _live(d)
@@ -175,11 +175,12 @@ def test_state_cycles_and_the_requests_as_foxglove_services(tmp_path):
 
 
 def test_services_need_an_explicit_choice_off_loopback(tmp_path):
+    assert not services_allowed(False, "127.0.0.1")   # live.services' default: none, on loopback too
     assert services_allowed("auto", "127.0.0.1") and services_allowed("auto", "::1")
     assert services_allowed("auto", "localhost")
     assert not services_allowed("auto", "0.0.0.0") and not services_allowed("auto", "192.168.1.5")
     assert services_allowed(True, "0.0.0.0") and not services_allowed(False, "127.0.0.1")
-    d = Daemon(tmp_path, {"live": {"port": 0, "bind": "0.0.0.0"}}).start().wait_up()
+    d = Daemon(tmp_path, {"live": {"port": 0, "bind": "0.0.0.0", "services": "auto"}}).start().wait_up()
     c = None
     try:
         live = _live(d)

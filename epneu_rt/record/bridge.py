@@ -40,6 +40,7 @@ import signal
 import socket
 import struct
 import sys
+import threading
 import time
 
 from .cdr import CycleEncoding
@@ -67,12 +68,49 @@ _REPLY_SCHEMA = {"type": "object", "description": "the daemon's reply: ok, state
 SERVICE_TIMEOUT_S = 600.0
 #: the status poll's timeout
 STATUS_TIMEOUT_S = 2.0
+#: service calls a client may make: a burst of CALL_BURST, then CALL_RATE_HZ a second (token
+#: bucket per client); all clients together: TOTAL_RATE_HZ. A call over either is refused at
+#: once (a service error naming the limit) and never reaches the daemon's control socket, so a
+#: flood over the WebSocket costs the daemon's loop nothing
+CALL_RATE_HZ, CALL_BURST = 2.0, 5.0
+TOTAL_RATE_HZ, TOTAL_BURST = 10.0, 20.0
+
+
+class RateLimit:
+    """Token buckets: one per key (``rate`` a second, ``burst`` at most) and one for all keys.
+    ``allow(key, now)`` takes a token from both or from neither."""
+
+    def __init__(self, rate=CALL_RATE_HZ, burst=CALL_BURST, total_rate=TOTAL_RATE_HZ, total_burst=TOTAL_BURST,
+                 max_keys=10000):
+        self.rate, self.burst, self.total_rate, self.total_burst = rate, burst, total_rate, total_burst
+        self.max_keys = max_keys
+        self._buckets = {}          # key -> (tokens, t)
+        self._total = (total_burst, None)
+
+    @staticmethod
+    def _fill(tokens, t, now, rate, burst):
+        return burst if t is None else min(burst, tokens + (now - t) * rate)
+
+    def allow(self, key, now: float) -> bool:
+        tokens, t = self._buckets.get(key, (self.burst, None))
+        mine = self._fill(tokens, t, now, self.rate, self.burst)
+        total = self._fill(*self._total, now, self.total_rate, self.total_burst)
+        if mine < 1.0 or total < 1.0:
+            self._buckets[key] = (mine, now)
+            self._total = (total, now)
+            return False
+        if len(self._buckets) >= self.max_keys and key not in self._buckets:
+            self._buckets.clear()   # bounded memory: forget who called (they start full again)
+        self._buckets[key] = (mine - 1.0, now)
+        self._total = (total - 1.0, now)
+        return True
 
 
 def services_allowed(setting, bind: str) -> bool:
-    """``live.services``: ``auto`` = offered when the live view listens on a loopback address
-    only (control stays on this machine); ``true`` = offered on any address (control over the
-    network, an explicit choice); ``false`` = never."""
+    """``live.services``: ``false`` (the default) = never; ``auto`` = offered when the live
+    view listens on a loopback address only (control stays on this machine, but any local user
+    reaches it: the protocol has no authentication); ``true`` = offered on any address (control
+    over the network, an explicit choice)."""
     if setting is True or setting is False:
         return setting
     if bind == "localhost":
@@ -94,6 +132,10 @@ class Bridge:
         self.control = opts["control"]
         self.ppid = int(opts.get("ppid") or os.getppid())
         self.enc = CycleEncoding()
+        self.calls = RateLimit()
+        self._calls_lock = threading.Lock()
+        self._limited = set()        # clients warned about once
+        self.refused_calls = 0
         services = self._services() if opts.get("services") else None
         self.lv = LiveView([list(f) for f in CYCLE_FIELDS],
                            server={"bind": opts["bind"], "port": opts["port"]},
@@ -146,14 +188,27 @@ class Bridge:
 
     def _handler(self, kind: str):
         control = self.control
+        limit = self.calls
+        guard = self._calls_lock
 
         def handle(req) -> bytes:
+            client = getattr(req, "client_id", "?")
+            with guard:
+                ok = limit.allow(client, time.monotonic())
+            if not ok:
+                self.refused_calls += 1
+                if client not in self._limited:
+                    self._limited.add(client)
+                    log.warning("service calls of client %s over the limit (%g a second, burst %g; all clients "
+                                "%g a second): refused", client, CALL_RATE_HZ, CALL_BURST, TOTAL_RATE_HZ)
+                raise RuntimeError(f"rate limited: at most {CALL_RATE_HZ:g} service calls a second per client "
+                                   f"(burst {CALL_BURST:g}), {TOTAL_RATE_HZ:g} for all clients; try again")
             raw = bytes(req.payload or b"").strip()
             body = json.loads(raw) if raw else {}
             if not isinstance(body, dict):
                 raise ValueError("a request is a JSON object, e.g. {} or {\"set\": [\"controller.tf=3\"]}")
             body["request"] = kind        # the service decides which request it is
-            log.info("service call /epneu/%s from client %s", kind, getattr(req, "client_id", "?"))
+            log.info("service call /epneu/%s from client %s", kind, client)
             return json.dumps(request(control, body, timeout=SERVICE_TIMEOUT_S)).encode()
         return handle
 

@@ -1,0 +1,95 @@
+"""The serving daemon's idle hold (``serve.idle: hold``): a low-gain position hold between
+experiments.
+
+Why: 0 V on both valves is their *nominal* centre; a real valve's null offset (the twin's
+30 mV, ``plant.valve.offset``) keeps a small flow open, and the piston creeps into an end stop
+(0.45 mm/s on configs/sim.yaml, ``stroke_limit`` after 170 s; issue 25). The hold keeps the
+piston where it was when the segment started (where the daemon found it, or where the last
+experiment left it) with a proportional law on the position error and a little damping:
+
+    opening = -kp (y - y_hold) - kd v,     clamped to +-u_limit,
+    command = opening - valve_offset       (controller.compensation.valve_offset)
+
+The command goes to the valves as u_P = u, u_N = -u, as the controllers' does. Low gain on
+purpose: its crossover (kp times the valve's ~0.04 m/s per V, about 2 rad/s) stays two decades
+below the chambers' air-spring resonance (~160 rad/s) and the valve's 60 Hz, so it cannot excite
+them, and its authority is clamped (``u_limit``, a fraction of a volt: a slow motion at most).
+No dead-band inverse: near the target the opening stays inside the valve's dead band and the
+piston rests on its air spring, instead of chattering across the band.
+
+The supervisor checks every idle cycle as in an experiment (stroke, pressures, speed, jumps,
+stale sensors, and the tracking watchdog on y - y_hold); on a fault the loop writes the safe
+value (0 V) and the hold does nothing until reset.
+"""
+from __future__ import annotations
+
+from .controller import _Base
+
+#: V per m of position error (1 mm -> 50 mV of opening)
+HOLD_KP = 50.0
+#: V per m/s of velocity (damping of the stick-slip the dry friction makes)
+HOLD_KD = 2.0
+#: V: the hold's authority (limits.u_max applies too, whichever is smaller)
+HOLD_U_LIMIT = 0.5
+#: Hz: cut-off of the low-pass filter on the position's finite difference (the velocity)
+VELOCITY_CUTOFF_HZ = 20.0
+
+
+def hold_opening(error: float, velocity: float, kp: float, kd: float, u_limit: float) -> float:
+    """The valve opening (V) the hold asks for: -kp error - kd velocity, clamped to +-u_limit."""
+    u = -kp * error - kd * velocity
+    if u > u_limit:
+        return u_limit
+    if u < -u_limit:
+        return -u_limit
+    return u
+
+
+class HoldController(_Base):
+    """The idle segment's controller with ``serve.idle: hold``. ``step`` returns the command
+    (V); ``y_ref`` is the held position, ``sigma`` the error from it, ``v_hat`` the filtered
+    velocity (what the supervisor checks). ``m_last``: the latest sample (the next experiment
+    designs on it)."""
+
+    kind = "hold"
+
+    def __init__(self, cfg, kp=HOLD_KP, kd=HOLD_KD, u_limit=HOLD_U_LIMIT):   # no design: _Base.__init__ unused
+        self.period = 1.0 / cfg["loop"]["rate_hz"]
+        self.tf = float(cfg["controller"]["tf"])
+        self.u_max = float(cfg["limits"]["u_max"])
+        self._reset_signals()
+        self.kp, self.kd = float(kp), float(kd)
+        self.u_limit = min(float(u_limit), self.u_max)
+        self.offset = float(cfg["controller"]["compensation"]["valve_offset"])
+        dt = self.period
+        tau = 1.0 / (2.0 * 3.141592653589793 * VELOCITY_CUTOFF_HZ)
+        self._alpha = dt / (tau + dt)
+        self.y_hold = None          # set by the first sample
+        self._y_prev = 0.0
+        self._t_prev = 0.0
+        self.m_last = None
+
+    def step(self, t, m):
+        self.m_last = m
+        y = m.position
+        if self.y_hold is None:
+            self.y_hold = y
+            self.y_ref = y
+            self._y_prev, self._t_prev = y, m.t
+        dt = m.t - self._t_prev
+        if dt > 0.0:
+            self.v_hat += self._alpha * ((y - self._y_prev) / dt - self.v_hat)
+            self._y_prev, self._t_prev = y, m.t
+        e = y - self.y_hold
+        self.y_hat = y
+        self.sigma = e
+        opening = hold_opening(e, self.v_hat, self.kp, self.kd, self.u_limit)
+        u = opening - self.offset
+        lim = self.u_max
+        if u > lim:
+            u = lim
+        elif u < -lim:
+            u = -lim
+        self.u_unsat = self.u = u
+        self.opening = opening
+        return u
