@@ -441,3 +441,35 @@ def test_services_are_off_by_default_and_rate_limited_per_client_when_on(tmp_pat
     finally:
         assert d.stop() == 0
     assert d.err.count("over the limit") == 1, d.err
+
+
+def test_a_lost_client_is_one_warning_not_one_error_per_queued_message(caplog):
+    """The SDK logs an error for every message still queued for a client whose connection
+    broke (20 957 lines when 200 stalled clients left): one warning per client. Real records
+    through the logger the SDK writes to (measured with 20 stalled raw-socket clients and a
+    60 s experiment: 1 931 ERROR lines before, 20 + 1 warnings after)."""
+    import logging
+
+    from epneu_rt.record.live import _SdkLog
+
+    sdk = logging.getLogger("foxglove.test-sdk")
+    handler = _SdkLog()
+    sdk.addHandler(handler)
+    sdk.propagate = False
+    sdk.setLevel(logging.INFO)      # as LiveView sets the SDK's logger
+    try:
+        with caplog.at_level(logging.INFO, logger="epneu_rt.record.live"):
+            for i in range(1000):
+                for client in ("127.0.0.1:5001", "127.0.0.1:5002"):
+                    sdk.error("Error sending message to client %s: IO error: Broken pipe (os error 32)", client)
+            sdk.error("Error receiving from client 127.0.0.1:5001: IO error: Connection reset by peer (os error 104)")
+            sdk.info("outbox for client 127.0.0.1:5003 full")
+            sdk.info("outbox for client 127.0.0.1:5003 full")
+            sdk.error("something else went wrong")
+    finally:
+        sdk.removeHandler(handler)
+    lines = [r.getMessage() for r in caplog.records if r.name == "epneu_rt.record.live"]
+    assert len(lines) == 4, lines
+    assert sum("connection lost" in m for m in lines) == 2 and sum("reads too slowly" in m for m in lines) == 1
+    assert any("something else went wrong" in m for m in lines)
+    assert all(r.levelname == "WARNING" for r in caplog.records if "client" in r.getMessage())

@@ -244,13 +244,32 @@ def status_line(w: "_Watch") -> str:
             f"  u = {num(last[w.i_u], fmt='%+.3f')} V  overruns {w.overruns}  faults {faults}")
 
 
+#: the SDK's per-message errors for a client whose connection broke (one per message still
+#: queued for it: 20 957 lines when 200 stalled clients left, issue 25): one warning per client
+_CLIENT_ERRORS = ("Error sending message to client ", "Error receiving from client ")
+_MAX_CLIENTS_REMEMBERED = 10000
+
+
 class _SdkLog(logging.Handler):
     """The SDK's own log records (Rust, through Python logging): a slow client's full queue
-    becomes one warning per client; its warnings and errors pass, named; the rest is dropped."""
+    becomes one warning per client, and so does a client's lost connection (the SDK logs an
+    error for each message still queued for it); its other warnings and errors pass, named;
+    the rest is dropped."""
 
     def __init__(self):
         super().__init__(logging.INFO)
         self.slow: set = set()
+        self.gone: set = set()
+
+    @staticmethod
+    def _remember(seen: set, client: str) -> bool:
+        """True the first time ``client`` is seen (bounded: forgets all past a limit)."""
+        if client in seen:
+            return False
+        if len(seen) >= _MAX_CLIENTS_REMEMBERED:
+            seen.clear()
+        seen.add(client)
+        return True
 
     def emit(self, record: logging.LogRecord) -> None:
         try:
@@ -259,11 +278,18 @@ class _SdkLog(logging.Handler):
             return
         if "outbox for client" in msg and "full" in msg:
             client = msg.split("outbox for client", 1)[1].replace("full", "").strip()
-            if client not in self.slow:
-                self.slow.add(client)
+            if self._remember(self.slow, client):
                 log.warning("live view: client %s reads too slowly, the oldest messages to it are "
                             "dropped (the log file keeps every row)", client)
-        elif record.levelno >= logging.WARNING:
+            return
+        for prefix in _CLIENT_ERRORS:
+            if msg.startswith(prefix):
+                client, _, why = msg[len(prefix):].partition(": ")
+                if self._remember(self.gone, client):
+                    log.warning("live view: client %s: connection lost (%s); what was queued for it is "
+                                "dropped, further errors for it are not logged", client, why)
+                return
+        if record.levelno >= logging.WARNING:
             log.log(record.levelno, "live view (foxglove-sdk): %s", msg)
 
 
