@@ -66,10 +66,10 @@ import numpy as np
 from . import __version__
 from . import config as config_mod
 from .errors import ConfigError
+from .session import EXIT_CONFIG, EXIT_ERROR, EXIT_FAULT, EXIT_OK, bench_lock, check_writable
 
 log = logging.getLogger("epneu_rt.calibrate")
 
-EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_FAULT = 0, 1, 2, 3
 
 
 class CalibrationAbort(Exception):
@@ -788,19 +788,8 @@ def parse_args(argv):
 
 
 def _check_output(key: str, path: str) -> str:
-    if not path or path.endswith(os.sep):
-        raise ConfigError(key, f"must name a file, got {path!r}")
-    path = os.path.abspath(path)
-    if os.path.isdir(path):
-        raise ConfigError(key, f"{path} is a directory, not a file")
-    folder = os.path.dirname(path)
-    try:
-        os.makedirs(folder, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(key, f"cannot create the folder {folder}: {exc.strerror or exc}") from None
-    if not os.access(folder, os.W_OK | os.X_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
-        raise ConfigError(key, f"cannot write {path} (permission denied or read-only file system)")
-    return path
+    # the session's check; an existing special file (a device) is not refused here, as before
+    return check_writable(key, path, refuse_special=False)
 
 
 def main(argv=None) -> int:
@@ -840,14 +829,12 @@ def _calibrate(cfg, plan, model, args, out_path, summary_path, stop) -> int:
     from hal import HalError
 
     from .assemble import build_backend
-    from .runtime.locks import InstanceLock, LockHeld, bench_lock_path
+    from .runtime.locks import LockHeld
 
-    lock = None
-    if cfg["hal"]["backend"] == "socketcan":
-        c = cfg["can"]
+    lock = bench_lock(cfg)
+    if lock is not None:
         try:
-            lock = InstanceLock(bench_lock_path(c["interface"], c["channel"]),
-                                f"the bench on {c['interface']} {c['channel']}").acquire()
+            lock.acquire()
         except LockHeld as exc:
             print(f"epneu-calibrate: {exc}", file=sys.stderr)
             return EXIT_CONFIG

@@ -56,7 +56,7 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from datetime import datetime, timezone
 
-from . import arming
+from . import arming, session
 from . import config as config_mod
 from .assemble import build_backend, build_controller
 from .control.controller import _Base
@@ -215,11 +215,12 @@ def _predict(data, base_dir, initial):
 
 
 class Server:
-    """The bench service (module docstring). ``cli``: the ``epneu_rt.cli`` module, whose run
-    helpers (paths, recorder, summary) the experiments share with a plain ``epneu-run``."""
+    """The bench service (module docstring). ``source``: where each experiment's configuration
+    comes from (the daemon's files and overrides, :class:`epneu_rt.session.ConfigSource`); its
+    paths, recorder and summary are the session's, as a plain ``epneu-run``'s."""
 
-    def __init__(self, cfg, args, cli, stop):
-        self.cfg, self.args, self.cli, self.stop = cfg, args, cli, stop
+    def __init__(self, cfg, source, stop):
+        self.cfg, self.source, self.stop = cfg, source, stop
         self.period = 1.0 / cfg["loop"]["rate_hz"]
         self._lock = threading.RLock()
         self._state = "starting"    # until the idle loop's first cycle
@@ -389,11 +390,9 @@ class Server:
         mcap = f"{root}-{stamp}-e{n:03d}{ext or '.mcap'}"
         summary = f"{root}-{stamp}-e{n:03d}.summary.json"
         exp_sets = list(sets) + ([f"loop.duration={duration!r}"] if duration is not None else [])
-        ns = type(self.args)(**{**vars(self.args), "set": [*self.args.set, *exp_sets, f"record.path={json.dumps(mcap)}"],
-                                 "output": None})
         try:
-            cfg = self.cli.load_config(ns)
-            self.cli.check_paths(cfg, summary)
+            cfg = self.source.load(*exp_sets, f"record.path={json.dumps(mcap)}")
+            session.check_paths(cfg, summary)
         except ConfigError as exc:
             raise Refused(str(exc)) from None
         for path in (mcap, summary):
@@ -430,7 +429,7 @@ class Server:
         try:
             if cfg["record"]["enabled"]:
                 exp.lock = InstanceLock(output_lock_path(mcap), f"the output {mcap}").acquire()
-                exp.recorder = self.cli._start_recorder(cfg, design, pred, live=self._live_forward())
+                exp.recorder = session.start_recorder(cfg, design, pred, live=self._live_forward())
         except LockHeld as exc:
             self._discard(exp)
             raise Refused(str(exc)) from None
@@ -685,7 +684,7 @@ class Server:
 
     def _finish(self, exp) -> None:
         """An experiment's loop ended (outputs safe): close its log, write its summary."""
-        rt, cli = exp.rt, self.cli
+        rt = exp.rt
         wall = time.perf_counter() - exp.wall0
         try:
             rec_stats = exp.recorder.close() if exp.recorder is not None else {"path": None, "messages": 0}
@@ -698,25 +697,23 @@ class Server:
         seg, after = exp.segment, exp.idle_after
         if seg is not None and after is not None and not self._shutdown:
             after.started.wait(5.0)    # the idle loop after it: its transition's missed cycles
-        summary = cli.build_summary(exp.cfg, rt, rt.design, exp.pred, wall, rec_stats, self.backend.stats())
-        summary["serve"] = {"experiment": exp.id, "overrides": exp.sets, "duration": exp.cfg["loop"]["duration"],
+        summary = session.build_summary(exp.cfg, rt, rt.design, exp.pred, wall, rec_stats, self.backend.stats())
+        summary.serve = {"experiment": exp.id, "overrides": exp.sets, "duration": exp.cfg["loop"]["duration"],
                             "predicted_x0": exp.predicted_x0,
                             "transition_in_missed_cycles": seg.missed_before if seg is not None else None,
                             "transition_out_missed_cycles": (after.missed_before if seg is not None and after is not None
                                                              and after.started.is_set() else None)}
         try:
-            cli.print_summary(summary)
+            session.print_summary(summary)
         except OSError:
             pass
         error = None
         try:
-            with open(exp.summary_path, "w", encoding="utf-8") as fh:
-                json.dump(jsonable(summary), fh, indent=2)
-                fh.write("\n")
+            summary.write(exp.summary_path)
         except OSError as exc:
             error = f"cannot write the summary {exp.summary_path}: {exc.strerror or exc}"
             log.error("%s", error)
-        faults = summary["faults"]
+        faults = summary.faults
         exp.result = {"experiment": exp.id, "mcap": exp.mcap, "summary": exp.summary_path,
                       "stop_reason": rt.stop_reason, "cycles": rt.cycles, "faults": len(faults),
                       "fault": faults[0] if faults else None, "record": jsonable(rec_stats),
@@ -914,7 +911,7 @@ class LiveBridge:
         self._end(self.proc)
 
 
-def serve_main(cfg, args, stop, cli) -> int:
+def serve_main(cfg, source, stop) -> int:
     """``epneu-run --serve``: exit 0 after ``shutdown`` or a stop signal (a running
     experiment stopped safely, its log closed and its summary written), 2 bad configuration
     or the socket or bench in use, 1 the bench could not be opened."""
@@ -934,10 +931,10 @@ def serve_main(cfg, args, stop, cli) -> int:
               f"a safe value of {cfg['safety']['safe_voltage']:g} V is not supported in serve mode",
               file=sys.stderr)
         return EXIT_CONFIG
-    server = Server(cfg, args, cli, stop)
+    server = Server(cfg, source, stop)
     try:
-        cli.check_paths(cfg, None)   # the experiments' logs go beside record.path
-        locks = cli.acquire_locks(cfg)
+        session.check_paths(cfg, None)   # the experiments' logs go beside record.path
+        locks = session.acquire_locks(cfg)
     except (ConfigError, LockHeld) as exc:
         print(f"epneu-run: {exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -975,7 +972,7 @@ def _serve(server, control, stop, HalError, Notifier) -> int:
         try:
             if stop.requested:
                 return EXIT_OK
-            if server.cli.live_enabled(cfg):   # the bench safe first; before the loop thread asks for SCHED_FIFO
+            if session.live_enabled(cfg):   # the bench safe first; before the loop thread asks for SCHED_FIFO
                 server.live = LiveBridge.start(cfg, control.path)
             from . import _build
             from .realtime import RealtimeSetup

@@ -47,7 +47,6 @@ from typing import Annotated, Any, Literal, Union
 import yaml
 from pydantic import (BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator)
 
-from .. import cli
 from .. import config as config_mod
 from ..errors import ConfigError
 
