@@ -9,7 +9,7 @@ import struct
 import pytest
 
 from epneu_rt import config
-from epneu_rt.record import ring
+from epneu_rt.record import recorder, ring
 from epneu_rt.record.fields import FIELD_NAMES
 from epneu_rt.record.producer import CycleSink, RingProducer, TupleSink, sink_for
 
@@ -126,7 +126,7 @@ def test_tuple_sink_and_sink_for():
 
 
 def test_a_recorder_hands_its_ring_producer_to_the_loop(tmp_path):
-    rec = ring.Recorder(str(tmp_path / "r.mcap"), metadata={"config": {"loop": {"rate_hz": 1000.0}}})
+    rec = recorder.Recorder(str(tmp_path / "r.mcap"), metadata={"config": {"loop": {"rate_hz": 1000.0}}})
     assert rec.sink is None
     rec.start()
     try:

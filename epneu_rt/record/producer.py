@@ -8,7 +8,7 @@ the row's values as arguments, in :data:`~epneu_rt.record.fields.FIELD_NAMES` or
 objects, no argument parsing on the 1 kHz path.
 
 * :class:`RingProducer` writes the row straight into its slot of the shared-memory ring of
-  :class:`~epneu_rt.record.ring.Recorder` (float64, the layout in ring.py), then publishes
+  :class:`~epneu_rt.record.recorder.Recorder` (float64, the layout in ring.py), then publishes
   the head. Full ring: the row is dropped and counted, or, in simulated time, ``on_full``
   waits for the writer first. After a recording failure the rows are counted as lost.
 * :class:`TupleSink` passes the row on as a tuple to any object with ``record(row)`` (the

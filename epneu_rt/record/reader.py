@@ -40,7 +40,7 @@ from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 
 from .fields import CYCLE_TOPIC, FAULT_TOPIC, FIELD_NAMES
-from .ring import rotated_name
+from .naming import rotated_name
 
 __all__ = ["CycleLog", "CycleStream", "open_cycles", "read_cycles"]
 

@@ -2,7 +2,7 @@
 encodes each batch of rows as binary cycle messages (:mod:`epneu_rt.record.cdr`) and writes
 them in chunks through :class:`~epneu_rt.record.mcapfile.McapFile`.
 
-Started by :meth:`Recorder.start <epneu_rt.record.ring.Recorder.start>` as
+Started by :meth:`Recorder.start <epneu_rt.record.recorder.Recorder.start>` as
 ``python -c "from epneu_rt.record.writer import main; main()"``.
 
 Process
@@ -60,14 +60,14 @@ Failures (issue 13): after each chunk end the rows of the rest of that step are 
 chunk of their own, so the file always holds exactly the messages counted as ``durable`` (the
 ring header's ``_DURABLE``, the end line's ``written``). A write that fails (ENOSPC, EIO, ...)
 publishes ``STATE_ERROR`` and its errno in the ring header at once (the loop's
-:meth:`Recorder.check <epneu_rt.record.ring.Recorder.check>` sees it within its check period),
+:meth:`Recorder.check <epneu_rt.record.recorder.Recorder.check>` sees it within its check period),
 then the writer *abandons* the current file: closed without a footer and truncated back to
 its last flush (a footer after a half-written chunk would read as damage), so the reader reads
 it as truncated with exactly ``written`` rows; the writer then exits.
 
 Rotation: ``rotate_mb`` (MB of 10^6 bytes, checked at chunk ends) and/or ``rotate_s`` (seconds
 of log time, split exactly at ``t_first + k*rotate_s``) start a new file, ``run.mcap``, then
-``run.001.mcap``, ... (:func:`~epneu_rt.record.ring.rotated_name`), each a complete MCAP file
+``run.001.mcap``, ... (:func:`~epneu_rt.record.naming.rotated_name`), each a complete MCAP file
 with the schemas, channels and all metadata.
 
 Measured (2-vCPU VM shared with other jobs; figures and commands in docs/benchmarks.md):
@@ -97,8 +97,9 @@ from . import live as _live
 from .cdr import CycleEncoding
 from .fields import CYCLE_FIELDS, CYCLE_TOPIC, FAULT_TOPIC
 from .mcapfile import FAST_ZSTD_LEVEL, McapFile
-from .ring import (STATE_ERROR, STATE_FINISHED, STATE_RUNNING, RingReader, read_config_frame,
-                   rotated_name, split_fault_frames)
+from .frames import read_config_frame, split_fault_frames
+from .naming import rotated_name
+from .ring import STATE_ERROR, STATE_FINISHED, STATE_RUNNING, RingReader
 
 try:
     import zstandard  # noqa: F401  (zstd chunks need it)
