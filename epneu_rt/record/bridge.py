@@ -38,10 +38,10 @@ import os
 import select
 import signal
 import socket
-import struct
 import sys
 import time
 
+from . import datagrams
 from .cdr import CycleEncoding
 from .fields import CYCLE_FIELDS, CYCLE_TOPIC, FAULT_TOPIC
 from .live import STATUS_PERIOD_S, LiveView
@@ -187,29 +187,26 @@ class Bridge:
         return time.time_ns()
 
     def _datagram(self, data: bytes) -> None:
-        kind, body = data[:1], data[1:]
-        if kind == b"C":
-            (n,) = struct.unpack_from("<I", body)
-            times = struct.unpack_from("<%dq" % n, body, 4)
-            payload = body[4 + 8 * n:]
-            size = len(payload) // n if n else 0
+        kind, body = datagrams.kind_of(data)
+        if kind == datagrams.CYCLES:
+            times, payloads = datagrams.read_cycles(body)
+            n = len(payloads)
             if self.base_ns is None:
                 self.base_ns = self._wall_ns() - times[0]
             self.received += n
-            self.lv.publish(self.cycle, [payload[i * size:(i + 1) * size] for i in range(n)],
-                            [self.base_ns + t for t in times])
+            self.lv.publish(self.cycle, payloads, [self.base_ns + t for t in times])
             self.published += n
-        elif kind == b"F":
-            (ns,) = struct.unpack_from("<q", body)
+        elif kind == datagrams.FAULT:
+            ns, payload = datagrams.read_fault(body)
             base = self.base_ns if self.base_ns is not None else self._wall_ns() - ns
-            self.lv.publish(self.fault, (body[8:],), (base + ns,))
-        elif kind == b"R":
-            self.lv.run_message = json.loads(body)
+            self.lv.publish(self.fault, (payload,), (base + ns,))
+        elif kind == datagrams.RUN:
+            self.lv.run_message = datagrams.read_json(body)
             self.base_ns = None          # a new experiment: its loop time starts at 0
             self.exp_status = None
             self.lv._publish_run(self._wall_ns())
-        elif kind in (b"S", b"E"):
-            self.exp_status = None if kind == b"E" else json.loads(body)
+        elif kind in (datagrams.STATUS, datagrams.LAST_STATUS):
+            self.exp_status = None if kind == datagrams.LAST_STATUS else datagrams.read_json(body)
 
     def _status(self) -> None:
         try:

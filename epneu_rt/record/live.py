@@ -36,7 +36,6 @@ import json
 import logging
 import math
 import socket
-import struct
 import sys
 import threading
 import time
@@ -44,6 +43,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from . import datagrams
+from .datagrams import clean_json
 from .fields import CYCLE_TOPIC, FAULT_TOPIC, FLAG_FAULTED, FLAG_OVERRUN, FLAG_SAFE_STOP, FLAG_SATURATED, FLAG_STALE
 
 __all__ = ["LiveView", "from_config", "STATUS_TOPIC", "RUN_TOPIC", "STATUS_SCHEMA", "RUN_SCHEMA",
@@ -378,7 +379,7 @@ class LiveView:
         if fn is None or self._dead:
             return
         try:
-            fn(json.dumps(_clean(msg), separators=(",", ":")).encode(), ns)
+            fn(json.dumps(clean_json(msg), separators=(",", ":")).encode(), ns)
         except Exception as exc:
             self.failed(exc)
 
@@ -395,7 +396,7 @@ class LiveView:
 
     def _publish_run(self, ns: int = 0) -> None:
         if self.forward is not None:
-            self.forward.json(b"R", self.run_message)
+            self.forward.json(datagrams.RUN, self.run_message)
         else:
             self._publish(self._run_log, self.run_message, ns)
 
@@ -456,7 +457,7 @@ class LiveView:
     def _send_status(self, stopped: bool = False) -> None:
         msg = self.watch.status(stopped)     # also starts the next window (bounded memory)
         if self.forward is not None:
-            self.forward.json(b"E" if stopped else b"S", msg)
+            self.forward.json(datagrams.LAST_STATUS if stopped else datagrams.STATUS, msg)
             return
         if self._status_log is None:
             return
@@ -498,9 +499,7 @@ class Forward:
     warning line); a bridge that is gone switches forwarding off (one warning line). The file
     never depends on it.
 
-    Datagrams: one kind byte, then ``C`` cycles (u32 n, n x i64 log times ns, n payloads of one
-    size), ``F`` a fault (i64 log time, the JSON payload), ``R`` the run message, ``S`` a
-    status, ``E`` the last status (the experiment's writer ends): JSON."""
+    The datagrams' format: :mod:`epneu_rt.record.datagrams` (the bridge reads them with it)."""
 
     #: bytes per datagram at most (unix datagrams: the sender's buffer bounds them, 208 KiB)
     MAX_DATAGRAM = 32768
@@ -558,19 +557,15 @@ class Forward:
         n = len(payloads)
         if not n:
             return
-        if kind == b"F":
+        if kind == datagrams.FAULT:
             for data, ns in zip(payloads, log_times):
-                self._send(b"F" + struct.pack("<q", int(ns)) + bytes(data), 1)
+                self._send(datagrams.fault(ns, data), 1)
             return
-        size = len(payloads[0])
-        per = max(1, (self.MAX_DATAGRAM - 5) // (size + 8))
-        for i in range(0, n, per):
-            p, t = payloads[i:i + per], log_times[i:i + per]
-            k = len(p)
-            self._send(b"C" + struct.pack("<I%dq" % k, k, *t) + b"".join(p), k)
+        for data, k in datagrams.cycles(payloads, log_times, self.MAX_DATAGRAM):
+            self._send(data, k)
 
     def json(self, kind: bytes, msg: dict) -> None:
-        self._send(kind + json.dumps(_clean(msg), separators=(",", ":")).encode())
+        self._send(datagrams.json_message(kind, msg))
 
     def close(self) -> None:
         self.flush()
@@ -582,18 +577,7 @@ class Forward:
             pass
 
 
-_FORWARD_KIND = {CYCLE_TOPIC: b"C", FAULT_TOPIC: b"F"}
-
-
-def _clean(obj):
-    """NaN/inf -> None (JSON has neither)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    return obj
+_FORWARD_KIND = {CYCLE_TOPIC: datagrams.CYCLES, FAULT_TOPIC: datagrams.FAULT}
 
 
 def from_config(cfg: dict) -> LiveView:
