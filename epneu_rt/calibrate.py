@@ -66,10 +66,10 @@ from . import __version__
 from . import config as config_mod
 from .errors import ConfigError
 from .runtime.outputs import check_output, write_replacing
+from .session import EXIT_CONFIG, EXIT_ERROR, EXIT_FAULT, EXIT_OK, bench_lock
 
 log = logging.getLogger("epneu_rt.calibrate")
 
-EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_FAULT = 0, 1, 2, 3
 
 
 class CalibrationAbort(Exception):
@@ -827,14 +827,12 @@ def _calibrate(cfg, plan, model, args, out_path, summary_path, stop) -> int:
     from hal import HalError
 
     from .assemble import build_backend
-    from .runtime.locks import InstanceLock, LockHeld, bench_lock_path
+    from .runtime.locks import LockHeld
 
-    lock = None
-    if cfg["hal"]["backend"] == "socketcan":
-        c = cfg["can"]
+    lock = bench_lock(cfg)
+    if lock is not None:
         try:
-            lock = InstanceLock(bench_lock_path(c["interface"], c["channel"]),
-                                f"the bench on {c['interface']} {c['channel']}").acquire()
+            lock.acquire()
         except LockHeld as exc:
             print(f"epneu-calibrate: {exc}", file=sys.stderr)
             return EXIT_CONFIG
