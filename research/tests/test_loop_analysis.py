@@ -1,7 +1,12 @@
 """The loop analysis's pieces against closed forms, and its linearised controller against the
 real controller (epneu_rt.control) stepped with small signals."""
-import math
+import sys
 from pathlib import Path
+
+# research/ is not a package: its modules are imported from the folder (no conftest.py here:
+# tests/ imports its own `conftest` by name)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import math
 
 import numpy as np
 import pytest

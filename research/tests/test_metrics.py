@@ -1,4 +1,10 @@
 """The target table's metrics on synthetic signals with known answers."""
+import sys
+from pathlib import Path
+
+# research/ is not a package: its modules are imported from the folder (no conftest.py here:
+# tests/ imports its own `conftest` by name)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import math
 
 import numpy as np
