@@ -135,8 +135,9 @@ def valve_flow_gain(bench: Bench, op: OperatingPoint) -> float:
 
 # --------------------------------------------------------------------------------------------
 # plant
-def plant_continuous(bench: Bench, op: OperatingPoint, stuck: bool = False) -> ct.StateSpace:
-    """Eq. (1) linearised: input the valve opening (V), outputs (y, p_P, p_N) in m, Pa, Pa.
+def plant_continuous(bench: Bench, op: OperatingPoint, stuck: bool = False, with_load: bool = False) -> ct.StateSpace:
+    """Eq. (1) linearised: input the valve opening (V) (and with ``with_load`` the external force
+    F_ext (N) as a second input), outputs (y, p_P, p_N) in m, Pa, Pa.
 
     States (y, v, p_P, p_N), or (p_P, p_N) with ``stuck`` (carriage held by static friction,
     y and v outputs/constants). Per-chamber flow gains are the mean of the two signs (a
@@ -162,6 +163,11 @@ def plant_continuous(bench: Bench, op: OperatingPoint, stuck: bool = False) -> c
                       [0.0, aNv, 0.0, aNN]])
         B = np.array([[0.0], [0.0], [bP], [bN]])
         C = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    if with_load:
+        if stuck:
+            raise ValueError("a stuck carriage takes no load (with_load needs stuck=False)")
+        B = np.hstack([B, [[0.0], [-1.0 / M], [0.0], [0.0]]])
+        return ct.ss(A, B, C, np.zeros((3, 2)), inputs=["opening", "F_ext"], outputs=["y", "p_P", "p_N"])
     return ct.ss(A, B, C, np.zeros((3, 1)), inputs=["opening"], outputs=["y", "p_P", "p_N"])
 
 
@@ -194,6 +200,87 @@ def plant_discrete(bench: Bench, op: OperatingPoint, stuck: bool = False) -> ct.
     disc = ct.c2d(cont, bench.period, "zoh")
     return ct.series(delay(bench.delay_command, bench.period, 1), disc,
                      delay(bench.delay_measurement, bench.period, 3))
+
+
+def plant_discrete_with_load(bench: Bench, op: OperatingPoint) -> ct.StateSpace:
+    """:func:`plant_discrete` with the external force as a second input (held over each period,
+    not delayed): inputs (u, F_ext), outputs (y, p_P, p_N) as the controller reads them."""
+    sp = spool(bench)
+    n = sp.nstates
+    pc = plant_continuous(bench, op, with_load=True)
+    # spool on the first input only: [u, F] -> [opening, F] -> plant
+    A = np.block([[sp.A, np.zeros((n, pc.nstates))], [pc.B[:, :1] @ sp.C, pc.A]]) if n else pc.A
+    B = (np.block([[sp.B, np.zeros((n, 1))], [pc.B[:, :1] @ sp.D, pc.B[:, 1:]]]) if n
+         else np.hstack([pc.B[:, :1] * float(np.asarray(sp.D).ravel()[0]), pc.B[:, 1:]]))
+    C = np.hstack([np.zeros((3, n)), pc.C]) if n else pc.C
+    disc = ct.c2d(ct.ss(A, B, C, np.zeros((3, 2))), bench.period, "zoh")
+    dc, dm = delay(bench.delay_command, bench.period, 1), delay(bench.delay_measurement, bench.period, 3)
+    inp = ct.append(dc, ct.ss([], [], [], [[1.0]], bench.period))
+    return ct.series(inp, disc, dm)
+
+
+def load_step_response(bench: Bench, op: OperatingPoint, C: ct.StateSpace, force: float,
+                       duration: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """(t, y): the linearised closed loop's position after a step of the external force at t = 0
+    (N), the controller ``C`` ((y, p_P, p_N) -> u, first output) on the plant. The measured (delayed) position."""
+    P = plant_discrete_with_load(bench, op)
+    C1 = C[0, :] if C.noutputs > 1 else C
+    Ap, Bu, Bf, Cp = P.A, P.B[:, :1], P.B[:, 1:], P.C
+    Ac, Bc, Cc, Dc = C1.A, C1.B, C1.C, C1.D
+    npx, ncx = Ap.shape[0], Ac.shape[0]
+    A = np.block([[Ap + Bu @ Dc @ Cp, Bu @ Cc], [Bc @ Cp, Ac]])
+    Bf_cl = np.vstack([Bf, np.zeros((ncx, 1))])
+    n = int(round(duration / bench.period))
+    x = np.zeros(npx + ncx)
+    y = np.empty(n)
+    for k in range(n):
+        y[k] = Cp[0] @ x[:npx]
+        x = A @ x + Bf_cl[:, 0] * force
+    return np.arange(n) * bench.period, y
+
+
+def passive_step_peak(force: float, stiffness: float, zeta: float) -> float:
+    """Peak excursion of a mass on a spring of ``stiffness`` with damping ratio zeta under a
+    force step: F/k (1 + exp(-pi zeta / sqrt(1 - zeta^2))) (zeta < 1)."""
+    return force / stiffness * (1.0 + math.exp(-math.pi * zeta / math.sqrt(1.0 - zeta * zeta)))
+
+
+def triple_pole_bandwidth(force: float, mass: float, peak: float) -> float:
+    """The closed-loop bandwidth omega (rad/s) a position loop with all three poles at -omega
+    (PID on the mass: x/F = s / (M (s + omega)^3)) needs for a step's peak to stay within
+    ``peak``: x(t) = F t^2 e^(-omega t) / (2 M), peak 2 e^-2 F / (M omega^2) at t = 2/omega."""
+    return math.sqrt(2.0 * math.exp(-2.0) * force / (mass * peak))
+
+
+def lq_load_step_bound(bench: Bench, op: OperatingPoint, q_position: float, q_integral: float,
+                       force: float, duration: float = 3.0) -> tuple[float, float, float]:
+    """What full-state feedback could do against a load step: the discrete LQ regulator on every
+    state of :func:`plant_discrete_with_load` (the link's queued commands, the spool, the
+    chambers, the carriage: all known exactly, no estimator) plus the integral of y, with
+    weights q_position on y^2 and q_integral on (int y)^2, R = 1 (V^-2). Returns (peak |y|,
+    max |y| from 0.5 s after the step, max |u|) for a step of ``force`` N. A bound for any
+    controller on this actuator path with the same command: it ignores saturation, friction
+    and noise."""
+    P = plant_discrete_with_load(bench, op)
+    A, Bu, Bf, C = P.A, P.B[:, :1], P.B[:, 1:], P.C
+    n = A.shape[0]
+    Aa = np.block([[A, np.zeros((n, 1))], [C[:1], np.ones((1, 1))]])
+    Ba = np.vstack([Bu, [[0.0]]])
+    Bfa = np.vstack([Bf, [[0.0]]])[:, 0]
+    cy = np.r_[C[0], 0.0]
+    Q = q_position * np.outer(cy, cy) + 1e-9 * np.eye(n + 1)
+    Q[-1, -1] += q_integral * bench.period
+    K, _S, _E = ct.dlqr(Aa, Ba, Q, np.eye(1))
+    Acl = Aa - Ba @ K
+    x = np.zeros(n + 1)
+    steps = int(round(duration / bench.period))
+    ys, us = np.empty(steps), np.empty(steps)
+    for k in range(steps):
+        us[k] = -(K @ x)[0]
+        ys[k] = cy @ x
+        x = Acl @ x + Bfa * force
+    k05 = int(round(0.5 / bench.period))
+    return float(np.abs(ys).max()), float(np.abs(ys[k05:]).max()), float(np.abs(us).max())
 
 
 def lag_deg(bench: Bench, f_hz):
@@ -297,15 +384,15 @@ def ismc_controller(g: ISMCGains, n_h: float = 1.0, n_s: float = 1.0, outputs=("
 
 
 def cascade_controller(bench: Bench, op: OperatingPoint, k_p: float, kp_pos: float, kd_pos: float,
-                       ki_pos: float = 0.0, force_filter_hz: float = 0.0, velocity_filter_hz: float = 50.0,
-                       keep_air_spring: bool = True) -> ct.StateSpace:
+                       ki_pos: float = 0.0, force_filter_hz: float = 0.0,
+                       velocity_filter_hz: float = 50.0) -> ct.StateSpace:
     """A cascade: an inner pressure-difference (force) loop under a PID on position, as a
     discrete LTI system (y, p_P, p_N) -> u.
 
     Outer: F_ref = -(kp_pos y + kd_pos v_f + ki_pos int y) (N; gains in N/m, N s/m, N/(m s)),
     v_f the backward difference of y through a first-order filter at ``velocity_filter_hz``.
-    With ``keep_air_spring`` the reference does not cancel the chambers' own stiffness
-    (F_ref is the force demanded; nothing adds + k_air y). Inner: u = k_p (F_ref - F_f) (V/N),
+    Within its bandwidth the inner loop holds S (p_P - p_N) at F_ref whatever the motion: it
+    replaces the chambers' own stiffness by kp_pos. Inner: u = k_p (F_ref - F_f) (V/N),
     F_f = S (p_P - p_N) through a first-order filter at ``force_filter_hz`` (0: none). The inner
     loop's crossover is about k_p * :func:`valve_flow_gain` / (2 pi) Hz."""
     T = bench.period
@@ -327,8 +414,6 @@ def cascade_controller(bench: Bench, op: OperatingPoint, k_p: float, kp_pos: flo
         F_new = F_meas
         F_used = F_meas
     F_ref = -(kp_pos * m_y + kd_pos * v_new + ki_pos * int_new)
-    if not keep_air_spring:
-        F_ref = F_ref - air_spring_stiffness(bench, op) * m_y
     u = k_p * (F_ref - F_used)
     rows = np.array([m_y, v_new, int_new, F_new])
     out = np.array([u])
@@ -370,7 +455,7 @@ def analyse_loop(P: ct.StateSpace, C: ct.StateSpace) -> LoopReport:
     f = abs(np.angle(poles[i])) / (2.0 * math.pi * T)
     gm_db = 20.0 * math.log10(gm) if np.isfinite(gm) and gm > 0 else math.inf
     return LoopReport(gm_db, float(pm), float(wcp) / (2 * math.pi), float(wcg) / (2 * math.pi),
-                      float(np.abs(poles[i])), bool(np.abs(poles[i]) < 1.0 - 1e-9), float(f))
+                      float(np.abs(poles[i])), bool(np.abs(poles[i]) < 1.0 - 1e-12), float(f))
 
 
 # --------------------------------------------------------------------------------------------
@@ -430,11 +515,14 @@ class LimitCycle:
     n_s: float
 
 
-def _critical(P, g, A):
+def _critical(P, g, A, f_min_hz: float = 1.0):
+    """Largest |pole| among the oscillatory closed-loop poles (above f_min_hz: the integrators'
+    real poles at z = 1, flow to position and the mean pressure, do not oscillate)."""
     n_h, n_s = observer_df(A, g.period, g.k1, g.k2)
     C = ismc_controller(g, n_h, n_s, outputs=("u", "xi"))
     poles = closed_loop_poles(P, C)
-    return float(np.max(np.abs(poles))), n_h, n_s
+    osc = poles[np.abs(np.angle(poles)) > 2 * math.pi * f_min_hz * g.period]
+    return (float(np.max(np.abs(osc))) if osc.size else 0.0), n_h, n_s
 
 
 def limit_cycle(P: ct.StateSpace, g: ISMCGains, lo: float = 1e-5, hi: float = 1e4) -> LimitCycle:
@@ -460,7 +548,8 @@ def limit_cycle(P: ct.StateSpace, g: ISMCGains, lo: float = 1e-5, hi: float = 1e
     # closed loop with u and xi as outputs: states [plant; controller]
     cl = ct.feedback(P, C[0, :], sign=+1)
     w, V = np.linalg.eig(cl.A)
-    i = int(np.argmax(np.abs(w)))
+    osc = np.abs(np.angle(w)) > 2 * math.pi * 1.0 * g.period
+    i = int(np.argmax(np.where(osc, np.abs(w), -1.0)))
     v = V[:, i]
     npl = P.nstates
     xp_, xc_ = v[:npl], v[npl:]
@@ -556,7 +645,7 @@ def report(cfg, out=sys.stdout, load: float = 0.0) -> dict:
     print(f"air spring k S^2 (p_P/V_P + p_N/V_N) = {k_air/1e3:.1f} kN/m; with the 3.4 kg carriage "
           f"{w_air:.0f} rad/s = {w_air/2/math.pi:.1f} Hz, damping by b_v: zeta = "
           f"{b.friction/(2*math.sqrt(k_air*b.mass)):.3f}; leakage fades it below "
-          f"{pressure_leak_rate(b, op):.2f} 1/s", file=out)
+          f"{pressure_leak_rate(b, op):.2g} 1/s", file=out)
     print(f"valve force gain S d(p_P - p_N)/dt per V: {valve_flow_gain(b, op):.4g} N/(s V); "
           f"controller's Phi = {g.phi:.4g} m/s^3 per V", file=out)
     res.update(k_air=k_air, w_air=w_air, force_gain=valve_flow_gain(b, op), phi=g.phi)
@@ -577,6 +666,14 @@ def report(cfg, out=sys.stdout, load: float = 0.0) -> dict:
               f"{_fmt(r.gain_crossover_hz, '.1f')} | {_fmt(r.phase_crossover_hz, '.1f')} | "
               f"{r.closed_loop_max_abs_pole:.4f} | {'yes' if r.stable else 'NO'} | {r.unstable_pole_hz:.1f} |",
               file=out)
+    print("\nloop gain L = -C P of the twin (sliding), small-signal observer:", file=out)
+    Lt = loop_gain(plant_discrete(b, op), ismc_controller(g))
+    fl = [1, 5, 10, 20, 37, 53, 84, 150, 300]
+    resp = [complex(Lt(np.exp(2j * math.pi * f * b.period))) for f in fl]
+    print("| f Hz | " + " | ".join(str(f) for f in fl) + " |", file=out)
+    print("|---" * (len(fl) + 1) + "|", file=out)
+    print("| abs L dB | " + " | ".join(f"{20*math.log10(abs(r)):.1f}" for r in resp) + " |", file=out)
+    print("| phase deg | " + " | ".join(f"{math.degrees(np.angle(r)):.0f}" for r in resp) + " |", file=out)
     print("\ndescribing-function limit cycle (observer's h and sat, input xi = A sin):", file=out)
     print("| case | A (xi) m/s^2 | f Hz | u first harmonic V | force first harmonic N | N_h | N_s |", file=out)
     print("|---|---|---|---|---|---|---|", file=out)
@@ -599,7 +696,47 @@ def report(cfg, out=sys.stdout, load: float = 0.0) -> dict:
                      ("mass + PD with 60 deg lead (position loop)", -120.0)):
         vals = [max_crossover_hz(b, pm, ph) for pm in (30, 45, 60)]
         print(f"| {name} | " + " | ".join(f"{v:.1f}" for v in vals) + " |", file=out)
+    print("\nload steps (design rules; linear, no friction):", file=out)
+    for F in (150.0, 300.0):
+        print(f"+{F:g} N: static on the air spring {F/k_air*1e3:.2f} mm; passive peak with b_v's "
+              f"zeta {b.friction/(2*math.sqrt(k_air*b.mass)):.3f}: "
+              f"{passive_step_peak(F, k_air, b.friction/(2*math.sqrt(k_air*b.mass)))*1e3:.2f} mm, with zeta 0.7: "
+              f"{passive_step_peak(F, k_air, 0.7)*1e3:.2f} mm; unopposed it crosses 72 mm in "
+              f"{math.sqrt(2*b.mass*0.072/F)*1e3:.0f} ms", file=out)
+    w3 = triple_pole_bandwidth(150.0, b.mass, 2e-3)
+    print(f"a PID on the mass with all three poles at -w keeps 150 N within 2 mm for w >= {w3:.0f} rad/s "
+          f"({w3/2/math.pi:.1f} Hz); the actuator's lag there: {lag_deg(b, w3/2/math.pi):.0f} deg", file=out)
+    print("\nfull-state LQ (every state known, no estimator), +150 N step:", file=out)
+    print("| q_position | q_integral | peak mm | from 0.5 s after mm | max abs u V |", file=out)
+    print("|---|---|---|---|---|", file=out)
+    res["lq"] = []
+    for qy, qi in ((1e8, 1e8), (1e9, 1e9), (3e9, 3e9), (1e10, 1e10), (1e11, 1e11)):
+        pk, after, umax = lq_load_step_bound(b, op, qy, qi, 150.0)
+        res["lq"].append((qy, qi, pk, after, umax))
+        print(f"| {qy:.0e} | {qi:.0e} | {pk*1e3:.2f} | {after*1e3:.3f} | {umax:.2f} |", file=out)
+    print("\ncascade (inner force loop u = k_p (F_ref - S dp), outer F_ref = -(k y + k_i int y)), +150 N step:",
+          file=out)
+    print("| inner crossover Hz | k / k_air | integral corner Hz | stable | PM deg | peak mm | from 0.5 s mm |", file=out)
+    print("|---|---|---|---|---|---|---|", file=out)
+    Pn = plant_discrete(b, op)
+    res["cascade"] = []
+    for fi, kr, fint in ((10, 0.9, 2.0), (15, 0.9, 2.0), (20, 0.9, 2.0), (15, 0.5, 2.0), (15, 1.5, 2.0), (30, 0.9, 2.0)):
+        k_p = 2 * math.pi * fi / valve_flow_gain(b, op)
+        C = cascade_controller(b, op, k_p, kr * k_air, 0.0, kr * k_air * 2 * math.pi * fint)
+        r = analyse_loop(Pn, C)
+        if r.stable:
+            t, y = load_step_response(b, op, C, 150.0, 3.0)
+            pk, after = float(np.abs(y).max()), float(np.abs(y[t >= 0.5]).max())
+        else:
+            pk = after = math.nan
+        res["cascade"].append((fi, kr, fint, r.stable, r.phase_margin_deg, pk, after))
+        print(f"| {fi} | {kr:g} | {fint:g} | {'yes' if r.stable else 'NO (' + format(r.unstable_pole_hz, '.0f') + ' Hz)'} | "
+              f"{_fmt(r.phase_margin_deg, '.1f') if r.stable else '-'} | {mm_(pk)} | {mm_(after)} |", file=out)
     return res
+
+
+def mm_(x):
+    return "-" if not math.isfinite(x) else f"{x*1e3:.2f}"
 
 
 def main(argv=None) -> int:
