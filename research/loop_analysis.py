@@ -513,6 +513,7 @@ class LimitCycle:
     force_amplitude: float     # N, first harmonic of S (p_P - p_N) at the plant
     n_h: float
     n_s: float
+    position_amplitude: float = math.nan   # m, first harmonic of y
 
 
 def _critical(P, g, A, f_min_hz: float = 1.0):
@@ -534,7 +535,7 @@ def limit_cycle(P: ct.StateSpace, g: ISMCGains, lo: float = 1e-5, hi: float = 1e
     r_lo = _critical(P, g, lo)[0]
     r_hi = _critical(P, g, hi)[0]
     if not (r_lo > 1.0 > r_hi):
-        return LimitCycle(False, math.nan, math.nan, math.nan, math.nan, math.nan, math.nan)
+        return LimitCycle(False, math.nan, math.nan, math.nan, math.nan, math.nan, math.nan, math.nan)
     a, b = math.log(lo), math.log(hi)
     for _ in range(60):
         mid = 0.5 * (a + b)
@@ -560,7 +561,29 @@ def limit_cycle(P: ct.StateSpace, g: ISMCGains, lo: float = 1e-5, hi: float = 1e
     # the pneumatic force S (p_P - p_N) as measured (the delay shifts it, its amplitude is the plant's)
     force = g.area * (m[1] - m[2])
     return LimitCycle(True, A, abs(np.angle(w[i])) / (2 * math.pi * P.dt), abs(u) * scale,
-                      abs(force) * scale, n_h, n_s)
+                      abs(force) * scale, n_h, n_s, abs(m[0]) * scale)
+
+
+def coulomb_df_damping(coulomb: float, velocity_amplitude: float) -> float:
+    """The describing function of a Coulomb force F_c sign(v) for v = V sin: an equivalent
+    viscous damping 4 F_c / (pi V) (N s/m), the seals reversing every half cycle."""
+    return 4.0 * coulomb / (math.pi * velocity_amplitude) if velocity_amplitude > 0 else math.inf
+
+
+def limit_cycle_with_friction(bench: Bench, op: OperatingPoint, g: ISMCGains, iterations: int = 30) -> tuple:
+    """The DF cycle with the seals' Coulomb friction as its describing function too (equivalent
+    damping at the cycle's own velocity amplitude, fixed-point iteration; the reversals at every
+    half cycle, i.e. where the reference's own velocity is small). Returns (LimitCycle, damping)."""
+    c = 0.0
+    lc = limit_cycle(plant_discrete(bench, op), g)
+    for _ in range(iterations):
+        if not lc.found:
+            break
+        v = 2 * math.pi * lc.frequency_hz * lc.position_amplitude
+        c_new = coulomb_df_damping(bench.coulomb, v)
+        c = c_new if c == 0.0 else math.sqrt(c * c_new)        # damped (geometric) update
+        lc = limit_cycle(plant_discrete(replace(bench, friction=bench.friction + c), op), g)
+    return lc, c
 
 
 # --------------------------------------------------------------------------------------------
@@ -684,6 +707,36 @@ def report(cfg, out=sys.stdout, load: float = 0.0) -> dict:
         res["cycles"][name] = lc
         print(f"| {name} | {_fmt(lc.xi_amplitude, '.4g')} | {_fmt(lc.frequency_hz, '.1f')} | "
               f"{_fmt(lc.u_amplitude, '.3f')} | {_fmt(lc.force_amplitude, '.1f')} | {_fmt(lc.n_h, '.3g')} | {_fmt(lc.n_s, '.3g')} |", file=out)
+    lc = res["cycles"]["the twin (sliding)"]
+    if lc.found:
+        v_amp = 2 * math.pi * lc.frequency_hz * lc.position_amplitude
+        print(f"the twin's cycle: position {lc.position_amplitude*1e6:.1f} um, velocity {v_amp*1e3:.2f} mm/s "
+              f"(first harmonics) against the reference's 40 mm/s peak: the seals' friction reverses only "
+              f"where |y_ref'| < {v_amp*1e3:.2f} mm/s", file=out)
+        # the valve's dead band and the controller's inverse of it, at the cycle's command amplitude
+        cm = cfg["controller"]["compensation"]
+        dc, oc = cm["valve_dead_zone"], cm["valve_offset"]
+
+        def net(x):
+            cmd = np.where(x > 0, x + dc, np.where(x < 0, x - dc, 0.0)) - oc
+            return dead_zone(cmd + b.valve_offset, b.dead_zone)
+
+        net.vectorised = True
+        lcf, c_eq = limit_cycle_with_friction(b, op, g)
+        res["cycle_with_friction"] = (lcf, c_eq)
+        if lcf.found and c_eq > 1e6:
+            print(f"with the seals' {b.coulomb:g} N Coulomb friction as a describing function reversing every half "
+                  f"cycle: no finite solution (the equivalent damping 4 F_c/(pi V) grows as the motion shrinks, "
+                  f"until the carriage sticks: the 'carriage stuck' row); the cycle seen is the sliding one, the "
+                  f"seals biased by the reference's motion", file=out)
+        elif lcf.found:
+            print(f"with the seals' {b.coulomb:g} N Coulomb friction as a describing function (equivalent damping "
+                  f"{c_eq:.0f} N s/m at the cycle's velocity): {lcf.frequency_hz:.1f} Hz, u {lcf.u_amplitude:.3f} V, "
+                  f"force {lcf.force_amplitude:.1f} N, position {lcf.position_amplitude*1e6:.1f} um", file=out)
+        for A in (lc.u_amplitude, 0.1):
+            print(f"valve at u amplitude {A:.3g} V: dead band {b.dead_zone*1e3:g} mV alone DF "
+                  f"{dead_zone_df(A, b.dead_zone):.4f}; with the controller's inverse ({dc*1e3:.1f} mV, "
+                  f"offset {oc*1e3:.1f} mV) DF {describing_function(net, A):.4f}", file=out)
     print("\nphase lag of spool + delays + ZOH (deg):", file=out)
     fs = [5, 10, 15, 20, 30, 37, 50, 60]
     print("| f Hz | " + " | ".join(str(f) for f in fs) + " |", file=out)
