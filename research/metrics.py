@@ -62,3 +62,20 @@ def peak_abs(x, t, t0: float = -math.inf, t1: float = math.inf) -> float:
     x, t = np.asarray(x, dtype=float), np.asarray(t, dtype=float)
     sel = (t >= t0) & (t <= t1)
     return float(np.abs(x[sel]).max()) if sel.any() else math.nan
+
+
+def band_rms(u, dt: float, f_lo: float, f_hi: float) -> float:
+    """RMS of the part of u in f_lo < f <= f_hi (Hz), by Parseval on the FFT (one-sided). A cycle
+    whose frequency wanders spreads over many bins; sqrt(2) times this is its amplitude as one sine."""
+    u = np.asarray(u, dtype=float)
+    n = u.size
+    if n < 2:
+        return 0.0
+    U = np.fft.rfft(u)
+    f = np.fft.rfftfreq(n, dt)
+    w = np.full(f.shape, 2.0)
+    w[0] = 1.0
+    if n % 2 == 0:
+        w[-1] = 1.0
+    keep = (f > f_lo) & (f <= f_hi)
+    return float(math.sqrt((w[keep] * np.abs(U[keep]) ** 2).sum()) / n)

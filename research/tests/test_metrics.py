@@ -63,3 +63,12 @@ def test_peak_abs_over_a_window():
     assert metrics.peak_abs(x, t, 4.0) == pytest.approx(0.003)
     assert metrics.peak_abs(x, t, 4.5) == pytest.approx(0.0004)
     assert math.isnan(metrics.peak_abs(x, t, 20.0))
+
+
+def test_band_rms_of_a_wandering_tone_holds_its_power():
+    # a 37 Hz tone whose frequency wanders by +-3 Hz: one line holds little of it, the band all
+    t = _t(8.0)
+    phase = 2 * math.pi * 37 * t + (3.0 / 0.7) * np.sin(2 * math.pi * 0.7 * t)
+    u = 1.5 * np.sin(phase) + 0.2 * np.sin(2 * math.pi * 0.16 * t)
+    assert metrics.band_rms(u, DT, 20.0, 60.0) * math.sqrt(2) == pytest.approx(1.5, rel=0.01)
+    assert metrics.tone(u, DT, 5.0)[1] < 0.8 * 1.5
