@@ -173,3 +173,24 @@ def test_the_linear_plant_is_the_twin_plant_for_small_signals():
     assert np.abs(dp_real).max() > 1.0               # the pressures moved by Pa
     assert np.abs(d[:, 0] - y_lin[:, 0]).max() <= 0.01 * np.abs(d[:, 0]).max()
     assert np.abs(dp_real - dp_lin).max() <= 0.01 * np.abs(dp_real).max()
+
+
+def test_the_cascade_is_a_force_loop_under_a_pid_on_position():
+    b = la.Bench(area=0.0045, period=T)
+    op = la.OperatingPoint(0.0, 5e5, 5e5)
+    k_p, kp, kd, ki = 0.03, 6e4, 200.0, 1e5
+    C = la.cascade_controller(b, op, k_p, kp, kd, ki, force_filter_hz=0.0, velocity_filter_hz=50.0)
+
+    def run(m, n):
+        x = np.zeros(C.nstates)
+        for _ in range(n):
+            u = float((C.C @ x + C.D @ m)[0])
+            x = C.A @ x + C.B @ m
+        return u
+
+    # a held force error alone: u = -k_p S dp at once (no filter)
+    assert run(np.array([0.0, 100.0, 0.0]), 1) == pytest.approx(-k_p * 0.0045 * 100.0)
+    # a held position error: the velocity term decays, the integral grows by T ki y a cycle
+    y0, n = 1e-4, 200
+    expected = -k_p * (kp * y0 + ki * n * T * y0)
+    assert run(np.array([y0, 0.0, 0.0]), n) == pytest.approx(expected, rel=1e-9)
