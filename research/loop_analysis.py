@@ -447,14 +447,32 @@ def closed_loop_poles(P: ct.StateSpace, C: ct.StateSpace) -> np.ndarray:
 
 
 def analyse_loop(P: ct.StateSpace, C: ct.StateSpace) -> LoopReport:
+    """Margins of L = -C P read where they matter for the actuator's lag: the phase margin at
+    the highest gain crossover (the last frequency where |L| falls through 1), the gain margin at
+    the first phase crossover above it (a loop with an integral is conditionally stable at low
+    frequency: python-control's single GM would report that one). With no gain crossover the
+    fields are NaN. Stability from the closed-loop poles, always."""
     L = loop_gain(P, C)
-    gm, pm, wcg, wcp = ct.margin(L)
+    gm, pm, _sm, wpc, wgc, _wms = ct.stability_margins(L, returnall=True)
+    gm, pm, wpc, wgc = (np.atleast_1d(np.asarray(a, dtype=float)) for a in (gm, pm, wpc, wgc))
+    if wgc.size:
+        i = int(np.argmax(wgc))
+        w_c, pm_c = float(wgc[i]), float(pm[i])
+        above = wpc > w_c
+        if above.any():
+            j = int(np.argmin(np.where(above, wpc, np.inf)))
+            w_p, g_p = float(wpc[j]), float(gm[j])
+        else:
+            w_p, g_p = math.nan, math.inf
+    else:
+        w_c = pm_c = w_p = math.nan
+        g_p = math.inf
     poles = closed_loop_poles(P, C)
     i = int(np.argmax(np.abs(poles)))
     T = P.dt
     f = abs(np.angle(poles[i])) / (2.0 * math.pi * T)
-    gm_db = 20.0 * math.log10(gm) if np.isfinite(gm) and gm > 0 else math.inf
-    return LoopReport(gm_db, float(pm), float(wcp) / (2 * math.pi), float(wcg) / (2 * math.pi),
+    gm_db = 20.0 * math.log10(g_p) if np.isfinite(g_p) and g_p > 0 else math.inf
+    return LoopReport(gm_db, pm_c, w_c / (2 * math.pi), w_p / (2 * math.pi),
                       float(np.abs(poles[i])), bool(np.abs(poles[i]) < 1.0 - 1e-12), float(f))
 
 
