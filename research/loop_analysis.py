@@ -785,23 +785,38 @@ def report(cfg, out=sys.stdout, load: float = 0.0) -> dict:
         pk, after, umax = lq_load_step_bound(b, op, qy, qi, 150.0)
         res["lq"].append((qy, qi, pk, after, umax))
         print(f"| {qy:.0e} | {qi:.0e} | {pk*1e3:.2f} | {after*1e3:.3f} | {umax:.2f} |", file=out)
+    lo, hi = math.log(1e8), math.log(1e9)          # the weight whose command peaks at u_max
+    u_max = cfg["limits"]["u_max"]
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        if lq_load_step_bound(b, op, math.exp(mid), math.exp(mid), 150.0)[2] < u_max:
+            lo = mid
+        else:
+            hi = mid
+    q10 = math.exp(lo)
+    pk, after, umax = lq_load_step_bound(b, op, q10, q10, 150.0)
+    res["lq_at_u_max"] = (q10, pk, umax)
+    print(f"| {q10:.3g} (its command peaks at u_max) | {q10:.3g} | {pk*1e3:.2f} | {after*1e3:.3f} | {umax:.2f} |", file=out)
     print("\ncascade (inner force loop u = k_p (F_ref - S dp), outer F_ref = -(k y + k_i int y)), +150 N step:",
           file=out)
-    print("| inner crossover Hz | k / k_air | integral corner Hz | stable | PM deg | peak mm | from 0.5 s mm |", file=out)
-    print("|---|---|---|---|---|---|---|", file=out)
+    print("| inner crossover Hz | k / k_air | integral corner Hz | k_d N s/m | stable | PM deg | peak mm | from 0.5 s mm |",
+          file=out)
+    print("|---|---|---|---|---|---|---|---|", file=out)
     Pn = plant_discrete(b, op)
     res["cascade"] = []
-    for fi, kr, fint in ((10, 0.9, 2.0), (15, 0.9, 2.0), (20, 0.9, 2.0), (15, 0.5, 2.0), (15, 1.5, 2.0), (30, 0.9, 2.0)):
+    for fi, kr, fint, kd in ((10, 0.9, 2.0, 0.0), (15, 0.9, 2.0, 0.0), (20, 0.9, 2.0, 0.0), (15, 0.5, 2.0, 0.0),
+                             (15, 1.5, 2.0, 0.0), (30, 0.9, 2.0, 0.0), (15, 0.9, 2.0, 100.0), (10, 0.9, 2.0, 100.0),
+                             (10, 0.9, 2.0, 300.0), (10, 0.9, 2.0, 700.0)):
         k_p = 2 * math.pi * fi / valve_flow_gain(b, op)
-        C = cascade_controller(b, op, k_p, kr * k_air, 0.0, kr * k_air * 2 * math.pi * fint)
+        C = cascade_controller(b, op, k_p, kr * k_air, kd, kr * k_air * 2 * math.pi * fint)
         r = analyse_loop(Pn, C)
         if r.stable:
             t, y = load_step_response(b, op, C, 150.0, 3.0)
             pk, after = float(np.abs(y).max()), float(np.abs(y[t >= 0.5]).max())
         else:
             pk = after = math.nan
-        res["cascade"].append((fi, kr, fint, r.stable, r.phase_margin_deg, pk, after))
-        print(f"| {fi} | {kr:g} | {fint:g} | {'yes' if r.stable else 'NO (' + format(r.unstable_pole_hz, '.0f') + ' Hz)'} | "
+        res["cascade"].append((fi, kr, fint, kd, r.stable, r.phase_margin_deg, pk, after))
+        print(f"| {fi} | {kr:g} | {fint:g} | {kd:g} | {'yes' if r.stable else 'NO (' + format(r.unstable_pole_hz, '.0f') + ' Hz)'} | "
               f"{_fmt(r.phase_margin_deg, '.1f') if r.stable else '-'} | {mm_(pk)} | {mm_(after)} |", file=out)
     return res
 
