@@ -194,3 +194,40 @@ def test_the_cascade_is_a_force_loop_under_a_pid_on_position():
     y0, n = 1e-4, 200
     expected = -k_p * (kp * y0 + ki * n * T * y0)
     assert run(np.array([y0, 0.0, 0.0]), n) == pytest.approx(expected, rel=1e-9)
+
+
+SETTING_G = [str(ROOT / "configs" / "twin.yaml"), str(ROOT / "configs" / "twin-tuned.yaml")]
+
+
+def test_the_describing_function_predicts_the_cycle_that_epneu_run_shows(tmp_path):
+    """Setting G on the twin (configs/twin.yaml + twin-tuned.yaml: today's configs/sim.yaml,
+    tests/test_twin.py): the DF cycle's frequency and command amplitude against the cycle a real
+    `epneu-run --fast` run records (u after tF, 20-60 Hz: its power-weighted frequency and its
+    band as one sine). Measured here (6 s run): 41.5 Hz against 37.8 Hz, 1.96 V against 1.37 V."""
+    import subprocess
+
+    import metrics
+    from epneu_rt import config
+    from epneu_rt.record import read_cycles
+
+    cfg = config.load(SETTING_G)
+    b = la.bench_from_config(cfg)
+    op = la.operating_point(b)
+    lc = la.limit_cycle(la.plant_discrete(b, op), la.ismc_gains_from_config(cfg, op))
+    assert lc.found
+    out = tmp_path / "g.mcap"
+    exe = Path(sys.executable).parent / "epneu-run"
+    cmd = [str(exe)] + [a for c in SETTING_G for a in ("--config", c)] + [
+        "--fast", "--quiet", "--duration", "6", "--output", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    log = read_cycles(str(out), ["t", "u", "flags"])
+    sel = (log.data[:, 0] >= cfg["controller"]["tf"]) & ((log.data[:, 2].astype(int) & 32) == 0)
+    u = log.data[sel, 1]
+    U = np.abs(np.fft.rfft(u)) ** 2
+    f = np.fft.rfftfreq(u.size, T)
+    band = (f > 20.0) & (f <= 60.0)
+    f_measured = float((f[band] * U[band]).sum() / U[band].sum())
+    amp_measured = math.sqrt(2.0) * metrics.band_rms(u, T, 20.0, 60.0)
+    assert abs(lc.frequency_hz - f_measured) <= 0.2 * f_measured
+    assert 0.7 <= lc.u_amplitude / amp_measured <= 1.6      # 1.43 here
