@@ -1,11 +1,17 @@
 """Fault injection in the sim backend: each kind is detected, outputs go to 0 V in the same
-cycle, the fault is in the summary and in the MCAP log, and the log stays readable."""
+cycle, the fault is in the summary and in the MCAP log, and the log stays readable.
+
+The fast runs are ``epneu-run --fast --duration 4 --output X --set sim.faults=[...]`` in this
+process (the session, with its real recorder and MCAP writer process, as the console script
+runs it: tests/test_session.py holds the two equal); the realtime stall runs the console
+script, since a realtime run applies its set-up (SCHED_FIFO, memory locking) to its process."""
 import json
 
 import numpy as np
 import pytest
 
 from conftest import epneu_run
+from epneu_rt import session
 from epneu_rt.record.fields import FLAG_FAULTED
 from epneu_rt.record import read_cycles
 
@@ -23,19 +29,26 @@ MATRIX = {
 }
 
 
-def run_with_fault(tmp_path, kind, extra, mode=("--fast",), duration="4"):
-    out, summ = tmp_path / f"{kind}.mcap", tmp_path / f"{kind}.json"
+def fast_run(*sets, duration=4.0, output=None):
+    """``epneu-run --fast --duration D [--output F | --no-record] --set ...`` in process:
+    (exit code, the summary's JSON, the printed summary)."""
+    opts = session.command_line_sets(duration=duration, fast=True, output=output, no_record=output is None)
+    s = session.run_experiment(session.ConfigSource(None, (*opts, *sets)).load())
+    return s.exit_code(), s.to_json(), session.summary_text(s)
+
+
+def run_with_fault(tmp_path, kind, extra):
+    out = tmp_path / f"{kind}.mcap"
     fault = {"kind": kind, "start": T_FAULT, **extra}
-    r = epneu_run(*mode, "--duration", duration, "--output", str(out), "--summary", str(summ),
-                  "--set", f"sim.faults=[{json.dumps(fault)}]")
-    return r, json.loads(summ.read_text()), read_cycles(str(out))
+    code, s, _ = fast_run(f"sim.faults=[{json.dumps(fault)}]", output=str(out))
+    return code, s, read_cycles(str(out))
 
 
 @pytest.mark.parametrize("kind", sorted(MATRIX))
 def test_fault_detected_and_outputs_safe_in_same_cycle(tmp_path, kind):
     extra, expected, max_delay = MATRIX[kind]
-    r, s, log = run_with_fault(tmp_path, kind, extra)
-    assert r.returncode == 3, r.stderr            # a fault latched
+    code, s, log = run_with_fault(tmp_path, kind, extra)
+    assert code == 3, s["faults"]                 # a fault latched
     assert s["faults"], "no fault in the summary"
     first = s["faults"][0]
     assert first["kind"] in expected, first
@@ -58,13 +71,11 @@ def test_fault_detected_and_outputs_safe_in_same_cycle(tmp_path, kind):
 
 
 def test_on_fault_exit_stops_the_run(tmp_path):
-    out, summ = tmp_path / "x.mcap", tmp_path / "x.json"
-    r = epneu_run("--fast", "--duration", "4", "--output", str(out), "--summary", str(summ),
-                  "--set", "safety.on_fault=exit", "--set", "sim.faults=[{kind: nan, start: 1.0}]")
-    assert r.returncode == 3
-    s = json.loads(summ.read_text())
+    code, s, printed = fast_run("safety.on_fault=exit", "sim.faults=[{kind: nan, start: 1.0}]",
+                                output=str(tmp_path / "x.mcap"))
+    assert code == 3
     assert s["stop_reason"] == "fault" and s["timing"]["cycles"] == 1001
-    assert "FAULT" in r.stdout
+    assert "FAULT" in printed
 
 
 def test_stall_is_detected_as_overrun_in_realtime(tmp_path):
@@ -87,7 +98,6 @@ def test_stall_is_detected_as_overrun_in_realtime(tmp_path):
 
 
 def test_fault_free_run_has_no_fault(tmp_path):
-    summ = tmp_path / "ok.json"
-    r = epneu_run("--fast", "--duration", "4", "--no-record", "--summary", str(summ))
-    assert r.returncode == 0
-    assert json.loads(summ.read_text())["faults"] == []
+    code, s, _ = fast_run()
+    assert code == 0
+    assert s["faults"] == []
