@@ -1,4 +1,10 @@
-"""Malformed configurations: every one exits 2 with one line on stderr that names the key."""
+"""Malformed configurations: every one exits 2 with one line on stderr that names the key.
+
+The matrix calls epneu-run's ``main`` in this process (what the console script calls, then
+exits with): its stdout and stderr captured, and every record the daemon's logger makes
+counted as a line of stderr, as the console script would print it. The console script
+itself runs in test_every_problem_is_reported_first_line_names_the_first and the others."""
+import logging
 import os
 
 import pytest
@@ -72,8 +78,21 @@ CASES = [
 ]
 
 
+def epneu_run_in_process(capsys, caplog, *args):
+    """``epneu-run ARGS`` through ``cli.main`` here: (exit code, stdout, stderr's lines with
+    the daemon's log records among them)."""
+    from epneu_rt import cli
+
+    capsys.readouterr()
+    with caplog.at_level(logging.DEBUG, logger="epneu_rt"):
+        code = cli.main(list(args))
+    out, err = capsys.readouterr()
+    lines = [ln for ln in err.splitlines() if ln.strip()] + [r.getMessage() for r in caplog.records]
+    return code, out, lines
+
+
 @pytest.mark.parametrize("case, key", CASES, ids=[k for _, k in CASES])
-def test_malformed_config_exits_2_naming_the_key(tmp_path, case, key):
+def test_malformed_config_exits_2_naming_the_key(tmp_path, capsys, caplog, case, key):
     args = ["--duration", "0.1", "--no-record"]
     if "file" in case:
         f = tmp_path / "bad.yaml"
@@ -83,11 +102,10 @@ def test_malformed_config_exits_2_naming_the_key(tmp_path, case, key):
         args += ["--config", case["path"]]
     else:
         args += ["--set", case["set"]]
-    r = epneu_run(*args, timeout=60)
-    assert r.returncode == 2, (r.stdout, r.stderr)
-    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1, r.stderr
-    assert "Traceback" not in r.stderr
+    code, out, lines = epneu_run_in_process(capsys, caplog, *args)
+    assert code == 2, (out, lines)
+    assert len(lines) == 1, lines
+    assert "Traceback" not in lines[0]
     assert f" {key}: " in lines[0] or f" {key} " in lines[0], lines[0]
 
 
