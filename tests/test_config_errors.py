@@ -1,10 +1,8 @@
 """Malformed configurations: every one exits 2 with one line on stderr that names the key.
 
-The matrix calls epneu-run's ``main`` in this process (what the console script calls, then
-exits with): its stdout and stderr captured, and every record the daemon's logger makes
-counted as a line of stderr, as the console script would print it. The console script
-itself runs in test_every_problem_is_reported_first_line_names_the_first and the others."""
-import logging
+The matrix calls epneu-run's ``main`` in this process (conftest's ``epneu_run_here``: stdout
+and stderr captured, the daemon's log records counted as lines of stderr, as the console
+script prints them); the console script itself runs in the other tests here."""
 import os
 
 import pytest
@@ -78,21 +76,8 @@ CASES = [
 ]
 
 
-def epneu_run_in_process(capsys, caplog, *args):
-    """``epneu-run ARGS`` through ``cli.main`` here: (exit code, stdout, stderr's lines with
-    the daemon's log records among them)."""
-    from epneu_rt import cli
-
-    capsys.readouterr()
-    with caplog.at_level(logging.DEBUG, logger="epneu_rt"):
-        code = cli.main(list(args))
-    out, err = capsys.readouterr()
-    lines = [ln for ln in err.splitlines() if ln.strip()] + [r.getMessage() for r in caplog.records]
-    return code, out, lines
-
-
 @pytest.mark.parametrize("case, key", CASES, ids=[k for _, k in CASES])
-def test_malformed_config_exits_2_naming_the_key(tmp_path, capsys, caplog, case, key):
+def test_malformed_config_exits_2_naming_the_key(tmp_path, epneu_run_here, case, key):
     args = ["--duration", "0.1", "--no-record"]
     if "file" in case:
         f = tmp_path / "bad.yaml"
@@ -102,10 +87,11 @@ def test_malformed_config_exits_2_naming_the_key(tmp_path, capsys, caplog, case,
         args += ["--config", case["path"]]
     else:
         args += ["--set", case["set"]]
-    code, out, lines = epneu_run_in_process(capsys, caplog, *args)
-    assert code == 2, (out, lines)
-    assert len(lines) == 1, lines
-    assert "Traceback" not in lines[0]
+    r = epneu_run_here(*args)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, r.stderr
+    assert "Traceback" not in r.stderr
     assert f" {key}: " in lines[0] or f" {key} " in lines[0], lines[0]
 
 

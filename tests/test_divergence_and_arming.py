@@ -1,28 +1,33 @@
 """The divergence watchdog goes safe long before the stroke limit; arming checks the whole run.
 
-Every run is the real CLI (`epneu-run --fast`) on the sim backend.
+Every run is epneu-run's main (`epneu-run --fast`) on the sim backend, in this process
+(conftest's ``epneu_run_here``; the console script adds nothing these tests look at).
 """
 import json
 
 import pytest
 
-from conftest import epneu_run
 from epneu_rt import arming, config
 from epneu_rt.record.fields import FLAG_FAULTED
 from epneu_rt.record import read_cycles
 
 
-def _run(tmp_path, *sets, record=False):
+@pytest.fixture
+def _run(epneu_run_here):
+    return lambda tmp_path, *sets, record=False: _run_here(epneu_run_here, tmp_path, *sets, record=record)
+
+
+def _run_here(epneu_run_here, tmp_path, *sets, record=False):
     summ = tmp_path / "s.json"
     args = ["--config", "configs/ideal.yaml", "--fast", "--summary", str(summ), "--quiet"]
     args += ["--output", str(tmp_path / "r.mcap")] if record else ["--no-record"]
     for s in sets:
         args += ["--set", s]
-    r = epneu_run(*args, timeout=300)
+    r = epneu_run_here(*args)
     return r, (json.loads(summ.read_text()) if summ.exists() else None)
 
 
-def test_default_cases_never_trip_the_watchdog(tmp_path):
+def test_default_cases_never_trip_the_watchdog(_run, tmp_path):
     # the paper's scenario (ideal plant) and the slowest constant case: errors of ~0.1 mm stay far inside
     for sets in ([], ["controller.tf=5", "reference={kind: constant, value: 0.04}"]):
         r, s = _run(tmp_path, *sets)
@@ -30,7 +35,7 @@ def test_default_cases_never_trip_the_watchdog(tmp_path):
 
 
 @pytest.mark.parametrize("gain", ["controller.differentiator.L=3", "controller.psi_form=printed"])
-def test_a_destabilising_gain_goes_safe_well_before_the_stroke_limit(tmp_path, gain):
+def test_a_destabilising_gain_goes_safe_well_before_the_stroke_limit(_run, tmp_path, gain):
     """Both diverge into a growing oscillation (docs/output_feedback.md); without the watchdog
     they ran to safety.stroke_limit (70 mm) 0.7-1.7 s in."""
     r, s = _run(tmp_path, gain, record=True)
@@ -58,7 +63,7 @@ def test_horizon_covers_the_run_or_one_period_after_tf():
     assert arming.horizon(step, 2.0) == 6.5
 
 
-def test_a_reference_beyond_the_stroke_is_refused_at_arming(tmp_path):
+def test_a_reference_beyond_the_stroke_is_refused_at_arming(_run, tmp_path):
     # before: armed (the prediction covered tF + 0.5 s), then faulted at t = 3.9 s
     r, s = _run(tmp_path, "reference.amplitude=0.1", "controller.tf=3")
     assert r.returncode == 2 and s is None
@@ -66,12 +71,12 @@ def test_a_reference_beyond_the_stroke_is_refused_at_arming(tmp_path):
     assert "|y_ref| = 100.0 mm" in line and "stroke" in line
 
 
-def test_a_reference_too_fast_is_refused_at_arming(tmp_path):
+def test_a_reference_too_fast_is_refused_at_arming(_run, tmp_path):
     r, _ = _run(tmp_path, "reference.omega=30")      # 0.04 m * 30 rad/s = 1.2 m/s > v_max
     assert r.returncode == 2 and "safety.v_max" in r.stderr
 
 
-def test_the_prediction_runs_over_the_horizon(tmp_path):
+def test_the_prediction_runs_over_the_horizon(_run, tmp_path):
     r, s = _run(tmp_path, "loop.duration=4")
     assert r.returncode == 0 and s["arming"]["horizon_s"] == 4.0
     r, s = _run(tmp_path)
