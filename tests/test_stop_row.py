@@ -1,4 +1,6 @@
-"""The log's last row shows the final safe write (issue 13), through the real CLI.
+"""The log's last row shows the final safe write (issue 13), through epneu-run's main (in
+this process for the fast runs: conftest's ``epneu_run_here``; the console script for the
+realtime run it stops with SIGTERM).
 
 After the last control cycle the loop drives the outputs to the safe value and records one
 more row: ``FLAG_SAFE_STOP`` (and ``FLAG_STALE``: no new sample, the last one repeated), u = 0,
@@ -15,7 +17,7 @@ import signal
 import subprocess
 import time
 
-from conftest import BIN, ROOT, epneu_run
+from conftest import BIN, ROOT
 from epneu_rt.record import read_cycles
 from epneu_rt.record.fields import FLAG_FAULTED, FLAG_SAFE_STOP, FLAG_STALE
 
@@ -41,9 +43,9 @@ def _check_stop_row(log, s, *, faulted=False):
     assert not (flags[-2] & FLAG_SAFE_STOP) and log.column("seq")[-2] >= 0
 
 
-def test_after_the_duration(tmp_path):
+def test_after_the_duration(tmp_path, epneu_run_here):
     out, summ = tmp_path / "d.mcap", tmp_path / "d.json"
-    r = epneu_run("--fast", "--duration", "1", "--output", str(out), "--summary", str(summ))
+    r = epneu_run_here("--fast", "--duration", "1", "--output", str(out), "--summary", str(summ))
     assert r.returncode == 0, r.stderr
     s = json.loads(summ.read_text())
     assert s["stop_reason"] == "duration" and s["timing"]["cycles"] == 1000
@@ -78,9 +80,9 @@ def test_after_sigterm_in_a_realtime_run(tmp_path):
     _check_stop_row(log, s)
 
 
-def test_after_an_injected_fault_with_on_fault_exit(tmp_path):
+def test_after_an_injected_fault_with_on_fault_exit(tmp_path, epneu_run_here):
     out, summ = tmp_path / "f.mcap", tmp_path / "f.json"
-    r = epneu_run("--fast", "--duration", "4", "--output", str(out), "--summary", str(summ),
+    r = epneu_run_here("--fast", "--duration", "4", "--output", str(out), "--summary", str(summ),
                   "--set", "safety.on_fault=exit", "--set", "sim.faults=[{kind: nan, start: 1.0}]")
     assert r.returncode == 3, r.stderr
     s = json.loads(summ.read_text())
