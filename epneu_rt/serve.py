@@ -699,10 +699,10 @@ class Server:
             after.started.wait(5.0)    # the idle loop after it: its transition's missed cycles
         summary = session.build_summary(exp.cfg, rt, rt.design, exp.pred, wall, rec_stats, self.backend.stats())
         summary.serve = {"experiment": exp.id, "overrides": exp.sets, "duration": exp.cfg["loop"]["duration"],
-                            "predicted_x0": exp.predicted_x0,
-                            "transition_in_missed_cycles": seg.missed_before if seg is not None else None,
-                            "transition_out_missed_cycles": (after.missed_before if seg is not None and after is not None
-                                                             and after.started.is_set() else None)}
+                         "predicted_x0": exp.predicted_x0,
+                         "transition_in_missed_cycles": seg.missed_before if seg is not None else None,
+                         "transition_out_missed_cycles": (after.missed_before if seg is not None and after is not None
+                                                          and after.started.is_set() else None)}
         try:
             session.print_summary(summary)
         except OSError:
