@@ -1,6 +1,8 @@
 """Hostile but realistic use of the real CLI (issue 13): paths that cannot be written, two
 daemons on one output or one bench. Each must be refused before anything moves: exit 2 and
-one line naming the key (or the holder's PID)."""
+one line naming the key (or the holder's PID). The path checks run epneu-run's main in this
+process (conftest's ``epneu_run_here``); what needs a process of its own (two daemons, a
+bounded time for hostile values and files) runs the console script."""
 import os
 import subprocess
 import time
@@ -17,29 +19,29 @@ def _one_line(r):
 
 
 @pytest.mark.parametrize("flag, key", [("--output", "record.path"), ("--summary", "--summary")])
-def test_a_directory_as_output_or_summary(tmp_path, flag, key):
+def test_a_directory_as_output_or_summary(tmp_path, epneu_run_here, flag, key):
     args = ["--fast", "--duration", "0.1", "--quiet", flag, str(tmp_path)]
     if flag == "--summary":
         args += ["--no-record"]
-    r = epneu_run(*args)
+    r = epneu_run_here(*args)
     assert r.returncode == 2
     line = _one_line(r)
     assert key in line and "directory" in line
 
 
 @pytest.mark.parametrize("flag, key", [("--output", "record.path"), ("--summary", "--summary")])
-def test_a_device_as_output_or_summary(flag, key):
+def test_a_device_as_output_or_summary(epneu_run_here, flag, key):
     args = ["--fast", "--duration", "0.1", "--quiet", flag, "/dev/full"]
     if flag == "--summary":
         args += ["--no-record"]
-    r = epneu_run(*args)
+    r = epneu_run_here(*args)
     assert r.returncode == 2 and key in _one_line(r) and "not a regular file" in r.stderr
 
 
-def test_an_output_folder_that_cannot_be_created(tmp_path):
+def test_an_output_folder_that_cannot_be_created(tmp_path, epneu_run_here):
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    r = epneu_run("--fast", "--duration", "0.1", "--quiet", "--output", str(blocker / "sub" / "run.mcap"))
+    r = epneu_run_here("--fast", "--duration", "0.1", "--quiet", "--output", str(blocker / "sub" / "run.mcap"))
     assert r.returncode == 2 and "record.path" in _one_line(r)
 
 
@@ -66,8 +68,8 @@ def test_a_second_daemon_on_the_same_output_is_refused_naming_the_holder(tmp_pat
 
 
 @pytest.mark.parametrize("value", ["", "somewhere/"])
-def test_an_output_that_names_no_file(value):
-    r = epneu_run("--fast", "--duration", "0.1", "--output", value)
+def test_an_output_that_names_no_file(epneu_run_here, value):
+    r = epneu_run_here("--fast", "--duration", "0.1", "--output", value)
     assert r.returncode == 2 and "--output" in _one_line(r)
 
 
