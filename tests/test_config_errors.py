@@ -1,4 +1,8 @@
-"""Malformed configurations: every one exits 2 with one line on stderr that names the key."""
+"""Malformed configurations: every one exits 2 with one line on stderr that names the key.
+
+The matrix calls epneu-run's ``main`` in this process (conftest's ``epneu_run_here``: stdout
+and stderr captured, the daemon's log records counted as lines of stderr, as the console
+script prints them); the console script itself runs in the other tests here."""
 import os
 
 import pytest
@@ -73,7 +77,7 @@ CASES = [
 
 
 @pytest.mark.parametrize("case, key", CASES, ids=[k for _, k in CASES])
-def test_malformed_config_exits_2_naming_the_key(tmp_path, case, key):
+def test_malformed_config_exits_2_naming_the_key(tmp_path, epneu_run_here, case, key):
     args = ["--duration", "0.1", "--no-record"]
     if "file" in case:
         f = tmp_path / "bad.yaml"
@@ -83,7 +87,7 @@ def test_malformed_config_exits_2_naming_the_key(tmp_path, case, key):
         args += ["--config", case["path"]]
     else:
         args += ["--set", case["set"]]
-    r = epneu_run(*args, timeout=60)
+    r = epneu_run_here(*args)
     assert r.returncode == 2, (r.stdout, r.stderr)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1, r.stderr
