@@ -8,8 +8,9 @@
 # headers (the official image has both; Debian's packages: python3-venv, python3-dev).
 ARG BASE=python:3.11-slim-bookworm
 
-# --- build: a C compiler, the project installed (not editable, no test extras) into the venv
-# at the path it keeps in the runtime image (a venv's scripts name their interpreter by path).
+# --- build: a C compiler, the project installed (not editable; the daemon and its live view,
+# the [live] extra: no study tools, no test tools) into the venv at the path it keeps in the
+# runtime image (a venv's scripts name their interpreter by path).
 FROM ${BASE} AS build
 
 # CFLAGS: no debug information in the extensions (gcc's code is the same with or without it;
@@ -23,7 +24,7 @@ COPY . .
 # setup.py compiles the hot path with Cython when gcc is there (without it the install still
 # succeeds and runs the pure-Python source, ~7x slower per cycle): gcc is in this stage only.
 RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
- && python3 -m venv /opt/epneu-rt/.venv && /opt/epneu-rt/.venv/bin/pip install . \
+ && python3 -m venv /opt/epneu-rt/.venv && /opt/epneu-rt/.venv/bin/pip install '.[live]' \
  && rm -rf /var/lib/apt/lists/*
 
 # --- runtime: the base, the venv (extensions included), the example configurations. No

@@ -20,7 +20,7 @@ import warnings
 
 from . import __version__, _build
 from . import config as config_mod
-from .errors import ArmingError, ConfigError, DesignError
+from .errors import ArmingError, ConfigError, DesignError, MissingExtra, require_extra
 from .record import RecordingError, jsonable
 from .runtime.locks import InstanceLock, LockHeld, bench_lock_path, output_lock_path
 from .runtime.outputs import SUMMARY_MIN_FREE, check_output
@@ -109,6 +109,12 @@ def check_paths(cfg: dict, summary_path: str | None) -> None:
         targets.insert(0, ("record.path", cfg["record"]["path"]))
     for key, path in targets:   # one check with epneu-calibrate's (runtime/outputs.py)
         check_output(key, path, 2 * cfg["record"]["chunk_size"] if key == "record.path" else SUMMARY_MIN_FREE)
+    if cfg["live"]["enabled"] is True:   # asked for explicitly: its extra must be there (auto: a warning)
+        try:
+            require_extra("live", "live.enabled: true", "foxglove")
+        except MissingExtra:
+            raise ConfigError("live.enabled", "true needs the [live] extra (foxglove-sdk is not installed): "
+                                              "pip install 'epneu-rt[live]'") from None
 
 
 def acquire_locks(cfg: dict) -> list:

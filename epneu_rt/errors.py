@@ -39,3 +39,30 @@ class DesignError(EpneuError, ValueError):
 
 class ArmingError(EpneuError):
     """The controller refuses to arm: the predicted nominal motion breaks a limit."""
+
+
+class MissingExtra(EpneuError, ImportError):
+    """A command needs an optional part of the installation (pyproject's
+    ``[project.optional-dependencies]``: ``sweep``, ``report``, ``live``) that is not
+    installed. ``str()`` is the one line a user reads: what is missing and the command that
+    installs it."""
+
+    def __init__(self, extra: str, needed_by: str, module: str):
+        self.extra, self.needed_by, self.module = extra, needed_by, module
+        super().__init__(f"{needed_by} needs the [{extra}] extra ({module} is not installed): "
+                         f"pip install 'epneu-rt[{extra}]'")
+
+
+def require_extra(extra: str, needed_by: str, *modules: str) -> None:
+    """Raise :class:`MissingExtra` if one of ``modules`` cannot be imported; imports nothing
+    (``importlib.util.find_spec``): a command checks at its start, then imports where it
+    uses them."""
+    from importlib.util import find_spec
+
+    for module in modules:
+        try:
+            found = find_spec(module) is not None
+        except (ImportError, ValueError):   # a missing parent package; a module set to None
+            found = False
+        if not found:
+            raise MissingExtra(extra, needed_by, module)

@@ -35,6 +35,7 @@ from typing import Sequence
 
 import numpy as np
 
+from .errors import MissingExtra, require_extra
 from .record.fields import FLAG_NAMES, FLAG_SAFE_STOP
 
 EXIT_OK = 0
@@ -494,6 +495,11 @@ def main(argv=None) -> int:
     ap.add_argument("log", help="RUN.mcap (the first file of a rotated set)")
     ap.add_argument("--out", help="output folder (default: <stem>_report/ next to the log)")
     args = ap.parse_args(argv)
+    try:   # the figures are the report's job: matplotlib is pyproject's [report] extra
+        require_extra("report", "epneu-report", "matplotlib")
+    except MissingExtra as exc:
+        print(f"epneu-report: {exc}", file=sys.stderr)
+        return EXIT_UNREADABLE
     from .record import open_cycles
 
     path = args.log

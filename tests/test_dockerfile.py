@@ -1,7 +1,7 @@
 """Keep the Dockerfile consistent with the README's install and pyproject.toml (scripts/container-ci
 builds and runs the image in CI; these checks need no container tool): the README's `pip install`
-of the project, made non-editable and without the `test` extra (the same other extras, -r files
-and packages), into a venv that the runtime stage carries; the `epneu-run` entry point from
+of the project, made non-editable and with the `test` extra replaced by the daemon image's
+extras (IMAGE_EXTRAS; the same other extras, -r files and packages), into a venv that the runtime stage carries; the `epneu-run` entry point from
 pyproject.toml; a base image taken from the BASE build argument whose default is a Python that
 satisfies requires-python; the compiled-build check run on the installed package (outside any
 source tree) in the runtime stage, which has no compiler; and a build context that carries what
@@ -21,6 +21,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # Used only while README.md does not exist yet; once it does, its fenced code blocks rule.
 README_INSTALL_FALLBACK = "python3 -m venv .venv && .venv/bin/pip install -e '.[test]'"
+# What the daemon's image adds to the package's own dependencies (pyproject's extras): the live
+# view (a bench's view of its runs); not the study tools ([sweep], [report]) nor the tests.
+IMAGE_EXTRAS = frozenset({"live"})
 
 
 # --- README -----------------------------------------------------------------------
@@ -200,7 +203,7 @@ def test_install_is_the_readmes_without_editable_and_test_extras(docker):
     assert docker_installs, "the Dockerfile has no `pip install`"
     readme = summary(readme_args)
     # the image is not a development checkout: a normal install, no test tools
-    want = {"targets": [t - {"test"} for t in readme["targets"]], "editable": False,
+    want = {"targets": [(t - {"test"}) | IMAGE_EXTRAS for t in readme["targets"]], "editable": False,
             "requirements": readme["requirements"], "packages": readme["packages"]}
     got = [summary(a) for a in docker_installs]
     own = [g for g in got if g["targets"]]
@@ -238,8 +241,9 @@ def test_extras_exist_in_pyproject(pyproject):
     _, args = readme_install()
     extras = set().union(*summary(args)["targets"])
     assert extras <= set(pyproject["project"].get("optional-dependencies", {})), extras
-    # the extra the image leaves out is the one the README installs for the tests
+    # the extra the image leaves out is the one the README installs for the tests; the image's own exist
     assert "test" in pyproject["project"].get("optional-dependencies", {})
+    assert IMAGE_EXTRAS <= set(pyproject["project"]["optional-dependencies"]), IMAGE_EXTRAS
 
 
 def test_entry_point_is_epneu_run(docker, pyproject):

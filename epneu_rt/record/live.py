@@ -307,7 +307,8 @@ class LiveView:
             import foxglove
             from foxglove.websocket import ServerListener
         except ImportError as exc:
-            log.warning("live view off: foxglove-sdk is not installed (%s); the run records as usual", exc)
+            log.warning("live view off: foxglove-sdk is not installed (the [live] extra: pip install "
+                        "'epneu-rt[live]'; %s); the run records as usual", exc)
             return
         sdk = logging.getLogger("foxglove")
         if not any(isinstance(h, _SdkLog) for h in sdk.handlers):

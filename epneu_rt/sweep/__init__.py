@@ -23,6 +23,7 @@ import signal
 import sys
 import time
 
+from ..errors import MissingExtra, require_extra
 from . import results
 from .spec import LoadedSpec, SpecError, expand
 from .spec import load as load_spec
@@ -56,6 +57,11 @@ def main(argv=None) -> int:
         print(f"epneu-sweep: {msg}", file=sys.stderr)
         return EXIT_SPEC
 
+    try:   # the optional parts a sweep runs on (pyproject: [sweep]), named before anything is read
+        require_extra("sweep", "epneu-sweep", "dask", "distributed", "pyarrow",
+                      *(() if args.no_figures else ("matplotlib",)))
+    except MissingExtra as exc:
+        return refuse(str(exc))
     if args.workers is not None and args.workers < 1:
         return refuse(f"--workers: must be at least 1, got {args.workers}")
     if args.workers is not None and args.scheduler:
