@@ -83,7 +83,15 @@ def main(argv=None) -> int:
     opts = dict(cfg["can"].get("bus_options", {}) or {})
     for item in args.bus_option:
         key, _, value = item.partition("=")
-        opts[key.strip()] = yaml.safe_load(value)
+        try:   # the configuration's YAML reading: duplicate keys and alias bombs refused
+            opts[key.strip()] = config_mod.yaml_load(value)
+        except config_mod.TooLarge as exc:
+            print(f"epneu-emulator: --bus-option {key.strip()}: the value {exc.describe()}", file=sys.stderr)
+            return 2
+        except yaml.YAMLError as exc:
+            print(f"epneu-emulator: --bus-option {key.strip()}: not valid YAML ({config_mod._yaml_problem(exc)})",
+                  file=sys.stderr)
+            return 2
     emu = BenchEmulator(cfg, dbc_path=config_mod.dbc_path(cfg), lockstep=args.lockstep, rate_hz=args.rate, resend_s=args.resend,
                         interface=args.interface, channel=args.channel, bus_options=opts,
                         delay=args.delay)

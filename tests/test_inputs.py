@@ -296,3 +296,14 @@ def test_a_base_that_is_not_a_configuration_is_never_echoed(tmp_path, capsys, co
     code, err = _sweep(tmp_path / "sweeps", capsys, "base: ../etc/shadow\n" + COLLECT, "--out", str(tmp_path / "o"))
     _refused(code, err, "base", "etc/shadow")
     assert not any(w in err[0] for w in ("SeCrEt", "Zq9", "19000", "daemon")), err
+
+
+def test_a_bomb_in_an_emulator_bus_option_is_refused_at_once():
+    exe = os.path.join(BIN, "epneu-emulator")
+    for value, words in ((_bomb(flow=True), "the value expands to more than 100000 values"),
+                         ("{a: 1, a: 2}", "not valid YAML (duplicate key a")):
+        r = subprocess.run([exe, "--bus-option", f"receive_own_messages={value}", "--duration", "0.1"],
+                           capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert r.returncode == 2, r.stderr
+        line = _one_line(r, "epneu-emulator")
+        assert line.startswith("epneu-emulator: --bus-option receive_own_messages: ") and words in line, line
