@@ -307,3 +307,12 @@ def test_a_bomb_in_an_emulator_bus_option_is_refused_at_once():
         assert r.returncode == 2, r.stderr
         line = _one_line(r, "epneu-emulator")
         assert line.startswith("epneu-emulator: --bus-option receive_own_messages: ") and words in line, line
+
+
+def test_a_fifo_among_the_sweeps_outputs_is_refused_before_any_run(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    os.mkfifo(out / "table.md")          # the sweep would block on it after every run
+    code, err = _sweep(tmp_path, capsys, "overrides: {loop.duration: 0.1}\n" + COLLECT, "--out", str(out))
+    _refused(code, err, "--out", "table.md is a FIFO, not a regular file")
+    assert sorted(os.listdir(out)) == ["table.md"] and stat.S_ISFIFO(os.stat(out / "table.md").st_mode)

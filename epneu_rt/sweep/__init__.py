@@ -23,7 +23,8 @@ import signal
 import sys
 import time
 
-from ..errors import MissingExtra, require_extra
+from ..errors import ConfigError, MissingExtra, require_extra
+from ..runtime.outputs import check_output
 from . import results
 from .spec import LoadedSpec, SpecError, expand
 from .spec import load as load_spec
@@ -85,6 +86,13 @@ def main(argv=None) -> int:
         return refuse(f"--out: cannot create {out}: {exc.strerror or exc}")
     if not os.access(out, os.W_OK | os.X_OK):
         return refuse(f"--out: cannot write to {out}")
+    # the files written there are regular files (or not there yet): a FIFO left at DIR/table.md
+    # would block the sweep at its end, a device would be replaced (as epneu-run's outputs)
+    for name in (results.TABLE, results.CSV, results.MARKDOWN, results.SUMMARY):
+        try:
+            check_output("--out", os.path.join(out, name), need_free=0)
+        except ConfigError as exc:
+            return refuse(f"--out: {exc.problem}")
     # SIGTERM (a batch system's cancel, `kill`) stops the sweep as Ctrl-C does: the rows done
     # are written, --resume goes on from there
     def on_term(signum, frame):
