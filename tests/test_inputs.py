@@ -296,3 +296,23 @@ def test_a_base_that_is_not_a_configuration_is_never_echoed(tmp_path, capsys, co
     code, err = _sweep(tmp_path / "sweeps", capsys, "base: ../etc/shadow\n" + COLLECT, "--out", str(tmp_path / "o"))
     _refused(code, err, "base", "etc/shadow")
     assert not any(w in err[0] for w in ("SeCrEt", "Zq9", "19000", "daemon")), err
+
+
+def test_a_bomb_in_an_emulator_bus_option_is_refused_at_once():
+    exe = os.path.join(BIN, "epneu-emulator")
+    for value, words in ((_bomb(flow=True), "the value expands to more than 100000 values"),
+                         ("{a: 1, a: 2}", "not valid YAML (duplicate key a")):
+        r = subprocess.run([exe, "--bus-option", f"receive_own_messages={value}", "--duration", "0.1"],
+                           capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert r.returncode == 2, r.stderr
+        line = _one_line(r, "epneu-emulator")
+        assert line.startswith("epneu-emulator: --bus-option receive_own_messages: ") and words in line, line
+
+
+def test_a_fifo_among_the_sweeps_outputs_is_refused_before_any_run(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    os.mkfifo(out / "table.md")          # the sweep would block on it after every run
+    code, err = _sweep(tmp_path, capsys, "overrides: {loop.duration: 0.1}\n" + COLLECT, "--out", str(out))
+    _refused(code, err, "--out", "table.md is a FIFO, not a regular file")
+    assert sorted(os.listdir(out)) == ["table.md"] and stat.S_ISFIFO(os.stat(out / "table.md").st_mode)

@@ -23,6 +23,8 @@ import signal
 import sys
 import time
 
+from ..errors import ConfigError, MissingExtra, require_extra
+from ..runtime.outputs import check_output
 from . import results
 from .spec import LoadedSpec, SpecError, expand
 from .spec import load as load_spec
@@ -56,6 +58,11 @@ def main(argv=None) -> int:
         print(f"epneu-sweep: {msg}", file=sys.stderr)
         return EXIT_SPEC
 
+    try:   # the optional parts a sweep runs on (pyproject: [sweep]), named before anything is read
+        require_extra("sweep", "epneu-sweep", "dask", "distributed", "pyarrow",
+                      *(() if args.no_figures else ("matplotlib",)))
+    except MissingExtra as exc:
+        return refuse(str(exc))
     if args.workers is not None and args.workers < 1:
         return refuse(f"--workers: must be at least 1, got {args.workers}")
     if args.workers is not None and args.scheduler:
@@ -79,6 +86,13 @@ def main(argv=None) -> int:
         return refuse(f"--out: cannot create {out}: {exc.strerror or exc}")
     if not os.access(out, os.W_OK | os.X_OK):
         return refuse(f"--out: cannot write to {out}")
+    # the files written there are regular files (or not there yet): a FIFO left at DIR/table.md
+    # would block the sweep at its end, a device would be replaced (as epneu-run's outputs)
+    for name in (results.TABLE, results.CSV, results.MARKDOWN, results.SUMMARY):
+        try:
+            check_output("--out", os.path.join(out, name), need_free=0)
+        except ConfigError as exc:
+            return refuse(f"--out: {exc.problem}")
     # SIGTERM (a batch system's cancel, `kill`) stops the sweep as Ctrl-C does: the rows done
     # are written, --resume goes on from there
     def on_term(signum, frame):
