@@ -331,8 +331,20 @@ class CompensationSection(_Section):
     friction_velocity: Literal["nominal", "reference", "estimated"] = "nominal"  # whose velocity the friction follows
 
 
+class CascadeSection(_Section):
+    """``controller.cascade``: the loops of kind ``force_cascade`` (docs/control.md, "The force
+    cascade"): a position loop over a pressure-difference (force) loop."""
+
+    force_bandwidth_hz: Annotated[float, Field(gt=0.0, le=200.0)] = 15.0    # force loop's k_f / 2 pi
+    position_pole_hz: Annotated[float, Field(gt=0.0, le=100.0)] = 4.0       # slow real pole of the loop
+    mode_damping: Annotated[float, Field(gt=0.0, le=10.0)] = 0.3            # damping of the air-spring mode
+    force_integral_hz: Annotated[float, Field(ge=0.0, le=100.0)] = 0.0      # PI zero of the force loop; 0 = P only
+    integral_limit: Annotated[float, Field(ge=0.0, le=5000.0)] = 200.0      # N: clamp of the force integral
+    air_spring: Literal["keep", "cancel"] = "keep"                          # the chambers' stiffness
+
+
 class ControllerSection(_Section):
-    kind: Literal["ismc", "ism_sign"] = "ismc"
+    kind: Literal["ismc", "ism_sign", "force_cascade"] = "ismc"
     tf: Annotated[float, Field(gt=0.0, le=60.0)] = 2.0   # predefined convergence time, s
     q: Vec(3, NonNeg) = Field(default_factory=lambda: FrozenList([1.0, 1.0, 1.0]))  # Riccati weight diag (R = 1)
     # LQ weight diag of the 2-DOF tracking gain, or null
@@ -345,6 +357,7 @@ class ControllerSection(_Section):
     sign_gain: NonNeg = 150.0              # ism_sign: gain of -G sign(s), m/s^3
     model: ModelOverrides = _sub(ModelOverrides)
     compensation: CompensationSection = _sub(CompensationSection)   # epneu-calibrate writes it
+    cascade: CascadeSection = _sub(CascadeSection)                  # kind force_cascade's loops
 
 
 class SineReference(_Section):
