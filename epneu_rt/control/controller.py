@@ -310,4 +310,8 @@ KINDS = {"ismc": ISMC, "ism_sign": ISMSign}
 def build_controller(cfg) -> _Base:
     """The configured controller, from a validated configuration (a mapping of its shape)."""
     parts = _parts(cfg)
+    if parts[0].kind == "force_cascade":
+        from .cascade import ForceCascade  # the force cascade (issue 24), its own module
+
+        return ForceCascade(*parts)
     return KINDS[parts[0].kind](*parts)

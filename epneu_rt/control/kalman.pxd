@@ -5,7 +5,7 @@ from hal.base cimport Measurement
 
 
 cdef class KalmanEstimator:
-    cdef public double M, bv, S, period, q_f, q_p, r_y, r_p, force, _dt_used
+    cdef public double M, bv, S, period, q_f, q_p, r_y, r_p, force, pneumatic_force, force_rate, _dt_used
     cdef public dict _cache
     cdef public object P_prior
     cdef public double _x0, _x1, _x2, _x3, _x4, _x5

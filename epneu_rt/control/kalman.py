@@ -25,7 +25,8 @@ floats (a few microseconds; :func:`bench` measures it).
 
 The acceleration returned is a = (P_hat - b_v v_hat - F_hat) / M from the filtered
 states: it follows the (filtered) pneumatic force without a differentiator's lag; F_hat
-is the slow part. ``est.force`` is F_hat.
+is the slow part. ``est.force`` is F_hat (``est.force_rate`` its rate, ``est.pneumatic_force``
+the filtered P), all at the last sample.
 
 The parameters (M, b_v, S) are the controller's model (``plant`` with
 ``controller.model`` overrides), so mass/friction mismatch reaches the filter too.
@@ -101,6 +102,8 @@ class KalmanEstimator:
         self._use(self.period)
         self.x = [0.0] * 6
         self.force = 0.0
+        self.pneumatic_force = 0.0   # P_hat, N (the corrected estimate at the last sample)
+        self.force_rate = 0.0        # dF_hat/dt, N/s
 
     @classmethod
     def from_params(cls, bench, kalman: KalmanParams, period: float) -> "KalmanEstimator":
@@ -173,6 +176,8 @@ class KalmanEstimator:
         P = self.S * dp
         self.x = [m.position, v, P, 0.0, P - self.bv * v - self.M * a0, 0.0]
         self.force = self._x4
+        self.pneumatic_force = P
+        self.force_rate = 0.0
         self._use(self.period)
 
     def resync(self, m) -> None:
@@ -209,6 +214,8 @@ class KalmanEstimator:
         self._x4 = F + self._a45 * dF
         self._x5 = dF
         self.force = F
+        self.pneumatic_force = P
+        self.force_rate = dF
         return y, v, (P - self.bv * v - F) / self.M
 
 

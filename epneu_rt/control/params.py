@@ -67,6 +67,25 @@ class CompensationParams:
 
 
 @dataclass(frozen=True)
+class CascadeParams:
+    """``controller.cascade``: the force cascade's loops (kind ``force_cascade``,
+    :mod:`epneu_rt.control.cascade`)."""
+
+    force_bandwidth_hz: float = 15.0
+    position_pole_hz: float = 4.0
+    mode_damping: float = 0.3
+    force_integral_hz: float = 0.0
+    integral_limit: float = 200.0
+    air_spring: str = "keep"
+
+    @classmethod
+    def from_section(cls, c: Optional[Mapping]) -> "CascadeParams":
+        if c is None:
+            return cls()
+        return cls(**{k: c[k] for k in cls.__dataclass_fields__ if k in c})
+
+
+@dataclass(frozen=True)
 class ControllerParams:
     """``controller`` (but ``controller.model``, which is bench parameters: ``BenchParams``)."""
 
@@ -81,6 +100,7 @@ class ControllerParams:
     observer: ObserverParams
     sign_gain: float
     compensation: CompensationParams = CompensationParams()
+    cascade: CascadeParams = CascadeParams()
 
     @classmethod
     def from_section(cls, c: Mapping) -> "ControllerParams":
@@ -88,4 +108,5 @@ class ControllerParams:
         return cls(kind=c["kind"], tf=c["tf"], q=tuple(c["q"]), tracking_q=tuple(tq) if tq is not None else None,
                    psi_form=c["psi_form"], estimator=c["estimator"], differentiator_L=c["differentiator"]["L"],
                    kalman=KalmanParams.from_section(c["kalman"]), observer=ObserverParams.from_section(c["observer"]),
-                   sign_gain=c["sign_gain"], compensation=CompensationParams.from_section(c.get("compensation")))
+                   sign_gain=c["sign_gain"], compensation=CompensationParams.from_section(c.get("compensation")),
+                   cascade=CascadeParams.from_section(c.get("cascade")))

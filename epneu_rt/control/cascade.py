@@ -1,0 +1,253 @@
+"""``force_cascade``: a position loop over a pressure-difference (force) loop, built on the
+bench's physics instead of cancelling it (issue 24 item 2; docs/control.md, "The force
+cascade").
+
+Structure, top to bottom, every cycle::
+
+    desired motion   y_d = y_ref + sigma*(t), v_d, a_d, j_d   (the paper's nominal x*(t), u*(t))
+    state estimate   y, v, a, F_hat   (Kalman: F_hat = P - M a - b_v v, the force-level
+                                       disturbance: load + seal friction + what the model misses)
+    position loop    P_d = M a_d + b_v v_d + F_hat - M (k_p e + k_d e')        e = y - y_d
+    force loop       B(p, sign u) u = dP_d/dt|ff - A(p) + K_air v_d + k_f (P_d - P_hat)
+                     dP_d/dt|ff = M j_d + b_v a_d
+                                      + k_i int (P_d - P_hat)
+    u (V)            saturated; the opening really applied is fed back to the integral
+
+with P = S (p_P - p_N) the pneumatic force, dP/dt = A(p) + B(p, sign u) u - K_air(p) v
+(eq. (1): A the flows at u = 0, B the valve's gain, K_air = k S^2 (p_P/V_P + p_N/V_N) the
+chambers' air spring). The flow model linearises the pressure dynamics only; the air spring
+is kept (``air_spring: keep``): only its part along the desired motion, K_air v_d, is fed
+forward, so K_air (v - v_d) stays in the loop as a stiffness that acts without the link's
+delay or the spool's lag (about 85 kN/m at 5 bar). ``air_spring: cancel`` cancels it all
+(K_air v), as the jerk-channel law does.
+
+The predefined-time convergence: the nominal trajectory is the paper's (Theorem 1, the
+``controller.q`` design, delta(t) from the measured x(0)), so the desired motion reaches the
+reference at tF; the loops make y follow y_d. A load step is a step in F_hat, which the
+estimator follows at its own rate (``controller.kalman.q_force_rate``): no impulse on a jerk
+channel, no integrator that sees friction (the integral acts on the measured force error,
+which static friction does not enter).
+
+The gains come from :func:`cascade_gains` at arming (pole placement on the linearised
+loop, with the air spring at the measured pressures).
+"""
+from __future__ import annotations
+
+import math
+
+from ..errors import DesignError
+from .controller import _Base, _parts
+
+
+def cascade_gains(force_bandwidth_hz, position_pole_hz, mode_damping, mass, viscous, air_stiffness,
+                  force_integral_hz=0.0):
+    """(k_f, k_p, k_d, k_i) placing the linearised loop's poles (no delay, ideal spool, exact
+    states; :func:`closed_loop_polynomial`): k_f = 2 pi force_bandwidth_hz fixes the sum of
+    the three poles at k_f + b_v/M; the slow real pole is -2 pi position_pole_hz, the pair
+    (the air spring's mode, damped by the force loop) gets the damping ``mode_damping`` and
+    the rest of the sum. ``air_stiffness`` (N/m) is the air spring the loop keeps (0 when it
+    cancels it). k_f in 1/s, k_p in 1/s^2, k_d in 1/s (k_d < 0: part of the air spring's
+    velocity feedback taken back), k_i = 2 pi force_integral_hz * k_f in 1/s^2.
+    Pure: tested alone (tests/test_cascade.py)."""
+    for name, v in (("force_bandwidth_hz", force_bandwidth_hz), ("position_pole_hz", position_pole_hz),
+                    ("mode_damping", mode_damping)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
+            raise DesignError(f"controller.cascade.{name} must be > 0, got {v!r}")
+    if not (math.isfinite(force_integral_hz) and force_integral_hz >= 0.0):
+        raise DesignError(f"controller.cascade.force_integral_hz must be >= 0, got {force_integral_hz!r}")
+    k_f = 2.0 * math.pi * force_bandwidth_hz
+    b = viscous / mass
+    w1 = 2.0 * math.pi * position_pole_hz
+    c2 = k_f + b
+    if not w1 < c2:
+        raise DesignError(f"controller.cascade.position_pole_hz ({position_pole_hz:g}) must be below "
+                          f"(k_f + b_v/M)/2 pi = {c2 / (2.0 * math.pi):.4g} Hz (the poles' sum)")
+    w2 = (c2 - w1) / (2.0 * mode_damping)
+    c1 = 2.0 * mode_damping * w2 * w1 + w2 * w2
+    c0 = w1 * w2 * w2
+    k_d = (c1 - k_f * b - air_stiffness / mass) / k_f
+    k_p = c0 / k_f
+    return k_f, k_p, k_d, 2.0 * math.pi * force_integral_hz * k_f
+
+
+def closed_loop_polynomial(k_f, k_p, k_d, mass, viscous, air_stiffness):
+    """Coefficients [1, c2, c1, c0] of the linearised loop's characteristic polynomial in s
+    (no delay, ideal spool, exact states and force estimate, no force integral), from
+    M s^2 e + b_v s e = P' and s P' = -K s e + k_f (-M (k_p + k_d s) e - P'), K the air
+    spring kept (N/m; 0 when cancelled)."""
+    b = viscous / mass
+    return [1.0, k_f + b, k_f * b + air_stiffness / mass + k_f * k_d, k_f * k_p]
+
+
+def air_stiffness(model, y, p_P, p_N):
+    """K_air = k S^2 (p_P/V_P + p_N/V_N), N/m: the chambers' air spring at (y, p_P, p_N)."""
+    S = model.S
+    return model.k * S * S * (p_P / (model.V0 + S * y) + p_N / (model.V0 - S * y))
+
+
+class ForceCascade(_Base):
+    """Position loop over a force loop, the paper's nominal trajectory as the desired motion."""
+
+    kind = "force_cascade"
+
+    def __init__(self, params, bench=None, reference=None, estimator=None, rate_hz=None, u_max=None):
+        if bench is None:
+            params, bench, reference, estimator, rate_hz, u_max = _parts(params)
+        super().__init__(params, bench, reference, estimator, rate_hz, u_max)
+        # the Kalman estimator filters P and estimates F and dF/dt; any other estimator: F_hat
+        # = P - M a - b_v v from the measured P and the estimated a, v (exact states: exact)
+        self._kalman = getattr(estimator, "name", None) == "kalman"
+        c = self.cascade = params.cascade
+        cascade_gains(c.force_bandwidth_hz, c.position_pole_hz, c.mode_damping, bench.mass, bench.friction,
+                      0.0, c.force_integral_hz)     # the keys' checks, before arming
+        self.keep_air_spring = c.air_spring == "keep"
+        self.integral_limit = float(c.integral_limit)    # N
+        if self._comp_valve or self._comp_friction:
+            # tried (a calibrated Stribeck feed-forward along the desired motion, the valve's
+            # offset and dead band inverted): no better on the twin (docs/control.md); the
+            # cascade needs neither, and a value given would be silently unused
+            raise DesignError("controller.compensation: kind force_cascade uses no valve or friction "
+                              "compensation (set valve_offset, valve_dead_zone, coulomb_friction and "
+                              "static_friction to 0)")
+        self.mass = bench.mass
+        self.bv = bench.friction
+        self._reset_cascade()
+
+    def _reset_cascade(self):
+        self.P_d = self.P_hat = self.F_hat = 0.0
+        self.force_integral = 0.0
+        self._err_applied = 0.0
+        self._B_pos = self._B_neg = 1.0
+        self._base_rate = 0.0
+
+    def _arm_extra(self, x0):
+        self._reset_cascade()
+
+    def arm(self, t0, m0):
+        """Design for the measured x(0) (the nominal trajectory) and place the loop's poles for
+        the air spring at the measured pressures (:func:`cascade_gains`)."""
+        design = super().arm(t0, m0)
+        c = self.cascade
+        self.air_stiffness0 = air_stiffness(self.model, m0.position, m0.p_P, m0.p_N) if self.keep_air_spring else 0.0
+        self.k_f, self.k_p, self.k_d, self.k_i = cascade_gains(
+            c.force_bandwidth_hz, c.position_pole_hz, c.mode_damping, self.mass, self.bv,
+            self.air_stiffness0, c.force_integral_hz)
+        design["cascade"] = {"k_f": self.k_f, "k_p": self.k_p, "k_d": self.k_d, "k_i": self.k_i,
+                             "air_stiffness": self.air_stiffness0}
+        return design
+
+    def step(self, t, m):
+        """One cycle at loop time t with measurement m; returns saturated u (V)."""
+        tr = t - self.t0
+        t_prev = self.t_prev
+        dt = self.period if t_prev is None else t - t_prev
+        gap = dt > self._dt_max
+        est = self.estimator
+        if gap:
+            # a stall: the estimator restarts on this sample (kalman.resync), the integral is held
+            self.gaps += 1
+            est.resync(m)
+            dt = self.period
+        self.t_prev = t
+        y_r, yd_r, ydd_r, yddd_r = self.reference.at(tr)
+        y, v, a = est.step(m, dt)
+        if self._kalman:
+            F_hat, P_hat, F_rate = est.force, est.pneumatic_force, est.force_rate
+        else:
+            P_hat = self.model.S * (m.p_P - m.p_N)
+            F_hat = P_hat - self.mass * a - self.bv * v
+            F_rate = 0.0
+        self.F_hat = F_hat
+        self.y_ref, self.y_hat, self.v_hat = y_r, y, v
+        self.sigma, self.sigma_dot, self.sigma_ddot = y - y_r, v - yd_r, a - ydd_r
+
+        # desired motion: the paper's nominal trajectory on its own clock
+        traj = self.traj
+        k = int(tr / self.period + 0.5)
+        while traj.k < k:
+            traj.advance()
+        after_tf = self.after_tf = traj.k > traj._n_tf
+        if after_tf:
+            xs1 = xs2 = xs3 = us = 0.0
+        else:
+            st = traj.state
+            xs1, xs2, xs3 = st[0], st[1], st[2]
+            m3 = traj._m3
+            us = -(m3[0] * xs1 + m3[1] * xs2 + m3[2] * xs3) + st[5]
+        self.sigma_star = xs1
+        v_d = yd_r + xs2
+        a_d = ydd_r + xs3
+        j_d = yddd_r + us
+        e = y - y_r - xs1
+        e_dot = v - v_d
+
+        # position loop -> desired force (N)
+        M = self.mass
+        P_d = M * (a_d - self.k_p * e - self.k_d * e_dot) + self.bv * v_d + F_hat
+        self.P_d = P_d
+        # force loop (N/s): feed-forward of the desired motion's force rate, proportional and
+        # integral action on the filtered force error
+        self.P_hat = P_hat
+        err = P_d - P_hat
+        # (not dF_hat/dt: the estimate's rate is its noisiest output; fed forward it made a
+        # 2 V rms command on the twin)
+        rate = M * j_d + self.bv * a_d + self.k_f * err + self.k_i * self.force_integral
+        self._err_applied = err
+        self.u_n = rate / M
+        self.delta_hat = -F_rate / M
+        self.u_d = -self.delta_hat
+
+        # the flow model: dP/dt = S krT (phi_P/V_P - phi_N/V_N) - K_air v + B u
+        model = self.model
+        psi, phi_p, phi_n = model.psi_phi(y, v, m.p_P, m.p_N, 0.0, 0.0)
+        # psi_phi's Psi (accel = 0, jerk_ref = 0) is (flows - K_air v)/M; keep the air spring
+        # by putting its part along v - v_d back
+        if self.keep_air_spring:
+            psi += air_stiffness(model, y, m.p_P, m.p_N) * (v - v_d) / M
+        self.psi, self.phi_pos, self.phi_neg = psi, phi_p, phi_n
+        u = _solve(psi, phi_p, phi_n, rate / M)
+        self.u_unsat = u
+        lim = self.u_max
+        if u > lim:
+            u = lim
+        elif u < -lim:
+            u = -lim
+        self.saturated = u != self.u_unsat
+        self._integrate(dt)
+        self.applied(u)
+        return u
+
+    def _integrate(self, dt):
+        """The force loop's integral, clamped (no wind-up against saturation: held while
+        saturated in the direction of the error)."""
+        if self.k_i == 0.0:
+            return
+        err = self._err_applied
+        if self.saturated and (err > 0.0) == (self.u_unsat > 0.0):
+            return
+        fi = self.force_integral + dt * err
+        lim = self.integral_limit
+        if fi > lim:
+            fi = lim
+        elif fi < -lim:
+            fi = -lim
+        self.force_integral = fi
+
+    def applied(self, u):
+        """What was really sent (V): the loop says so when it sent the safe state instead."""
+        self.u = u
+        self.opening = u
+
+
+def _solve(psi, phi_pos, phi_neg, ubar):
+    """Psi + Phi(sign u) u = ubar for u, sign-consistently (erratum 3; as model.solve_input)."""
+    need = ubar - psi
+    if phi_pos > 0.0:
+        u = need / phi_pos
+        if u >= 0.0:
+            return u
+    if phi_neg > 0.0:
+        u = need / phi_neg
+        if u < 0.0:
+            return u
+    return 0.0
