@@ -341,6 +341,7 @@ class CascadeSection(_Section):
     force_integral_hz: Annotated[float, Field(ge=0.0, le=100.0)] = 0.0      # PI zero of the force loop; 0 = P only
     integral_limit: Annotated[float, Field(ge=0.0, le=5000.0)] = 200.0      # N: clamp of the force integral
     air_spring: Literal["keep", "cancel"] = "keep"                          # the chambers' stiffness
+    predict_s: Annotated[float, Field(ge=0.0, le=0.05)] = 0.0               # s: P predicted this far ahead
 
 
 class ControllerSection(_Section):
