@@ -7,7 +7,8 @@ daemon's loop on the sim backend, supervisor off), and print issue 24's figures 
 * simulated stalls 5/10/20 ms at 3.0, 3.6, 5.5 s
 * other references
 
-Usage: research/cascade_probe.py [--set key=value ...] [--only eight,loads,stalls,refs]
+Usage: research/cascade_probe.py [--config overlay.yaml ...] [--set key=value ...]
+       [--only eight,quick,loads,stalls,refs]
 (run with the worktree's venv python; EPNEU_PURE_PYTHON=1 while a hot module is being edited).
 """
 from __future__ import annotations
@@ -57,8 +58,12 @@ def peak_frequency(t, u, tf):
     return float(f[int(np.argmax(X))])
 
 
-def run(sets, duration=10.0):
-    r = simulate(config.load(os.path.join(ROOT, "configs/sim.yaml"), sets, typed=False), duration)
+OVERLAYS: list = []
+
+
+def run(sets, duration=10.0, overlays=None):
+    files = [os.path.join(ROOT, "configs/sim.yaml"), *(OVERLAYS if overlays is None else overlays)]
+    r = simulate(config.load(files, sets, typed=False), duration)
     t, s, u = r.col("t"), r.col("sigma_true"), r.col("u")
     tf = r.design["tf"]
     return {"t": t, "sigma": s, "u": u, "tf": tf, "sup": r.tracking["max_abs_sigma_after_tf"],
@@ -73,9 +78,9 @@ def _pool(jobs):
 
 
 def _job(j):
-    name, sets = j
+    name, sets, overlays = j
     try:
-        return name, run(sets)
+        return name, run(sets, overlays=overlays)
     except Exception as exc:  # a design error is a row, not a crash
         return name, {"error": repr(exc)}
 
@@ -83,6 +88,7 @@ def _job(j):
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--config", action="append", default=[], help="overlay files merged over configs/sim.yaml")
     ap.add_argument("--only", default="eight,loads,stalls,refs")
     a = ap.parse_args(argv)
     base = list(a.set)
@@ -108,6 +114,7 @@ def main(argv=None):
     if "refs" in parts:
         for name, ref in OTHER_REFS.items():
             jobs.append((f"ref {name}", base + [f"reference={ref}"]))
+    jobs = [(n, s, list(a.config)) for n, s in jobs]
     for name, r in _pool(jobs):
         if "error" in r:
             print(f"{name:26s} ERROR {r['error']}")

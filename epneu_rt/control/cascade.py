@@ -102,6 +102,7 @@ class ForceCascade(_Base):
                       0.0, c.force_integral_hz)     # the keys' checks, before arming
         self.keep_air_spring = c.air_spring == "keep"
         self.integral_limit = float(c.integral_limit)    # N
+        self.predict_cycles = int(round(float(c.predict_s) / self.period))
         if self._comp_valve or self._comp_friction:
             # tried (a calibrated Stribeck feed-forward along the desired motion, the valve's
             # offset and dead band inverted): no better on the twin (docs/control.md); the
@@ -117,8 +118,9 @@ class ForceCascade(_Base):
         self.P_d = self.P_hat = self.F_hat = 0.0
         self.force_integral = 0.0
         self._err_applied = 0.0
-        self._B_pos = self._B_neg = 1.0
-        self._base_rate = 0.0
+        self.P_pred = 0.0
+        self._rate_hist = [0.0] * self.predict_cycles
+        self._hist_i = 0
 
     def _arm_extra(self, x0):
         self._reset_cascade()
@@ -147,6 +149,7 @@ class ForceCascade(_Base):
             # a stall: the estimator restarts on this sample (kalman.resync), the integral is held
             self.gaps += 1
             est.resync(m)
+            self._rate_hist = [0.0] * self.predict_cycles   # the commands of the gap are long done
             dt = self.period
         self.t_prev = t
         y_r, yd_r, ydd_r, yddd_r = self.reference.at(tr)
@@ -188,7 +191,14 @@ class ForceCascade(_Base):
         # force loop (N/s): feed-forward of the desired motion's force rate, proportional and
         # integral action on the filtered force error
         self.P_hat = P_hat
-        err = P_d - P_hat
+        # predict P through the link's delay and the spool's lag: add the force change the
+        # commands still in flight will make (their flow rate, as the model gives it)
+        hist = self._rate_hist
+        P_pred = P_hat
+        if hist:
+            P_pred += dt * sum(hist)
+        self.P_pred = P_pred
+        err = P_d - P_pred
         # (not dF_hat/dt: the estimate's rate is its noisiest output; fed forward it made a
         # 2 V rms command on the twin)
         rate = M * j_d + self.bv * a_d + self.k_f * err + self.k_i * self.force_integral
@@ -213,6 +223,10 @@ class ForceCascade(_Base):
         elif u < -lim:
             u = -lim
         self.saturated = u != self.u_unsat
+        if hist:
+            # the force rate this command makes (the flows and the valve, along the desired motion)
+            hist[self._hist_i] = M * (psi + (phi_p if u >= 0.0 else phi_n) * u)
+            self._hist_i = (self._hist_i + 1) % len(hist)
         self._integrate(dt)
         self.applied(u)
         return u

@@ -77,6 +77,7 @@ class CascadeParams:
     force_integral_hz: float = 0.0
     integral_limit: float = 200.0
     air_spring: str = "keep"
+    predict_s: float = 0.0
 
     @classmethod
     def from_section(cls, c: Optional[Mapping]) -> "CascadeParams":
