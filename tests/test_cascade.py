@@ -1,0 +1,156 @@
+"""The force cascade (controller.kind force_cascade, issue 24 item 2): its design math alone,
+its configuration keys, and the 8 cases on the bench twin through `epneu-run --fast`
+(configs/sim.yaml with configs/twin-cascade.yaml; simulated time and seeded noise, so the
+figures are the same on any machine)."""
+import concurrent.futures
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from conftest import epneu_run
+from epneu_rt import config
+from epneu_rt.control.cascade import (ForceCascade, air_stiffness, cascade_gains, closed_loop_polynomial)
+from epneu_rt.control.controller import build_controller
+from epneu_rt.control.model import BenchModel, BenchParams
+from epneu_rt.errors import DesignError
+
+M, BV = 3.4, 50.0
+K_AIR = 71695.0     # N/m: the air spring at the u = 0 equilibrium (5.016 bar), y = 0
+
+
+# --- design math, alone ------------------------------------------------------------------------
+@pytest.mark.parametrize("f_force, f_pos, zeta, K", [(15.0, 7.0, 0.3, K_AIR), (10.0, 3.0, 0.5, K_AIR),
+                                                     (20.0, 5.0, 0.7, 0.0)])
+def test_the_gains_place_the_poles_asked_for(f_force, f_pos, zeta, K):
+    """The linearised loop with cascade_gains' gains has exactly the poles the design names: a
+    real one at -2 pi position_pole_hz and a pair of damping mode_damping, the three summing to
+    k_f + b_v/M (the polynomial is built independently of the placement)."""
+    k_f, k_p, k_d, k_i = cascade_gains(f_force, f_pos, zeta, M, BV, K)
+    assert k_f == pytest.approx(2 * math.pi * f_force) and k_i == 0.0
+    roots = np.roots(closed_loop_polynomial(k_f, k_p, k_d, M, BV, K))
+    real = roots[np.abs(roots.imag) < 1e-9].real
+    pair = roots[roots.imag > 1e-9]
+    w1 = 2 * math.pi * f_pos
+    assert len(real) == 1 and real[0] == pytest.approx(-w1, rel=1e-9)
+    assert len(pair) == 1
+    assert -pair[0].real / abs(pair[0]) == pytest.approx(zeta, rel=1e-9)
+    assert roots.real.sum() == pytest.approx(-(k_f + BV / M), rel=1e-12)
+
+
+def test_keeping_the_air_spring_takes_velocity_gain_from_the_loop():
+    """Same poles with and without the air spring: kept, the loop's own velocity gain k_d is
+    lower by K/(M k_f) (the chambers supply that feedback without the link's delay)."""
+    kept = cascade_gains(15.0, 7.0, 0.3, M, BV, K_AIR)
+    cancelled = cascade_gains(15.0, 7.0, 0.3, M, BV, 0.0)
+    assert kept[1] == pytest.approx(cancelled[1])
+    assert cancelled[2] - kept[2] == pytest.approx(K_AIR / (M * kept[0]))
+
+
+def test_the_integral_gain_is_a_pi_zero_at_force_integral_hz():
+    k_f, _, _, k_i = cascade_gains(15.0, 7.0, 0.3, M, BV, K_AIR, force_integral_hz=2.0)
+    assert k_i / k_f == pytest.approx(2 * math.pi * 2.0)
+
+
+@pytest.mark.parametrize("args, key", [((0.0, 7.0, 0.3), "force_bandwidth_hz"), ((15.0, -1.0, 0.3), "position_pole_hz"),
+                                       ((15.0, 7.0, 0.0), "mode_damping"), ((15.0, 20.0, 0.3), "position_pole_hz")])
+def test_impossible_gains_name_the_key(args, key):
+    with pytest.raises(DesignError, match=key):
+        cascade_gains(*args, M, BV, K_AIR)
+
+
+def test_air_stiffness_is_k_s2_p_over_v():
+    cfg = config.build()
+    model = BenchModel(BenchParams.from_config(cfg["plant"]))
+    p = model.equilibrium_pressure()
+    assert air_stiffness(model, 0.0, p, p) == pytest.approx(1.2 * 0.0045 ** 2 * 2 * p / 3.4e-4, rel=1e-12)
+    # off-centre: the smaller chamber is the stiffer
+    assert air_stiffness(model, 0.03, p, p) > air_stiffness(model, 0.0, p, p)
+
+
+# --- the configuration ---------------------------------------------------------------------------
+def test_the_section_has_its_defaults_and_print_config_shows_it():
+    c = config.build()["controller"]["cascade"]
+    assert c == {"force_bandwidth_hz": 15.0, "position_pole_hz": 4.0, "mode_damping": 0.3,
+                 "force_integral_hz": 0.0, "integral_limit": 200.0, "air_spring": "keep", "predict_s": 0.0}
+    r = epneu_run("--print-config")
+    assert r.returncode == 0, r.stderr
+    shown = r.stdout[r.stdout.index("cascade:"):]
+    for key, value in c.items():
+        assert f"{key}: {value}" in shown, key
+
+
+@pytest.mark.parametrize("setting, key", [("controller.cascade.mode_damping=-1", "controller.cascade.mode_damping"),
+                                          ("controller.cascade.air_spring=maybe", "controller.cascade.air_spring"),
+                                          ("controller.cascade.position_pole_hz=50", "position_pole_hz")])
+def test_a_bad_cascade_key_exits_2_naming_it(setting, key):
+    r = epneu_run("--config", "configs/sim.yaml", "--config", "configs/twin-cascade.yaml", "--fast",
+                  "--no-record", "--quiet", "--set", "loop.duration=0.1", "--set", setting)
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert any(key in ln for ln in lines), r.stderr
+
+
+def test_compensation_values_with_the_cascade_are_refused_not_ignored():
+    cfg = config.load(["configs/sim.yaml", "configs/twin-cascade.yaml"],
+                      ["controller.compensation.coulomb_friction=50.0"], typed=False)
+    with pytest.raises(DesignError, match="compensation"):
+        build_controller(cfg)
+
+
+def test_the_cascade_arms_and_reports_its_gains():
+    cfg = config.load(["configs/sim.yaml", "configs/twin-cascade.yaml"], typed=False)
+    ctl = build_controller(cfg)
+    assert isinstance(ctl, ForceCascade) and ctl.kind == "force_cascade"
+    from hal.base import Measurement
+
+    p = 5.0157e5
+    design = ctl.arm(0.0, Measurement(0.0, 0, 0.0, p, p))
+    g = design["cascade"]
+    assert g["air_stiffness"] == pytest.approx(K_AIR, rel=2e-3)
+    assert (g["k_f"], g["k_p"], g["k_d"]) == pytest.approx(cascade_gains(15.0, 7.0, 0.3, M, BV, g["air_stiffness"])[:3])
+
+
+# --- the 8 cases on the twin, through epneu-run ----------------------------------------------------
+REFS = {"sine": "{kind: sine, amplitude: 0.04, omega: 1.0}", "constant": "{kind: constant, value: 0.04}"}
+EIGHT = [(r, tf) for r in REFS for tf in (2.0, 3.0, 4.0, 5.0)]
+
+
+def _run(tmp, ref, tf):
+    path = os.path.join(tmp, f"{ref}-{tf:g}.json")
+    r = epneu_run("--config", "configs/sim.yaml", "--config", "configs/twin-cascade.yaml", "--fast", "--no-record",
+                  "--quiet", "--summary", path, "--set", f"controller.tf={tf!r}", "--set", f"reference={REFS[ref]}",
+                  timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    with open(path) as fh:
+        s = json.load(fh)
+    return {"ref": ref, "tf": tf, "sigma_at_tf": s["tracking"]["sigma_at_tf"], "sup": s["tracking"]["max_abs_sigma_after_tf"],
+            "faults": s["faults"], "max_abs_u": s["control"]["max_abs_u"], "tv_u": s["control"]["total_variation_u"]}
+
+
+@pytest.fixture(scope="module")
+def eight(tmp_path_factory):
+    tmp = str(tmp_path_factory.mktemp("cascade"))
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        return list(pool.map(lambda c: _run(tmp, *c), EIGHT))
+
+
+def test_the_cascade_holds_the_8_cases_with_a_quiet_command(eight):
+    """Measured (docs/control.md, "The force cascade"): sup after tF 0.884-0.887 mm (sine),
+    0.514-0.582 mm (constant); TV(u) 515-631 V (sine), 261-362 V (constant), against ismc G's
+    3034-3105 and 1878-2111 V; max |u| <= 2.19 V; no fault with the supervisor on. It does NOT
+    meet issue 24's 0.3 mm (nor issue 12's 0.5 mm in the sine cases): the bounds below are
+    the measured figures with a small margin, so a regression shows."""
+    assert len(eight) == 8
+    for r in eight:
+        assert r["faults"] == [], r
+        assert r["max_abs_u"] <= 2.5, r
+        bound = 0.95e-3 if r["ref"] == "sine" else 0.65e-3
+        assert r["sup"] <= bound and abs(r["sigma_at_tf"]) <= bound, r
+        assert r["tv_u"] <= (700.0 if r["ref"] == "sine" else 420.0), r
+    print("\nforce_cascade: ref tF |sigma(tF)| mm, sup after tF mm, max|u| V, TV(u) V")
+    for r in eight:
+        print(f"  {r['ref']:8s} {r['tf']:g}  {abs(r['sigma_at_tf']) * 1e3:.3f}  {r['sup'] * 1e3:.3f}  "
+              f"{r['max_abs_u']:.2f}  {r['tv_u']:.0f}")
