@@ -342,6 +342,7 @@ class CascadeSection(_Section):
     integral_limit: Annotated[float, Field(ge=0.0, le=5000.0)] = 200.0      # N: clamp of the force integral
     air_spring: Literal["keep", "cancel"] = "keep"                          # the chambers' stiffness
     predict_s: Annotated[float, Field(ge=0.0, le=0.05)] = 0.0               # s: P predicted this far ahead
+    pressure_ceiling: Annotated[float, Field(gt=1.0e5, le=2.0e6)] = 6.9e5    # Pa abs: no filling above (safety.p_max 7e5)
 
 
 class ControllerSection(_Section):
