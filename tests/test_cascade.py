@@ -74,7 +74,7 @@ def test_air_stiffness_is_k_s2_p_over_v():
 def test_the_section_has_its_defaults_and_print_config_shows_it():
     c = config.build()["controller"]["cascade"]
     assert c == {"force_bandwidth_hz": 15.0, "position_pole_hz": 4.0, "mode_damping": 0.3,
-                 "force_integral_hz": 0.0, "integral_limit": 200.0, "air_spring": "keep", "predict_s": 0.0}
+                 "force_integral_hz": 0.0, "integral_limit": 200.0, "air_spring": "keep", "predict_s": 0.0, "pressure_ceiling": 690000.0}
     r = epneu_run("--print-config")
     assert r.returncode == 0, r.stderr
     shown = r.stdout[r.stdout.index("cascade:"):]

@@ -39,6 +39,10 @@ from ..errors import DesignError
 from .controller import _Base, _parts
 
 
+GUARD_BAND = 0.3e5    # Pa: the band below pressure_ceiling where the filling command fades out
+GUARD_LOOKAHEAD = 0.005   # s: the link's delay (2 cycles) and the spool's lag (2 zeta / w_n = 3.7 ms)
+
+
 def cascade_gains(force_bandwidth_hz, position_pole_hz, mode_damping, mass, viscous, air_stiffness,
                   force_integral_hz=0.0):
     """(k_f, k_p, k_d, k_i) placing the linearised loop's poles (no delay, ideal spool, exact
@@ -103,6 +107,7 @@ class ForceCascade(_Base):
         self.keep_air_spring = c.air_spring == "keep"
         self.integral_limit = float(c.integral_limit)    # N
         self.predict_cycles = int(round(float(c.predict_s) / self.period))
+        self.pressure_ceiling = float(c.pressure_ceiling)   # Pa absolute
         if self._comp_valve or self._comp_friction:
             # tried (a calibrated Stribeck feed-forward along the desired motion, the valve's
             # offset and dead band inverted): no better on the twin (docs/control.md); the
@@ -216,6 +221,23 @@ class ForceCascade(_Base):
             psi += air_stiffness(model, y, m.p_P, m.p_N) * (v - v_d) / M
         self.psi, self.phi_pos, self.phi_neg = psi, phi_p, phi_n
         u = _solve(psi, phi_p, phi_n, rate / M)
+        # each chamber stays below pressure_ceiling as it will be when this command acts,
+        # GUARD_LOOKAHEAD s on (the compression by the motion, k p S v / V, is the fast part
+        # when a load step drives the piston in): within GUARD_BAND of the ceiling the command
+        # that fills it is capped, and past it the command empties it (u > 0 fills P, u < 0
+        # fills N). The supervisor's pressure limit is a fault; a stiff answer to a large load
+        # step must not reach it.
+        kSv = model.k * model.S * v * GUARD_LOOKAHEAD
+        room_P = self.pressure_ceiling - m.p_P * (1.0 - kSv / (model.V0 + model.S * y))
+        room_N = self.pressure_ceiling - m.p_N * (1.0 + kSv / (model.V0 - model.S * y))
+        if room_P < GUARD_BAND:
+            cap = self.u_max * room_P / GUARD_BAND
+            if u > cap:
+                u = cap
+        if room_N < GUARD_BAND:
+            cap = -self.u_max * room_N / GUARD_BAND
+            if u < cap:
+                u = cap
         self.u_unsat = u
         lim = self.u_max
         if u > lim:

@@ -78,6 +78,7 @@ class CascadeParams:
     integral_limit: float = 200.0
     air_spring: str = "keep"
     predict_s: float = 0.0
+    pressure_ceiling: float = 6.9e5
 
     @classmethod
     def from_section(cls, c: Optional[Mapping]) -> "CascadeParams":
