@@ -95,7 +95,7 @@ def test_a_bad_cascade_key_exits_2_naming_it(setting, key):
 
 def test_compensation_values_with_the_cascade_are_refused_not_ignored():
     cfg = config.load(["configs/sim.yaml", "configs/twin-cascade.yaml"],
-                      ["controller.compensation.coulomb_friction=50.0"], typed=False)
+                      ["controller.compensation.valve_offset=0.03"], typed=False)
     with pytest.raises(DesignError, match="compensation"):
         build_controller(cfg)
 
@@ -154,3 +154,22 @@ def test_the_cascade_holds_the_8_cases_with_a_quiet_command(eight):
     for r in eight:
         print(f"  {r['ref']:8s} {r['tf']:g}  {abs(r['sigma_at_tf']) * 1e3:.3f}  {r['sup'] * 1e3:.3f}  "
               f"{r['max_abs_u']:.2f}  {r['tv_u']:.0f}")
+
+
+def test_the_friction_feed_forward_is_a_rate_whose_sum_is_the_change_of_friction():
+    """controller.compensation's Coulomb and breakaway (epneu-calibrate's values) enter as a
+    force rate along the desired velocity: over a reversal of v_d its sum is F_f(after) -
+    F_f(before), not a force added every cycle."""
+    from epneu_rt.control.model import friction_force
+
+    cfg = config.load(["configs/sim.yaml", "configs/twin-cascade.yaml"],
+                      ["controller.compensation={coulomb_friction: 59.5, static_friction: 89.7, "
+                       "stribeck_velocity: 0.01, friction_smoothing: 0.001, friction_velocity: nominal}"], typed=False)
+    ctl = build_controller(cfg)
+    dt = ctl.period
+    v_d = np.linspace(0.02, -0.02, 401)
+    total = sum(ctl._friction_rate(dt, False, v, 0.0, 0.0) * dt for v in v_d)
+    want = (friction_force(v_d[-1], 59.5, 89.7, 0.01, 0.001)[0] - friction_force(v_d[0], 59.5, 89.7, 0.01, 0.001)[0])
+    assert total == pytest.approx(want, rel=1e-9)
+    assert want == pytest.approx(-2 * (59.5 + (89.7 - 59.5) * math.exp(-4)), rel=1e-9)
+    assert ctl._friction_rate(dt, True, 0.0, 0.0, 0.0) == 0.0      # a gap: no rate from a stale value

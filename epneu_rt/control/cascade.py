@@ -37,6 +37,7 @@ import math
 
 from ..errors import DesignError
 from .controller import _Base, _parts
+from .model import friction_force
 
 
 GUARD_BAND = 0.3e5    # Pa: the band below pressure_ceiling where the filling command fades out
@@ -108,13 +109,11 @@ class ForceCascade(_Base):
         self.integral_limit = float(c.integral_limit)    # N
         self.predict_cycles = int(round(float(c.predict_s) / self.period))
         self.pressure_ceiling = float(c.pressure_ceiling)   # Pa absolute
-        if self._comp_valve or self._comp_friction:
-            # tried (a calibrated Stribeck feed-forward along the desired motion, the valve's
-            # offset and dead band inverted): no better on the twin (docs/control.md); the
-            # cascade needs neither, and a value given would be silently unused
-            raise DesignError("controller.compensation: kind force_cascade uses no valve or friction "
-                              "compensation (set valve_offset, valve_dead_zone, coulomb_friction and "
-                              "static_friction to 0)")
+        if self._comp_valve:
+            # tried (the calibrated offset and dead band inverted): no better on the twin
+            # (docs/control.md); a value given would be silently unused
+            raise DesignError("controller.compensation: kind force_cascade uses no valve compensation "
+                              "(set valve_offset and valve_dead_zone to 0)")
         self.mass = bench.mass
         self.bv = bench.friction
         self._reset_cascade()
@@ -207,6 +206,8 @@ class ForceCascade(_Base):
         # (not dF_hat/dt: the estimate's rate is its noisiest output; fed forward it made a
         # 2 V rms command on the twin)
         rate = M * j_d + self.bv * a_d + self.k_f * err + self.k_i * self.force_integral
+        if self._comp_friction:
+            rate += self._friction_rate(dt, gap, v_d, yd_r, v)
         self._err_applied = err
         self.u_n = rate / M
         self.delta_hat = -F_rate / M
@@ -252,6 +253,24 @@ class ForceCascade(_Base):
         self._integrate(dt)
         self.applied(u)
         return u
+
+    def _friction_rate(self, dt, gap, v_d, yd_r, v):
+        """The rate of the calibrated seal friction (controller.compensation: Coulomb and
+        breakaway from epneu-calibrate) along the velocity the law wants (N/s;
+        ``friction_velocity``: nominal = the desired motion v_d, reference = y_ref', estimated
+        = v_hat), fed forward as a force rate: its sum over a reversal of the desired motion
+        is the change of friction, F_f(after) - F_f(before). As a rate, not a force: while
+        the piston sticks, F_hat follows P, so a force added to P_d would be added again every
+        cycle; a rate adds it once, and while the piston slides F_hat takes it over."""
+        mode = self.f_mode
+        vf = v_d if mode == 0 else (yd_r if mode == 1 else v)
+        F, _dF = friction_force(vf, self.f_coulomb, self.f_static, self.f_stribeck, self.f_smoothing)
+        prev = self._f_prev
+        self._f_prev = F
+        self.friction_hat = F
+        if gap or prev != prev or not dt > 0.0:
+            return 0.0
+        return (F - prev) / dt
 
     def _integrate(self, dt):
         """The force loop's integral, clamped (no wind-up against saturation: held while
