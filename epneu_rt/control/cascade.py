@@ -28,6 +28,11 @@ estimator follows at its own rate (``controller.kalman.q_force_rate``): no impul
 channel, no integrator that sees friction (the integral acts on the measured force error,
 which static friction does not enter).
 
+Recorded (epneu_rt/record/fields.py, in its units): ``u_n`` the force rate asked of the valve
+over M (m/s^3, the jerk the loops ask for), ``delta_hat`` = -dF_hat/dt / M (m/s^3, the jerk
+disturbance of eq. (3) with Psi in its estimated-acceleration form), ``sigma_star`` the
+nominal sigma*(t); ``P_d``, ``P_hat``, ``F_hat`` are attributes for studies.
+
 The gains come from :func:`cascade_gains` at arming (pole placement on the linearised
 loop, with the air spring at the measured pressures).
 """
