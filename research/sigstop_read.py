@@ -1,7 +1,6 @@
 #!/usr/bin/env python3
-"""Read a SIGSTOP run's log (research/sigstop_probe.sh): the stall (the largest gap between
-cycles' loop times... in a realtime run the loop time is the cycle index times the period, so
-the stall is the longest run of overrun-flagged cycles), the excursion |y_true - y_ref| in the
+"""Read a SIGSTOP run's log (research/sigstop_probe.sh): the stall (the cycle that woke the
+latest after its deadline: the first after the stop), the excursion |y_true - y_ref| in the
 0.5 s after it, and the sup from 1 s after it to the end."""
 import sys
 
