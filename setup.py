@@ -24,7 +24,7 @@ from setuptools.command.build_ext import build_ext as _build_ext
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 # The modules of the cycle: read (hal.sim, plant, sensors, the world and the link's delay) ->
-# supervise -> estimate, control (estimators, kalman, controller, model, design, reference) ->
+# supervise -> estimate, control (estimators, kalman, controller, cascade, model, design, reference) ->
 # loop bookkeeping (loop, metrics) -> record (the ring's producer).
 HOT_MODULES = [
     "hal.base",
@@ -38,6 +38,7 @@ HOT_MODULES = [
     "epneu_rt.control.estimators",
     "epneu_rt.control.kalman",
     "epneu_rt.control.controller",
+    "epneu_rt.control.cascade",
     "epneu_rt.control.model",
     "epneu_rt.control.design",
     "epneu_rt.control.reference",

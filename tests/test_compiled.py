@@ -23,7 +23,7 @@ from epneu_rt.record import read_cycles
 ROOT = Path(__file__).resolve().parents[1]
 HOT = ["hal.base", "hal.sim", "epneu_rt.sim.plant", "epneu_rt.sim.sensors", "epneu_rt.sim.world", "epneu_rt.sim.wrapper",
        "epneu_rt.sim.delay", "epneu_rt.runtime.supervisor", "epneu_rt.control.estimators", "epneu_rt.control.kalman",
-       "epneu_rt.control.controller", "epneu_rt.control.model", "epneu_rt.control.design", "epneu_rt.control.reference",
+       "epneu_rt.control.controller", "epneu_rt.control.cascade", "epneu_rt.control.model", "epneu_rt.control.design", "epneu_rt.control.reference",
        "epneu_rt.runtime.metrics", "epneu_rt.runtime.clocks", "epneu_rt.runtime.loop", "epneu_rt.record.producer"]
 TIMING_FIELDS = {"compute_us", "wakeup_us"}   # wall-clock figures: differ between any two runs
 
@@ -83,8 +83,15 @@ CASES = {
     "twin": [],
     # ... with a 100 ms stall: the link's gap and the estimator's resync
     "twin_stall": ["sim.faults=[{kind: stall, start: 1.5, duration: 0.1}]"],
+    # the force cascade on the twin (configs/twin-cascade.yaml's loops) with every path on: the
+    # prediction, the force integral, the friction rate, a stall
+    "cascade": ["controller.kind=force_cascade", "controller.kalman.r_pressure=300.0",
+                "controller.cascade={position_pole_hz: 7.0, predict_s: 0.003, force_integral_hz: 1.0}",
+                "controller.compensation={valve_offset: 0.0, valve_dead_zone: 0.0, coulomb_friction: 59.5, "
+                "static_friction: 89.7}", "sim.faults=[{kind: stall, start: 1.5, duration: 0.1}]"],
 }
-CONFIGS = {"twin": "configs/sim.yaml", "twin_stall": "configs/sim.yaml"}   # the rest: configs/ideal.yaml
+CONFIGS = {"twin": "configs/sim.yaml", "twin_stall": "configs/sim.yaml",
+           "cascade": "configs/sim.yaml"}   # the rest: configs/ideal.yaml
 
 
 @pytest.mark.skipif(_build.pure_requested(), reason="EPNEU_PURE_PYTHON set: nothing compiled to compare")
@@ -97,7 +104,7 @@ def test_compiled_and_pure_runs_are_bit_identical(tmp_path, case):
     s_p, rows_p = _run(tmp_path, case, True, CASES[case], config)
     assert s_c["build"]["compiled"] and not s_p["build"]["compiled"]
     # 3000 cycles and the final safe write; the stall's 100 periods run no cycle
-    assert len(rows_c) == len(rows_p) == (2901 if case == "twin_stall" else 3001)
+    assert len(rows_c) == len(rows_p) == (2901 if case in ("twin_stall", "cascade") else 3001)
     for rc, rp in zip(rows_c, rows_p):
         for k in rc:
             if k not in TIMING_FIELDS:

@@ -42,7 +42,7 @@ import math
 
 from ..errors import DesignError
 from .controller import _Base, _parts
-from .model import friction_force
+from .model import friction_force, solve_input
 
 
 GUARD_BAND = 0.3e5    # Pa: the band below pressure_ceiling where the filling command fades out
@@ -226,7 +226,7 @@ class ForceCascade(_Base):
         if self.keep_air_spring:
             psi += air_stiffness(model, y, m.p_P, m.p_N) * (v - v_d) / M
         self.psi, self.phi_pos, self.phi_neg = psi, phi_p, phi_n
-        u = _solve(psi, phi_p, phi_n, rate / M)
+        u = solve_input(psi, phi_p, phi_n, rate / M)
         # each chamber stays below pressure_ceiling as it will be when this command acts,
         # GUARD_LOOKAHEAD s on (the compression by the motion, k p S v / V, is the fast part
         # when a load step drives the piston in): within GUARD_BAND of the ceiling the command
@@ -298,16 +298,3 @@ class ForceCascade(_Base):
         self.u = u
         self.opening = u
 
-
-def _solve(psi, phi_pos, phi_neg, ubar):
-    """Psi + Phi(sign u) u = ubar for u, sign-consistently (erratum 3; as model.solve_input)."""
-    need = ubar - psi
-    if phi_pos > 0.0:
-        u = need / phi_pos
-        if u >= 0.0:
-            return u
-    if phi_neg > 0.0:
-        u = need / phi_neg
-        if u < 0.0:
-            return u
-    return 0.0

@@ -1,0 +1,29 @@
+# Types for the compiled build of cascade.py (setup.py; the code is the .py's).
+import cython
+from hal.base cimport Measurement
+from epneu_rt.control.controller cimport _Base
+from epneu_rt.control.design cimport NominalTrajectory
+from epneu_rt.control.model cimport BenchModel, friction_force, solve_input
+
+
+cdef class ForceCascade(_Base):
+    cdef public object cascade
+    cdef public bint _kalman, keep_air_spring
+    cdef public double k_f, k_p, k_d, k_i, integral_limit, pressure_ceiling, mass, bv, air_stiffness0
+    cdef public double P_d, P_hat, F_hat, P_pred, force_integral, _err_applied
+    cdef public long predict_cycles, _hist_i
+    cdef public list _rate_hist
+
+    @cython.locals(tr=double, dt=double, gap=bint, y_r=double, yd_r=double, ydd_r=double, yddd_r=double,
+                   y=double, v=double, a=double, F_hat=double, P_hat=double, F_rate=double,
+                   traj=NominalTrajectory, k=long, after_tf=bint, xs1=double, xs2=double, xs3=double, us=double,
+                   st=list, m3=list, v_d=double, a_d=double, j_d=double, e=double, e_dot=double, M=double,
+                   P_d=double, hist=list, P_pred=double, err=double, rate=double, model=BenchModel,
+                   psi=double, phi_p=double, phi_n=double, u=double, kSv=double, room_P=double, room_N=double,
+                   cap=double, lim=double)
+    cpdef double step(self, double t, Measurement m) except? -1.0
+    cpdef applied(self, double u)
+    @cython.locals(mode=long, vf=double, F=double, _dF=double, prev=double)
+    cpdef double _friction_rate(self, double dt, bint gap, double v_d, double yd_r, double v) except? -1.0
+    @cython.locals(err=double, fi=double, lim=double)
+    cpdef _integrate(self, double dt)
