@@ -5,28 +5,31 @@ cascade").
 Structure, top to bottom, every cycle::
 
     desired motion   y_d = y_ref + sigma*(t), v_d, a_d, j_d   (the paper's nominal x*(t), u*(t))
-    state estimate   y, v, a, F_hat   (Kalman: F_hat = P - M a - b_v v, the force-level
+    state estimate   y, v, a, P_hat, F_hat   (Kalman: F_hat = P - M a - b_v v, the force-level
                                        disturbance: load + seal friction + what the model misses)
     position loop    P_d = M a_d + b_v v_d + F_hat - M (k_p e + k_d e')        e = y - y_d
-    force loop       B(p, sign u) u = dP_d/dt|ff - A(p) + K_air v_d + k_f (P_d - P_hat)
-                     dP_d/dt|ff = M j_d + b_v a_d
-                                      + k_i int (P_d - P_hat)
-    u (V)            saturated; the opening really applied is fed back to the integral
+    force loop       B(p, sign u) u = M j_d + b_v a_d - A(p) + K_air v_d
+                                      + k_f (P_d - P_pred) + k_i int (P_d - P_pred)
+                                      [+ dF_f(v_d)/dt, the calibrated friction's rate]
+                     P_pred = P_hat + the force the commands in flight will make (predict_s)
+    pressure guard   the chamber being filled kept under pressure_ceiling
+    u (V)            saturated; the integral held while saturated the same way
 
 with P = S (p_P - p_N) the pneumatic force, dP/dt = A(p) + B(p, sign u) u - K_air(p) v
 (eq. (1): A the flows at u = 0, B the valve's gain, K_air = k S^2 (p_P/V_P + p_N/V_N) the
-chambers' air spring). The flow model linearises the pressure dynamics only; the air spring
-is kept (``air_spring: keep``): only its part along the desired motion, K_air v_d, is fed
-forward, so K_air (v - v_d) stays in the loop as a stiffness that acts without the link's
-delay or the spool's lag (about 85 kN/m at 5 bar). ``air_spring: cancel`` cancels it all
+chambers' air spring, 71.7 kN/m at 5.0157 bar and mid-stroke). The flow model linearises the
+pressure dynamics only; the air spring is kept (``air_spring: keep``): only its part along the
+desired motion, K_air v_d, is fed forward, so K_air (v - v_d) stays in the loop as a stiffness
+that acts without the link's delay or the spool's lag. ``air_spring: cancel`` cancels it all
 (K_air v), as the jerk-channel law does.
 
 The predefined-time convergence: the nominal trajectory is the paper's (Theorem 1, the
 ``controller.q`` design, delta(t) from the measured x(0)), so the desired motion reaches the
 reference at tF; the loops make y follow y_d. A load step is a step in F_hat, which the
 estimator follows at its own rate (``controller.kalman.q_force_rate``): no impulse on a jerk
-channel, no integrator that sees friction (the integral acts on the measured force error,
-which static friction does not enter).
+channel. While the piston sticks, F_hat follows P, so the loop integrates the position error
+at the rate k_f M k_p: that, not an integrator of its own, is what breaks the piston loose
+(and what limits the tracking at slow velocity, docs/control.md).
 
 Recorded (epneu_rt/record/fields.py, in its units): ``u_n`` the force rate asked of the valve
 over M (m/s^3, the jerk the loops ask for), ``delta_hat`` = -dF_hat/dt / M (m/s^3, the jerk
