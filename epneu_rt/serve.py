@@ -62,7 +62,8 @@ from . import arming
 from . import config as config_mod
 from .assemble import build_backend, build_controller
 from .control.controller import _Base
-from .control.hold import HoldController
+from .control.hold import HoldController, flow_gain_ratio
+from .control.model import controller_model_section
 from .errors import ArmingError, ConfigError, DesignError
 from .record import jsonable
 from .runtime.clocks import TimerClock, TriggerClock
@@ -122,6 +123,15 @@ class IdleController(_Base):
         self.m_last = m
         self.y_hat = m.position
         return 0.0
+
+
+def idle_controller(cfg):
+    """The idle segment's controller (``serve.idle``): the position hold, its gains set for
+    the flow per volt the controller's model knows, or 0 V."""
+    if cfg["serve"]["idle"] != "hold":
+        return IdleController(cfg)
+    model = controller_model_section(cfg["plant"], cfg["controller"]["model"])
+    return HoldController(cfg, flow_gain_ratio(model["psi_plus"], config_mod.PSI_PLUS))
 
 
 class ShiftedBackend:
@@ -672,8 +682,7 @@ class Server:
     def _new_idle(self, carry=None) -> Segment:
         """An idle segment, built ahead where it can be (the transition stays short). Its
         controller: the position hold (``serve.idle: hold``) or 0 V (``safe_value``)."""
-        hold = self.idle_cfg["serve"]["idle"] == "hold"
-        ctl = HoldController(self.idle_cfg) if hold else IdleController(self.idle_cfg)
+        ctl = idle_controller(self.idle_cfg)
         rt = Runtime(self.idle_cfg, self.shift, ctl, None, self.notifier)
         rt.exit_on_fault = False
         rt._armed_at = time.monotonic()

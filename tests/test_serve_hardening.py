@@ -17,14 +17,15 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
+import yaml
 
 from conftest import BIN, ROOT
 from test_serve import TIMEOUT, Daemon, request
 from epneu_rt import config
 from epneu_rt.assemble import build_backend
-from epneu_rt.control.hold import HoldController, hold_opening
+from epneu_rt.control.hold import flow_gain_ratio, hold_gains, hold_opening
 from epneu_rt.runtime.loop import Runtime
-from epneu_rt.serve import ControlSocket, IdleController
+from epneu_rt.serve import ControlSocket, idle_controller
 from epneu_rt.serve_client import request as client_request
 
 
@@ -36,14 +37,15 @@ def test_hold_opening_is_a_clamped_proportional_law():
     assert hold_opening(1.0, 0.0, 50.0, 2.0, 0.5) == -0.5 and hold_opening(-1.0, 0.0, 50.0, 2.0, 0.5) == 0.5
 
 
-def _idle_on_the_twin(minutes, controller, *sets):
-    """The idle segment's loop (the daemon's Runtime, supervisor on) on configs/sim.yaml (30 mV
-    null offset, 20 mV dead band, dry friction, F_ext = 500 sin 0.5t) in simulated time."""
-    cfg = config.load(os.path.join(ROOT, "configs/sim.yaml"),
-                      ["loop.mode=fast", f"loop.duration={minutes * 60.0}", "safety.on_fault=stay", *sets])
+def _idle_on_the_twin(minutes, idle, config_file="configs/sim.yaml", *sets):
+    """The idle segment's loop (the daemon's Runtime and idle controller, supervisor on) in
+    simulated time, by default on configs/sim.yaml (30 mV null offset, 20 mV dead band, dry
+    friction, F_ext = 500 sin 0.5t)."""
+    cfg = config.load(os.path.join(ROOT, config_file), ["loop.mode=fast", f"loop.duration={minutes * 60.0}",
+                                                         "safety.on_fault=stay", f"serve.idle={idle}", *sets])
     backend = build_backend(cfg)
     backend.open()
-    ctl = controller(cfg)
+    ctl = idle_controller(cfg)
     rt = Runtime(cfg, backend, ctl)
     plant = backend.world.plant
     ys = []
@@ -63,7 +65,7 @@ def _period_mean(ys, i):
 
 @pytest.mark.slow   # ~25-45 s: 3.6 million cycles of the compiled loop on the twin
 def test_the_hold_keeps_the_twin_where_it_was_for_an_hour_of_simulated_idle():
-    rt, ys = _idle_on_the_twin(60.0, HoldController)
+    rt, ys = _idle_on_the_twin(60.0, "hold")
     assert rt.sup.faults == [], rt.sup.faults
     assert rt.cycles == 3_600_000
     drift = _period_mean(ys, -1) - _period_mean(ys, 0)
@@ -75,8 +77,18 @@ def test_the_hold_keeps_the_twin_where_it_was_for_an_hour_of_simulated_idle():
 
 def test_without_the_hold_the_twin_creeps_into_the_stroke_limit():
     """The test above can fail: idle at 0 V (serve.idle: safe_value) on the same twin."""
-    rt, ys = _idle_on_the_twin(5.0, IdleController)
+    rt, ys = _idle_on_the_twin(5.0, "safe_value")
     assert [f[1] for f in rt.sup.faults][:1] == ["stroke_limit"], rt.sup.faults
+
+
+def test_the_holds_gains_follow_the_flow_the_controller_knows():
+    """The idealised plant's valve gives ten times the twin's flow per volt: the twin's gains
+    there oscillate (a position_jump fault at t = 0.28 s when tried); a tenth of them hold."""
+    cfg = config.load(os.path.join(ROOT, "configs/sim.yaml"))
+    assert flow_gain_ratio(cfg["controller"]["model"]["psi_plus"], config.PSI_PLUS) == pytest.approx(0.1)
+    assert hold_gains(0.1) == pytest.approx((50.0, 2.0)) and hold_gains(1.0) == pytest.approx((5.0, 0.2))
+    rt, ys = _idle_on_the_twin(5.0, "hold", "configs/ideal.yaml")
+    assert rt.sup.faults == [] and max(abs(y - ys[0]) for y in ys) < 2e-3, rt.sup.faults
 
 
 # --- the daemon ----------------------------------------------------------------------------
@@ -86,7 +98,9 @@ TWIN_IDLE = {
     # 62 mm, no arming beyond 52 mm) so that the creep spends a second between the two
     "plant": {"coulomb_friction": 60.0, "static_friction": 90.0,
               "valve": {"flow_scale": 0.1, "bandwidth_hz": 60.0, "dead_zone": 0.02, "offset": 0.2}},
-    "controller": {"compensation": {"valve_offset": 0.2}},
+    "controller": {"compensation": {"valve_offset": 0.2},
+                   # the controller's model knows the twin's flow per volt (the hold's gains follow it)
+                   "model": yaml.safe_load(open(os.path.join(ROOT, "configs/sim.yaml")))["controller"]["model"]},
     "safety": {"stroke_margin": 0.01},
 }
 
@@ -107,6 +121,8 @@ def test_the_daemon_holds_the_piston_and_status_says_where_it_is(tmp_path):
         st = d.status()
         b = st["bench"]
         assert st["state"] == "idle" and st["fault"] is None, st
+        print(f"\n[idle hold, real time] 200 mV offset: after {b['t'] - first['t']:.1f} s of idle y - y_hold = "
+              f"{(b['position'] - b['hold_position']) * 1e3:+.3f} mm, u_P = {b['u_P']:+.4f} V")
         assert b["idle"] == "hold" and abs(b["position"] - b["hold_position"]) < 1e-3, b
         assert set(b) >= {"position", "p_P", "p_N", "u_P", "u_N"} and b["u_N"] == -b["u_P"]
         r = d.ctl("status")

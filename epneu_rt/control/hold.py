@@ -11,9 +11,13 @@ experiment left it) with a proportional law on the position error and a little d
     command = opening - valve_offset       (controller.compensation.valve_offset)
 
 The command goes to the valves as u_P = u, u_N = -u, as the controllers' does. Low gain on
-purpose: its crossover (kp times the valve's ~0.04 m/s per V, about 2 rad/s) stays two decades
-below the chambers' air-spring resonance (~160 rad/s) and the valve's 60 Hz, so it cannot excite
-them, and its authority is clamped (``u_limit``, a fraction of a volt: a slow motion at most).
+purpose: its crossover (kp times the valve's velocity per volt g, ``HOLD_BANDWIDTH`` = 2 rad/s)
+stays two decades below the chambers' air-spring resonance (~160 rad/s, damping ~0.05) and the
+valve's 60 Hz, so it cannot excite them, and its authority is clamped (``u_limit``, a fraction
+of a volt: a slow motion at most). The gains are set for the flow the controller's model knows
+(``controller.model``'s psi polynomials against the default ones, :func:`flow_gain_ratio`):
+the twin's 0.1 gives kp = 50 V/m, kd = 2 V s/m; the idealised plant's 1.0 gives a tenth (its
+valve moves the piston ten times faster per volt: the twin's gains there oscillate and fault).
 No dead-band inverse: near the target the opening stays inside the valve's dead band and the
 piston rests on its air spring, instead of chattering across the band.
 
@@ -25,14 +29,39 @@ from __future__ import annotations
 
 from .controller import _Base
 
-#: V per m of position error (1 mm -> 50 mV of opening)
-HOLD_KP = 50.0
-#: V per m/s of velocity (damping of the stick-slip the dry friction makes)
-HOLD_KD = 2.0
+#: m/s per V of opening, no load, with the default flow polynomials (flow_scale 1; the twin's
+#: 0.1 gives 0.041 m/s per V: docs/control.md, "Volts to flow")
+VALVE_GAIN_REF = 0.41
+#: rad/s: kp * g, the position loop's crossover
+HOLD_BANDWIDTH = 2.05
+#: kd * g (no unit): the velocity feedback that damps the stick-slip the dry friction makes
+HOLD_DAMPING = 0.082
+#: Pa: where the flow polynomials are compared (near the u = 0 equilibrium, 5.0157 bar)
+P_COMPARE = 5.0e5
 #: V: the hold's authority (limits.u_max applies too, whichever is smaller)
 HOLD_U_LIMIT = 0.5
 #: Hz: cut-off of the low-pass filter on the position's finite difference (the velocity)
 VELOCITY_CUTOFF_HZ = 20.0
+
+
+def flow_gain_ratio(model_psi_plus, reference_psi_plus, p: float = P_COMPARE) -> float:
+    """How much flow per volt the controller's model has against the default polynomials:
+    psi_model(p) / psi_reference(p) (highest power first, p in Pa); 1 where it cannot tell."""
+    def poly(c):
+        acc = 0.0
+        for a in c:
+            acc = acc * p + float(a)
+        return acc
+
+    ref = poly(reference_psi_plus)
+    r = poly(model_psi_plus) / ref if ref != 0.0 else 1.0
+    return r if r > 0.0 and r == r else 1.0
+
+
+def hold_gains(ratio: float) -> tuple[float, float]:
+    """(kp in V/m, kd in V s/m) for a valve of ``ratio`` times the reference flow per volt."""
+    g = VALVE_GAIN_REF * ratio
+    return HOLD_BANDWIDTH / g, HOLD_DAMPING / g
 
 
 def hold_opening(error: float, velocity: float, kp: float, kd: float, u_limit: float) -> float:
@@ -53,12 +82,13 @@ class HoldController(_Base):
 
     kind = "hold"
 
-    def __init__(self, cfg, kp=HOLD_KP, kd=HOLD_KD, u_limit=HOLD_U_LIMIT):   # no design: _Base.__init__ unused
+    def __init__(self, cfg, flow_ratio=1.0, u_limit=HOLD_U_LIMIT):   # no design: _Base.__init__ unused
+        """``flow_ratio``: :func:`flow_gain_ratio` of the controller's model (the gains follow)."""
         self.period = 1.0 / cfg["loop"]["rate_hz"]
         self.tf = float(cfg["controller"]["tf"])
         self.u_max = float(cfg["limits"]["u_max"])
         self._reset_signals()
-        self.kp, self.kd = float(kp), float(kd)
+        self.kp, self.kd = hold_gains(flow_ratio)
         self.u_limit = min(float(u_limit), self.u_max)
         self.offset = float(cfg["controller"]["compensation"]["valve_offset"])
         dt = self.period
