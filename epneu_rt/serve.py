@@ -172,6 +172,7 @@ class GridClock(TimerClock):
         TimerClock.__init__(self, period, n_max, busy_wait)
         self.server = server
         self.segment = segment
+        self.release_gil = True    # the control socket's threads run while the loop sleeps
 
     def start(self):
         self.k = 0
@@ -882,6 +883,9 @@ class ControlSocket:
     against ``REPLY_DEADLINE_S``. Threads: 1 + ``WORKERS`` + ``STOP_WORKERS``, whatever comes."""
 
     MAX_CONNECTIONS = 256
+    #: the event loop's share of one CPU (and of the GIL) at most: after a round of work it
+    #: sleeps, GIL released, for (1 / DUTY - 1) times that round's CPU time
+    DUTY = 0.25
     REQUEST_DEADLINE_S = 2.0
     REPLY_DEADLINE_S = 5.0
     WORKERS = 3
@@ -902,6 +906,10 @@ class ControlSocket:
         self._wake_r = self._wake_w = None
         self._replies = None         # (conn, reply) from the pools, written by the event loop
         self._pools = {}
+        #: SCHED_FIFO priority for the socket's threads (0: SCHED_OTHER). A serving daemon whose
+        #: loop runs SCHED_FIFO sets 1: a thread that holds the GIL must not be preempted by
+        #: ordinary processes, or the loop waits for the GIL until that thread runs again
+        self.priority = 0
 
     def open(self) -> "ControlSocket":
         folder = os.path.dirname(self.path)
@@ -943,7 +951,7 @@ class ControlSocket:
         self._sel.register(s, selectors.EVENT_READ, "accept")
         self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
         for lane, n in (("stop", self.STOP_WORKERS), ("other", self.WORKERS)):
-            self._pools[lane] = _Pool(f"control-{lane}", n, self.QUEUE_LIMIT, self._work)
+            self._pools[lane] = _Pool(f"control-{lane}", n, self.QUEUE_LIMIT, self._work, self._apply_priority)
         self._thread = threading.Thread(target=self._run, name="control-socket", daemon=True)
         self._thread.start()
         return self
@@ -973,33 +981,53 @@ class ControlSocket:
         log.info("removed a stale control socket %s", self.path)
 
     # --- the event loop (its own thread) ---------------------------------------------
+    def _apply_priority(self, current):
+        """In the calling thread: take ``self.priority`` if it changed (returns the one taken)."""
+        want = self.priority
+        if want != current:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO if want > 0 else os.SCHED_OTHER, os.sched_param(want))
+            except (OSError, AttributeError):
+                pass
+        return want
+
     def _run(self):
         sel = self._sel
+        prio = 0
         while not self._closing:
-            now = time.monotonic()
-            timeout = 0.25
-            for c in self._conns.values():
-                timeout = min(timeout, max(0.0, c.deadline - now))
-            try:
-                events = sel.select(timeout)
-            except OSError:
-                if self._closing:
-                    return
-                time.sleep(0.01)
-                continue
-            for key, mask in events:
-                what = key.data
-                if what == "accept":
-                    self._accept()
-                elif what == "wake":
-                    self._drain_replies()
-                elif mask & selectors.EVENT_READ:
-                    self._read(what)
-                elif mask & selectors.EVENT_WRITE:
-                    self._write(what)
-            now = time.monotonic()
-            for c in [c for c in self._conns.values() if c.deadline < now]:
-                self._drop(c)      # sent nothing in time, or does not read its reply
+            prio = self._apply_priority(prio)
+            cpu0 = time.thread_time()
+            self._round(sel)
+            busy = time.thread_time() - cpu0
+            if busy > 0.0005:       # a round of real work: keep to DUTY of a CPU
+                time.sleep(min(0.05, busy * (1.0 / self.DUTY - 1.0)))
+
+    def _round(self, sel):
+        """One select and what came: accept, read, dispatch, write, drop the late."""
+        now = time.monotonic()
+        timeout = 0.25
+        for c in self._conns.values():
+            timeout = min(timeout, max(0.0, c.deadline - now))
+        try:
+            events = sel.select(timeout)
+        except OSError:
+            if self._closing:
+                return
+            time.sleep(0.01)
+            return
+        for key, mask in events:
+            what = key.data
+            if what == "accept":
+                self._accept()
+            elif what == "wake":
+                self._drain_replies()
+            elif mask & selectors.EVENT_READ:
+                self._read(what)
+            elif mask & selectors.EVENT_WRITE:
+                self._write(what)
+        now = time.monotonic()
+        for c in [c for c in self._conns.values() if c.deadline < now]:
+            self._drop(c)      # sent nothing in time, or does not read its reply
 
     def _accept(self):
         for _ in range(64):          # a burst at a time: the other clients get their turn
@@ -1157,8 +1185,8 @@ class _Pool:
     """A fixed number of threads taking work from one bounded queue (``put`` says False when
     it is full)."""
 
-    def __init__(self, name, size, limit, work):
-        self.size, self.limit, self.work = size, limit, work
+    def __init__(self, name, size, limit, work, priority=None):
+        self.size, self.limit, self.work, self.priority = size, limit, work, priority
         self.q = queue.Queue()
         self._busy = 0
         self._lock = threading.Lock()
@@ -1176,10 +1204,13 @@ class _Pool:
         return True
 
     def _run(self):
+        prio = 0
         while True:
             item = self.q.get()
             if item is None:
                 return
+            if self.priority is not None:
+                prio = self.priority(prio)
             self.work(item)
 
     def close(self):
@@ -1337,7 +1368,9 @@ def _serve(server, control, stop, HalError, Notifier) -> int:
                     os.sched_setaffinity(0, {cfg["loop"]["cpu"]})
                 except (OSError, AttributeError):
                     pass
-            server.rt_setup.apply()   # this (the loop's) thread only: the socket threads stay SCHED_OTHER
+            server.rt_setup.apply()   # this (the loop's) thread only
+            if "sched_fifo" in server.rt_setup.granted:
+                control.priority = 1    # the socket's threads: below the loop, above ordinary processes
             sys.setswitchinterval(0.0005)   # a request thread holds the GIL at most 0.5 ms at a time
             gc.collect()
             gc.freeze()

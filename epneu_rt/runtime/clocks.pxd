@@ -16,6 +16,7 @@ cdef class SimClock:
 
 cdef class TimerClock(SimClock):
     cdef public double period, busy_wait, t_start
+    cdef public bint release_gil
 
     @cython.locals(k="long long", n_max="long long", period=double, deadline=double,
                    wake_at=double, now=double, late=double)

@@ -21,9 +21,12 @@ before this cycle: overruns), ``streak`` (consecutive missed deadlines up to thi
   an optional busy-wait tail (``loop.busy_wait_us``). A wake-up a whole period late or more
   skips the missed deadlines (counted in ``overruns``; the loop never runs cycles back to
   back to catch up). The compiled build sleeps with ``clock_nanosleep(CLOCK_MONOTONIC,
-  TIMER_ABSTIME)`` to the deadline itself, holding the GIL (the loop process has no other
-  Python thread), which leaves out the interpreter's sleep/return path and its rounding of
-  a relative timeout; the pure source uses ``time.sleep``.
+  TIMER_ABSTIME)`` to the deadline itself, holding the GIL (a plain run's loop process has no
+  other Python thread), which leaves out the interpreter's sleep/return path and its rounding
+  of a relative timeout; the pure source uses ``time.sleep``. ``release_gil``: sleep without
+  the GIL, for a process whose other threads must run meanwhile (a serving daemon's control
+  socket: holding the GIL through the sleep left them only the moments the cycle ran bytecode,
+  and a flood of requests was answered in seconds).
 * :class:`TriggerClock` - one cycle per new sample (``loop.trigger: sensor_frame``): waits
   on the backend's ``wait_for_sample(timeout)``; a timeout is a cycle without a fresh sample
   (the loop writes the safe value), and the waited time counts towards the duration.
@@ -99,6 +102,7 @@ class TimerClock(SimClock):
         self.period = float(period)
         self.busy_wait = float(busy_wait)
         self.t_start = 0.0
+        self.release_gil = False
 
     def start(self) -> None:
         self.k = 0
@@ -116,7 +120,11 @@ class TimerClock(SimClock):
         now = _monotonic()
         if wake_at > now:
             if cython.compiled:
-                sleep_until_monotonic(wake_at)
+                if self.release_gil:
+                    with cython.nogil:
+                        sleep_until_monotonic(wake_at)
+                else:
+                    sleep_until_monotonic(wake_at)
             else:
                 time.sleep(wake_at - now)
         while _monotonic() < deadline:   # the busy-wait tail (and sleep's early return)
