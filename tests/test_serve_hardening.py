@@ -93,12 +93,13 @@ def test_the_holds_gains_follow_the_flow_the_controller_knows():
 
 # --- the daemon ----------------------------------------------------------------------------
 TWIN_IDLE = {
-    # the twin's plant, a larger null offset (200 mV, calibrated) so that a short real-time run
-    # shows the creep, no load force; a wider stroke margin (10 mm: the supervisor's limit at
-    # 62 mm, no arming beyond 52 mm) so that the creep spends a second between the two
+    # the twin's plant, a larger null offset (200 mV, calibrated as 170 mV: 10 mV beyond the
+    # dead band left for the hold's feedback) so that a short real-time run shows the creep, no
+    # load force; a wider stroke margin (10 mm: the supervisor's limit at 62 mm, no arming
+    # beyond 52 mm) so that the creep spends a second between the two
     "plant": {"coulomb_friction": 60.0, "static_friction": 90.0,
               "valve": {"flow_scale": 0.1, "bandwidth_hz": 60.0, "dead_zone": 0.02, "offset": 0.2}},
-    "controller": {"compensation": {"valve_offset": 0.2},
+    "controller": {"compensation": {"valve_offset": 0.17},
                    # the controller's model knows the twin's flow per volt (the hold's gains follow it)
                    "model": yaml.safe_load(open(os.path.join(ROOT, "configs/sim.yaml")))["controller"]["model"]},
     "safety": {"stroke_margin": 0.01},
@@ -121,7 +122,7 @@ def test_the_daemon_holds_the_piston_and_status_says_where_it_is(tmp_path):
         st = d.status()
         b = st["bench"]
         assert st["state"] == "idle" and st["fault"] is None, st
-        print(f"\n[idle hold, real time] 200 mV offset: after {b['t'] - first['t']:.1f} s of idle y - y_hold = "
+        print(f"\n[idle hold, real time] 200 mV offset (170 mV calibrated): after {b['t'] - first['t']:.1f} s of idle y - y_hold = "
               f"{(b['position'] - b['hold_position']) * 1e3:+.3f} mm, u_P = {b['u_P']:+.4f} V")
         assert b["idle"] == "hold" and abs(b["position"] - b["hold_position"]) < 1e-3, b
         assert set(b) >= {"position", "p_P", "p_N", "u_P", "u_N"} and b["u_N"] == -b["u_P"]
@@ -284,7 +285,7 @@ def test_the_control_socket_serves_status_and_stop_under_a_flood(tmp_path):
 def test_hostile_requests_get_one_line_replies(tmp_path):
     d = Daemon(tmp_path).start().wait_up()
     try:
-        deep = "[" * 100000 + "]" * 100000
+        deep = "[" * 30000 + "]" * 30000      # within the 64 kB a request may have
         for raw in (deep, json.dumps({"request": "start", "duration": 10 ** 400}),
                     '{"request": "start", "set": ["controller.tf=' + "9" * 400 + '"]}'):
             with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
@@ -298,6 +299,7 @@ def test_hostile_requests_get_one_line_replies(tmp_path):
                         break
                     buf += chunk
             r = json.loads(buf)
+            print(f"\n[hostile] {raw[:40]!r}...: {r.get('reason')}")
             assert r["ok"] is False and "\n" not in r["reason"] and "Traceback" not in r["reason"], r
         assert d.status()["state"] == "idle"
     finally:
@@ -338,6 +340,7 @@ def test_a_carried_fault_keeps_its_time_and_no_lock_file_stays(tmp_path):
         assert st["state"] == "faulted"
         assert st["fault"]["t"] == res["fault"]["t"] > 0.0 and st["fault"]["detail"]["experiment"] == res["experiment"]
         r = d.ctl("status")
+        print(f"\n[carried fault] {r.stdout.strip()[:200]}")
         assert f"at t = {res['fault']['t']:.3f} s of experiment {res['experiment']}" in r.stdout, r.stdout
         runs = os.path.join(tmp_path, "runs")
         assert [f for f in os.listdir(runs) if f.endswith(".lock") and ".e0" not in f and "-e0" in f] == []
