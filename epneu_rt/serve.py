@@ -4,11 +4,14 @@ The daemon opens the bench once, drives the safe value, sends READY=1 and keeps 
 loop (:class:`epneu_rt.runtime.loop.Runtime`) running for its whole life, as a sequence of
 *segments* on the same open backend:
 
-* an **idle** segment: a "controller" that writes 0 V to both valves (u = 0; serve mode
-  refuses a ``safety.safe_voltage`` other than 0, where that would not be the safe state)
-  every cycle, the supervisor checking every sample (pressures, stroke, position jumps, stale
-  or frozen sensors, non-finite values) and the systemd watchdog fed from its cycles; nothing
-  is recorded;
+* an **idle** segment: ``serve.idle: hold`` (the default) a low-gain position hold where
+  the segment found the piston (:mod:`epneu_rt.control.hold`: a valve's null offset would
+  otherwise creep it into a stop), ``safe_value`` 0 V on both valves (u = 0); on a fault the
+  safe value, 0 V (serve mode refuses a ``safety.safe_voltage`` other than 0, where that would
+  not be the safe state); the supervisor checking every sample (pressures, stroke, position
+  jumps, stale or frozen sensors, non-finite values, speed, the hold's error) and the systemd
+  watchdog fed from its cycles; nothing is recorded; ``status`` reports its last sample and
+  command;
 * an **experiment** segment: the configured controller (with the request's overrides), its
   own recorder (one MCAP per experiment, ``<record.path stem>-<UTC start>-e<NNN>.mcap``) and
   its own summary beside it (``.summary.json``).
@@ -18,8 +21,12 @@ safe, the idle loop goes on) until an explicit ``reset``. A fault in an experime
 (log closed, summary written) and the daemon idles faulted.
 
 Requests come through :meth:`Server.handle` (``handle(request: dict) -> dict``: one JSON
-object in, one out), which any thread may call: the control socket's connection threads
-(:class:`ControlSocket`, a unix stream socket, ``serve.socket``, mode 0660). The live view's
+object in, one out), which any thread may call: the control socket's event loop and its two
+small pools of threads (:class:`ControlSocket`, a unix stream socket, ``serve.socket``, mode
+0660; the loop's clock sleeps without the GIL so that they run, and they take SCHED_FIFO 1
+where the loop has FIFO so that a thread holding the GIL is not preempted by ordinary
+processes). An experiment may only lower the daemon's ``limits.*`` and may not loosen its
+``record.on_error``; none arms within ``safety.stroke_margin`` of the stroke limit. The live view's
 Foxglove services are clients of that socket (:class:`LiveBridge`, :mod:`epneu_rt.record.bridge`:
 one process for the daemon's life that also publishes the state on /epneu/status and each
 experiment's cycles, which its writer forwards). ``handle`` never
@@ -859,10 +866,11 @@ class Server:
 class _Conn:
     """One client connection of the control socket: its request bytes, then its reply."""
 
-    __slots__ = ("sock", "inbuf", "out", "deadline", "since", "dispatched")
+    __slots__ = ("sock", "fd", "inbuf", "out", "deadline", "since", "dispatched")
 
     def __init__(self, sock, now):
         self.sock, self.inbuf, self.out = sock, b"", None
+        self.fd = sock.fileno()     # the key in ControlSocket._conns (a closed socket's fileno is -1)
         self.since = now
         self.deadline = now + ControlSocket.REQUEST_DEADLINE_S
         self.dispatched = False
@@ -1042,7 +1050,7 @@ class ControlSocket:
             if len(self._conns) >= self.MAX_CONNECTIONS:
                 self._evict()
             c = _Conn(conn, time.monotonic())
-            self._conns[conn.fileno()] = c
+            self._conns[c.fd] = c
             self._sel.register(conn, selectors.EVENT_READ, c)
 
     def _evict(self):
@@ -1052,7 +1060,8 @@ class ControlSocket:
             self._drop(min(waiting, key=lambda c: c.since))
 
     def _drop(self, c):
-        self._conns.pop(c.sock.fileno(), None)
+        if self._conns.get(c.fd) is c:
+            del self._conns[c.fd]
         try:
             self._sel.unregister(c.sock)
         except (KeyError, ValueError, OSError):
@@ -1113,7 +1122,7 @@ class ControlSocket:
                 c, reply = self._replies.get_nowait()
             except Exception:
                 return
-            if c.sock.fileno() in self._conns:
+            if self._conns.get(c.fd) is c:    # still open (not dropped at its deadline)
                 self._reply(c, reply)
 
     def _reply(self, c, reply):
