@@ -218,8 +218,10 @@ def test_an_experiment_may_only_lower_the_daemons_limits(tmp_path):
         r = d.ctl("--json", "start", "--set", "limits.u_max=1.5", "--duration", "0.2")   # lower: fine
         assert r.returncode == 0, r
         assert d.ctl("wait").returncode == 0
-        s = json.loads(open(os.path.join(tmp_path, json.loads(r.stdout)["summary"])).read())
-        assert s["config"]["limits"]["u_max"] == 1.5 if "config" in s else True
+        from epneu_rt.record import read_cycles
+
+        meta = read_cycles(os.path.join(tmp_path, json.loads(r.stdout)["mcap"])).metadata
+        assert meta["config"]["limits"]["u_max"] == 1.5        # the experiment ran with its own, lower limit
     finally:
         assert d.stop() == 0
 
