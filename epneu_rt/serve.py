@@ -4,11 +4,14 @@ The daemon opens the bench once, drives the safe value, sends READY=1 and keeps 
 loop (:class:`epneu_rt.runtime.loop.Runtime`) running for its whole life, as a sequence of
 *segments* on the same open backend:
 
-* an **idle** segment: a "controller" that writes 0 V to both valves (u = 0; serve mode
-  refuses a ``safety.safe_voltage`` other than 0, where that would not be the safe state)
-  every cycle, the supervisor checking every sample (pressures, stroke, position jumps, stale
-  or frozen sensors, non-finite values) and the systemd watchdog fed from its cycles; nothing
-  is recorded;
+* an **idle** segment: ``serve.idle: hold`` (the default) a low-gain position hold where
+  the segment found the piston (:mod:`epneu_rt.control.hold`: a valve's null offset would
+  otherwise creep it into a stop), ``safe_value`` 0 V on both valves (u = 0); on a fault the
+  safe value, 0 V (serve mode refuses a ``safety.safe_voltage`` other than 0, where that would
+  not be the safe state); the supervisor checking every sample (pressures, stroke, position
+  jumps, stale or frozen sensors, non-finite values, speed, the hold's error) and the systemd
+  watchdog fed from its cycles; nothing is recorded; ``status`` reports its last sample and
+  command;
 * an **experiment** segment: the configured controller (with the request's overrides), its
   own recorder (one MCAP per experiment, ``<record.path stem>-<UTC start>-e<NNN>.mcap``) and
   its own summary beside it (``.summary.json``).
@@ -18,8 +21,12 @@ safe, the idle loop goes on) until an explicit ``reset``. A fault in an experime
 (log closed, summary written) and the daemon idles faulted.
 
 Requests come through :meth:`Server.handle` (``handle(request: dict) -> dict``: one JSON
-object in, one out), which any thread may call: the control socket's connection threads
-(:class:`ControlSocket`, a unix stream socket, ``serve.socket``, mode 0660). The live view's
+object in, one out), which any thread may call: the control socket's event loop and its two
+small pools of threads (:class:`ControlSocket`, a unix stream socket, ``serve.socket``, mode
+0660; the loop's clock sleeps without the GIL so that they run, and they take SCHED_FIFO 1
+where the loop has FIFO so that a thread holding the GIL is not preempted by ordinary
+processes). An experiment may only lower the daemon's ``limits.*`` and may not loosen its
+``record.on_error``; none arms within ``safety.stroke_margin`` of the stroke limit. The live view's
 Foxglove services are clients of that socket (:class:`LiveBridge`, :mod:`epneu_rt.record.bridge`:
 one process for the daemon's life that also publishes the state on /epneu/status and each
 experiment's cycles, which its writer forwards). ``handle`` never
@@ -62,7 +69,8 @@ from . import arming, session
 from . import config as config_mod
 from .assemble import build_backend, build_controller
 from .control.controller import _Base
-from .control.hold import HoldController
+from .control.hold import HoldController, flow_gain_ratio
+from .control.model import controller_model_section
 from .errors import ArmingError, ConfigError, DesignError
 from .record import jsonable
 from .runtime.clocks import TimerClock, TriggerClock
@@ -119,6 +127,15 @@ class IdleController(_Base):
         return 0.0
 
 
+def idle_controller(cfg):
+    """The idle segment's controller (``serve.idle``): the position hold, its gains set for
+    the flow per volt the controller's model knows, or 0 V."""
+    if cfg["serve"]["idle"] != "hold":
+        return IdleController(cfg)
+    model = controller_model_section(cfg["plant"], cfg["controller"]["model"])
+    return HoldController(cfg, flow_gain_ratio(model["psi_plus"], config_mod.PSI_PLUS))
+
+
 class ShiftedBackend:
     """The daemon's open backend as each segment's Runtime sees it: a segment's loop time
     starts at 0, the backend sees the daemon's own continuous time (``offset`` + t)."""
@@ -157,6 +174,7 @@ class GridClock(TimerClock):
         TimerClock.__init__(self, period, n_max, busy_wait)
         self.server = server
         self.segment = segment
+        self.release_gil = True    # the control socket's threads run while the loop sleeps
 
     def start(self):
         self.k = 0
@@ -666,8 +684,7 @@ class Server:
     def _new_idle(self, carry=None) -> Segment:
         """An idle segment, built ahead where it can be (the transition stays short). Its
         controller: the position hold (``serve.idle: hold``) or 0 V (``safe_value``)."""
-        hold = self.idle_cfg["serve"]["idle"] == "hold"
-        ctl = HoldController(self.idle_cfg) if hold else IdleController(self.idle_cfg)
+        ctl = idle_controller(self.idle_cfg)
         rt = Runtime(self.idle_cfg, self.shift, ctl, None, self.notifier)
         rt.exit_on_fault = False
         rt._armed_at = time.monotonic()
@@ -841,10 +858,11 @@ class Server:
 class _Conn:
     """One client connection of the control socket: its request bytes, then its reply."""
 
-    __slots__ = ("sock", "inbuf", "out", "deadline", "since", "dispatched")
+    __slots__ = ("sock", "fd", "inbuf", "out", "deadline", "since", "dispatched")
 
     def __init__(self, sock, now):
         self.sock, self.inbuf, self.out = sock, b"", None
+        self.fd = sock.fileno()     # the key in ControlSocket._conns (a closed socket's fileno is -1)
         self.since = now
         self.deadline = now + ControlSocket.REQUEST_DEADLINE_S
         self.dispatched = False
@@ -865,6 +883,9 @@ class ControlSocket:
     against ``REPLY_DEADLINE_S``. Threads: 1 + ``WORKERS`` + ``STOP_WORKERS``, whatever comes."""
 
     MAX_CONNECTIONS = 256
+    #: the event loop's share of one CPU (and of the GIL) at most: after a round of work it
+    #: sleeps, GIL released, for (1 / DUTY - 1) times that round's CPU time
+    DUTY = 0.25
     REQUEST_DEADLINE_S = 2.0
     REPLY_DEADLINE_S = 5.0
     WORKERS = 3
@@ -885,6 +906,10 @@ class ControlSocket:
         self._wake_r = self._wake_w = None
         self._replies = None         # (conn, reply) from the pools, written by the event loop
         self._pools = {}
+        #: SCHED_FIFO priority for the socket's threads (0: SCHED_OTHER). A serving daemon whose
+        #: loop runs SCHED_FIFO sets 1: a thread that holds the GIL must not be preempted by
+        #: ordinary processes, or the loop waits for the GIL until that thread runs again
+        self.priority = 0
 
     def open(self) -> "ControlSocket":
         folder = os.path.dirname(self.path)
@@ -926,7 +951,7 @@ class ControlSocket:
         self._sel.register(s, selectors.EVENT_READ, "accept")
         self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
         for lane, n in (("stop", self.STOP_WORKERS), ("other", self.WORKERS)):
-            self._pools[lane] = _Pool(f"control-{lane}", n, self.QUEUE_LIMIT, self._work)
+            self._pools[lane] = _Pool(f"control-{lane}", n, self.QUEUE_LIMIT, self._work, self._apply_priority)
         self._thread = threading.Thread(target=self._run, name="control-socket", daemon=True)
         self._thread.start()
         return self
@@ -956,33 +981,53 @@ class ControlSocket:
         log.info("removed a stale control socket %s", self.path)
 
     # --- the event loop (its own thread) ---------------------------------------------
+    def _apply_priority(self, current):
+        """In the calling thread: take ``self.priority`` if it changed (returns the one taken)."""
+        want = self.priority
+        if want != current:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO if want > 0 else os.SCHED_OTHER, os.sched_param(want))
+            except (OSError, AttributeError):
+                pass
+        return want
+
     def _run(self):
         sel = self._sel
+        prio = 0
         while not self._closing:
-            now = time.monotonic()
-            timeout = 0.25
-            for c in self._conns.values():
-                timeout = min(timeout, max(0.0, c.deadline - now))
-            try:
-                events = sel.select(timeout)
-            except OSError:
-                if self._closing:
-                    return
-                time.sleep(0.01)
-                continue
-            for key, mask in events:
-                what = key.data
-                if what == "accept":
-                    self._accept()
-                elif what == "wake":
-                    self._drain_replies()
-                elif mask & selectors.EVENT_READ:
-                    self._read(what)
-                elif mask & selectors.EVENT_WRITE:
-                    self._write(what)
-            now = time.monotonic()
-            for c in [c for c in self._conns.values() if c.deadline < now]:
-                self._drop(c)      # sent nothing in time, or does not read its reply
+            prio = self._apply_priority(prio)
+            cpu0 = time.thread_time()
+            self._round(sel)
+            busy = time.thread_time() - cpu0
+            if busy > 0.0005:       # a round of real work: keep to DUTY of a CPU
+                time.sleep(min(0.05, busy * (1.0 / self.DUTY - 1.0)))
+
+    def _round(self, sel):
+        """One select and what came: accept, read, dispatch, write, drop the late."""
+        now = time.monotonic()
+        timeout = 0.25
+        for c in self._conns.values():
+            timeout = min(timeout, max(0.0, c.deadline - now))
+        try:
+            events = sel.select(timeout)
+        except OSError:
+            if self._closing:
+                return
+            time.sleep(0.01)
+            return
+        for key, mask in events:
+            what = key.data
+            if what == "accept":
+                self._accept()
+            elif what == "wake":
+                self._drain_replies()
+            elif mask & selectors.EVENT_READ:
+                self._read(what)
+            elif mask & selectors.EVENT_WRITE:
+                self._write(what)
+        now = time.monotonic()
+        for c in [c for c in self._conns.values() if c.deadline < now]:
+            self._drop(c)      # sent nothing in time, or does not read its reply
 
     def _accept(self):
         for _ in range(64):          # a burst at a time: the other clients get their turn
@@ -997,7 +1042,7 @@ class ControlSocket:
             if len(self._conns) >= self.MAX_CONNECTIONS:
                 self._evict()
             c = _Conn(conn, time.monotonic())
-            self._conns[conn.fileno()] = c
+            self._conns[c.fd] = c
             self._sel.register(conn, selectors.EVENT_READ, c)
 
     def _evict(self):
@@ -1007,7 +1052,8 @@ class ControlSocket:
             self._drop(min(waiting, key=lambda c: c.since))
 
     def _drop(self, c):
-        self._conns.pop(c.sock.fileno(), None)
+        if self._conns.get(c.fd) is c:
+            del self._conns[c.fd]
         try:
             self._sel.unregister(c.sock)
         except (KeyError, ValueError, OSError):
@@ -1068,7 +1114,7 @@ class ControlSocket:
                 c, reply = self._replies.get_nowait()
             except Exception:
                 return
-            if c.sock.fileno() in self._conns:
+            if self._conns.get(c.fd) is c:    # still open (not dropped at its deadline)
                 self._reply(c, reply)
 
     def _reply(self, c, reply):
@@ -1140,8 +1186,8 @@ class _Pool:
     """A fixed number of threads taking work from one bounded queue (``put`` says False when
     it is full)."""
 
-    def __init__(self, name, size, limit, work):
-        self.size, self.limit, self.work = size, limit, work
+    def __init__(self, name, size, limit, work, priority=None):
+        self.size, self.limit, self.work, self.priority = size, limit, work, priority
         self.q = queue.Queue()
         self._busy = 0
         self._lock = threading.Lock()
@@ -1159,10 +1205,13 @@ class _Pool:
         return True
 
     def _run(self):
+        prio = 0
         while True:
             item = self.q.get()
             if item is None:
                 return
+            if self.priority is not None:
+                prio = self.priority(prio)
             self.work(item)
 
     def close(self):
@@ -1320,7 +1369,9 @@ def _serve(server, control, stop, HalError, Notifier) -> int:
                     os.sched_setaffinity(0, {cfg["loop"]["cpu"]})
                 except (OSError, AttributeError):
                     pass
-            server.rt_setup.apply()   # this (the loop's) thread only: the socket threads stay SCHED_OTHER
+            server.rt_setup.apply()   # this (the loop's) thread only
+            if "sched_fifo" in server.rt_setup.granted:
+                control.priority = 1    # the socket's threads: below the loop, above ordinary processes
             sys.setswitchinterval(0.0005)   # a request thread holds the GIL at most 0.5 ms at a time
             gc.collect()
             gc.freeze()
