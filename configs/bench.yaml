@@ -1,5 +1,5 @@
 # epneu-rt on the real bench: SocketCAN can0, wall-clock 1 kHz timer loop, real-time scheduling.
-# Every key not written here takes its default (epneu_rt/config.py; `epneu-run --print-config`).
+# Every key not written here takes its default (epneu_rt/config/schema.py; `epneu-run --print-config`).
 #
 # BEFORE THE FIRST RUN ON HARDWARE -- check, in this order:
 #  1. Rehearse on vcan0 first: `scripts/hil-vcan` runs this file's settings against the bench

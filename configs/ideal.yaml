@@ -1,7 +1,7 @@
 # The idealised plant (issue 12): eq. (1) as in the paper, no friction beyond b_v, an ideal valve,
 # no link delay, calibrated sensors. Today this is configs/sim.yaml (the embedded default) word for
 # word; configs/twin.yaml is the bench twin (docs/bench_twin.md).
-# Every key not written here takes its default (epneu_rt/config.py; `epneu-run --print-config`).
+# Every key not written here takes its default (epneu_rt/config/schema.py; `epneu-run --print-config`).
 hal:
   backend: sim
 loop:

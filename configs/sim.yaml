@@ -6,7 +6,7 @@
 # the paper's gains) merged with configs/twin-tuned.yaml (the controller that holds on it);
 # tests/test_twin.py checks that the three stay one (and tests/test_twin_control.py its 8 cases).
 # The idealised plant of the paper's figures: configs/ideal.yaml (the embedded default).
-# Every key not written here takes its default (epneu_rt/config.py; `epneu-run --print-config`).
+# Every key not written here takes its default (epneu_rt/config/schema.py; `epneu-run --print-config`).
 hal:
   backend: sim
 loop:
