@@ -627,7 +627,7 @@ def ismc_gains_from_config(cfg, op: OperatingPoint) -> ISMCGains:
     from epneu_rt.control import design as dm
     from epneu_rt.control.kalman import KalmanEstimator
     from epneu_rt.control.model import BenchModel, BenchParams, controller_model_section
-    from epneu_rt.control.params import ControllerParams
+    from epneu_rt.control.params import section
 
     c = cfg["controller"]
     if c["kind"] != "ismc" or c["estimator"] != "kalman" or c["tracking_q"] is None:
@@ -635,7 +635,7 @@ def ismc_gains_from_config(cfg, op: OperatingPoint) -> ISMCGains:
                          "and a tracking_q (today's main job)")
     if c["observer"]["G"] not in ([0.0, 0.0, 1.0], (0.0, 0.0, 1.0)) or c["observer"]["discretisation"] != "implicit":
         raise ValueError("the observer's linearisation assumes G = [0, 0, 1], implicit")
-    params = ControllerParams.from_section(c)
+    params = section(c)
     bench = BenchParams.from_config(controller_model_section(cfg["plant"], c["model"]))
     T = 1.0 / cfg["loop"]["rate_hz"]
     est = KalmanEstimator.from_params(bench, params.kalman, T)

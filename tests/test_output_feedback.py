@@ -112,8 +112,8 @@ def test_kalman_runs_in_closed_loop():
 @pytest.mark.parametrize("kw", [dict(q_force_rate=0.0), dict(r_position=-1.0), dict(r_pressure=float("nan")),
                                 dict(q_pneumatic=0.0), dict(mass=0.0)])
 def test_kalman_rejects_bad_parameters(kw):
-    base = dict(mass=3.4, friction=50.0, area=0.0045, period=1e-3, q_force_rate=1e6, r_position=1e-6,
-                r_pressure=300.0)
+    base = dict(mass=3.4, friction=50.0, area=0.0045, period=1e-3, q_force_rate=1e6, q_pneumatic=1e5,
+                r_position=1e-6, r_pressure=300.0)
     base.update(kw)
     with pytest.raises(DesignError):
         KalmanEstimator(**base)

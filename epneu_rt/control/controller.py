@@ -31,12 +31,12 @@ from ..errors import DesignError
 from .estimators import SuperTwistingObserver, make_estimator
 from .model import (BenchModel, BenchParams, controller_model_section, dead_zone, dead_zone_inverse,
                     friction_force, solve_input)
-from .params import ControllerParams
+from .params import section
 
 
 def _parts(cfg) -> tuple:
     """A controller's constructor arguments from a validated configuration (a mapping of its shape)."""
-    params = ControllerParams.from_section(cfg["controller"])
+    params = section(cfg["controller"])
     bench = BenchParams.from_config(controller_model_section(cfg["plant"], cfg["controller"]["model"]))
     rate_hz = cfg["loop"]["rate_hz"]
     estimator = make_estimator(params.estimator, params, bench, 1.0 / rate_hz, cfg["sensors"]["ideal"])
@@ -44,7 +44,8 @@ def _parts(cfg) -> tuple:
 
 
 class _Base:
-    """The common part. ``params``: the ``controller`` section (:class:`~.params.ControllerParams`);
+    """The common part. ``params``: the ``controller`` section (the schema's
+    ``ControllerSection``, read by attribute here; :mod:`.params`);
     ``bench``: the controller's model of the bench (:class:`~.model.BenchParams`);
     ``reference``: y_ref(t) (:mod:`.reference`); ``estimator``: the state estimator
     (:func:`.estimators.make_estimator`); ``rate_hz``: the loop's rate; ``u_max``: the

@@ -102,7 +102,7 @@ class LevantDifferentiator:
 def make_estimator(kind, params, bench, period, sensors_ideal):
     """The state estimator named by ``controller.estimator`` (``auto``: exact states when
     the sensors provide them (``sensors_ideal``), else the Levant differentiator).
-    ``params``: :class:`~.params.ControllerParams`; ``bench``: the controller's
+    ``params``: the ``controller`` section (:mod:`.params`); ``bench``: the controller's
     :class:`~.model.BenchParams`; ``period``: the loop's, s."""
     if kind == "auto":
         kind = "exact" if sensors_ideal else "levant"
@@ -111,12 +111,12 @@ def make_estimator(kind, params, bench, period, sensors_ideal):
     if kind == "levant_filtering":
         from .filtering import FilteringDifferentiator  # Levant & Livne 2020, n=2, n_f=1
 
-        return FilteringDifferentiator(params.differentiator_L)
+        return FilteringDifferentiator(params.differentiator.L)
     if kind == "kalman":
         from .kalman import KalmanEstimator  # model-based, uses y, p_P, p_N
 
         return KalmanEstimator.from_params(bench, params.kalman, period)
-    return LevantDifferentiator(params.differentiator_L)
+    return LevantDifferentiator(params.differentiator.L)
 
 
 def gain_condition(k1: float, k2: float, rho: float) -> list[str]:

@@ -41,7 +41,7 @@ from scipy.linalg import expm, solve_discrete_are
 
 from ..errors import DesignError
 from .model import BenchParams, controller_model_section
-from .params import DEFAULT_Q_PNEUMATIC, ControllerParams, KalmanParams
+from .params import section
 
 
 def _van_loan(A, Qc, dt):
@@ -81,17 +81,14 @@ class KalmanEstimator:
 
     def __init__(self, cfg=None, *, mass=None, friction=None, area=None, period=None,
                  q_force_rate=None, q_pneumatic=None, r_position=None, r_pressure=None):
-        """The parameters as numbers (keywords; ``q_pneumatic`` defaults to
-        DEFAULT_Q_PNEUMATIC). :meth:`from_params` is the typed form the controller uses; a
-        whole validated configuration ``cfg`` is accepted for convenience (keywords given
-        win over it)."""
+        """The parameters as numbers (keywords, all required: their defaults are the schema's,
+        ``controller.kalman``). :meth:`from_params` is the form the controller uses; a whole
+        validated configuration ``cfg`` is accepted for convenience (keywords given win over it)."""
         args = {"mass": mass, "friction": friction, "area": area, "period": period,
                 "q_force_rate": q_force_rate, "q_pneumatic": q_pneumatic, "r_position": r_position,
                 "r_pressure": r_pressure}
         if cfg is not None:
             args = _config_arguments(cfg) | {k: v for k, v in args.items() if v is not None}
-        if args["q_pneumatic"] is None:
-            args["q_pneumatic"] = DEFAULT_Q_PNEUMATIC
         _check(args, positive=("mass", "area", "period", "q_force_rate", "q_pneumatic", "r_position",
                                "r_pressure"), nonneg=("friction",))
         self.M, self.bv, self.S = float(args["mass"]), float(args["friction"]), float(args["area"])
@@ -106,9 +103,10 @@ class KalmanEstimator:
         self.force_rate = 0.0        # dF_hat/dt, N/s
 
     @classmethod
-    def from_params(cls, bench, kalman: KalmanParams, period: float) -> "KalmanEstimator":
+    def from_params(cls, bench, kalman, period: float) -> "KalmanEstimator":
         """The filter for the controller's model ``bench`` (:class:`~.model.BenchParams`: M,
-        b_v, S), the noise intensities ``kalman`` and the sample period (s)."""
+        b_v, S), the noise intensities ``kalman`` (the ``controller.kalman`` section, read by
+        attribute) and the sample period (s)."""
         return cls(**_arguments(bench, kalman, period))
 
     def _gains(self, dt):
@@ -219,7 +217,7 @@ class KalmanEstimator:
         return y, v, (P - self.bv * v - F) / self.M
 
 
-def _arguments(bench, kalman: KalmanParams, period: float) -> dict:
+def _arguments(bench, kalman, period: float) -> dict:
     return {"mass": bench.mass, "friction": bench.friction, "area": bench.area, "period": period,
             "q_force_rate": kalman.q_force_rate, "q_pneumatic": kalman.q_pneumatic,
             "r_position": kalman.r_position, "r_pressure": kalman.r_pressure}
@@ -228,7 +226,7 @@ def _arguments(bench, kalman: KalmanParams, period: float) -> dict:
 def _config_arguments(cfg) -> dict:
     """The constructor's numbers from a validated configuration (a mapping of its shape)."""
     bench = BenchParams.from_config(controller_model_section(cfg["plant"], cfg["controller"]["model"]))
-    return _arguments(bench, ControllerParams.from_section(cfg["controller"]).kalman, 1.0 / cfg["loop"]["rate_hz"])
+    return _arguments(bench, section(cfg["controller"]).kalman, 1.0 / cfg["loop"]["rate_hz"])
 
 
 def _check(vals, positive=(), nonneg=()):
@@ -252,7 +250,7 @@ def bench(est=None, n: int = 20000) -> float:
 
     if est is None:
         est = KalmanEstimator(mass=3.4, friction=50.0, area=0.0045, period=1e-3,
-                              q_force_rate=1e6, r_position=1e-6, r_pressure=300.0)
+                              q_force_rate=1e6, q_pneumatic=1e5, r_position=1e-6, r_pressure=300.0)
     m = Measurement(0.0, 0, 0.0, 5.0e5, 5.0e5)
     est.reset(m)
     dt = est.period
