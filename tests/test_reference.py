@@ -5,7 +5,7 @@ from epneu_rt.control import reference as ref
 
 
 @pytest.mark.parametrize("r", [
-    ref.Sine(0.04, 1.0), ref.Sine(0.02, 3.0, offset=0.01, phase=0.4),
+    ref.Sine(0.04, 1.0, 0.0, 0.0), ref.Sine(0.02, 3.0, offset=0.01, phase=0.4),
     ref.Constant(0.04), ref.SmoothStep(0.0, 0.04, 0.5, 2.0), ref.SmoothStep(0.03, -0.02, 0.0, 0.7),
 ])
 def test_derivatives_by_finite_difference(r):
@@ -31,7 +31,7 @@ def test_smooth_step_ends_at_rest():
 
 
 def test_sine_matches_paper_initial_state():
-    y, yd, ydd, _ = ref.Sine(0.04, 1.0).at(0.0)
+    y, yd, ydd, _ = ref.Sine(0.04, 1.0, 0.0, 0.0).at(0.0)
     assert (y, yd, ydd) == (0.0, 0.04, -0.0)
 
 

@@ -1,7 +1,9 @@
 """Reference trajectories y_ref(t) with derivatives up to the third.
 
 Each reference is a small object with ``at(t) -> (y, y', y'', y''')``; the
-controller needs the third derivative because the corrected Psi contains it.
+controller needs the third derivative because the corrected Psi contains it. The
+constructors take every value (their defaults are the schema's, ``reference``:
+epneu_rt/config/schema.py); :func:`from_config` builds one from its section.
 """
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ import math
 class Sine:
     """y = offset + amplitude * sin(omega t + phase)."""
 
-    def __init__(self, amplitude=0.04, omega=1.0, offset=0.0, phase=0.0):
+    def __init__(self, amplitude, omega, offset, phase):
         self.a, self.w, self.offset, self.phase = float(amplitude), float(omega), float(offset), float(phase)
 
     def at(self, t):
@@ -22,7 +24,7 @@ class Sine:
 
 
 class Constant:
-    def __init__(self, value=0.04):
+    def __init__(self, value):
         self.value = float(value)
 
     def at(self, t):
@@ -37,7 +39,7 @@ class SmoothStep:
     sees no impulse.
     """
 
-    def __init__(self, start_value=0.0, end_value=0.04, start=0.0, duration=2.0):
+    def __init__(self, start_value, end_value, start, duration):
         self.y0, self.y1 = float(start_value), float(end_value)
         self.t0, self.T = float(start), float(duration)
 
