@@ -76,13 +76,13 @@ def _observe(obs, delta, n=3000, printed_sign=False):
 
 
 def test_observer_tracks_disturbance_implicit():
-    obs = SuperTwistingObserver(100.0, 100.0, rho=40.0)
+    obs = SuperTwistingObserver(100.0, 100.0, G=(0.0, 0.0, 1.0), rho=40.0, discretisation="implicit")
     err = _observe(obs, lambda t: 74.0 * math.cos(0.5 * t) + 10.0)
     assert err < 1.0  # m/s^3, against an amplitude of 84
 
 
 def test_observer_paper_gains_track_large_disturbance():
-    obs = SuperTwistingObserver(700.0, 1000.0, rho=900.0)
+    obs = SuperTwistingObserver(700.0, 1000.0, G=(0.0, 0.0, 1.0), rho=900.0, discretisation="implicit")
     err = _observe(obs, lambda t: 2160.0 * math.sin(0.5 * t + 0.1))
     assert err < 5.0
 
@@ -90,7 +90,7 @@ def test_observer_paper_gains_track_large_disturbance():
 def test_implicit_has_no_discretisation_chattering_explicit_has():
     """With a constant disturbance the implicit estimate settles exactly; explicit chatters ~ (k1 tau)^2."""
     def ripple(disc):
-        obs = SuperTwistingObserver(700.0, 1000.0, discretisation=disc)
+        obs = SuperTwistingObserver(700.0, 1000.0, G=(0.0, 0.0, 1.0), rho=None, discretisation=disc)
         x3, vals = 0.0, []
         obs.reset((0.0, 0.0, 0.0))
         for k in range(1, 3000):
@@ -126,7 +126,7 @@ def test_mixed_sign_of_eqs_11_12_drifts_corrected_converges():
 
     errs = mixed()
     assert errs[-1] > 10.0 and errs[-1] > 1.5 * errs[n // 2]  # half the amplitude, and growing
-    obs = SuperTwistingObserver(k1, k2)
+    obs = SuperTwistingObserver(k1, k2, G=(0.0, 0.0, 1.0), rho=None, discretisation="implicit")
     assert _observe(obs, delta, n=n) < 0.5
 
 
@@ -135,20 +135,20 @@ def test_gain_condition_13():
     assert any("k2" in p for p in gain_condition(100, 30, 40))
     assert any("k1" in p for p in gain_condition(10, 100, 40))
     with pytest.warns(GainConditionWarning, match="gain condition"):
-        SuperTwistingObserver(10.0, 100.0, rho=40.0)
+        SuperTwistingObserver(10.0, 100.0, G=(0.0, 0.0, 1.0), rho=40.0, discretisation="implicit")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        SuperTwistingObserver(100.0, 100.0, rho=40.0)
+        SuperTwistingObserver(100.0, 100.0, G=(0.0, 0.0, 1.0), rho=40.0, discretisation="implicit")
 
 
 def test_observer_refuses_gb_zero():
     with pytest.raises(DesignError, match="G B"):
-        SuperTwistingObserver(100, 100, G=(1.0, 1.0, 0.0))
+        SuperTwistingObserver(100, 100, G=(1.0, 1.0, 0.0), rho=None, discretisation="implicit")
 
 
 def test_observer_general_G_estimates_disturbance():
     """G = [g1 g2 1]: s = G x, the estimate is still Delta (eq. 15 divides by G B)."""
-    obs = SuperTwistingObserver(100.0, 100.0, G=(2.0, 3.0, 1.0))
+    obs = SuperTwistingObserver(100.0, 100.0, G=(2.0, 3.0, 1.0), rho=None, discretisation="implicit")
     obs.reset((0.0, 0.0, 0.0))
     x1 = x2 = x3 = 0.0
     est = 0.0

@@ -145,7 +145,10 @@ class SuperTwistingObserver:
     (eq. 12 as printed) and z -> G B Delta. The output is the estimate
     Delta_hat = z / (G B); the controller applies u_d = -Delta_hat (eq. 15).
 
-    Implicit step (``discretisation='implicit'``, default): with the prediction
+    Every parameter is given (``controller.observer``'s defaults are the schema's); ``rho``
+    None: no declared bound, condition (13) not checked.
+
+    Implicit step (``discretisation='implicit'``): with the prediction
     error xi = s_k - [s_hat + tau (G A x + G B u_bar + nu1)], e_k solves
     e + tau k1 |e|^(1/2) sign e + tau^2 k2 sign e = xi: e = 0 when
     |xi| <= tau^2 k2 (then sign e is the set-valued xi/(tau^2 k2)), otherwise
@@ -153,8 +156,7 @@ class SuperTwistingObserver:
     discretisation chattering, which explicit Euler has at (k1 tau)^2 scale.
     """
 
-    def __init__(self, k1: float, k2: float, G=(0.0, 0.0, 1.0), rho: float | None = None,
-                 discretisation: str = "implicit"):
+    def __init__(self, k1: float, k2: float, G, rho: float | None, discretisation: str):
         G = tuple(float(g) for g in G)
         if len(G) != 3:
             raise DesignError(f"observer G must have 3 entries, got {G!r}")
