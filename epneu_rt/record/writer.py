@@ -155,20 +155,22 @@ FAULT_SCHEMA = {
 class _Writer:
     """The writer process's state: the encoding, MCAP files, rotation, counters."""
 
-    def __init__(self, cfg: dict, ring: RingReader):
-        self.cfg = cfg
+    def __init__(self, frame: dict, ring: RingReader):
+        # ``frame``: the recorder's start frame (Recorder.start: the file, the ring, the writer's
+        # options, the metadata as JSON strings), not the configuration, which it never sees
+        self.frame = frame
         self.ring = ring
-        self.fields = [tuple(f) for f in cfg["fields"]]
+        self.fields = [tuple(f) for f in frame["fields"]]
         self.row_names = tuple(f[0] for f in self.fields)
         self.enc = CycleEncoding()
         if set(self.enc.names) != set(self.row_names):
             raise ValueError("the cycle message's fields (stored and derived) differ from the ring's")
-        self.path = cfg["path"]
-        self.chunk_size = cfg["chunk_size"]
-        self.rotate_bytes = cfg["rotate_mb"] * 1e6
-        self.rotate_s = cfg["rotate_s"]
-        self.zstd_level = cfg.get("zstd_level", FAST_ZSTD_LEVEL)
-        self.recording = dict(cfg["recording"], writer=__name__,
+        self.path = frame["path"]
+        self.chunk_size = frame["chunk_size"]
+        self.rotate_bytes = frame["rotate_mb"] * 1e6
+        self.rotate_s = frame["rotate_s"]
+        self.zstd_level = frame.get("zstd_level", FAST_ZSTD_LEVEL)
+        self.recording = dict(frame["recording"], writer=__name__,
                               encoding=f"{self.enc.schema_encoding}/{self.enc.message_encoding}",
                               zstd_level=self.zstd_level)
         # rows handed to the file at a time: about one chunk (chunk ends, rotation and the
@@ -189,7 +191,7 @@ class _Writer:
         self.last_t = None
         self.error = None
         # the live view and the status line (epneu_rt/record/live.py); off unless asked
-        self.live = _live.from_config(cfg)
+        self.live = _live.from_config(frame)
         self.live_cycle = self.live_fault = None      # their log functions, when serving
         # what a failure leaves readable: the cycle messages before the last explicit flush
         # (all of them in complete chunks) and the file position after it
@@ -221,7 +223,7 @@ class _Writer:
         self.live_fault = self.live.channel(FAULT_TOPIC, "epneu_rt.Fault", "jsonschema", fault_schema, "json")
         rec = dict(self.recording, segment=idx)
         w.add_metadata("recording", {k: json.dumps(v) for k, v in rec.items()})
-        for name, value in self.cfg["metadata"].items():
+        for name, value in self.frame["metadata"].items():
             w.add_metadata(name, value)
         if self.t0_unix_ns is not None:
             w.add_metadata("clock", self._clock())
@@ -386,9 +388,9 @@ class _Writer:
         return done
 
 
-def _realtime(cfg: dict) -> None:
-    prio = int(cfg.get("writer_priority", 0))
-    parent = set(cfg["parent_cpus"])
+def _realtime(frame: dict) -> None:
+    prio = int(frame.get("writer_priority", 0))
+    parent = set(frame["parent_cpus"])
     allcpus = set(range(os.cpu_count() or 1))
     other = allcpus - parent
     # only a loop pinned to a subset frees CPUs for the writer
@@ -413,14 +415,14 @@ def main() -> None:  # pragma: no cover - runs in the writer process (tested end
     logging.basicConfig(format="epneu-rt record writer: %(message)s")
     stdin = sys.stdin.buffer.fileno()
     stdout = sys.stdout.buffer
-    cfg, buf = read_config_frame(stdin)
-    if cfg is None:
+    frame, buf = read_config_frame(stdin)
+    if frame is None:
         return
-    _realtime(cfg)
+    _realtime(frame)
     w = None
     try:
-        ring = RingReader(cfg["fd"], cfg["size"], cfg["queue_size"], len(cfg["fields"]))
-        w = _Writer(cfg, ring)
+        ring = RingReader(frame["fd"], frame["size"], frame["queue_size"], len(frame["fields"]))
+        w = _Writer(frame, ring)
         w.open_next()
     except Exception as exc:
         if w is not None:
@@ -431,7 +433,7 @@ def main() -> None:  # pragma: no cover - runs in the writer process (tested end
     ring.publish(state=STATE_RUNNING)
     stdout.write(b"READY" + (b" " + w.live.url.encode() if w.live.url else b"") + b"\n")
     stdout.flush()
-    ppid = cfg["ppid"]
+    ppid = frame["ppid"]
     eof = False
     last_ppid_check = time.monotonic()
     try:
