@@ -48,3 +48,98 @@ def test_the_kalman_filter_has_no_default_of_its_own():
     cfg = config.defaults()
     est = KalmanEstimator(cfg)   # from the configuration: the schema's default
     assert est.q_p == cfg.controller.kalman.q_pneumatic
+
+
+# --- defaults written once ----------------------------------------------------------------------
+def _schema_defaults() -> dict:
+    """key name -> the defaults the schema gives keys of that name (every section, every kind)."""
+    import typing
+
+    from epneu_rt.config.fields import _Section
+
+    out: dict = {}
+
+    def models(ann):
+        ann = typing.get_args(ann)[0] if typing.get_origin(ann) is typing.Annotated else ann
+        if isinstance(ann, type) and issubclass(ann, _Section):
+            return [ann]
+        return [m for a in typing.get_args(ann) for m in models(a)]
+
+    def walk(model, seen):
+        if model in seen:
+            return
+        seen.add(model)
+        for name, field in model.model_fields.items():
+            subs = models(field.annotation)
+            if subs:
+                for sub in subs:
+                    walk(sub, seen)
+            elif not field.is_required():
+                out.setdefault(name, []).append(config.as_dict(field.get_default(call_default_factory=True)))
+
+    walk(config.Config, set())
+    return out
+
+
+def defaults_written_twice(folders, root=None) -> list[str]:
+    """Parameter defaults, dataclass field defaults, ``.get(key, default)`` and ``DEFAULT_<KEY>``
+    constants outside epneu_rt/config/ whose name is a schema key's and whose value its default."""
+    import ast
+    import glob
+    import os
+
+    known = _schema_defaults()
+
+    def same(name, node):
+        try:
+            value = ast.literal_eval(node)
+        except ValueError:
+            return False
+        value = list(value) if isinstance(value, tuple) else value
+        # None is "not given" (controller.model's keys default to it), not a value written again
+        return value is not None and any(type(value) is type(d) and value == d for d in known.get(name, ()))
+
+    root = root or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))   # the checkout
+    hits = []
+    for folder in folders:
+        for path in sorted(glob.glob(os.path.join(root, folder, "**", "*.py"), recursive=True)):
+            rel = os.path.relpath(path, root)
+            if rel.startswith(os.path.join("epneu_rt", "config") + os.sep):
+                continue
+            for n in ast.walk(ast.parse(open(path).read())):
+                pairs = []
+                if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    pos = n.args.posonlyargs + n.args.args
+                    pairs += list(zip(pos[len(pos) - len(n.args.defaults):], n.args.defaults))
+                    pairs += [(a, d) for a, d in zip(n.args.kwonlyargs, n.args.kw_defaults) if d is not None]
+                    pairs = [(f"{n.name}({a.arg}=...)", a.arg, d) for a, d in pairs]
+                elif isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name) and n.value is not None:
+                    pairs = [(f"field {n.target.id}", n.target.id, n.value)]
+                elif (isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute) and n.func.attr == "get"
+                      and len(n.args) == 2 and isinstance(n.args[0], ast.Constant)
+                      and isinstance(n.args[0].value, str)):
+                    pairs = [(f".get({n.args[0].value!r}, ...)", n.args[0].value, n.args[1])]
+                elif (isinstance(n, ast.Assign) and len(n.targets) == 1 and isinstance(n.targets[0], ast.Name)
+                      and n.targets[0].id.startswith("DEFAULT_")):
+                    pairs = [(n.targets[0].id, n.targets[0].id[len("DEFAULT_"):].lower(), n.value)]
+                hits += [f"{rel}:{node.lineno} {what}" for what, name, node in pairs if same(name, node)]
+    return hits
+
+
+def test_the_control_layer_writes_no_configuration_default_again():
+    # cascade_gains' force_integral_hz=0.0: control/cascade.py is being changed on the force
+    # cascade's branch (issue 24); it goes there
+    left = [h for h in defaults_written_twice(["epneu_rt/control"]) if "cascade_gains(force_integral_hz" not in h]
+    assert left == []
+
+
+def test_the_defaults_scan_finds_a_default_written_again(tmp_path):
+    """The scan itself: schema defaults written again are found, other values are not."""
+    (tmp_path / "pkg").mkdir()
+    (tmp_path / "pkg" / "m.py").write_text(
+        "DEFAULT_Q_PNEUMATIC = 1.0e5\n"
+        "def f(rate_hz=1000.0, other=3, v_max=2.0):\n"
+        "    return d.get('stroke_margin', 0.002)\n")
+    hits = defaults_written_twice(["pkg"], root=str(tmp_path))
+    assert [h.split(" ", 1)[1] for h in hits] == ["DEFAULT_Q_PNEUMATIC", "f(rate_hz=...)",
+                                                  ".get('stroke_margin', ...)"]
