@@ -11,14 +11,24 @@ the reference settles into a repeating or constant motion, up to one period of i
    the horizon, against |u| <= limits.u_max, the stroke and the speed limit, and the
    numerically sane range; if it fails, the smallest tF of a scan that would be feasible is
    named.
+
+Both are pure functions of a few inputs, so a process that arms many runs (a sweep's worker)
+keeps their results: :func:`predict` by :func:`prediction_key` (exactly what the nominal
+simulation reads: the prediction's configuration, its horizon and the initial state), the
+reference scan as running maxima per reference and loop period. A hit returns what the
+computation would (tests/test_sweep_speed.py). The nominal run keeps only its rows in memory,
+in the loop's own row sink (no per-cycle Python recorder): the same numbers as
+:func:`epneu_rt.simulate.simulate`, which remains the reference (:func:`predict_by_simulate`).
 """
 from __future__ import annotations
 
+import json
 import math
+from collections import OrderedDict
 
 import numpy as np
 
-from .config import controller_plant
+from .config import as_dict, controller_plant
 from .errors import ArmingError, DesignError
 from .simulate import COLUMNS, simulate
 
@@ -59,23 +69,59 @@ def horizon(cfg: dict, tf: float) -> float:
     return min(duration, settled) if duration > 0.0 else settled
 
 
+class _ReferencePeaks:
+    """Running maxima of |y_ref| and |dy_ref/dt| (and where they are reached) sampled every
+    loop period: the scan of :func:`reference_violations`, kept per (reference, period) and
+    extended as needed, so a run with a shorter or equal horizon reads its answer off."""
+
+    def __init__(self, section, period: float):
+        from .control import reference
+
+        self.ref = reference.from_config(section)
+        self.period = period
+        self.rows: list[tuple] = []            # rows[k]: the peaks over samples 0..k
+        self.state = (0.0, 0.0, 0.0, 0.0)      # (y_max, t_y, v_max, t_v) after the last row
+
+    def upto(self, n: int) -> tuple:
+        """(y_max, t_y, v_max, t_v) over the samples k = 0 .. n - 1 (n >= 1)."""
+        rows, at, period = self.rows, self.ref.at, self.period
+        y_max, t_y, v_max, t_v = self.state
+        for k in range(len(rows), n):
+            t = k * period
+            y, v, _, _ = at(t)
+            if abs(y) > y_max:
+                y_max, t_y = abs(y), t
+            if abs(v) > v_max:
+                v_max, t_v = abs(v), t
+            rows.append((y_max, t_y, v_max, t_v))
+        self.state = rows[-1] if rows else self.state
+        return rows[n - 1] if n > 0 else (0.0, 0.0, 0.0, 0.0)
+
+
+_PEAKS: "OrderedDict[str, _ReferencePeaks]" = OrderedDict()
+PEAKS_KEPT = 16          # references whose scans a process keeps (each <= 4 floats a sample)
+
+
+def _reference_peaks(section, period: float, n: int) -> tuple:
+    key = json.dumps([as_dict(section), period], sort_keys=True)
+    peaks = _PEAKS.get(key)
+    if peaks is None:
+        peaks = _PEAKS[key] = _ReferencePeaks(section, period)
+        while len(_PEAKS) > PEAKS_KEPT:
+            _PEAKS.popitem(last=False)
+    else:
+        _PEAKS.move_to_end(key)
+    return peaks.upto(n)
+
+
 def reference_violations(cfg: dict, duration: float) -> list[str]:
     """The reference itself against the stroke and the speed limit over ``duration``."""
     from .control import reference
 
     s = cfg["safety"]
     y_lim = s["stroke_limit"] - s["stroke_margin"]
-    ref = reference.from_config(cfg["reference"])
     period = 1.0 / cfg["loop"]["rate_hz"]
-    y_max = v_max = 0.0
-    t_y = t_v = 0.0
-    for k in range(int(duration / period) + 1):
-        t = k * period
-        y, v, _, _ = ref.at(t)
-        if abs(y) > y_max:
-            y_max, t_y = abs(y), t
-        if abs(v) > v_max:
-            v_max, t_v = abs(v), t
+    y_max, t_y, v_max, t_v = _reference_peaks(cfg["reference"], period, int(duration / period) + 1)
     out = []
     if y_max > y_lim:
         out.append(f"the reference reaches |y_ref| = {y_max * 1e3:.1f} mm at t = {t_y:.3f} s "
@@ -86,19 +132,145 @@ def reference_violations(cfg: dict, duration: float) -> list[str]:
     return out
 
 
-def predict(cfg: dict, initial: tuple, tf: float | None = None) -> dict:
-    """Predicted peaks of the nominal motion over :func:`horizon`: max |u|, |y|, |v| (v from
-    the plant)."""
+def _peaks(tf, duration, rate_hz, y, u, diverged) -> dict:
+    v = np.gradient(y, 1.0 / rate_hz) if len(y) > 1 else np.zeros(1)
+    return {"tf": tf, "horizon_s": duration, "max_abs_u": float(np.max(np.abs(u))),
+            "max_abs_y": float(np.max(np.abs(y))), "max_abs_v": float(np.max(np.abs(v))),
+            "diverged": diverged}
+
+
+def predict_by_simulate(cfg: dict, initial: tuple, tf: float | None = None) -> dict:
+    """:func:`predict` through :func:`epneu_rt.simulate.simulate` (every row with the plant's
+    state, Python per cycle), uncached: the reference the fast path is tested against."""
     tf = cfg["controller"]["tf"] if tf is None else tf
     c = _prediction_cfg(cfg, tf)
     duration = horizon(cfg, tf)
     res = simulate(c, duration=duration, initial=initial)
     col = res.data
-    y = col[:, COLUMNS.index("y_true")]
-    v = np.gradient(y, 1.0 / cfg["loop"]["rate_hz"]) if len(y) > 1 else np.zeros(1)
-    return {"tf": tf, "horizon_s": duration, "max_abs_u": float(np.max(np.abs(col[:, COLUMNS.index("u")]))),
-            "max_abs_y": float(np.max(np.abs(y))), "max_abs_v": float(np.max(np.abs(v))),
-            "diverged": res.diverged}
+    return _peaks(tf, duration, cfg["loop"]["rate_hz"], col[:, COLUMNS.index("y_true")],
+                  col[:, COLUMNS.index("u")], res.diverged)
+
+
+class _RowsInMemory:
+    """The nominal run's recorder: the loop's compiled row sink (a :class:`RingProducer`)
+    over a buffer that holds every row, so a cycle costs a few C stores, not a Python call."""
+
+    stop_row = False      # as simulate's MemoryRecorder: no final safe row
+
+    def __init__(self, n_rows: int):
+        from .record.fields import FIELD_NAMES
+        from .record.producer import RingProducer
+        from .record.ring import ring_bytes
+
+        self.nfields = len(FIELD_NAMES)
+        self.q = n_rows + 1
+        self.buf = bytearray(ring_bytes(self.q, self.nfields))
+        self.sink = RingProducer(self.buf, self.q, self.nfields)
+
+    def record_fault(self, t, kind, detail) -> None:
+        pass              # a fault shows in the rows (u = 0, the motion) as it does through simulate
+
+    def columns(self, *names) -> list:
+        from .record.fields import FIELD_INDEX
+        from .record.ring import _SLOTS
+
+        n = int(self.sink.head)
+        rows = np.frombuffer(self.buf, dtype="<f8", count=n * self.nfields, offset=_SLOTS)
+        rows = rows.reshape(n, self.nfields).copy()
+        self.sink.release()
+        return [rows[:, FIELD_INDEX[name]] for name in names]
+
+
+def _nominal_run(c, duration: float, initial: tuple) -> tuple:
+    """(y_true, u, diverged) of the run :func:`epneu_rt.simulate.simulate` makes of ``c``
+    (its set-up, line for line: simulated time, no supervisor, the sim backend)."""
+    from .assemble import build_backend, build_controller
+    from .runtime import metrics
+    from .runtime.loop import Runtime
+
+    c = dict(c)
+    c["loop"] = dict(c["loop"], mode="fast", duration=duration)
+    c["safety"] = dict(c["safety"], enabled=False)
+    c["hal"] = dict(c["hal"], backend="sim")
+    backend = build_backend(c)
+    backend.world.initial = tuple(initial)
+    ctl = build_controller(c)
+    n = int(round(duration * c["loop"]["rate_hz"]))
+    rec = _RowsInMemory(n)
+    runtime = Runtime(c, backend, ctl, recorder=rec)
+    runtime.arm()
+    try:
+        runtime.run()
+    finally:
+        backend.close()
+    y_true, y_ref, u = rec.columns("y_true", "y_ref", "u")
+    return y_true, u, metrics.diverged(y_true - y_ref) or len(y_true) < n
+
+
+# --- the prediction cache ------------------------------------------------------------------
+#: what the nominal run never reads, so not part of the key: the log, the live view, the
+#: serving daemon, the CAN bus (the run is the sim backend in memory); loop.mode and
+#: loop.duration (set by the run itself: the horizon is in the key); with ideal sensors (the
+#: prediction's) the noise, its seed and the quantiser; with friction off (the prediction's)
+#: the Stribeck velocity. tests/test_sweep_speed.py changes each of these and gets the same
+#: prediction, and changes every other input and misses.
+NOT_READ = ("record", "live", "serve", "can", "loop.mode", "loop.duration")
+NOT_READ_IDEAL_SENSORS = ("sensors.seed", "sensors.pressure_noise", "sensors.position_resolution")
+NOT_READ_NO_FRICTION = ("plant.stribeck_velocity",)
+CACHE_KEPT = 256          # predictions a process keeps (a few hundred bytes each, plus the key)
+_CACHE: "OrderedDict[str, dict]" = OrderedDict()
+cache_stats = {"hits": 0, "misses": 0}
+
+
+def _drop(data: dict, dotted: str) -> None:
+    *parents, last = dotted.split(".")
+    for p in parents:
+        data = data.get(p)
+        if not isinstance(data, dict):
+            return
+    data.pop(last, None)
+
+
+def prediction_key(c, duration: float, initial: tuple) -> str:
+    """The cache key of a prediction: its configuration (:func:`_prediction_cfg`) as plain
+    data without what the nominal run never reads (:data:`NOT_READ`), its horizon (s) and its
+    initial plant state (y, v, p_P, p_N), as JSON (floats written exactly: repr)."""
+    data = as_dict(c)
+    drop = list(NOT_READ)
+    if data["sensors"]["ideal"] and not data["sensors"]["position_offset"] and not data["sensors"]["pressure_offset"]:
+        drop += NOT_READ_IDEAL_SENSORS
+    if data["plant"]["coulomb_friction"] == 0.0 and data["plant"]["static_friction"] == 0.0:
+        drop += NOT_READ_NO_FRICTION
+    for k in drop:
+        _drop(data, k)
+    return json.dumps([data, float(duration), [float(x) for x in initial]], sort_keys=True)
+
+
+def clear_cache() -> None:
+    _CACHE.clear()
+    _PEAKS.clear()
+    cache_stats.update(hits=0, misses=0)
+
+
+def predict(cfg: dict, initial: tuple, tf: float | None = None) -> dict:
+    """Predicted peaks of the nominal motion over :func:`horizon`: max |u|, |y|, |v| (v from
+    the plant). Kept per :func:`prediction_key`: the same inputs return the same dict (a copy)."""
+    tf = cfg["controller"]["tf"] if tf is None else tf
+    c = _prediction_cfg(cfg, tf)
+    duration = horizon(cfg, tf)
+    key = prediction_key(c, duration, initial)
+    hit = _CACHE.get(key)
+    if hit is not None:
+        _CACHE.move_to_end(key)
+        cache_stats["hits"] += 1
+        return dict(hit)
+    cache_stats["misses"] += 1
+    y, u, diverged = _nominal_run(c, duration, initial)
+    pred = _peaks(tf, duration, cfg["loop"]["rate_hz"], y, u, diverged)
+    _CACHE[key] = dict(pred)
+    while len(_CACHE) > CACHE_KEPT:
+        _CACHE.popitem(last=False)
+    return pred
 
 
 def violations(cfg: dict, pred: dict) -> list[str]:
