@@ -18,6 +18,7 @@ written: --resume).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import sys
@@ -44,10 +45,20 @@ def parse_args(argv):
     return p.parse_args(argv)
 
 
+def typed_params(ls: LoadedSpec, run) -> list[list]:
+    """The run's ``--set`` items (:attr:`Run.sets`: the overrides, then its grid and draw
+    values) as [dotted key, value] pairs, each value as ``epneu-run`` parses its JSON text (a
+    JSON round trip: the YAML of JSON reads the same numbers, strings and mappings;
+    tests/test_sweep_speed.py)."""
+    items = [*ls.spec.overrides.items(), *run.params.items()]
+    return [[k, json.loads(json.dumps(v, allow_nan=False))] for k, v in items]
+
+
 def tasks_for(ls: LoadedSpec, runs, out: str) -> list[dict]:
     base_text = ls.base_text   # as read (bounded) and hashed by load_spec: the runs use what was checked
     mcap_dir = os.path.abspath(os.path.join(out, "mcap"))
     return [{"run_id": r.run_id, "base": ls.base, "base_text": base_text, "sets": r.sets,
+             "params": typed_params(ls, r),
              "mcap": os.path.join(mcap_dir, f"{r.run_id}.mcap") if ls.spec.keep_mcap else None} for r in runs]
 
 

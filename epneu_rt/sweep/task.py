@@ -1,14 +1,17 @@
 """One run of a sweep, in a Dask worker: the code path of ``epneu-run --fast --summary FILE``.
 
-:func:`run_task` builds the configuration as ``epneu-run`` does (``config.load(base, sets)``,
-which runs the cross-field checks too), with ``loop.mode=fast`` and recording off (or to the sweep's
-``mcap/RUN_ID.mcap`` with ``keep_mcap``), and runs it in this process through
-:func:`epneu_rt.session.run_experiment`, which hands back the :class:`~epneu_rt.session.Summary`
-(its JSON is the file ``epneu-run --summary`` writes). The session installs nothing
-process-wide (no signal handler: its StopRequest is not installed; ``gc`` is re-enabled, the
-realtime set-up is not applied in simulated time) and prints nothing, so a worker process runs
-one task after another. Whatever happens, the result is a row: an exit code and an error text,
-never an exception.
+:func:`run_task` builds the configuration as ``epneu-run`` does — defaults, the base file, then
+each ``--set`` merged in order (``loop.mode=fast``, recording off or to the sweep's
+``mcap/RUN_ID.mcap`` with ``keep_mcap``, the spec's overrides, the run's values), validated
+with the cross-field checks — but without YAML text per run: the base file is read and merged
+once per worker process (:func:`base_data`), and each run's values arrive as typed data
+(``task["params"]``: the values ``epneu-run --set K=JSON`` would parse, :func:`typed_config`).
+It runs in this process through :func:`epneu_rt.session.run_experiment`, which hands back the
+:class:`~epneu_rt.session.Summary` (its JSON is the file ``epneu-run --summary`` writes). The
+session installs nothing process-wide (no signal handler: its StopRequest is not installed;
+``gc`` is re-enabled, the realtime set-up is not applied in simulated time) and prints nothing,
+so a worker process runs one task after another. Whatever happens, the result is a row: an
+exit code and an error text, never an exception.
 """
 from __future__ import annotations
 
@@ -29,9 +32,61 @@ def forced_sets(mcap_path: str | None) -> list[str]:
     return sets
 
 
+def forced_params(mcap_path: str | None) -> list[tuple[str, object]]:
+    """:func:`forced_sets` as typed (dotted key, value) pairs."""
+    return [("loop.mode", "fast"),
+            ("record.enabled", False) if mcap_path is None else ("record.path", mcap_path)]
+
+
+_BASES: dict = {}      # per worker process: (base path, its text) -> (merged plain data, base_dir)
+
+
+def base_data(base: str | None, base_text: str | None = None) -> tuple[dict, str | None]:
+    """The defaults with the base file merged over them (plain data, as ``config.load``
+    merges it) and the folder relative names resolve against; read once per process."""
+    from .. import config as config_mod
+
+    key = (base, base_text)
+    got = _BASES.get(key)
+    if got is None:
+        if base is None:
+            got = (config_mod.as_dict(config_mod.DEFAULTS), None)
+        else:
+            got = (config_mod.merge(config_mod.as_dict(config_mod.DEFAULTS), config_mod.load_file(base)),
+                   os.path.dirname(os.path.abspath(base)))
+        _BASES.clear()          # a worker serves one sweep at a time: keep one base
+        _BASES[key] = got
+    return got
+
+
+def merge_params(data: dict, params) -> dict:
+    """``data`` with each (dotted key, value) merged in order, as ``--set key=value`` merges it
+    (``config.merge`` of the nested value), copying only the sections a key touches."""
+    from .. import config as config_mod
+
+    out = dict(data)
+    for dotted, value in params:
+        first, *rest = dotted.split(".")
+        for part in reversed(rest):
+            value = {part: value}
+        out[first] = config_mod.merge(out[first], value, first) if first in out else config_mod.merge({}, value)
+    return out
+
+
+def typed_config(base: str | None, params, base_text: str | None = None):
+    """The validated :class:`~epneu_rt.config.Config` of ``epneu-run --config BASE --set ...``
+    with ``params`` [(dotted key, value)] as the ``--set`` items (ConfigError as there)."""
+    from .. import config as config_mod
+
+    data, base_dir = base_data(base, base_text)
+    return config_mod.validate(merge_params(data, params), base_dir=base_dir or os.getcwd(), check_files=True)
+
+
 def run_task(task: dict) -> dict:
-    """task: ``{"run_id", "base", "sets", "mcap"}``. Returns ``{"run_id", "exit_code", "error",
-    "summary" (dict or None), "wall_s", "cpu_s" (the worker process's CPU time), "worker"}``."""
+    """task: ``{"run_id", "base", "sets", "mcap"}`` and, from :func:`epneu_rt.sweep.tasks_for`,
+    ``"params"`` (the same items as typed (key, value) pairs; without it the ``sets`` text is
+    parsed). Returns ``{"run_id", "exit_code", "error", "summary" (dict or None), "wall_s",
+    "cpu_s" (the worker process's CPU time), "worker"}``."""
     from .. import config as config_mod
     from .. import session
     from ..errors import ArmingError, ConfigError
@@ -49,7 +104,10 @@ def run_task(task: dict) -> dict:
             base = os.path.join(tmp, os.path.basename(base))
             with open(base, "w", encoding="utf-8") as fh:
                 fh.write(task["base_text"])
-        cfg = config_mod.load(base, [*forced_sets(task.get("mcap")), *task["sets"]])
+        if task.get("params") is None:
+            cfg = config_mod.load(base, [*forced_sets(task.get("mcap")), *task["sets"]])
+        else:
+            cfg = typed_config(base, [*forced_params(task.get("mcap")), *task["params"]], task.get("base_text"))
         if cfg["loop"]["duration"] <= 0:
             raise ConfigError("loop.duration", "must be above 0 in a sweep")
         result = session.run_experiment(cfg)
@@ -76,7 +134,10 @@ def run_task(task: dict) -> dict:
 def warm_up() -> str:
     """Import what a run needs (run once on every worker before the tasks: the first task of
     each worker then costs what the others do)."""
+    import scipy.optimize  # noqa: F401  (the equilibrium start's root: once here, not in the first run)
+
     from .. import arming, assemble, session, simulate  # noqa: F401
+    from ..record import producer, ring  # noqa: F401
     from ..runtime import loop  # noqa: F401
 
     return f"{socket.gethostname()}:{os.getpid()}"
