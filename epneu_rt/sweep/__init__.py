@@ -177,7 +177,7 @@ def sweep(ls: LoadedSpec, out: str, *, workers=None, scheduler=None, resume=Fals
     if figures:
         files += results.figures(ls, done, out)
     text = results.summary_text(ls, done, ran=len(todo), resumed=resumed, engine=engine_desc,
-                                wall_s=time.perf_counter() - t0, out=out, files=files)
+                                wall_s=time.perf_counter() - t0, out=out, files=files, runs=runs)
     with open(os.path.join(out, results.SUMMARY), "w", encoding="utf-8") as fh:
         fh.write(text + "\n")
     print(text, flush=True)

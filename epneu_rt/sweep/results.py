@@ -171,7 +171,10 @@ def markdown(ls: LoadedSpec, rows: list[dict], max_rows: int | None = None) -> s
 
 
 def summary_text(ls: LoadedSpec, rows: list[dict], *, ran: int, resumed: int, engine: str, wall_s: float,
-                 out: str, files: list[str]) -> str:
+                 out: str, files: list[str], runs: list[Run] | None = None) -> str:
+    """The printed summary; with bounds, the certificate (:mod:`.certificate`) after the exit
+    codes (``runs``: the expanded runs, for the ``epneu-run`` line of each worst run)."""
+    from . import certificate
     spec = ls.spec
     n = len(rows)
     npass = sum(1 for r in rows if r.get("pass"))
@@ -185,6 +188,9 @@ def summary_text(ls: LoadedSpec, rows: list[dict], *, ran: int, resumed: int, en
              + (f"; bounds: {'; '.join(str(b) for b in spec.parsed_bounds)}" if spec.bounds else "; no bounds: "
                 "pass = exit code 0"),
              "  exit codes: " + ", ".join(f"{k} x{v}" for k, v in sorted(codes.items(), key=lambda kv: str(kv[0])))]
+    cert = certificate.text(ls, rows, None if runs is None else {r.run_id: r for r in runs}, _fmt)
+    certified = bool(cert)
+    lines += cert
     ranked = [r for r in rows if _num(r.get(metric))]
     worst_max = spec.worst_is_max
     ranked.sort(key=lambda r: r[metric], reverse=worst_max)
@@ -196,9 +202,10 @@ def summary_text(ls: LoadedSpec, rows: list[dict], *, ran: int, resumed: int, en
                + ("" if not spec.bounds else ("  pass" if r.get("pass") else "  FAIL"))
 
     k = spec.report.rows
-    if ranked:
+    if ranked and not certified:   # with bounds, the certificate lists the worst, each with its line
         lines.append(f"  worst {min(k, len(ranked))} by {metric} ({'largest' if worst_max else 'smallest'} first):")
         lines += [show(r) for r in ranked[:k]]
+    if ranked:
         lines.append(f"  best {min(k, len(ranked))} by {metric}:")
         lines += [show(r) for r in ranked[::-1][:k]]
     failed = [r for r in rows if r.get("exit_code") != 0]
@@ -247,6 +254,11 @@ def figures(ls: LoadedSpec, rows: list[dict], out: str) -> list[str]:
         paths.append(heatmap(ls, rows, out, *axes))
     if ls.spec.draws and rows:
         p = montecarlo(ls, rows, out)
+        if p:
+            paths.append(p)
+        from .certificate import figure as certificate_figure
+
+        p = certificate_figure(ls, rows, out)
         if p:
             paths.append(p)
     return paths
