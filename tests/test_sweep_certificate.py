@@ -146,3 +146,18 @@ def test_the_rank_correlations_and_the_figure(known):
     assert re.search(r"reference\.value [+-]\d\.\d\d", line), line
     assert (out / "certificate.png").stat().st_size > 5000
     assert math.isfinite(ranks[0][1])
+
+
+def test_draws_sets_the_number_of_benches(tmp_path, capsys):
+    p = tmp_path / "known.yaml"
+    p.write_text(textwrap.dedent(KNOWN).replace("@SIM@", str(SIM)))
+    ls = sweep.with_draws(spec_mod.load(str(p)), 40)
+    runs = spec_mod.expand(ls)
+    assert len(runs) == 40 and ls.spec.draws.n == 40 and ls.spec.draws.seed == 11
+    for argv, line in ((["--draws", "0"], "epneu-sweep: --draws: must be at least 1, got 0"),
+                       (["--draws", "20000"], "epneu-sweep: --draws: 20000: 20000 draws = 20000 runs, above max_runs")):
+        assert sweep.main([str(p), "--out", str(tmp_path / "o"), *argv]) == 2
+        assert capsys.readouterr().err.startswith(line)
+    eight = ROOT / "specs" / "eight-cases.yaml"
+    assert sweep.main([str(eight), "--out", str(tmp_path / "o"), "--draws", "3"]) == 2
+    assert capsys.readouterr().err.strip() == "epneu-sweep: --draws: the spec has no draws to count"

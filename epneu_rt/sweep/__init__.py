@@ -1,6 +1,6 @@
 """``epneu-sweep``: sweeps and Monte Carlo studies of ``epneu-run --fast``, on Dask.
 
-    epneu-sweep SPEC.yaml [--out DIR] [--workers N] [--scheduler ADDRESS] [--resume]
+    epneu-sweep SPEC.yaml [--out DIR] [--workers N] [--scheduler ADDRESS] [--resume] [--draws N]
 
 The spec (:mod:`epneu_rt.sweep.spec`) names a base configuration, overrides, a grid and/or
 random draws, the summary keys to collect and the bounds that make a run pass. Every run is
@@ -42,7 +42,25 @@ def parse_args(argv):
     p.add_argument("--scheduler", metavar="ADDRESS", help="use an existing Dask cluster (tcp://HOST:8786)")
     p.add_argument("--resume", action="store_true", help="keep the completed rows of the table in --out")
     p.add_argument("--no-figures", action="store_true", help="write no figures")
+    p.add_argument("--draws", type=int, metavar="N",
+                   help="this sweep's draws.n instead of the spec's (e.g. 500 for 1000 benches of a 2-point grid)")
     return p.parse_args(argv)
+
+
+def with_draws(ls: LoadedSpec, n: int) -> LoadedSpec:
+    """``ls`` with draws.n = n (``--draws``); SpecError if the spec has no draws or would then
+    exceed its max_runs."""
+    from .spec import _check_size
+
+    if ls.spec.draws is None:
+        raise SpecError("--draws", "the spec has no draws to count")
+    spec = ls.spec.model_copy(update={"draws": ls.spec.draws.model_copy(update={"n": n})})
+    try:
+        _check_size(spec)
+    except SpecError as exc:
+        raise SpecError("--draws", f"{n}: {exc.problem}") from None
+    ls.spec = spec
+    return ls
 
 
 def typed_params(ls: LoadedSpec, run) -> list[list]:
@@ -80,8 +98,12 @@ def main(argv=None) -> int:
         return refuse("--workers: the cluster at --scheduler has its own workers")
     if args.scheduler is not None and not args.scheduler.strip():
         return refuse("--scheduler: expected an address such as tcp://127.0.0.1:8786")
+    if args.draws is not None and args.draws < 1:
+        return refuse(f"--draws: must be at least 1, got {args.draws}")
     try:
         ls = load_spec(args.spec)
+        if args.draws is not None:
+            ls = with_draws(ls, args.draws)
     except SpecError as exc:
         return refuse(str(exc))
     out = args.out or os.path.join("runs", "sweeps", ls.name)
