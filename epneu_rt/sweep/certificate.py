@@ -103,7 +103,8 @@ def text(ls, rows: list[dict], runs_by_id: dict | None, fmt) -> list[str]:
         lines.append(f"  worst {len(worst)} (no value first, then by {metric}), each as the epneu-run that is it:")
     for r in worst:
         p = ", ".join(f"{k}={fmt(r.get(k))}" for k in params)
-        val = fmt(r.get(metric), c) if _finite(r.get(metric)) else f"none (exit {r.get('exit_code')}: {r.get('error')})"
+        val = (fmt(r.get(metric), c) + (f" ({c.label})" if c is not None and c.label else "")
+               if _finite(r.get(metric)) else f"none (exit {r.get('exit_code')}: {r.get('error')})")
         lines.append(f"    {r['run_id']}  {metric} = {val}  {'pass' if r.get('pass') else 'FAIL'}  [{p}]")
         run = (runs_by_id or {}).get(r["run_id"])
         if run is not None:
