@@ -2,7 +2,6 @@
 import cython
 from hal.base cimport Measurement
 from epneu_rt.control.controller cimport _Base
-from epneu_rt.control.design cimport NominalTrajectory
 from epneu_rt.control.model cimport BenchModel, friction_force, solve_input
 
 
@@ -16,8 +15,8 @@ cdef class ForceCascade(_Base):
 
     @cython.locals(tr=double, dt=double, gap=bint, y_r=double, yd_r=double, ydd_r=double, yddd_r=double,
                    y=double, v=double, a=double, F_hat=double, P_hat=double, F_rate=double,
-                   traj=NominalTrajectory, k=long, after_tf=bint, xs1=double, xs2=double, xs3=double, us=double,
-                   st=list, m3=list, v_d=double, a_d=double, j_d=double, e=double, e_dot=double, M=double,
+                   xs1=double, xs2=double, xs3=double, us=double,
+                   v_d=double, a_d=double, j_d=double, e=double, e_dot=double, M=double,
                    P_d=double, hist=list, P_pred=double, err=double, rate=double, model=BenchModel,
                    psi=double, phi_p=double, phi_n=double, u=double, kSv=double, room_P=double, room_N=double,
                    cap=double, lim=double)

@@ -153,17 +153,11 @@ class ForceCascade(_Base):
     def step(self, t, m):
         """One cycle at loop time t with measurement m; returns saturated u (V)."""
         tr = t - self.t0
-        t_prev = self.t_prev
-        dt = self.period if t_prev is None else t - t_prev
-        gap = dt > self._dt_max
+        dt = self._cycle_dt(t, m)    # a stall: the estimator restarts on this sample, the integral is held
+        gap = self.gap
         est = self.estimator
         if gap:
-            # a stall: the estimator restarts on this sample (kalman.resync), the integral is held
-            self.gaps += 1
-            est.resync(m)
             self._rate_hist = [0.0] * self.predict_cycles   # the commands of the gap are long done
-            dt = self.period
-        self.t_prev = t
         y_r, yd_r, ydd_r, yddd_r = self.reference.at(tr)
         y, v, a = est.step(m, dt)
         if self._kalman:
@@ -177,19 +171,8 @@ class ForceCascade(_Base):
         self.sigma, self.sigma_dot, self.sigma_ddot = y - y_r, v - yd_r, a - ydd_r
 
         # desired motion: the paper's nominal trajectory on its own clock
-        traj = self.traj
-        k = int(tr / self.period + 0.5)
-        while traj.k < k:
-            traj.advance()
-        after_tf = self.after_tf = traj.k > traj._n_tf
-        if after_tf:
-            xs1 = xs2 = xs3 = us = 0.0
-        else:
-            st = traj.state
-            xs1, xs2, xs3 = st[0], st[1], st[2]
-            m3 = traj._m3
-            us = -(m3[0] * xs1 + m3[1] * xs2 + m3[2] * xs3) + st[5]
-        self.sigma_star = xs1
+        self._desired(tr)
+        xs1, xs2, xs3, us = self.xs1, self.xs2, self.xs3, self.us
         v_d = yd_r + xs2
         a_d = ydd_r + xs3
         j_d = yddd_r + us

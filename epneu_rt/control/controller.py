@@ -97,7 +97,8 @@ class _Base:
         self.phi_pos = self.phi_neg = 1.0
         self.u_unsat = self.u = 0.0
         self.saturated = False
-        self.after_tf = False
+        self.after_tf = self.gap = False
+        self.xs1 = self.xs2 = self.xs3 = self.us = self.b_delta = 0.0
         self._ubar_applied = 0.0
         self.gaps = 0
         self.friction_hat = 0.0
@@ -128,21 +129,18 @@ class _Base:
         pass
 
     # --- per cycle ----------------------------------------------------------
-    def step(self, t, m):
-        """One control cycle at loop time t with measurement m; returns saturated u (V).
-
-        Hot path: the nominal trajectory's ``values()`` is written out here (same
-        operations in the same order).
-        """
-        tr = t - self.t0
+    def _cycle_dt(self, t, m):
+        """This cycle's interval (s) from the loop times; after a gap (a stall, skipped
+        cycles: dt > 5 periods) ``self.gap`` is set, the estimator re-synchronised on this
+        sample and one period returned. Shared by every kind."""
         t_prev = self.t_prev
         dt = self.period if t_prev is None else t - t_prev
-        gap = dt > self._dt_max
+        gap = self.gap = dt > self._dt_max
         if gap:
-            # a gap (a stall, skipped cycles): the discrete estimators are valid for a few
-            # periods, not for the whole interval (a step of 0.1 s winds the observer up and
-            # destabilises the differentiator). Re-synchronise them on this sample and go on
-            # with one period; the nominal trajectory keeps the real time (tF is absolute).
+            # the discrete estimators are valid for a few periods, not for the whole interval
+            # (a step of 0.1 s winds the observer up and destabilises the differentiator).
+            # Re-synchronise them on this sample and go on with one period; the nominal
+            # trajectory keeps the real time (tF is absolute).
             self.gaps += 1
             resync = getattr(self.estimator, "resync", None)
             if resync is None:
@@ -151,6 +149,39 @@ class _Base:
                 resync(m)
             dt = self.period
         self.t_prev = t
+        return dt
+
+    def _desired(self, tr):
+        """The paper's nominal trajectory (Theorem 1) at time tr since arming, on its own clock:
+        sets ``xs1, xs2, xs3`` (sigma*, its two derivatives), ``us`` (u*(t), m/s^3) and
+        ``b_delta`` (B' delta(t), m/s^3), all 0 after tF, and ``after_tf``, ``sigma_star``. Shared by every kind (the trajectory's
+        ``values()`` written out: same operations in the same order)."""
+        traj = self.traj
+        k = int(tr / self.period + 0.5)
+        while traj.k < k:
+            traj.advance()
+        after_tf = self.after_tf = traj.k > traj._n_tf
+        if after_tf:
+            self.xs1 = self.xs2 = self.xs3 = self.us = self.b_delta = 0.0
+        else:
+            st = traj.state
+            xs1, xs2, xs3 = st[0], st[1], st[2]
+            m3 = traj._m3
+            self.b_delta = st[5]
+            self.us = -(m3[0] * xs1 + m3[1] * xs2 + m3[2] * xs3) + st[5]
+            self.xs1, self.xs2, self.xs3 = xs1, xs2, xs3
+        self.sigma_star = self.xs1
+
+    def step(self, t, m):
+        """One control cycle at loop time t with measurement m; returns saturated u (V).
+
+        Hot path, top to bottom: the interval (:meth:`_cycle_dt`), reference and estimate,
+        the desired motion (:meth:`_desired`), nominal part, robust term, the jerk channel
+        inverted, saturation.
+        """
+        tr = t - self.t0
+        dt = self._cycle_dt(t, m)
+        gap = self.gap
         # reference and state estimate
         y_r, yd_r, ydd_r, yddd_r = self.reference.at(tr)
         y, v, a = self.estimator.step(m, dt)
@@ -161,27 +192,17 @@ class _Base:
         self.sigma, self.sigma_dot, self.sigma_ddot = x1, x2, x3
 
         # nominal part (eq. 14), on the nominal trajectory's own clock
-        traj = self.traj
-        k = int(tr / self.period + 0.5)
-        while traj.k < k:
-            traj.advance()
-        after_tf = self.after_tf = traj.k > traj._n_tf
+        self._desired(tr)
+        after_tf = self.after_tf
         K = self.K
-        if after_tf:  # traj.values() past tF
-            xs1 = xs2 = xs3 = us = 0.0
-        else:
-            st = traj.state
-            xs1, xs2, xs3 = st[0], st[1], st[2]
-            m3 = traj._m3
-            us = -(m3[0] * xs1 + m3[1] * xs2 + m3[2] * xs3) + st[5]
-        self.sigma_star = xs1
+        xs1, xs2, xs3, us = self.xs1, self.xs2, self.xs3, self.us
         if K is not None:
             u_n = us - (K[0] * (x1 - xs1) + K[1] * (x2 - xs2) + K[2] * (x3 - xs3))
         else:
             mm = self._m
             u_n = -(mm[0] * x1 + mm[1] * x2 + mm[2] * x3)
             if not after_tf:
-                u_n += traj.state[5]  # B' delta(t)
+                u_n += self.b_delta  # B' delta(t)
         self.u_n = u_n
 
         # disturbance-rejection part
