@@ -9,8 +9,9 @@ cdef class ForceCascade(_Base):
     cdef public object cascade
     cdef public bint _kalman, keep_air_spring
     cdef public double k_f, k_p, k_d, k_i, integral_limit, pressure_ceiling, mass, bv, air_stiffness0
-    cdef public double P_d, P_hat, F_hat, P_pred, force_integral, _err_applied
-    cdef public long predict_cycles, _hist_i
+    cdef public double P_d, P_hat, F_hat, P_pred, force_integral, _err_applied, stick_velocity, F_rest, F_off, _vd_prev
+    cdef public bint stuck
+    cdef public long predict_cycles, _hist_i, hold_cycles, _hold_left
     cdef public list _rate_hist
 
     @cython.locals(tr=double, dt=double, gap=bint, y_r=double, yd_r=double, ydd_r=double, yddd_r=double,
@@ -22,6 +23,8 @@ cdef class ForceCascade(_Base):
                    cap=double, lim=double)
     cpdef double step(self, double t, Measurement m) except? -1.0
     cpdef applied(self, double u)
+    @cython.locals(sv=double, prev=double, moving=bint)
+    cpdef double _breakaway_bound(self, double P_d, double F_hat, double v, double v_d) except? -1.0
     @cython.locals(mode=long, vf=double, F=double, _dF=double, prev=double)
     cpdef double _friction_rate(self, double dt, bint gap, double v_d, double yd_r, double v) except? -1.0
     @cython.locals(err=double, fi=double, lim=double)

@@ -117,6 +117,13 @@ class ForceCascade(_Base):
         self.integral_limit = float(c.integral_limit)    # N
         self.predict_cycles = int(round(float(c.predict_s) / self.period))
         self.pressure_ceiling = float(c.pressure_ceiling)   # Pa absolute
+        # stick-aware breakaway (docs/control.md, "Stick-aware breakaway"): below this |v_hat| the
+        # piston is taken as stuck; 0 = off
+        self.stick_velocity = float(getattr(c, "stick_velocity", 0.0))    # m/s
+        self.hold_cycles = int(round(float(getattr(c, "stick_hold_s", 0.1)) / self.period))
+        if self.stick_velocity > 0.0 and not self.f_static > 0.0:
+            raise DesignError("controller.cascade.stick_velocity needs the breakaway force "
+                              "controller.compensation.static_friction (epneu-calibrate --friction)")
         if self._comp_valve:
             # tried (the calibrated offset and dead band inverted): no better on the twin
             # (docs/control.md); a value given would be silently unused
@@ -133,6 +140,9 @@ class ForceCascade(_Base):
         self.P_pred = 0.0
         self._rate_hist = [0.0] * self.predict_cycles
         self._hist_i = 0
+        self.F_rest = self.F_off = self._vd_prev = 0.0
+        self._hold_left = 0
+        self.stuck = False
 
     def _arm_extra(self, x0):
         self._reset_cascade()
@@ -182,6 +192,8 @@ class ForceCascade(_Base):
         # position loop -> desired force (N)
         M = self.mass
         P_d = M * (a_d - self.k_p * e - self.k_d * e_dot) + self.bv * v_d + F_hat
+        if self.stick_velocity > 0.0:
+            P_d = self._breakaway_bound(P_d, F_hat, v, v_d if self.f_mode != 1 else yd_r)
         self.P_d = P_d
         # force loop (N/s): feed-forward of the desired motion's force rate, proportional and
         # integral action on the filtered force error
@@ -197,7 +209,7 @@ class ForceCascade(_Base):
         # (not dF_hat/dt: the estimate's rate is its noisiest output; fed forward it made a
         # 2 V rms command on the twin)
         rate = M * j_d + self.bv * a_d + self.k_f * err + self.k_i * self.force_integral
-        if self._comp_friction:
+        if self._comp_friction and not self.stick_velocity > 0.0:
             rate += self._friction_rate(dt, gap, v_d, yd_r, v)
         self._err_applied = err
         self.u_n = rate / M
@@ -244,6 +256,33 @@ class ForceCascade(_Base):
         self._integrate(dt)
         self.applied(u)
         return u
+
+    def _breakaway_bound(self, P_d, F_hat, v, v_d):
+        """The friction's flip fed forward at a reversal of the desired motion (N): if the
+        piston sticks (|v_hat| < stick_velocity) when v_d changes sign, the force estimate is
+        held at its value then and P_d steps by -(F_c + F_s) sign(v_d before) (the calibrated
+        friction, one side to the other), until the piston slides (F_hat takes over: it
+        then holds the friction of the new direction) or HOLD_S has passed (F_hat, which
+        followed P meanwhile, takes over where the step left P)."""
+        sv = self.stick_velocity
+        prev = self._vd_prev
+        self._vd_prev = v_d
+        moving = v > sv or v < -sv
+        if self._hold_left > 0:
+            if moving:
+                self._hold_left = 0
+            else:
+                self._hold_left -= 1
+                self.stuck = True
+                return P_d - F_hat + self.F_rest + self.F_off
+        self.stuck = False
+        if not moving and ((prev > 0.0 and v_d < 0.0) or (prev < 0.0 and v_d > 0.0)):
+            self._hold_left = self.hold_cycles
+            self.F_rest = F_hat
+            self.F_off = -(self.f_coulomb + self.f_static) if prev > 0.0 else (self.f_coulomb + self.f_static)
+            self.stuck = True
+            return P_d - F_hat + self.F_rest + self.F_off
+        return P_d
 
     def _friction_rate(self, dt, gap, v_d, yd_r, v):
         """The rate of the calibrated seal friction (controller.compensation: Coulomb and
