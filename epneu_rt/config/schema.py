@@ -122,6 +122,9 @@ class CascadeSection(_Section):
     air_spring: Literal["keep", "cancel"] = "keep"                          # the chambers' stiffness
     predict_s: Annotated[float, Field(ge=0.0, le=0.05)] = 0.0               # s: P predicted this far ahead
     pressure_ceiling: Annotated[float, Field(gt=1.0e5, le=2.0e6)] = 6.9e5    # Pa abs: no filling above (safety.p_max 7e5)
+    # m/s: below this |v_hat| the piston sticks, and a reversal of the desired velocity feeds the
+    # calibrated friction's flip forward (controller.compensation's Coulomb + breakaway); 0 = off
+    stick_velocity: Annotated[float, Field(ge=0.0, le=0.1)] = 0.0
 
 
 class ControllerSection(_Section):

@@ -79,6 +79,7 @@ class CascadeParams:
     air_spring: str = "keep"
     predict_s: float = 0.0
     pressure_ceiling: float = 6.9e5
+    stick_velocity: float = 0.0
 
     @classmethod
     def from_section(cls, c: Optional[Mapping]) -> "CascadeParams":
