@@ -49,6 +49,7 @@ from .model import friction_force, solve_input
 
 
 GUARD_BAND = 0.3e5    # Pa: the band below pressure_ceiling where the filling command fades out
+STICK_HOLD_S = 0.1    # s: the friction's flip held at most this long if the piston does not slide
 GUARD_LOOKAHEAD = 0.005   # s: the link's delay (2 cycles) and the spool's lag (2 zeta / w_n = 3.7 ms)
 
 
@@ -119,8 +120,8 @@ class ForceCascade(_Base):
         self.pressure_ceiling = float(c.pressure_ceiling)   # Pa absolute
         # stick-aware breakaway (docs/control.md, "Stick-aware breakaway"): below this |v_hat| the
         # piston is taken as stuck; 0 = off
-        self.stick_velocity = float(getattr(c, "stick_velocity", 0.0))    # m/s
-        self.hold_cycles = int(round(float(getattr(c, "stick_hold_s", 0.1)) / self.period))
+        self.stick_velocity = float(c.stick_velocity)    # m/s
+        self.hold_cycles = int(round(STICK_HOLD_S / self.period))
         if self.stick_velocity > 0.0 and not self.f_static > 0.0:
             raise DesignError("controller.cascade.stick_velocity needs the breakaway force "
                               "controller.compensation.static_friction (epneu-calibrate --friction)")
@@ -262,7 +263,7 @@ class ForceCascade(_Base):
         piston sticks (|v_hat| < stick_velocity) when v_d changes sign, the force estimate is
         held at its value then and P_d steps by -(F_c + F_s) sign(v_d before) (the calibrated
         friction, one side to the other), until the piston slides (F_hat takes over: it
-        then holds the friction of the new direction) or HOLD_S has passed (F_hat, which
+        then holds the friction of the new direction) or STICK_HOLD_S has passed (F_hat, which
         followed P meanwhile, takes over where the step left P)."""
         sv = self.stick_velocity
         prev = self._vd_prev
