@@ -2,13 +2,19 @@
 #   epneu-run --config configs/sim.yaml --config configs/twin-cascade.yaml [--fast]
 # A position loop over a pressure-difference (force) loop that keeps the chambers' air spring,
 # the paper's nominal trajectory (Q = I, delta(t)) as the desired motion, the Kalman's
-# force-level disturbance estimate; no friction or valve compensation (docs/control.md, "The
-# force cascade"). Measured against configs/sim.yaml's ismc (setting G) in that section: a
-# quiet command (TV(u) 261-631 V against G's 1878-3105 V) and stiffer against loads, but
-# 0.52-0.89 mm after tF in the 8 cases (G: 0.39-0.49 mm): the main job keeps G.
+# force-level disturbance estimate, and the seals' friction flip fed forward at a reversal of
+# the desired velocity while the piston sticks (docs/control.md, "The force cascade"). The
+# friction values are epneu-calibrate's on the twin (docs/calibration.md: `epneu-calibrate
+# --config configs/twin.yaml --set disturbance=[] --fast --friction`), not the twin's true
+# 60/90 N; on another bench, calibrate it and put its values here. Against configs/sim.yaml's
+# ismc (setting G) in that section: a quieter command and stiffer against loads, but not
+# better tracking in the 8 cases: the main job keeps G.
 controller:
   kind: force_cascade
-  cascade: {force_bandwidth_hz: 15.0, position_pole_hz: 7.0, mode_damping: 0.3, force_integral_hz: 0.0, air_spring: keep}
+  cascade: {force_bandwidth_hz: 15.0, position_pole_hz: 7.0, mode_damping: 0.3, force_integral_hz: 0.0,
+            air_spring: keep, stick_velocity: 0.002}
   # the sensors' real noise (sim.yaml's 38.4 Pa was searched for G's observer)
   kalman: {r_pressure: 300.0}
-  compensation: {valve_offset: 0.0, valve_dead_zone: 0.0, coulomb_friction: 0.0, static_friction: 0.0}
+  # epneu-calibrate --friction on the twin; friction_velocity: reference (sim.yaml's) is whose
+  # reversal the flip follows
+  compensation: {valve_offset: 0.0, valve_dead_zone: 0.0, coulomb_friction: 59.53, static_friction: 89.67}

@@ -84,9 +84,9 @@ CASES = {
     # ... with a 100 ms stall: the link's gap and the estimator's resync
     "twin_stall": ["sim.faults=[{kind: stall, start: 1.5, duration: 0.1}]"],
     # the force cascade on the twin (configs/twin-cascade.yaml's loops) with every path on: the
-    # prediction, the force integral, the friction rate, a stall
+    # prediction, the force integral, the friction flip at the reversal (1.57 s), a stall
     "cascade": ["controller.kind=force_cascade", "controller.kalman.r_pressure=300.0",
-                "controller.cascade={position_pole_hz: 7.0, predict_s: 0.003, force_integral_hz: 1.0}",
+                "controller.cascade={position_pole_hz: 7.0, predict_s: 0.003, force_integral_hz: 1.0, stick_velocity: 0.002}",
                 "controller.compensation={valve_offset: 0.0, valve_dead_zone: 0.0, coulomb_friction: 59.5, "
                 "static_friction: 89.7}", "sim.faults=[{kind: stall, start: 1.5, duration: 0.1}]"],
 }

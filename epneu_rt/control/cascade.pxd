@@ -9,7 +9,7 @@ cdef class ForceCascade(_Base):
     cdef public object cascade
     cdef public bint _kalman, keep_air_spring
     cdef public double k_f, k_p, k_d, k_i, integral_limit, pressure_ceiling, mass, bv, air_stiffness0
-    cdef public double P_d, P_hat, F_hat, P_pred, force_integral, _err_applied, stick_velocity, F_rest, F_off, _vd_prev
+    cdef public double P_d, P_hat, F_hat, P_pred, force_integral, _err_applied, stick_velocity, F_held, F_off, _vd_prev
     cdef public bint stuck
     cdef public long predict_cycles, _hist_i, hold_cycles, _hold_left
     cdef public list _rate_hist
@@ -24,7 +24,7 @@ cdef class ForceCascade(_Base):
     cpdef double step(self, double t, Measurement m) except? -1.0
     cpdef applied(self, double u)
     @cython.locals(sv=double, prev=double, moving=bint)
-    cpdef double _breakaway_bound(self, double P_d, double F_hat, double v, double v_d) except? -1.0
+    cpdef double _friction_flip(self, double P_d, double F_hat, double v, double v_d) except? -1.0
     @cython.locals(mode=long, vf=double, F=double, _dF=double, prev=double)
     cpdef double _friction_rate(self, double dt, bint gap, double v_d, double yd_r, double v) except? -1.0
     @cython.locals(err=double, fi=double, lim=double)

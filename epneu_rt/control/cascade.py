@@ -8,6 +8,9 @@ Structure, top to bottom, every cycle::
     state estimate   y, v, a, P_hat, F_hat   (Kalman: F_hat = P - M a - b_v v, the force-level
                                        disturbance: load + seal friction + what the model misses)
     position loop    P_d = M a_d + b_v v_d + F_hat - M (k_p e + k_d e')        e = y - y_d
+    friction flip    [stick_velocity > 0: at a reversal of the desired velocity while the
+                      piston sticks, F_hat held and P_d stepped by -(F_c + F_s) sign(v before),
+                      the calibrated friction, until the piston slides]
     force loop       B(p, sign u) u = M j_d + b_v a_d - A(p) + K_air v_d
                                       + k_f (P_d - P_pred) + k_i int (P_d - P_pred)
                                       [+ dF_f(v_d)/dt, the calibrated friction's rate]
@@ -141,7 +144,7 @@ class ForceCascade(_Base):
         self.P_pred = 0.0
         self._rate_hist = [0.0] * self.predict_cycles
         self._hist_i = 0
-        self.F_rest = self.F_off = self._vd_prev = 0.0
+        self.F_held = self.F_off = self._vd_prev = 0.0
         self._hold_left = 0
         self.stuck = False
 
@@ -194,7 +197,7 @@ class ForceCascade(_Base):
         M = self.mass
         P_d = M * (a_d - self.k_p * e - self.k_d * e_dot) + self.bv * v_d + F_hat
         if self.stick_velocity > 0.0:
-            P_d = self._breakaway_bound(P_d, F_hat, v, v_d if self.f_mode != 1 else yd_r)
+            P_d = self._friction_flip(P_d, F_hat, v, v_d if self.f_mode != 1 else yd_r)
         self.P_d = P_d
         # force loop (N/s): feed-forward of the desired motion's force rate, proportional and
         # integral action on the filtered force error
@@ -258,7 +261,7 @@ class ForceCascade(_Base):
         self.applied(u)
         return u
 
-    def _breakaway_bound(self, P_d, F_hat, v, v_d):
+    def _friction_flip(self, P_d, F_hat, v, v_d):
         """The friction's flip fed forward at a reversal of the desired motion (N): if the
         piston sticks (|v_hat| < stick_velocity) when v_d changes sign, the force estimate is
         held at its value then and P_d steps by -(F_c + F_s) sign(v_d before) (the calibrated
@@ -275,14 +278,14 @@ class ForceCascade(_Base):
             else:
                 self._hold_left -= 1
                 self.stuck = True
-                return P_d - F_hat + self.F_rest + self.F_off
+                return P_d - F_hat + self.F_held + self.F_off
         self.stuck = False
         if not moving and ((prev > 0.0 and v_d < 0.0) or (prev < 0.0 and v_d > 0.0)):
             self._hold_left = self.hold_cycles
-            self.F_rest = F_hat
+            self.F_held = F_hat
             self.F_off = -(self.f_coulomb + self.f_static) if prev > 0.0 else (self.f_coulomb + self.f_static)
             self.stuck = True
-            return P_d - F_hat + self.F_rest + self.F_off
+            return P_d - F_hat + self.F_held + self.F_off
         return P_d
 
     def _friction_rate(self, dt, gap, v_d, yd_r, v):
