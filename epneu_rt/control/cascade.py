@@ -121,13 +121,12 @@ class ForceCascade(_Base):
         self.integral_limit = float(c.integral_limit)    # N
         self.predict_cycles = int(round(float(c.predict_s) / self.period))
         self.pressure_ceiling = float(c.pressure_ceiling)   # Pa absolute
-        # stick-aware breakaway (docs/control.md, "Stick-aware breakaway"): below this |v_hat| the
-        # piston is taken as stuck; 0 = off
-        self.stick_velocity = float(c.stick_velocity)    # m/s
+        # the friction flip (docs/control.md, "The friction flip"): below stick_velocity the
+        # piston is taken as stuck; 0 = off. It feeds the calibrated friction forward: with no
+        # friction values (a bench not calibrated, the arming prediction's frictionless model)
+        # there is none, and the loops run alone
+        self.stick_velocity = float(c.stick_velocity) if self._comp_friction else 0.0    # m/s
         self.hold_cycles = int(round(STICK_HOLD_S / self.period))
-        if self.stick_velocity > 0.0 and not self.f_static > 0.0:
-            raise DesignError("controller.cascade.stick_velocity needs the breakaway force "
-                              "controller.compensation.static_friction (epneu-calibrate --friction)")
         if self._comp_valve:
             # tried (the calibrated offset and dead band inverted): no better on the twin
             # (docs/control.md); a value given would be silently unused
