@@ -74,7 +74,8 @@ def test_air_stiffness_is_k_s2_p_over_v():
 def test_the_section_has_its_defaults_and_print_config_shows_it():
     c = config.build()["controller"]["cascade"]
     assert c == {"force_bandwidth_hz": 15.0, "position_pole_hz": 4.0, "mode_damping": 0.3,
-                 "force_integral_hz": 0.0, "integral_limit": 200.0, "air_spring": "keep", "predict_s": 0.0, "pressure_ceiling": 690000.0}
+                 "force_integral_hz": 0.0, "integral_limit": 200.0, "air_spring": "keep", "predict_s": 0.0, "pressure_ceiling": 690000.0,
+                 "stick_velocity": 0.0}
     r = epneu_run("--print-config")
     assert r.returncode == 0, r.stderr
     shown = r.stdout[r.stdout.index("cascade:"):]
@@ -118,11 +119,12 @@ REFS = {"sine": "{kind: sine, amplitude: 0.04, omega: 1.0}", "constant": "{kind:
 EIGHT = [(r, tf) for r in REFS for tf in (2.0, 3.0, 4.0, 5.0)]
 
 
-def _run(tmp, ref, tf):
-    path = os.path.join(tmp, f"{ref}-{tf:g}.json")
+def _run(tmp, ref, tf, *sets):
+    path = os.path.join(tmp, f"{ref}-{tf:g}-{len(sets)}.json")
+    extra = [a for s in sets for a in ("--set", s)]
     r = epneu_run("--config", "configs/sim.yaml", "--config", "configs/twin-cascade.yaml", "--fast", "--no-record",
                   "--quiet", "--summary", path, "--set", f"controller.tf={tf!r}", "--set", f"reference={REFS[ref]}",
-                  timeout=600)
+                  *extra, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     with open(path) as fh:
         s = json.load(fh)
@@ -132,13 +134,23 @@ def _run(tmp, ref, tf):
 
 @pytest.fixture(scope="module")
 def eight(tmp_path_factory):
+    """The cascade's loops alone: no friction values, so no flip (nor friction rate)."""
     tmp = str(tmp_path_factory.mktemp("cascade"))
+    off = ("controller.compensation.coulomb_friction=0.0", "controller.compensation.static_friction=0.0")
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        return list(pool.map(lambda c: _run(tmp, *c, *off), EIGHT))
+
+
+@pytest.fixture(scope="module")
+def eight_flip(tmp_path_factory):
+    """configs/twin-cascade.yaml as it is: the friction flip on, epneu-calibrate's values."""
+    tmp = str(tmp_path_factory.mktemp("cascade-flip"))
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
         return list(pool.map(lambda c: _run(tmp, *c), EIGHT))
 
 
 def test_the_cascade_holds_the_8_cases_with_a_quiet_command(eight):
-    """Measured (docs/control.md, "The force cascade"): sup after tF 0.884-0.887 mm (sine),
+    """The loops alone (no friction values). Measured (docs/control.md, "The force cascade"): sup after tF 0.884-0.887 mm (sine),
     0.514-0.582 mm (constant); TV(u) 515-631 V (sine), 261-362 V (constant), against ismc G's
     3034-3105 and 1878-2111 V; max |u| <= 2.19 V; no fault with the supervisor on. It does NOT
     meet issue 24's 0.3 mm (nor issue 12's 0.5 mm in the sine cases): the bounds below are
@@ -154,6 +166,85 @@ def test_the_cascade_holds_the_8_cases_with_a_quiet_command(eight):
     for r in eight:
         print(f"  {r['ref']:8s} {r['tf']:g}  {abs(r['sigma_at_tf']) * 1e3:.3f}  {r['sup'] * 1e3:.3f}  "
               f"{r['max_abs_u']:.2f}  {r['tv_u']:.0f}")
+
+
+def test_the_friction_flip_takes_the_sine_cases_error_down_by_a_third(eight, eight_flip):
+    """With the flip (configs/twin-cascade.yaml as it is). Measured (docs/control.md, "The
+    friction flip"): sup after tF 0.528-0.537 mm (sine; 0.884-0.887 without), the constant
+    cases as without it (no reversal of y_ref'); max |u| 3.73-3.94 V (the flip is a force step);
+    no fault. Still short of issue 24's 0.3 mm: the bounds are the measured figures with a
+    small margin, so a regression shows."""
+    assert len(eight_flip) == 8
+    without = {(r["ref"], r["tf"]): r for r in eight}
+    for r in eight_flip:
+        assert r["faults"] == [], r
+        assert r["max_abs_u"] <= 4.2, r
+        if r["ref"] == "sine":
+            assert r["sup"] <= 0.57e-3, r
+            assert r["sup"] <= 0.65 * without[("sine", r["tf"])]["sup"], (r, without[("sine", r["tf"])])
+            assert r["tv_u"] <= 720.0, r
+        else:
+            # no reversal of the reference's velocity: the flip never acts, bit for bit the loops alone
+            assert r["sup"] == without[("constant", r["tf"])]["sup"], r
+    print("\nforce_cascade with the friction flip: ref tF |sigma(tF)| mm, sup after tF mm, max|u| V, TV(u) V")
+    for r in eight_flip:
+        print(f"  {r['ref']:8s} {r['tf']:g}  {abs(r['sigma_at_tf']) * 1e3:.3f}  {r['sup'] * 1e3:.3f}  "
+              f"{r['max_abs_u']:.2f}  {r['tv_u']:.0f}")
+
+
+def _flip_controller(*sets):
+    cfg = config.load(["configs/sim.yaml", "configs/twin-cascade.yaml"], list(sets), typed=False)
+    return build_controller(cfg)
+
+
+def test_the_flip_steps_the_desired_force_by_the_calibrated_friction_at_a_reversal_while_stuck():
+    """_friction_flip alone: stuck (|v_hat| below stick_velocity) when the desired velocity
+    goes from + to -, P_d leaves the law's value by F_held - F_hat - (F_c + F_s), with F_hat held
+    at its value at the reversal, until the piston slides; then the law's P_d again."""
+    ctl = _flip_controller()
+    F_c, F_s = 59.53, 89.67
+    assert (ctl.f_coulomb, ctl.f_static, ctl.stick_velocity) == (F_c, F_s, 0.002)
+    assert ctl._friction_flip(100.0, 300.0, 0.0, 1e-3) == 100.0      # before the reversal: the law's
+    assert not ctl.stuck
+    assert ctl._friction_flip(100.0, 300.0, 0.0, -1e-4) == pytest.approx(100.0 - (F_c + F_s))
+    assert ctl.stuck and ctl.F_held == 300.0
+    # still stuck, F_hat following P: the step is kept against the held estimate
+    assert ctl._friction_flip(90.0, 250.0, 0.001, -2e-4) == pytest.approx(90.0 - 250.0 + 300.0 - (F_c + F_s))
+    # it slides: the law's own P_d (F_hat now holds the new direction's friction)
+    assert ctl._friction_flip(80.0, 200.0, -0.01, -3e-4) == 80.0
+    assert not ctl.stuck
+    # - to + the other way round
+    ctl._friction_flip(0.0, 0.0, 0.0, -1e-3)
+    assert ctl._friction_flip(0.0, 0.0, 0.0, 1e-3) == pytest.approx(F_c + F_s)
+
+
+def test_the_flip_waits_for_a_real_reversal_while_stuck_and_gives_up_after_its_hold():
+    ctl = _flip_controller()
+    # moving when the desired velocity turns: no flip (the law's F_hat holds the friction)
+    ctl._friction_flip(0.0, 0.0, 0.01, 1e-3)
+    assert ctl._friction_flip(0.0, 0.0, 0.01, -1e-3) == 0.0 and not ctl.stuck
+    # the desired velocity comes to 0 (after tF, a constant reference): no reversal, no flip
+    ctl._reset_cascade()
+    ctl._friction_flip(0.0, 0.0, 0.0, 1e-3)
+    assert ctl._friction_flip(0.0, 0.0, 0.0, 0.0) == 0.0 and not ctl.stuck
+    # a flip that never breaks the piston loose ends after STICK_HOLD_S
+    from epneu_rt.control.cascade import STICK_HOLD_S
+
+    ctl._reset_cascade()
+    ctl._friction_flip(0.0, 0.0, 0.0, 1e-3)
+    outs = [ctl._friction_flip(0.0, 0.0, 0.0, -1e-3) for _ in range(int(round(STICK_HOLD_S / ctl.period)) + 3)]
+    n_held = sum(o != 0.0 for o in outs)
+    assert n_held == int(round(STICK_HOLD_S / ctl.period)) + 1 and outs[-1] == 0.0
+
+
+def test_without_friction_values_there_is_no_flip():
+    """The flip feeds controller.compensation's calibrated friction forward: with none (a bench
+    not calibrated; the arming prediction's frictionless model, epneu_rt/arming.py) the loops
+    run alone."""
+    ctl = _flip_controller("controller.compensation.coulomb_friction=0.0",
+                           "controller.compensation.static_friction=0.0")
+    assert ctl.stick_velocity == 0.0
+    assert _flip_controller().stick_velocity == 0.002
 
 
 def test_the_friction_feed_forward_is_a_rate_whose_sum_is_the_change_of_friction():
