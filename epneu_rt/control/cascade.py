@@ -8,6 +8,9 @@ Structure, top to bottom, every cycle::
     state estimate   y, v, a, P_hat, F_hat   (Kalman: F_hat = P - M a - b_v v, the force-level
                                        disturbance: load + seal friction + what the model misses)
     position loop    P_d = M a_d + b_v v_d + F_hat - M (k_p e + k_d e')        e = y - y_d
+    friction flip    [stick_velocity > 0: at a reversal of the desired velocity while the
+                      piston sticks, F_hat held and P_d stepped by -(F_c + F_s) sign(v before),
+                      the calibrated friction, until the piston slides]
     force loop       B(p, sign u) u = M j_d + b_v a_d - A(p) + K_air v_d
                                       + k_f (P_d - P_pred) + k_i int (P_d - P_pred)
                                       [+ dF_f(v_d)/dt, the calibrated friction's rate]
@@ -49,6 +52,7 @@ from .model import friction_force, solve_input
 
 
 GUARD_BAND = 0.3e5    # Pa: the band below pressure_ceiling where the filling command fades out
+STICK_HOLD_S = 0.1    # s: the friction's flip held at most this long if the piston does not slide
 GUARD_LOOKAHEAD = 0.005   # s: the link's delay (2 cycles) and the spool's lag (2 zeta / w_n = 3.7 ms)
 
 
@@ -117,6 +121,12 @@ class ForceCascade(_Base):
         self.integral_limit = float(c.integral_limit)    # N
         self.predict_cycles = int(round(float(c.predict_s) / self.period))
         self.pressure_ceiling = float(c.pressure_ceiling)   # Pa absolute
+        # the friction flip (docs/control.md, "The friction flip"): below stick_velocity the
+        # piston is taken as stuck; 0 = off. It feeds the calibrated friction forward: with no
+        # friction values (a bench not calibrated, the arming prediction's frictionless model)
+        # there is none, and the loops run alone
+        self.stick_velocity = float(c.stick_velocity) if self._comp_friction else 0.0    # m/s
+        self.hold_cycles = int(round(STICK_HOLD_S / self.period))
         if self._comp_valve:
             # tried (the calibrated offset and dead band inverted): no better on the twin
             # (docs/control.md); a value given would be silently unused
@@ -133,6 +143,9 @@ class ForceCascade(_Base):
         self.P_pred = 0.0
         self._rate_hist = [0.0] * self.predict_cycles
         self._hist_i = 0
+        self.F_held = self.F_off = self._vd_prev = 0.0
+        self._hold_left = 0
+        self.stuck = False
 
     def _arm_extra(self, x0):
         self._reset_cascade()
@@ -153,17 +166,11 @@ class ForceCascade(_Base):
     def step(self, t, m):
         """One cycle at loop time t with measurement m; returns saturated u (V)."""
         tr = t - self.t0
-        t_prev = self.t_prev
-        dt = self.period if t_prev is None else t - t_prev
-        gap = dt > self._dt_max
+        dt = self._cycle_dt(t, m)    # a stall: the estimator restarts on this sample, the integral is held
+        gap = self.gap
         est = self.estimator
         if gap:
-            # a stall: the estimator restarts on this sample (kalman.resync), the integral is held
-            self.gaps += 1
-            est.resync(m)
             self._rate_hist = [0.0] * self.predict_cycles   # the commands of the gap are long done
-            dt = self.period
-        self.t_prev = t
         y_r, yd_r, ydd_r, yddd_r = self.reference.at(tr)
         y, v, a = est.step(m, dt)
         if self._kalman:
@@ -177,19 +184,8 @@ class ForceCascade(_Base):
         self.sigma, self.sigma_dot, self.sigma_ddot = y - y_r, v - yd_r, a - ydd_r
 
         # desired motion: the paper's nominal trajectory on its own clock
-        traj = self.traj
-        k = int(tr / self.period + 0.5)
-        while traj.k < k:
-            traj.advance()
-        after_tf = self.after_tf = traj.k > traj._n_tf
-        if after_tf:
-            xs1 = xs2 = xs3 = us = 0.0
-        else:
-            st = traj.state
-            xs1, xs2, xs3 = st[0], st[1], st[2]
-            m3 = traj._m3
-            us = -(m3[0] * xs1 + m3[1] * xs2 + m3[2] * xs3) + st[5]
-        self.sigma_star = xs1
+        self._desired(tr)
+        xs1, xs2, xs3, us = self.xs1, self.xs2, self.xs3, self.us
         v_d = yd_r + xs2
         a_d = ydd_r + xs3
         j_d = yddd_r + us
@@ -199,6 +195,8 @@ class ForceCascade(_Base):
         # position loop -> desired force (N)
         M = self.mass
         P_d = M * (a_d - self.k_p * e - self.k_d * e_dot) + self.bv * v_d + F_hat
+        if self.stick_velocity > 0.0:
+            P_d = self._friction_flip(P_d, F_hat, v, v_d if self.f_mode != 1 else yd_r)
         self.P_d = P_d
         # force loop (N/s): feed-forward of the desired motion's force rate, proportional and
         # integral action on the filtered force error
@@ -214,7 +212,7 @@ class ForceCascade(_Base):
         # (not dF_hat/dt: the estimate's rate is its noisiest output; fed forward it made a
         # 2 V rms command on the twin)
         rate = M * j_d + self.bv * a_d + self.k_f * err + self.k_i * self.force_integral
-        if self._comp_friction:
+        if self._comp_friction and not self.stick_velocity > 0.0:
             rate += self._friction_rate(dt, gap, v_d, yd_r, v)
         self._err_applied = err
         self.u_n = rate / M
@@ -261,6 +259,33 @@ class ForceCascade(_Base):
         self._integrate(dt)
         self.applied(u)
         return u
+
+    def _friction_flip(self, P_d, F_hat, v, v_d):
+        """The friction's flip fed forward at a reversal of the desired motion (N): if the
+        piston sticks (|v_hat| < stick_velocity) when v_d changes sign, the force estimate is
+        held at its value then and P_d steps by -(F_c + F_s) sign(v_d before) (the calibrated
+        friction, one side to the other), until the piston slides (F_hat takes over: it
+        then holds the friction of the new direction) or STICK_HOLD_S has passed (F_hat, which
+        followed P meanwhile, takes over where the step left P)."""
+        sv = self.stick_velocity
+        prev = self._vd_prev
+        self._vd_prev = v_d
+        moving = v > sv or v < -sv
+        if self._hold_left > 0:
+            if moving:
+                self._hold_left = 0
+            else:
+                self._hold_left -= 1
+                self.stuck = True
+                return P_d - F_hat + self.F_held + self.F_off
+        self.stuck = False
+        if not moving and ((prev > 0.0 and v_d < 0.0) or (prev < 0.0 and v_d > 0.0)):
+            self._hold_left = self.hold_cycles
+            self.F_held = F_hat
+            self.F_off = -(self.f_coulomb + self.f_static) if prev > 0.0 else (self.f_coulomb + self.f_static)
+            self.stuck = True
+            return P_d - F_hat + self.F_held + self.F_off
+        return P_d
 
     def _friction_rate(self, dt, gap, v_d, yd_r, v):
         """The rate of the calibrated seal friction (controller.compensation: Coulomb and
