@@ -4,7 +4,7 @@
 * configs/sim.yaml, the main job: the twin with configs/twin-tuned.yaml's controller
   (docs/bench_twin.md, "The main job"), which meets the issue's target (|sigma(tF)| <= 0.5 mm
   and sup after tF <= 0.5 mm in all 8, no fault, |u| <= 10 V);
-* configs/twin.yaml with the former tuned setting (docs/bench_twin.md, "After", "Tuned"): the
+* configs/twin.yaml with the former tuned setting (research/notes/twin-attempts.md, "After", "Tuned"): the
   calibrated compensation, the Kalman estimator with q_pneumatic 1e7, observer gains
   k1 = k2 = 200, tracking gain Q = diag(1e7, 1e5, 1e4): no fault, up to 1.61 mm.
 

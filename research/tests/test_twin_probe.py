@@ -1,4 +1,4 @@
-"""research/twin-probe --slip (docs/bench_twin.md, "Second attempt"): on the twin, open loop and
+"""research/twin-probe --slip (research/notes/twin-attempts.md, "Second attempt"): on the twin, open loop and
 without load, the first slip after breakaway is a creep of µm when the pneumatic force rises
 slowly and a jump of the order of 2 (F_s - F_c) / k_air ≈ 0.9 mm when it rises at a few
 hundred N/s - the cause of the ~1 mm stick-slip limit cycle of the closed loop, which ramps

@@ -1,7 +1,7 @@
-"""research/twin-search (docs/bench_twin.md, "Fourth attempt"): its sampling, its candidates as
+"""research/twin-search (research/notes/twin-attempts.md, "Fourth attempt"): its sampling, its candidates as
 --set lines the real configuration validator accepts with the intended values, its objective
 (a fault is +inf), its compass moves, and one real evaluation of the tuned setting through
-twin-probe's run_case (the figures of docs/bench_twin.md, "Tuned")."""
+twin-probe's run_case (the figures of research/notes/twin-attempts.md, "Tuned")."""
 import importlib.machinery
 import importlib.util
 import math
