@@ -1,5 +1,7 @@
-"""The controller on the bench twin (issue 12 item 2): the 8 cases through `epneu-run --fast`
-(the installed console script, in subprocesses, two at a time), with
+"""The controller on the bench twin (issue 12 item 2): the 8 cases as `epneu-run --fast
+--no-record` runs them, in this process through the session (epneu_rt.session.run_experiment,
+what the console script calls; tests/test_session.py holds its summary equal to the file the
+console script writes), with
 
 * configs/sim.yaml, the main job: the twin with configs/twin-tuned.yaml's controller
   (docs/bench_twin.md, "The main job"), which meets the issue's target (|sigma(tF)| <= 0.5 mm
@@ -9,13 +11,12 @@
   k1 = k2 = 200, tracking gain Q = diag(1e7, 1e5, 1e4): no fault, up to 1.61 mm.
 
 Simulated time and seeded noise: the figures are the same on any machine."""
-import concurrent.futures
-import json
 import os
 
 import pytest
 
-from conftest import epneu_run
+from conftest import ROOT
+from epneu_rt import session
 
 REFS = {"sine": "{kind: sine, amplitude: 0.04, omega: 1.0}", "constant": "{kind: constant, value: 0.04}"}
 TFS = (2.0, 3.0, 4.0, 5.0)
@@ -26,33 +27,30 @@ BEST = ["controller.observer.k1=200", "controller.observer.k2=200", "controller.
         f"controller.compensation={COMPENSATION}"]
 
 
-def _run(tmp, name, ref, tf, sets, configs=("configs/twin.yaml",)):
-    path = os.path.join(tmp, f"{name}-{ref}-{tf:g}.json")
-    args = [a for c in configs for a in ("--config", c)]
-    args += ["--fast", "--no-record", "--quiet", "--summary", path,
-            "--set", f"controller.tf={tf!r}", "--set", f"reference={REFS[ref]}"]
-    for s in sets:
-        args += ["--set", s]
-    r = epneu_run(*args, timeout=600)
-    assert r.returncode in (0, 3), r.stderr[-2000:]   # 3: the run ended faulted (safe state held)
-    with open(path) as fh:
-        s = json.load(fh)
+def _run(ref, tf, sets, configs=("configs/twin.yaml",)):
+    """``epneu-run --config C... --fast --no-record --set controller.tf=TF --set reference=REF
+    --set S...``, in process: the summary's figures."""
+    opts = session.command_line_sets(fast=True, no_record=True)
+    src = session.ConfigSource(tuple(os.path.join(ROOT, c) for c in configs),
+                               (*opts, f"controller.tf={tf!r}", f"reference={REFS[ref]}", *sets))
+    summary = session.run_experiment(src.load())
+    assert summary.exit_code() in (0, 3), summary.problem()   # 3: the run ended faulted (safe state held)
+    s = summary.to_json()
     return {"ref": ref, "tf": tf, "sigma_at_tf": s["tracking"]["sigma_at_tf"],
             "sup": s["tracking"]["max_abs_sigma_after_tf"], "faults": [f["kind"] for f in s["faults"]],
             "max_abs_u": s["control"]["max_abs_u"], "tv_u": s["control"]["total_variation_u"]}
 
 
-def _table(tmp, name, sets, cases, configs=("configs/twin.yaml",)):
-    with concurrent.futures.ThreadPoolExecutor(2) as pool:
-        return list(pool.map(lambda c: _run(tmp, name, c[0], c[1], sets, configs), cases))
+def _table(sets, cases, configs=("configs/twin.yaml",)):
+    return [_run(ref, tf, sets, configs) for ref, tf in cases]
 
 
 EIGHT = [(r, tf) for r in REFS for tf in TFS]
 
 
 @pytest.fixture(scope="module")
-def twin_best(tmp_path_factory):
-    return _table(str(tmp_path_factory.mktemp("twin")), "best", BEST, EIGHT)
+def twin_best():
+    return _table(BEST, EIGHT)
 
 
 def test_twin_8_cases_run_to_the_end_without_a_fault(twin_best):
@@ -67,8 +65,8 @@ def test_twin_8_cases_run_to_the_end_without_a_fault(twin_best):
 
 
 @pytest.fixture(scope="module")
-def twin_main(tmp_path_factory):
-    return _table(str(tmp_path_factory.mktemp("twin-main")), "main", [], EIGHT, configs=("configs/sim.yaml",))
+def twin_main():
+    return _table([], EIGHT, configs=("configs/sim.yaml",))
 
 
 def test_main_job_meets_the_issues_target_in_the_8_cases(twin_main, twin_best):
@@ -87,13 +85,13 @@ def test_main_job_meets_the_issues_target_in_the_8_cases(twin_main, twin_best):
               f"{r['max_abs_u']:.2f}  {r['tv_u']:.0f}")
 
 
-def test_todays_controller_faults_on_the_twin(tmp_path):
+def test_todays_controller_faults_on_the_twin():
     """The 'before' row, two of the 8 cases: no compensation, default gains."""
-    rows = _table(str(tmp_path), "before", [], [("sine", 2.0), ("constant", 5.0)])
+    rows = _table([], [("sine", 2.0), ("constant", 5.0)])
     assert all(r["faults"] for r in rows), rows
 
 
-def test_valve_compensation_cancels_the_twin_valves_dead_band_and_offset(tmp_path):
+def test_valve_compensation_cancels_the_twin_valves_dead_band_and_offset():
     """The twin's dead band (20 mV) and null offset (30 mV) alone, today's controller: without
     compensation the sine case misses the target (measured 1.23 mm), with the calibrated
     valve_offset and valve_dead_zone both cases meet it (measured <= 0.16 mm)."""
@@ -101,14 +99,14 @@ def test_valve_compensation_cancels_the_twin_valves_dead_band_and_offset(tmp_pat
              "sim.delay_cycles={command: 0, measurement: 0}"]
     comp = ["controller.compensation={valve_offset: 0.03, valve_dead_zone: 0.02}"]
     cases = [("sine", 2.0), ("constant", 2.0)]
-    off = _table(str(tmp_path), "off", plant, cases)
-    on = _table(str(tmp_path), "on", plant + comp, cases)
+    off = _table(plant, cases)
+    on = _table(plant + comp, cases)
     for r in on:
         assert r["faults"] == [] and abs(r["sigma_at_tf"]) <= 5e-4 and r["sup"] <= 5e-4, r
     assert off[0]["faults"] == [] and off[0]["sup"] > 5e-4, off
 
 
-def test_the_hil_overlay_is_the_twin_and_the_main_jobs_controller(tmp_path):
+def test_the_hil_overlay_is_the_twin_and_the_main_jobs_controller():
     """configs/twin-overlay.yaml (what scripts/hil-vcan merges over bench.yaml for the emulator
     and the daemon) and configs/twin-tuned.yaml (the daemon's controller) carry exactly the main
     job's (configs/sim.yaml's) plant, sensors, link and controller; the HIL's single case with
@@ -123,10 +121,11 @@ def test_the_hil_overlay_is_the_twin_and_the_main_jobs_controller(tmp_path):
     assert hil["sim"]["delay_cycles"] == main["sim"]["delay_cycles"]
     for key in ("model", "compensation", "observer", "kalman", "estimator", "tracking_q", "q", "psi_form"):
         assert hil["controller"][key] == main["controller"][key], key
-    r = epneu_run("--config", "configs/twin.yaml", "--config", "configs/twin-overlay.yaml",
-                  "--config", "configs/twin-tuned.yaml", "--fast",
-                  "--duration", "4", "--no-record", "--quiet", "--summary", str(tmp_path / "s.json"), timeout=600)
-    assert r.returncode == 0, r.stderr[-2000:]
-    s = json.loads((tmp_path / "s.json").read_text())
+    files = tuple(os.path.join(ROOT, c) for c in ("configs/twin.yaml", "configs/twin-overlay.yaml",
+                                                  "configs/twin-tuned.yaml"))
+    summary = session.run_experiment(session.ConfigSource(files, session.command_line_sets(
+        duration=4.0, fast=True, no_record=True)).load())
+    assert summary.exit_code() == 0, summary.problem()
+    s = summary.to_json()
     assert s["faults"] == []
     assert abs(s["tracking"]["sigma_at_tf"]) <= 0.5e-3 and s["tracking"]["max_abs_sigma_after_tf"] <= 0.5e-3
