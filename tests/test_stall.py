@@ -3,28 +3,37 @@ valves hold it), and the estimators and the observer re-synchronise on the first
 after it instead of integrating a stale error (issue 12, item 4).
 
 The stall is injected in simulated time (`sim.faults` kind `stall` in fast mode: the loop's
-clock skips those cycles), so these runs do not depend on this machine's speed.
+clock skips those cycles), so these runs do not depend on this machine's speed; they run in
+this process through the session. The real SIGSTOP of a realtime run is a process of its own.
 """
 import json
+import os
+import subprocess
 
 import numpy as np
 import pytest
 
-from conftest import epneu_run
+from conftest import ROOT
+from epneu_rt import session
 from epneu_rt.record import read_cycles
 
 
 def _stall_run(tmp_path, duration_s, *extra, config="configs/ideal.yaml"):
-    out, summ = tmp_path / "stall.mcap", tmp_path / "s.json"
-    r = epneu_run("--config", config, "--fast", "--quiet", "--output", str(out),
-                  "--summary", str(summ), "--set", f"sim.faults=[{{kind: stall, start: 3.0, duration: {duration_s}}}]",
-                  "--set", "loop.overrun_policy=count", *extra, timeout=300)
-    return r, json.loads(summ.read_text()), read_cycles(str(out))
+    """``epneu-run --config C --fast --output F --set sim.faults=[stall] ...`` in this process
+    (the session with its real recorder, as the console script runs it): (exit code and the
+    problem's line as a CompletedProcess, the summary's JSON, the log read back)."""
+    out = tmp_path / "stall.mcap"
+    sets = [*session.command_line_sets(fast=True, output=str(out)),
+            f"sim.faults=[{{kind: stall, start: 3.0, duration: {duration_s}}}]",
+            "loop.overrun_policy=count", *extra]
+    s = session.run_experiment(session.ConfigSource((os.path.join(ROOT, config),), tuple(sets)).load())
+    r = subprocess.CompletedProcess(["epneu-run"], s.exit_code(), "", s.problem() or "")
+    return r, s.to_json(), read_cycles(str(out))
 
 
 @pytest.mark.parametrize("estimator", ["levant", "kalman"])
 def test_a_100ms_stall_recovers_within_a_second(tmp_path, estimator):
-    r, s, log = _stall_run(tmp_path, 0.1, "--set", f"controller.estimator={estimator}")
+    r, s, log = _stall_run(tmp_path, 0.1, f"controller.estimator={estimator}")
     assert r.returncode == 0 and s["faults"] == [], r.stderr
     assert s["timing"]["overruns"] == 100
     t, e = log.column("t"), np.abs(log.column("y_true") - log.column("y_ref"))
@@ -83,6 +92,7 @@ def test_a_long_stall_goes_safe_on_the_first_cycle_after_it(tmp_path):
     assert np.abs(log.column("y_true")).max() < 0.070       # faulted before the stroke limit
 
 
+@pytest.mark.slow
 def test_a_real_100ms_sigstop_in_realtime_recovers(tmp_path):
     """The same gap for real: the realtime daemon is stopped for 100 ms (SIGSTOP, SIGCONT),
     as a VM or a debugger stalls it. The loop's clock skips the missed deadlines (policy
