@@ -209,6 +209,7 @@ def test_abort_goes_to_zero_volts_in_the_same_cycle():
 
 
 # --- the command line ------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_cli_writes_a_fragment_that_epneu_run_merges(tmp_path):
     out, summ = tmp_path / "cal.yaml", tmp_path / "cal.json"
     r = _calibrate_cli("--config", "configs/twin.yaml", "--fast", "--output", str(out), "--summary", str(summ))
@@ -256,6 +257,7 @@ def test_cli_output_a_directory_exits_2(tmp_path):
     assert r.returncode == 2 and "--output" in r.stderr
 
 
+@pytest.mark.slow
 def test_cli_abort_and_inconclusive_exit_3_and_write_nothing(tmp_path):
     out = tmp_path / "cal.yaml"
     r = _calibrate_cli("--config", "configs/twin.yaml", "--fast", "--output", str(out), "--band", "0.0005")
@@ -355,6 +357,7 @@ def _can_overrides(tmp_path, can, no_load=False):
     return path
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("friction", [False, True])
 def test_over_can_virtual_bus_against_the_emulator_in_lockstep(tmp_path, friction):
     """epneu-calibrate's main() on the CAN backend, the twin behind the emulator's frames (lockstep,
@@ -392,6 +395,7 @@ def test_over_can_virtual_bus_against_the_emulator_in_lockstep(tmp_path, frictio
         assert "coulomb_friction" not in comp
 
 
+@pytest.mark.slow
 def test_over_can_two_processes_udp_multicast(tmp_path):
     """Both commands as processes: `epneu-emulator --lockstep` and `epneu-calibrate` over
     python-can's udp_multicast bus (a private group and port)."""
@@ -468,6 +472,7 @@ def test_friction_levels_of_the_twin(coulomb, static, load):
     assert max(abs(u) for u in rec.u) < 0.6
 
 
+@pytest.mark.slow
 def test_friction_refuses_a_changing_load(tmp_path):
     """The twin's 500 sin 0.5t load moves the drive force between breakaways: exit 3, nothing written
     (the valve part alone, without --friction, works under it: test_twin_values_recovered)."""
@@ -477,6 +482,7 @@ def test_friction_refuses_a_changing_load(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_cli_friction_keys_merge(tmp_path):
     out = tmp_path / "cal.yaml"
     r = _calibrate_cli("--config", "configs/twin.yaml", "--set", "disturbance=[]", "--fast", "--friction",

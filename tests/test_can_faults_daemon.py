@@ -100,7 +100,13 @@ def _run_daemon(cfg, emu, tmp_path, inject):
     return rc, json.loads((tmp_path / "s.json").read_text()), frames
 
 
-@pytest.mark.parametrize("name", sorted(CASES))
+# counter_jumps, stale and tx_queue_full in the default run; bus_off, error_frame
+# and bad_length with the slow ones (a daemon over CAN each)
+SLOW_CASES = {"bus_off", "error_frame", "bad_length"}
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_CASES else n
+                                  for n in sorted(CASES)])
 def test_can_fault_reaction_through_the_daemon(tmp_path, name, monkeypatch):
     inject, expected = CASES[name]
     # in lockstep a lost command also stops the sensor frames (the emulator waits for it), so a

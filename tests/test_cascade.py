@@ -137,6 +137,7 @@ def eight(tmp_path_factory):
         return list(pool.map(lambda c: _run(tmp, *c), EIGHT))
 
 
+@pytest.mark.slow
 def test_the_cascade_holds_the_8_cases_with_a_quiet_command(eight):
     """Measured (docs/control.md, "The force cascade"): sup after tF 0.884-0.887 mm (sine),
     0.514-0.582 mm (constant); TV(u) 515-631 V (sine), 261-362 V (constant), against ismc G's

@@ -74,6 +74,7 @@ def test_set_changes_take_effect(tmp_path):
     assert s["timing"]["cycles"] == 1000
 
 
+@pytest.mark.slow
 def test_sigterm_during_realtime_run_leaves_readable_file(tmp_path):
     out, summ = tmp_path / "rt.mcap", tmp_path / "s.json"
     # the paper's scenario on the ideal plant (overruns counted: this VM stalls 10-20 ms now and then)

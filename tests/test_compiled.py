@@ -57,6 +57,16 @@ def _run(tmp: Path, name: str, pure: bool, sets: list[str], config: str = "confi
     if pure:
         env[_build.PURE_ENV] = "1"
     out = tmp / f"{name}-{'pure' if pure else 'compiled'}"
+    if not pure:
+        # the compiled build is this process's own (the test fails first when it is not): the
+        # run in process through the session, as the console script runs it; only the pure
+        # build needs a process of its own (EPNEU_PURE_PYTHON is read at the first import)
+        from epneu_rt import session
+        opts = session.command_line_sets(duration=3.0, fast=True, output=f"{out}.mcap")
+        s = session.run_experiment(session.ConfigSource((str(ROOT / config),), (*opts, *sets)).load())
+        assert s.exit_code() in (0, 3), s.problem()
+        log = read_cycles(f"{out}.mcap")
+        return s.to_json(), [dict(zip(log.names, r)) for r in log.data.tolist()]
     cmd = [sys.executable, "-m", "epneu_rt.cli", "--config", str(ROOT / config), "--fast",
            "--duration", "3", "--quiet", "--output", f"{out}.mcap", "--summary", f"{out}.json"]
     for s in sets:
@@ -95,7 +105,10 @@ CONFIGS = {"twin": "configs/sim.yaml", "twin_stall": "configs/sim.yaml",
 
 
 @pytest.mark.skipif(_build.pure_requested(), reason="EPNEU_PURE_PYTHON set: nothing compiled to compare")
-@pytest.mark.parametrize("case", sorted(CASES))
+# the default case in the default run; every other case (the twin, the stall, Kalman, the fault,
+# [18], the cascade) with the slow ones (a pure-Python run each)
+@pytest.mark.parametrize("case", [c if c == "default" else pytest.param(c, marks=pytest.mark.slow)
+                                  for c in sorted(CASES)])
 def test_compiled_and_pure_runs_are_bit_identical(tmp_path, case):
     if not _build.compiled():
         pytest.fail(f"hot path not compiled ({_build.status()['reason']}): nothing to compare")
@@ -133,6 +146,7 @@ def _status_in(tree: Path, extra_env: dict | None = None) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(_build.pure_requested(), reason="EPNEU_PURE_PYTHON set")
 def test_an_extension_older_than_its_source_is_never_run(tmp_path):
     if not _build.compiled():

@@ -8,6 +8,7 @@ import subprocess
 import time
 
 import numpy as np
+import pytest
 
 from conftest import BIN, ROOT
 from epneu_rt.record import read_cycles
@@ -19,6 +20,7 @@ def _popen(args, env=None):
                             start_new_session=True)
 
 
+@pytest.mark.slow
 def test_notify_ready_watchdog_and_stop_on_stall(tmp_path):
     sock_path = str(tmp_path / "notify.sock")
     srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -55,6 +57,7 @@ def test_notify_ready_watchdog_and_stop_on_stall(tmp_path):
     assert s["faults"][0]["kind"] == "overrun"
 
 
+@pytest.mark.slow
 def test_sigkill_loses_at_most_a_second_and_report_reads_it(tmp_path):
     out = tmp_path / "killed.mcap"
     p = _popen(["--duration", "30", "--output", str(out)])

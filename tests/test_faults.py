@@ -78,6 +78,7 @@ def test_on_fault_exit_stops_the_run(tmp_path):
     assert "FAULT" in printed
 
 
+@pytest.mark.slow
 def test_stall_is_detected_as_overrun_in_realtime(tmp_path):
     out, summ = tmp_path / "stall.mcap", tmp_path / "stall.json"
     r = epneu_run("--duration", "1.5", "--output", str(out), "--summary", str(summ),

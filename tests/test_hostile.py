@@ -45,6 +45,7 @@ def test_an_output_folder_that_cannot_be_created(tmp_path, epneu_run_here):
     assert r.returncode == 2 and "record.path" in _one_line(r)
 
 
+@pytest.mark.slow
 def test_a_second_daemon_on_the_same_output_is_refused_naming_the_holder(tmp_path):
     out = tmp_path / "same.mcap"
     first = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", "30",
@@ -85,6 +86,7 @@ def test_the_emulator_refuses_bad_arguments_at_once(args, name):
     assert _one_line(r).startswith(f"epneu-emulator: {name}:")
 
 
+@pytest.mark.slow
 def test_a_first_cycle_long_after_arming_is_a_fault(tmp_path):
     """Between the design (arming's x(0)) and the first cycle the bench is left to itself; a
     process held up there (here: stopped for 6 s, as a SCHED_FIFO hog on its CPU did for 10 s)
@@ -136,6 +138,7 @@ def test_report_refuses_foreign_or_malformed_logs(tmp_path, payload, meta, words
     assert r.returncode == 2 and words in _one_line(r)
 
 
+@pytest.mark.slow
 def test_report_refuses_a_flipped_bit_and_is_quiet_under_head(tmp_path):
     out = tmp_path / "run.mcap"
     r = epneu_run("--fast", "--duration", "2", "--quiet", "--output", str(out))

@@ -66,6 +66,7 @@ def test_calibrate_never_replaces_a_fifo_or_a_device(tmp_path, flag):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fifo", "null-link"]   # no temporary file
 
 
+@pytest.mark.slow
 def test_epneu_run_refuses_a_fifo_as_its_log_or_summary(tmp_path):
     # the same check (runtime/outputs.py) as epneu-calibrate's
     for target, is_kind, words in _special_targets(tmp_path):
@@ -180,6 +181,7 @@ def test_a_bomb_in_a_sweep_spec_or_its_base_is_refused_at_once(tmp_path, capsys)
         assert len(err) == 1 and err[0].startswith(f"epneu-sweep: {key}: ") and "expands to more than" in err[0], err
 
 
+@pytest.mark.slow
 def test_a_bomb_in_a_serve_start_set_value_is_refused_and_the_daemon_stays_idle(tmp_path):
     from test_serve import Daemon, request
 

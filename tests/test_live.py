@@ -125,6 +125,7 @@ def _file_cycles(path):
     return times, chans
 
 
+@pytest.mark.slow
 def test_a_foxglove_client_receives_the_cycles_of_a_realtime_run(tmp_path):
     p, out = _start(tmp_path)
     try:
@@ -216,6 +217,7 @@ def _read_advertise(s):
                 return [ch["id"] for ch in j["channels"]]
 
 
+@pytest.mark.slow
 def test_a_client_that_never_reads_does_not_cost_the_file_a_row(tmp_path):
     """A client subscribes to everything, then stops reading: the server drops its oldest
     messages (one warning line), the run ends and the file has every row."""
@@ -260,6 +262,7 @@ def test_a_client_that_never_reads_does_not_cost_the_file_a_row(tmp_path):
           f"{len(times)} rows in the file")
 
 
+@pytest.mark.slow
 def test_fast_mode_serves_nothing_unless_asked(tmp_path):
     # a listener on the port: if fast mode served there, it would warn that the port is busy
     blocker = socket.socket()

@@ -8,6 +8,8 @@ import subprocess
 import tempfile
 import termios
 
+import pytest
+
 from conftest import BIN, ROOT
 
 
@@ -70,6 +72,7 @@ def _run_realtime(on_tty: bool):
         return p.wait(timeout=600), b"".join(chunks).decode(errors="replace")
 
 
+@pytest.mark.slow
 def test_a_realtime_run_on_a_terminal_prints_a_status_line():
     """Issue 14 item 3: every few seconds, one line with t, |sigma|, u, overruns, faults (from
     the writer process, which has the rows; here with the live view off)."""
@@ -84,6 +87,7 @@ def test_a_realtime_run_on_a_terminal_prints_a_status_line():
     assert 0.0 <= float(m.group(1)) <= 6.0 and float(m.group(2)) >= 0 and abs(float(m.group(3))) <= 10.0
 
 
+@pytest.mark.slow
 def test_no_status_line_when_stdout_is_not_a_terminal():
     rc, text = _run_realtime(False)
     assert rc == 0, text

@@ -55,7 +55,7 @@ def _failure_lines(stderr):
     return [ln for ln in stderr.splitlines() if "recording failed at t=" in ln]
 
 
-@pytest.mark.parametrize("policy", ["safe", "continue"])
+@pytest.mark.parametrize("policy", ["safe", pytest.param("continue", marks=pytest.mark.slow)])
 def test_disk_full(tmp_path, full_disk, policy):
     out, summ = full_disk / "run.mcap", tmp_path / "s.json"
     args = ["--fast", "--duration", "30", "--output", str(out), "--summary", str(summ)]
@@ -138,7 +138,7 @@ def _start_realtime(tmp_path, duration, *sets):
     return p, out, summ
 
 
-@pytest.mark.parametrize("policy", ["safe", "continue"])
+@pytest.mark.parametrize("policy", ["safe", pytest.param("continue", marks=pytest.mark.slow)])
 def test_writer_killed_during_a_realtime_run(tmp_path, policy):
     duration = 30 if policy == "safe" else 3
     p, out, summ = _start_realtime(tmp_path, duration, f"record.on_error={policy}")
@@ -170,6 +170,7 @@ def test_writer_killed_during_a_realtime_run(tmp_path, policy):
     assert log.truncated and rec["written"] <= len(log) <= rec["written"] + rec["lost"]
 
 
+@pytest.mark.slow
 def test_writer_stopped_is_found_stuck(tmp_path):
     """A writer that no longer takes rows (SIGSTOP: as a writer blocked on a hung disk): once
     the ring is full and its tail has not moved for STUCK_S, a recording failure."""

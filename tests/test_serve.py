@@ -116,6 +116,7 @@ def _cycles_in(path):
     return len(read_cycles(path))
 
 
+@pytest.mark.slow
 def test_start_status_stop_refusals_and_two_experiments(daemon):
     d = daemon
     st = d.status()
@@ -188,6 +189,7 @@ def test_start_status_stop_refusals_and_two_experiments(daemon):
     assert d.proc.wait(TIMEOUT) == 0
 
 
+@pytest.mark.slow
 def test_socket_mode_stale_socket_and_a_second_daemon(tmp_path):
     d = Daemon(tmp_path)
     # a stale socket file from a daemon that died
@@ -212,6 +214,7 @@ def test_socket_mode_stale_socket_and_a_second_daemon(tmp_path):
     assert r.returncode == 1 and "no daemon" in r.stderr
 
 
+@pytest.mark.slow
 def test_fault_while_idle_then_reset(tmp_path):
     # the supply fails (p_P reads 0.2 bar) from t = 0.5 s to 2.5 s of the daemon's life
     d = Daemon(tmp_path, {"sim": {"faults": [{"kind": "pressure_fail", "start": 0.5, "duration": 2.0}]}}).start()
@@ -242,6 +245,7 @@ def test_fault_while_idle_then_reset(tmp_path):
         assert d.stop() == 0
 
 
+@pytest.mark.slow
 def test_sigterm_while_running_stops_the_experiment_safely(tmp_path):
     d = Daemon(tmp_path).start().wait_up()
     r = d.ctl("--json", "start", "--duration", "0")
@@ -257,6 +261,7 @@ def test_sigterm_while_running_stops_the_experiment_safely(tmp_path):
     assert not os.path.exists(d.sock)
 
 
+@pytest.mark.slow
 def test_a_fault_in_an_experiment_stops_it_and_the_daemon_idles_faulted(tmp_path):
     # the valves stick at 2 V from t = 12 s of the daemon's life: an experiment started before
     # that diverges and latches; the log is closed and the daemon stays faulted until reset
@@ -280,6 +285,7 @@ def test_a_fault_in_an_experiment_stops_it_and_the_daemon_idles_faulted(tmp_path
         assert d.stop() == 0
 
 
+@pytest.mark.slow
 def test_serve_refuses_fast_mode_and_a_plain_run_still_runs_one_experiment(tmp_path):
     d = Daemon(tmp_path)
     r = subprocess.run([os.path.join(BIN, "epneu-run"), "--config", str(d.config), "--serve", "--fast"],
@@ -298,6 +304,7 @@ def test_serve_refuses_fast_mode_and_a_plain_run_still_runs_one_experiment(tmp_p
     assert not os.path.exists(d.sock)
 
 
+@pytest.mark.slow
 def test_ready_and_the_watchdog_fed_by_the_idle_loop(tmp_path):
     """A real AF_UNIX datagram socket as systemd's $NOTIFY_SOCKET: READY=1 once the bench is
     open, WATCHDOG=1 from idle cycles (no experiment has run), STATUS= per state, STOPPING=1."""

@@ -81,6 +81,7 @@ def test_without_the_hold_the_twin_creeps_into_the_stroke_limit():
     assert [f[1] for f in rt.sup.faults][:1] == ["stroke_limit"], rt.sup.faults
 
 
+@pytest.mark.slow
 def test_the_holds_gains_follow_the_flow_the_controller_knows():
     """The idealised plant's valve gives ten times the twin's flow per volt: the twin's gains
     there oscillate (a position_jump fault at t = 0.28 s when tried); a tenth of them hold."""
@@ -114,6 +115,7 @@ def _twin_daemon(tmp_path, idle, name="d"):
     return d
 
 
+@pytest.mark.slow
 def test_the_daemon_holds_the_piston_and_status_says_where_it_is(tmp_path):
     d = _twin_daemon(tmp_path, "hold")
     try:
@@ -132,6 +134,7 @@ def test_the_daemon_holds_the_piston_and_status_says_where_it_is(tmp_path):
         assert d.stop() == 0
 
 
+@pytest.mark.slow
 def test_idle_at_the_safe_value_creeps_and_no_experiment_arms_near_the_stop(tmp_path):
     """serve.idle: safe_value, the 200 mV offset: the piston creeps (what the hold prevents);
     once it is within stroke_margin of the limit, a start is refused with the reason."""
@@ -148,6 +151,7 @@ def test_idle_at_the_safe_value_creeps_and_no_experiment_arms_near_the_stop(tmp_
         assert d.stop() == 0
 
 
+@pytest.mark.slow
 def test_serve_idle_is_a_configuration_key(tmp_path):
     r = subprocess.run([os.path.join(BIN, "epneu-run"), "--config", "configs/sim.yaml", "--print-config"],
                        cwd=ROOT, capture_output=True, text=True, timeout=TIMEOUT)
@@ -179,6 +183,7 @@ def _cmdline(pid):
         return b""
 
 
+@pytest.mark.slow
 def test_a_lost_log_is_exit_4_in_wait_stop_and_status(tmp_path):
     d = Daemon(tmp_path, {"record": {"on_error": "continue"}}).start().wait_up()
     try:
@@ -207,6 +212,7 @@ def test_a_lost_log_is_exit_4_in_wait_stop_and_status(tmp_path):
         assert d.stop() == 0
 
 
+@pytest.mark.slow
 def test_an_experiment_may_only_lower_the_daemons_limits(tmp_path):
     d = Daemon(tmp_path, {"limits": {"u_max": 2.0}}).start().wait_up()
     try:
@@ -284,6 +290,7 @@ def test_the_control_socket_serves_status_and_stop_under_a_flood(tmp_path):
     assert not os.path.exists(path)
 
 
+@pytest.mark.slow
 def test_hostile_requests_get_one_line_replies(tmp_path):
     d = Daemon(tmp_path).start().wait_up()
     try:
@@ -309,6 +316,7 @@ def test_hostile_requests_get_one_line_replies(tmp_path):
     assert "Traceback" not in d.err, d.err[-3000:]
 
 
+@pytest.mark.slow
 def test_status_against_a_stopped_daemon_gives_up_within_seconds_and_a_closed_pipe_is_quiet(tmp_path):
     d = Daemon(tmp_path).start().wait_up()
     try:
@@ -329,6 +337,7 @@ def test_status_against_a_stopped_daemon_gives_up_within_seconds_and_a_closed_pi
 
 
 # --- a fault carried from an experiment, the lock files ------------------------------------
+@pytest.mark.slow
 def test_a_carried_fault_keeps_its_time_and_no_lock_file_stays(tmp_path):
     d = Daemon(tmp_path, {"sim": {"faults": [{"kind": "valve_stuck", "start": 12.0, "duration": 1.0e6}]}}).start()
     try:
@@ -359,6 +368,7 @@ def _rss_kb(pid):
     raise AssertionError("no VmRSS")
 
 
+@pytest.mark.slow
 def test_resets_do_not_leak(tmp_path):
     """A fault that stays (the supply failed for good): each reset builds a new idle segment,
     which faults again. Each used to keep ~317 kB (a reference cycle, the collector off)."""
@@ -381,6 +391,7 @@ def test_resets_do_not_leak(tmp_path):
 
 
 # --- items 9, 10: the socket is not stolen, children die with the daemon --------------------
+@pytest.mark.slow
 def test_a_live_socket_is_never_taken_over(tmp_path):
     other = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     d = Daemon(tmp_path)
@@ -408,6 +419,7 @@ def test_a_live_socket_is_never_taken_over(tmp_path):
         assert d.stop() == 0
 
 
+@pytest.mark.slow
 def test_the_daemons_children_die_with_it(tmp_path):
     d = Daemon(tmp_path).start().wait_up()
     r = d.ctl("start", "--duration", "0")        # a writer too
@@ -429,6 +441,7 @@ def test_the_daemons_children_die_with_it(tmp_path):
 
 
 # --- item 4: the WebSocket services ---------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager")
 def test_services_are_off_by_default_and_rate_limited_per_client_when_on(tmp_path):
     from test_serve_live import FoxgloveClient, _live

@@ -118,6 +118,7 @@ def _file_cycle_count(path):
         return sum(1 for _ in make_reader(fh).iter_messages(topics=[CYCLE_TOPIC]))
 
 
+@pytest.mark.slow
 def test_state_cycles_and_the_requests_as_foxglove_services(tmp_path):
     d = Daemon(tmp_path, {"live": {"port": 0, "services": "auto"}}).start().wait_up()
     c = None
@@ -174,6 +175,7 @@ def test_state_cycles_and_the_requests_as_foxglove_services(tmp_path):
     assert "live view stopped" in d.err
 
 
+@pytest.mark.slow
 def test_services_need_an_explicit_choice_off_loopback(tmp_path):
     assert not services_allowed(False, "127.0.0.1")   # live.services' default: none, on loopback too
     assert services_allowed("auto", "127.0.0.1") and services_allowed("auto", "::1")
@@ -195,6 +197,7 @@ def test_services_need_an_explicit_choice_off_loopback(tmp_path):
         d.stop()
 
 
+@pytest.mark.slow
 def test_the_daemon_outlives_its_live_view(tmp_path):
     d = Daemon(tmp_path).start().wait_up()
     try:

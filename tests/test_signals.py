@@ -37,7 +37,9 @@ def _run_until(tmp_path, marker: str, sig: int, extra_delay: float = 0.0, *args)
     return p.returncode, "".join(seen) + rest_err, summ, out
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+# SIGTERM (what systemd sends) at each stage in the default run; SIGINT and SIGHUP with the slow ones
+@pytest.mark.parametrize("sig", [pytest.param(signal.SIGINT, marks=pytest.mark.slow), signal.SIGTERM,
+                                 pytest.param(signal.SIGHUP, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("marker", STAGES)
 def test_stop_signal_at_each_stage(tmp_path, sig, marker):
     rc, err, summ, out = _run_until(tmp_path, marker, sig)
@@ -52,6 +54,7 @@ def test_stop_signal_at_each_stage(tmp_path, sig, marker):
         assert s["record"]["stop_rows"] == (1 if s["timing"]["cycles"] else 0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("delay", [0.0, 0.05, 0.2])
 def test_stop_signal_during_set_up(tmp_path, delay):
     """Sent right after the process started (its entry point installs the handlers first
@@ -78,6 +81,7 @@ def test_stop_signal_during_set_up(tmp_path, delay):
     assert json.loads(summ.read_text())["stop_reason"] == "SIGTERM"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("delay", [0.02, 0.1, 0.3])
 def test_stop_signal_while_the_recorder_starts(tmp_path, delay):
     rc, err, summ, out = _run_until(tmp_path, "armed:", signal.SIGINT, delay)
@@ -85,6 +89,7 @@ def test_stop_signal_while_the_recorder_starts(tmp_path, delay):
     assert json.loads(summ.read_text())["stop_reason"] == "SIGINT"
 
 
+@pytest.mark.slow
 def test_a_second_signal_changes_nothing(tmp_path):
     out, summ = tmp_path / "r.mcap", tmp_path / "s.json"
     p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", "30",
@@ -102,6 +107,7 @@ def test_a_second_signal_changes_nothing(tmp_path):
     assert json.loads(summ.read_text())["stop_reason"] == "SIGTERM"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGUSR1, signal.SIGUSR2])
 def test_user_signals_do_not_kill_the_daemon(tmp_path, sig):
     out, summ = tmp_path / "r.mcap", tmp_path / "s.json"

@@ -583,6 +583,7 @@ def test_epneu_run_lockstep_over_the_virtual_bus(tmp_path):
     _check_run(rc, tmp_path / "summary.json")
 
 
+@pytest.mark.slow
 def test_epneu_run_timer_against_free_running_emulator_process(tmp_path):
     """The bench's configuration (timer trigger) against the emulator free-running at 1 kHz in
     another process, over python-can's udp_multicast bus (a private port: no cross-talk)."""

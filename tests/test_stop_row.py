@@ -17,6 +17,8 @@ import signal
 import subprocess
 import time
 
+import pytest
+
 from conftest import BIN, ROOT
 from epneu_rt.record import read_cycles
 from epneu_rt.record.fields import FLAG_FAULTED, FLAG_SAFE_STOP, FLAG_STALE
@@ -61,6 +63,7 @@ def test_after_the_duration(tmp_path, epneu_run_here):
     assert "the last row is the final safe write at t = 0.999 s: u_P = 0 V, u_N = 0 V" in rep.stdout
 
 
+@pytest.mark.slow
 def test_after_sigterm_in_a_realtime_run(tmp_path):
     out, summ = tmp_path / "t.mcap", tmp_path / "t.json"
     p = subprocess.Popen([os.path.join(BIN, "epneu-run"), "--config", "configs/ideal.yaml", "--duration", "30",

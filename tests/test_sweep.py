@@ -230,6 +230,7 @@ def rows_sweep(tmp_path_factory):
     return tmp, p, out, code
 
 
+@pytest.mark.slow
 def test_a_row_equals_epneu_run_bit_for_bit_and_failures_are_rows(rows_sweep):
     tmp, p, out, code = rows_sweep
     assert code == 0
@@ -276,6 +277,7 @@ def test_a_row_equals_epneu_run_bit_for_bit_and_failures_are_rows(rows_sweep):
     assert (out / "heatmap_tracking.max_abs_sigma_after_tf.png").stat().st_size > 5000
 
 
+@pytest.mark.slow
 def test_resume_runs_only_the_rows_not_done(rows_sweep, tmp_path, capsys):
     _, p, out0, _ = rows_sweep
     import shutil
@@ -311,6 +313,7 @@ def test_resume_runs_only_the_rows_not_done(rows_sweep, tmp_path, capsys):
     assert code == 0 and "(0 run now, 6 from an earlier sweep) on no engine" in stdout
 
 
+@pytest.mark.slow
 def test_keep_mcap_and_monte_carlo_figure(tmp_path, capsys):
     p = write_spec(tmp_path, """
         name: mc
@@ -357,6 +360,7 @@ def test_cli_run_is_safe_to_call_repeatedly_in_one_process(tmp_path, monkeypatch
     assert not os.listdir(tmp_path)  # nothing written in the working directory by a task
 
 
+@pytest.mark.slow
 def test_an_interrupted_sweep_keeps_its_rows_and_resume_finishes_it(tmp_path):
     """SIGTERM in the middle: exit 130, the rows done are in the table; --resume runs the rest."""
     import signal

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pyarrow.parquet as pq
+import pytest
 
 from epneu_rt import sweep
 from epneu_rt.sweep import results
@@ -49,6 +50,7 @@ def _stop(procs):
             p.wait(timeout=10)
 
 
+@pytest.mark.slow
 def test_a_sweep_through_a_real_scheduler_equals_the_embedded_one(tmp_path):
     spec = tmp_path / "cluster.yaml"
     spec.write_text(SPEC)
@@ -130,6 +132,7 @@ def test_an_unreachable_scheduler_is_an_error_not_a_hang(tmp_path, capsys, monke
     assert time.monotonic() - t0 < 30
 
 
+@pytest.mark.slow
 def test_the_embedded_cluster_listens_on_the_loopback_only():
     import psutil
 
@@ -144,6 +147,7 @@ def test_the_embedded_cluster_listens_on_the_loopback_only():
         assert all(a.port != 8787 for a in listening)   # no dashboard on the default port
 
 
+@pytest.mark.slow
 def test_a_task_whose_worker_dies_is_a_lost_row_not_a_crash():
     import dask
 

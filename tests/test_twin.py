@@ -393,6 +393,7 @@ def test_twin_config_runs_every_effect():
 
 
 # --- compiled build ----------------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.skipif(_build.pure_requested(), reason="EPNEU_PURE_PYTHON set: the pure source is under test")
 def test_twin_compiled_equals_pure(tmp_path):
     """configs/twin.yaml through epneu-run --fast, compiled and pure: the same numbers."""
