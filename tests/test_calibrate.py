@@ -270,6 +270,7 @@ def test_cli_abort_and_inconclusive_exit_3_and_write_nothing(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_cli_stop_signal_during_the_experiment(tmp_path):
     """SIGINT in real time: outputs safe, exit 3, nothing written."""
     out = tmp_path / "cal.yaml"

@@ -100,9 +100,9 @@ def _run_daemon(cfg, emu, tmp_path, inject):
     return rc, json.loads((tmp_path / "s.json").read_text()), frames
 
 
-# counter_jumps, stale and tx_queue_full in the default run; bus_off, error_frame
-# and bad_length with the slow ones (a daemon over CAN each)
-SLOW_CASES = {"bus_off", "error_frame", "bad_length"}
+# stale and tx_queue_full in the default run; bus_off, error_frame, bad_length and
+# counter_jumps with the slow ones (a daemon over CAN each)
+SLOW_CASES = {"bus_off", "error_frame", "bad_length", "counter_jumps"}
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_CASES else n
@@ -172,6 +172,7 @@ def test_can_fault_reaction_through_the_daemon(tmp_path, name, monkeypatch):
     assert all(v == 0.0 for v in volts[first_safe:]) and all(safe[first_safe:])
 
 
+@pytest.mark.slow
 def test_foreign_ids_are_ignored_by_the_daemon(tmp_path):
     cfg = _cfg(tmp_path)
     emu = BenchEmulator(cfg, lockstep=True)

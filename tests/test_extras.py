@@ -88,6 +88,7 @@ def test_epneu_report_names_its_extra(without, tmp_path):
                                         "installed): pip install 'epneu-rt[report]'")
 
 
+@pytest.mark.slow
 def test_an_explicit_live_view_needs_its_extra_and_auto_warns(without, tmp_path):
     sim = os.path.join(ROOT, "configs", "sim.yaml")
     r = without("foxglove", "epneu-run", "--config", sim, "--fast", "--duration", "0.1", "--set", "live.enabled=true",

@@ -167,6 +167,7 @@ def test_a_foxglove_client_receives_the_cycles_of_a_realtime_run(tmp_path):
     assert all(s["faults"] == [] for s in status)
 
 
+@pytest.mark.slow
 def test_a_busy_port_warns_and_the_run_records_every_row(tmp_path):
     blocker = socket.socket()
     blocker.bind(("127.0.0.1", 0))

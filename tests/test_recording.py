@@ -311,6 +311,7 @@ def test_not_mcap_and_missing(tmp_path):
         read_cycles(bad)
 
 
+@pytest.mark.slow
 def test_measure_figures(tmp_path, capsys):
     """Hot-path cost and writer throughput: printed, not asserted (a default-run test must not
     depend on the machine's speed or load; scripts/bench-loop measures the loop)."""
@@ -535,6 +536,7 @@ BOUNDED = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_the_reader_streams_a_long_log_in_bounded_memory(tmp_path):
     """A 1.2 M-cycle log (20 min at 1 kHz: 200 MB as a float array) read in one pass: the reading
     process grows by far less than the data (its peak RSS is checked, not any time)."""

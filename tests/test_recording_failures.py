@@ -55,7 +55,8 @@ def _failure_lines(stderr):
     return [ln for ln in stderr.splitlines() if "recording failed at t=" in ln]
 
 
-@pytest.mark.parametrize("policy", ["safe", pytest.param("continue", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ["safe", "continue"])
 def test_disk_full(tmp_path, full_disk, policy):
     out, summ = full_disk / "run.mcap", tmp_path / "s.json"
     args = ["--fast", "--duration", "30", "--output", str(out), "--summary", str(summ)]
