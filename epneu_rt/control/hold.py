@@ -88,6 +88,7 @@ class HoldController(_Base):
         self.tf = float(cfg["controller"]["tf"])
         self.u_max = float(cfg["limits"]["u_max"])
         self._reset_signals()
+        self._comp_valve = False    # _Base.applied() reads it (the pure source has no C default)
         self.kp, self.kd = hold_gains(flow_ratio)
         self.u_limit = min(float(u_limit), self.u_max)
         self.offset = float(cfg["controller"]["compensation"]["valve_offset"])

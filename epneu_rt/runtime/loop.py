@@ -34,6 +34,7 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import threading
 import time
 
 import cython
@@ -45,8 +46,8 @@ from ..record import fields as F
 from ..record import jsonable
 from ..record.producer import sink_for
 from .clocks import SimClock, TimerClock, TriggerClock
-from .metrics import OnlineStats
-from .supervisor import Supervisor
+from .metrics import Histogram  # noqa: F401  (imported from here too)
+from .segment import Segment
 
 if cython.compiled:  # the compiled cycle runs no bytecode, where Python would run pending handlers
     from cython.cimports.cpython.exc import PyErr_CheckSignals
@@ -69,57 +70,14 @@ RECORD_CHECK_S = 0.1
 _FLAG_OVERRUN, _FLAG_STALE, _FLAG_FAULTED = F.FLAG_OVERRUN, F.FLAG_STALE, F.FLAG_FAULTED
 _FLAG_SATURATED, _FLAG_AFTER_TF = F.FLAG_SATURATED, F.FLAG_AFTER_TF
 
-HIST_BINS = 20000  # 1 us bins up to 20 ms; beyond goes into the last bin (max is kept exactly)
-
-
-class Histogram:
-    """Fixed-size latency histogram in microseconds: no allocation per sample."""
-
-    __slots__ = ("bins", "n", "max", "total")
-
-    def __init__(self):
-        self.bins = [0] * HIST_BINS
-        self.n = 0
-        self.max = 0.0
-        self.total = 0.0
-
-    def add(self, us):
-        i = int(us)
-        if i < 0:
-            i = 0
-        elif i >= HIST_BINS:
-            i = HIST_BINS - 1
-        self.bins[i] += 1
-        self.n += 1
-        self.total += us
-        if us > self.max:
-            self.max = us
-
-    def percentile(self, q: float) -> float | None:
-        if self.n == 0:
-            return None
-        target = q / 100.0 * self.n
-        acc = 0
-        for i, c in enumerate(self.bins):
-            acc += c
-            if acc >= target and c:
-                return min(i + 0.5, self.max)
-        return self.max
-
-    def summary(self) -> dict:
-        return {"p50": self.percentile(50), "p99": self.percentile(99), "p999": self.percentile(99.9),
-                "max": self.max if self.n else None, "mean": self.total / self.n if self.n else None}
-
-
 class Runtime:
     """Runs one experiment: arm, cycle until the duration ends or a signal, stop safely."""
 
-    def __init__(self, cfg, backend, controller, recorder=None, notifier=None):
+    def __init__(self, cfg, backend, controller=None, recorder=None, notifier=None, *, segment=None):
+        """``controller`` and ``recorder``: the run's one segment (a plain ``epneu-run``); or
+        ``segment``, the first of a loop that switches (:meth:`switch`)."""
         self.cfg = cfg
         self.hal = backend
-        self.ctl = controller
-        self.rec = recorder
-        self.sink = None                # where the loop puts each row: the recorder's (_loop() sets it)
         self.notifier = notifier
         self._watchdog = None           # notifier.watchdog while it has one (_loop() sets it)
         lc = cfg["loop"]
@@ -132,44 +90,120 @@ class Runtime:
         self.overrun_fault = lc["overrun_policy"] == "fault"
         self.overrun_streak_limit = lc["overrun_fault_streak"]
         self.safe_v = cfg["safety"]["safe_voltage"]
-        self.exit_on_fault = cfg["safety"]["on_fault"] == "exit"
-        self.sup = Supervisor(cfg)
-        self.compute = Histogram()
-        self.wakeup = Histogram()
-        self.cycles = 0
         self.overruns = 0               # from the clock, after run()
         self.max_overrun_streak = 0
         self.clock = None
-        self._armed_at = 0.0
-        self.start_delay_s = -1.0       # design -> first cycle, s (-1: no cycle ran)
         self.sync_timeout = max(1.0, lc["trigger_timeout_s"])   # s, for a fresh sample before the first cycle
         self.progress = None            # called with the cycle index every progress_every cycles
         self.progress_every = 1000
-        self.stop_reason = None
         self._stop = False
-        self.design = None
-        self.m0 = None
         self.loop_wall_s = 0.0          # wall time of the last run()'s cycles
-        self._last_seq = None           # seq of the last sample (a repeat is flagged stale)
-        self._last_fault = (None, -1e9)  # (kind, t) of the last fault logged
-        self.repeated_faults = 0        # faults repeated while latched, counted but not logged
         self.rt = RealtimeSetup.from_loop_section(lc)
         # recording failures (issue 13): looked for every RECORD_CHECK_S of loop time
         self.rec_check_every = max(1, int(round(RECORD_CHECK_S / self.period)))
-        self.record_on_error_safe = cfg["record"].get("on_error", "safe") == "safe"
+        # the segments (runtime/segment.py): switch() asks, the top of the next cycle swaps
+        self._switch_lock = threading.Lock()
+        self._next = None               # the segment switch() asked for, until the boundary
+        self._next_clears = False       # ... may begin although the current one is faulted (a reset)
+        self._seg_end = False           # the current segment ends: its then at the next boundary
+        self.cycles_before = 0          # cycles of the segments that ended
+        self.k_last = -1                # the loop's index of the last cycle (-1: none ran)
+        self.transitions = []           # (from kind, to kind, deadlines missed between), the last 1000
+        self.n_transitions = 0
+        self._overruns_base = 0         # the clock's overruns when the segment began
+        self._seg_perf0 = 0.0
+        if segment is None:
+            segment = Segment("run", cfg, controller, recorder)
+        self.seg = None
+        self._install(segment, 0)
+
+    def _install(self, seg, k):
+        """The segment's parts and fresh counters into the fields the cycle uses (the cycle
+        reads them as its own: no indirection per cycle). ``k``: its first cycle's index."""
+        self.seg = seg
+        self.ctl = seg.ctl
+        self.rec = seg.rec
+        self.sink = sink_for(seg.rec)   # where the loop puts each row: the recorder's
+        self.sup = seg.sup
+        self.stats = seg.stats          # tracking figures in constant memory (true position where known)
+        self.compute, self.wakeup = seg.compute, seg.wakeup
+        self.exit_on_fault = seg.exit_on_fault
+        self.record_on_error_safe = seg.record_on_error_safe
+        self.design, self.m0 = seg.design, seg.m0
+        self._armed_at = seg.armed_at if seg.armed_at is not None else time.monotonic()
+        self.k0 = k
+        self.hal_t0 = k * self.period   # the backend's time at the segment's t = 0
+        self.k_end = k + seg.n_max if seg.n_max >= 0 else -1   # its duration's end (the loop's index)
+        self.cycles = 0
+        self.start_delay_s = -1.0       # design -> first cycle, s (-1: no cycle ran)
+        self.stop_reason = None
+        self._seg_end = False
+        self._last_seq = None           # seq of the last sample (a repeat is flagged stale)
+        self._last_fault = (None, -1e9)  # (kind, t) of the last fault logged
+        self.repeated_faults = 0        # faults repeated while latched, counted but not logged
         self.record_failure = None      # {"t", "reason", "policy"} once the recording failed
-        self._last_t = -1.0             # loop time of the last cycle (-1: none ran)
+        self._last_t = -1.0             # segment time of the last cycle (-1: none ran)
         self._last_m = None             # the last cycle's sample (repeated in the stop row)
         self.stop_rows = 0              # rows recorded after the last cycle (the safe write)
-        # tracking figures in constant memory (true position where the backend knows it)
-        self.stats = OnlineStats(controller.tf, self.period, cfg["limits"]["u_max"])
 
     # --- control of the run ---------------------------------------------------
     def request_stop(self, reason: str = "signal") -> None:
-        """Stop after the current cycle (epneu_rt.runtime.signals.StopRequest calls it)."""
+        """Stop after the current cycle (epneu_rt.runtime.signals.StopRequest calls it): the run
+        ends, and with it the segment it runs (``reason`` its stop reason)."""
         if self.stop_reason is None:
             self.stop_reason = reason
         self._stop = True
+
+    def end_segment(self, reason: str, segment=None) -> bool:
+        """The current segment (if it is ``segment``, when given) ends after this cycle: the
+        loop goes on with the segment :meth:`switch` asked for, else with its ``then``; with
+        neither, the run ends (:meth:`request_stop`). Any thread. False: ``segment`` is not
+        the one running (not begun yet, or ended already)."""
+        with self._switch_lock:
+            if segment is not None and segment is not self.seg:
+                return False
+            if self.stop_reason is None:
+                self.stop_reason = reason
+            if self._next is None and self.seg.then is None:
+                self._stop = True
+            else:
+                self._seg_end = True
+            return True
+
+    def switch(self, segment, clears_fault: bool = False) -> bool:
+        """Run ``segment`` from the next cycle boundary on (any thread; the loop applies it at
+        the top of its next cycle, before the read): the current segment drives the safe value,
+        records its stop row and ends (stop reason ``switch``). A faulted segment is left only
+        for a segment that ``clears_fault`` (a reset) or for its own ``then``: another switch is
+        refused at the boundary (``segment.refused`` says why, ``started`` and ``ended`` are
+        set). False: a switch is pending already, or the run has ended."""
+        with self._switch_lock:
+            if self._next is not None or self._stop:
+                return False
+            self._next_clears = clears_fault
+            self._next = segment
+            return True
+
+    # --- what other threads may read while the loop runs --------------------------------
+    def last_sample(self):
+        """The last cycle's sample (hal.base.Measurement), or None before the first."""
+        return self._last_m
+
+    def total_cycles(self) -> int:
+        """Cycles of every segment so far."""
+        return self.cycles_before + self.cycles
+
+    def segment_overruns(self) -> int:
+        """Deadlines of the current segment that ran no cycle, so far."""
+        return 0 if self.clock is None else self.clock.overruns - self._overruns_base
+
+    def loop_time(self) -> float:
+        """The backend's time (s) of the next cycle: the loop's index times the period."""
+        return 0.0 if self.clock is None else self.clock.k * self.period
+
+    def cycles_of(self, segment) -> int:
+        """A segment's cycles: counted live while it runs, its result once it ended."""
+        return self.cycles if segment is self.seg else segment.cycles
 
     def arm(self) -> dict:
         """Open the bench, read x(0), design the nominal trajectory. Outputs stay safe."""
@@ -193,21 +227,28 @@ class Runtime:
             return TriggerClock(self.hal, self.period, self.trigger_timeout, n_max)
         return TimerClock(self.period, n_max, self.busy_wait)
 
-    def run(self) -> None:
+    def run(self, until_stopped: bool = False, other_threads: bool = False) -> None:
+        """Cycle until ``loop.duration`` ends or :meth:`request_stop`; ``until_stopped``: until
+        :meth:`request_stop` only (a serving daemon, whose segments switch within the run).
+        ``other_threads``: the process has Python threads that must run while the loop sleeps
+        (the timer sleeps without the GIL)."""
         fast = self.mode == "fast"
-        n_max = int(round(self.duration / self.period)) if self.duration > 0 else None
+        n_max = int(round(self.duration / self.period)) if self.duration > 0 and not until_stopped else None
         clock = self.clock = self.make_clock(n_max)
+        if other_threads and isinstance(clock, TimerClock):
+            clock.release_gil = True
         if not fast:
             self.rt.apply()
             self._sync()
         gc.collect()
         gc.disable()  # no collector pauses inside the loop; the cycle allocates no reference cycles
-        t_start = time.perf_counter()
+        t_start = self._seg_perf0 = time.perf_counter()
         try:
             self._loop(clock)
         finally:
-            self.loop_wall_s = time.perf_counter() - t_start   # the cycles only, not the set-up
-            self.overruns = clock.overruns
+            t_end = time.perf_counter()
+            self.loop_wall_s = t_end - t_start   # the cycles only, not the set-up
+            self.overruns = clock.overruns - self._overruns_base
             self.max_overrun_streak = clock.max_streak
             gc.enable()
             t_safe = time.perf_counter()
@@ -215,8 +256,87 @@ class Runtime:
             self._record_stop((time.perf_counter() - t_safe) * 1e6)
             if not fast:
                 self.rt.undo()
+            self._store(self.seg, self.overruns, t_end, "duration")
+            with self._switch_lock:
+                pending, self._next = self._next, None
+                self._stop = True           # no switch() after the run
+            if pending is not None:         # asked for, never begun
+                pending.refused = "the run ended"
+                pending.stop_reason = self.stop_reason
+                pending.started.set()
+                pending.ended.set()
         if self.stop_reason is None:
             self.stop_reason = "duration"
+
+    def _store(self, seg, overruns, t_end, reason):
+        """The segment that ends: its results from the loop's counters (Segment's docstring)."""
+        if self.stop_reason is None:
+            self.stop_reason = reason
+        seg.rec = self.rec              # a recorder may be given after the Runtime was made
+        seg.design, seg.m0 = self.design, self.m0
+        seg.cycles = self.cycles
+        seg.overruns = overruns
+        seg.max_overrun_streak = self.clock.max_streak
+        seg.repeated_faults = self.repeated_faults
+        seg.start_delay_s = self.start_delay_s
+        seg.stop_reason = self.stop_reason
+        seg.record_failure = self.record_failure
+        seg.stop_rows = self.stop_rows
+        seg.loop_wall_s = t_end - self._seg_perf0
+        seg.realtime, seg.realtime_warnings = dict(self.rt.granted), list(self.rt.warnings)
+
+    def _boundary(self, k):
+        """The top of cycle k, before its read: the current segment ends (a :meth:`switch`, its
+        :meth:`end_segment`, its duration) and the next begins with this cycle. The one that
+        ends drives the safe value and records its stop row; a fault it ends with is carried
+        into its ``then`` (detail ``{kind: name}`` added), which starts faulted. False: nothing
+        comes after it, the run ends."""
+        p0 = time.perf_counter()
+        clock = self.clock
+        with self._switch_lock:
+            old = self.seg
+            nxt = self._next
+            by_duration = self.k_end >= 0 and k >= self.k_end
+            ends = self._seg_end or by_duration
+            if nxt is not None and self.sup.faulted and not self._next_clears and nxt is not old.then:
+                self._next = None           # an experiment does not start from a faulted segment
+                nxt.refused = f"the {old.kind} segment is faulted"
+                nxt.started.set()
+                nxt.ended.set()
+                nxt = None
+            if nxt is None:
+                nxt = old.then if ends else None
+                if nxt is None:
+                    if ends:
+                        self.request_stop("duration")
+                    return not ends
+            self._next = None
+            e = self.k_end if by_duration else k       # the old segment's deadlines end here
+            after_end = k - e if k > e else 0           # ... those after it are the next one's
+            if self.stop_reason is None:
+                self.stop_reason = "duration" if by_duration else "switch"
+            t_safe = time.perf_counter()
+            self._safe()
+            self._record_stop((time.perf_counter() - t_safe) * 1e6)
+            base = clock.overruns - after_end
+            self._store(old, base - self._overruns_base, p0, self.stop_reason)
+            self.cycles_before += self.cycles
+            missed = k - self.k_last - 1 if self.k_last >= 0 else 0
+            if old.sup.faulted and nxt is old.then:
+                t_f, kind, detail = old.sup.fault
+                nxt.sup.latch(t_f, kind, **dict(detail, **{old.kind: old.name}))
+            self._install(nxt, k)
+            self._overruns_base = base
+            clock.max_streak = clock.streak
+            self._seg_perf0 = p0
+            nxt.missed_before = missed
+            self.transitions.append((old.kind, nxt.kind, missed))
+            self.n_transitions += 1
+            if len(self.transitions) > 2000:
+                del self.transitions[:-1000]
+        old.ended.set()
+        nxt.switch_us = (time.perf_counter() - p0) * 1e6
+        return True
 
     def _loop(self, clock):
         """The one loop: the clock says when (and how) cycle k runs; the cycle does the rest."""
@@ -225,8 +345,8 @@ class Runtime:
         sup = self.sup
         check_every = self.rec_check_every
         check_in = check_every
-        # where the rows go (the recorder's sink), and the watchdog's ping or None where there is
-        # none (fixed when the notifier is made): here, for run() and a serving daemon's segments
+        # where the rows go (the recorder's sink: given after the Runtime was made, in a plain
+        # run), and the watchdog's ping or None where there is none (fixed with the notifier)
         self.sink = sink_for(self.rec)
         nt = self.notifier
         self._watchdog = nt.watchdog if nt is not None and getattr(nt, "watchdog_enabled", True) else None
@@ -235,8 +355,12 @@ class Runtime:
             k = clock.next()
             if k < 0:
                 break
+            if self._next is not None or self._seg_end or (self.k_end >= 0 and k >= self.k_end):
+                if not self._boundary(k):   # the segment ended, none after it: the run ends
+                    break
+                sup = self.sup
             t0 = perf()
-            t = k * period
+            t = (k - self.k0) * period      # the segment's time
             flags = 0
             if self.start_delay_s < 0.0:
                 self._first_cycle(t)
@@ -252,8 +376,9 @@ class Runtime:
                     self._fault_from(t, clock.error)
                 if not sup.faulted:
                     self._latch(t, "sensor_stale", waited_s=self.trigger_timeout)
-            self._cycle(t, k, t0, clock.late_s * 1e6, flags)
+            self._cycle(t, k - self.k0, t0, clock.late_s * 1e6, flags)
             self._last_t = t
+            self.k_last = k
             if self.progress is not None and k % self.progress_every == 0:
                 self.progress(k)
             check_in -= 1
@@ -269,10 +394,11 @@ class Runtime:
         """read -> supervise -> control -> saturate -> write -> record. Never raises."""
         hal, ctl, sup = self.hal, self.ctl, self.sup
         safe = self.safe_v
+        th = t + self.hal_t0            # the backend's time: continuous across segments
         u = 0.0
         m = None
         try:
-            got = hal.read(t)
+            got = hal.read(th)
             if not isinstance(got, Measurement):  # the contract; the compiled stages take nothing else
                 raise TypeError(f"read() returned {type(got).__name__}, not hal.base.Measurement")
             m = got
@@ -296,7 +422,7 @@ class Runtime:
         else:
             u_P, u_N = u, -u
         try:
-            hal.write(u_P, u_N, t)
+            hal.write(u_P, u_N, th)
         except Exception as exc:
             self._fault_from(t, exc)
         compute_us = (time.perf_counter() - t0) * 1e6
@@ -323,12 +449,12 @@ class Runtime:
         if self._watchdog is not None and not (flags & _FLAG_OVERRUN):
             self._watchdog()
         try:
-            hal.after_cycle(t)
+            hal.after_cycle(th)
         except Exception as exc:
             if not sup.faulted:
                 self._fault_from(t, exc)
         if sup.faulted and self.exit_on_fault:
-            self.request_stop("fault")
+            self.end_segment("fault")
 
     def _check_recorder(self, t):
         """The recording failed (writer error such as ENOSPC, writer dead or stuck)? One log
@@ -346,7 +472,7 @@ class Runtime:
             self.sup.latch(t, "record_failed", error=reason)
             log.error("recording failed at t=%.4f s: %s; record.on_error=safe: outputs to the safe value, "
                       "ending the run (fault record_failed%s)", t, reason, "" if first else ", already faulted")
-            self.request_stop("record_failed")
+            self.end_segment("record_failed")
         else:
             log.error("recording failed at t=%.4f s: %s; record.on_error=continue: still controlling, "
                       "the rows from here on are not recorded (counted as lost)", t, reason)
@@ -388,6 +514,8 @@ class Runtime:
     def _first_cycle(self, t):
         """Measure (and bound) the delay between the design and the first cycle."""
         delay = self.start_delay_s = time.monotonic() - self._armed_at
+        self.seg.k0 = self.k0
+        self.seg.started.set()
         if self.mode == "fast":
             return
         if delay > START_DELAY_WARN_S:

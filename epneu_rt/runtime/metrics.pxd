@@ -9,3 +9,12 @@ cdef class OnlineStats:
 
     @cython.locals(a=double, au=double)
     cpdef add(self, long k, double t, double sigma, double u)
+
+
+cdef class Histogram:
+    cdef public list bins
+    cdef public long long n
+    cdef public double max, total
+
+    @cython.locals(i=long)
+    cpdef add(self, double us)

@@ -112,3 +112,45 @@ class OnlineStats:
             return {"max_abs_u": None, "total_variation_u": None, "saturated_fraction": None}
         return {"max_abs_u": self.u_abs_max, "total_variation_u": self.tv,
                 "saturated_fraction": self.n_sat / self.n}
+
+
+HIST_BINS = 20000  # 1 us bins up to 20 ms; beyond goes into the last bin (max is kept exactly)
+
+
+class Histogram:
+    """Fixed-size latency histogram in microseconds: no allocation per sample."""
+
+    __slots__ = ("bins", "n", "max", "total")
+
+    def __init__(self):
+        self.bins = [0] * HIST_BINS
+        self.n = 0
+        self.max = 0.0
+        self.total = 0.0
+
+    def add(self, us):
+        i = int(us)
+        if i < 0:
+            i = 0
+        elif i >= HIST_BINS:
+            i = HIST_BINS - 1
+        self.bins[i] += 1
+        self.n += 1
+        self.total += us
+        if us > self.max:
+            self.max = us
+
+    def percentile(self, q: float) -> float | None:
+        if self.n == 0:
+            return None
+        target = q / 100.0 * self.n
+        acc = 0
+        for i, c in enumerate(self.bins):
+            acc += c
+            if acc >= target and c:
+                return min(i + 0.5, self.max)
+        return self.max
+
+    def summary(self) -> dict:
+        return {"p50": self.percentile(50), "p99": self.percentile(99), "p999": self.percentile(99.9),
+                "max": self.max if self.n else None, "mean": self.total / self.n if self.n else None}
