@@ -485,7 +485,7 @@ class Runtime:
         the last cycle's time (the write follows that cycle within its period). Not a control
         cycle: ``cycles`` does not count it, the record's ``rows`` do. Only for recorders that
         ask for it (``stop_row = True``: the MCAP log; not the in-memory table of ``simulate``)."""
-        if self.sink is None or self._last_t < 0.0 or not getattr(self.rec, "stop_row", False):
+        if self.sink is None or self._last_t < 0.0 or not getattr(self.rec, "stop_row", False) or not self.seg.stop_row:
             return
         ctl, m = self.ctl, self._last_m
         nan = math.nan

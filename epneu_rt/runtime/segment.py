@@ -15,7 +15,9 @@ What a segment holds (its own, for its stretch of the loop):
   histograms;
 * ``duration`` (s, 0 = until switched or stopped), ``exit_on_fault`` (a fault ends the
   segment), ``then`` (the segment the loop goes on with when this one ends by itself: its
-  duration, a fault, ``Runtime.end_segment``; None: the run ends);
+  duration, a fault, ``Runtime.end_segment``; None: the run ends), ``stop_row`` (False: its
+  recorder gets no row of the final safe write, whatever it asks: a daemon's logs hold the
+  control cycles only);
 * the design it starts from (``design``, ``m0``) and when it was made (``armed_at``,
   CLOCK_MONOTONIC s, for the first cycle's start delay; None: the segment's own start).
 
@@ -44,7 +46,7 @@ class Segment:
     ``experiment``); ``name``: which one (an experiment's id), named by a fault it carries."""
 
     def __init__(self, kind, cfg, controller, recorder=None, *, name=None, duration=None,
-                 exit_on_fault=None, then=None, design=None, m0=None, armed_at=None):
+                 exit_on_fault=None, then=None, design=None, m0=None, armed_at=None, stop_row=True):
         lc = cfg["loop"]
         self.kind = kind
         self.name = name if name is not None else kind
@@ -58,6 +60,7 @@ class Segment:
         self.exit_on_fault = (cfg["safety"]["on_fault"] == "exit") if exit_on_fault is None else bool(exit_on_fault)
         self.record_on_error_safe = cfg["record"].get("on_error", "safe") == "safe"
         self.then = then
+        self.stop_row = stop_row     # False: no row of the safe write after its last cycle, whatever the recorder
         self.sup = Supervisor(cfg)
         self.stats = OnlineStats(controller.tf, self.period, cfg["limits"]["u_max"])
         self.compute = Histogram()

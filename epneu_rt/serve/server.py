@@ -342,7 +342,8 @@ class Server:
         exp.predicted_x0 = predicted["x0"]
         # a fault ends the experiment; the idle segment after it starts with that fault latched
         exp.segment = Segment("experiment", cfg, ctl, exp.recorder, name=exp.id, exit_on_fault=True,
-                              then=self.new_idle(), design=design, m0=m, armed_at=t_design)
+                              then=self.new_idle(), design=design, m0=m, armed_at=t_design,
+                              stop_row=False)   # an experiment's log: its cycles, rows == cycles
         return exp
 
 
