@@ -96,7 +96,7 @@ def test_twenty_transitions_in_real_time_miss_no_cycle():
     assert not errors, errors
     assert rt.n_transitions == 2 * n_exp == len(segments) - 1
     assert [s.kind for s in segments] == ["idle"] + ["experiment", "idle"] * n_exp
-    assert all(s.ran for s in segments) and not any(s.sup.faults for s in segments)
+    assert all(s.ran and s.ended.is_set() for s in segments) and not any(s.sup.faults for s in segments)
     period = rt.period
     n_max = int(round(duration / period))
     # the deadlines a segment owns, from the first: after a switch, its first cycle's; after an

@@ -257,6 +257,7 @@ class Runtime:
             if not fast:
                 self.rt.undo()
             self._store(self.seg, self.overruns, t_end, "duration")
+            self.seg.ended.set()
             with self._switch_lock:
                 pending, self._next = self._next, None
                 self._stop = True           # no switch() after the run
