@@ -28,6 +28,13 @@ The hot path does no file I/O and no string formatting: the recorder's sink take
 as one typed call (its writer runs elsewhere), timing goes into fixed histograms, faults are
 formatted only when they happen. The compiled cycle runs no Python bytecode, so the loop runs
 pending signal handlers itself, once a cycle (a stop signal ends the run after that cycle).
+
+Segments (:mod:`epneu_rt.runtime.segment`): :meth:`Runtime.switch` (any thread) asks for
+another controller, supervisor and recorder; :meth:`Runtime._boundary` swaps them in at the
+top of the next cycle, before its read, so that a serving daemon's transitions lose no cycle.
+
+Over 500 lines, for a reason: the loop, its boundary and its fault path are one compiled
+class whose typed fields the cycle reads directly; split, the cycle would call across modules.
 """
 from __future__ import annotations
 

@@ -9,6 +9,9 @@ the controller built and designed on the latest idle sample) and in the predicti
 process, while the idle segment keeps the bench safe; refusals are replies and never change
 the state. An experiment's end (its duration, a stop, a fault) switches the loop to the idle
 segment built when it armed; a thread of its own then closes its log and writes its summary.
+
+Over 500 lines, for a reason: one class, whose requests, arming and finishing share its lock
+and its state; split, each part would reach into the others' fields.
 """
 from __future__ import annotations
 
