@@ -146,8 +146,9 @@ def test_the_reference_scan_reads_off_running_maxima():
         return y_max, t_y, v_max, t_v
 
     arming.clear_cache()
-    sections = [{"kind": "sine", "amplitude": 0.04, "omega": 1.0},
-                {"kind": "smooth_step", "start_value": 0.0, "end_value": 0.05, "start": 0.5, "duration": 2.0}]
+    # whole sections, as a validated configuration gives them (the references take every value)
+    sections = [dict(config_mod.SineReference(amplitude=0.04, omega=1.0)),
+                dict(config_mod.SmoothStepReference(start_value=0.0, end_value=0.05, start=0.5, duration=2.0))]
     rng = random.Random(3)
     for section in sections:
         for period in (1e-3, 2e-3):
