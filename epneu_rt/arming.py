@@ -20,6 +20,7 @@ import numpy as np
 
 from .config import controller_plant
 from .errors import ArmingError, DesignError
+from .runtime.load import load_violations
 from .simulate import COLUMNS, simulate
 
 TF_SCAN = (0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 7.5, 10.0)
@@ -138,6 +139,9 @@ def check_feasible(cfg: dict, initial: tuple) -> dict:
 
     ``initial``: plant state (y, v, p_P, p_N) to predict from (see :func:`initial_plant`).
     """
+    load_bad = load_violations(cfg)     # the load actuator's limits (load.enabled only)
+    if load_bad:
+        raise ArmingError("refusing to arm: " + "; ".join(load_bad))
     ref_bad = reference_violations(cfg, horizon(cfg, cfg["controller"]["tf"]))
     if ref_bad:
         raise ArmingError("refusing to arm: " + "; ".join(ref_bad) + " (reference.*: no tF can follow it)")

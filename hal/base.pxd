@@ -1,7 +1,7 @@
 # Types for the compiled build of hal/base.py (setup.py): Measurement as a C struct; the
 # template's state of BenchBackend as C fields (no attribute dictionary on the 1 kHz path).
 cdef class Measurement:
-    cdef public double t, position, p_P, p_N, velocity, acceleration, true_position
+    cdef public double t, position, p_P, p_N, velocity, acceleration, true_position, load_force
     cdef public long long seq
 
 
@@ -15,4 +15,5 @@ cdef class BenchBackend:
     # methods still override them)
     cpdef _read(self, now)
     cpdef _write(self, u_P, u_N, now)
+    cpdef _write_load(self, force, now)
     cpdef _after_cycle(self, now)

@@ -1,16 +1,17 @@
 """The hardware abstraction: one small contract, backends beside it.
 
 A backend is the bench as the controller sees it: it produces the latest
-:class:`Measurement` and accepts the two servo-distributor voltages. It knows
+:class:`Measurement` and accepts the two servo-distributor voltages and the
+perturbation actuator's force reference (the load; 0 N where there is none). It knows
 nothing of control. The loop calls, in this order and from one thread::
 
     hal.open()
     every cycle:  m = hal.read(now)      # latest sample (never blocks longer than a cycle)
                   ...estimate, control...
-                  hal.write(u_P, u_N, now)
+                  hal.write(u_P, u_N, now, load_force)   # valves + the load's force reference
                   ...record...
                   hal.after_cycle(now)   # optional background work (the sim's plant)
-    on a fault:   hal.safe_state()       # both outputs to the safe value, idempotent
+    on a fault:   hal.safe_state()       # every output to the safe value (load 0 N first), idempotent
     hal.close()                          # idempotent; implies safe_state()
 
 ``now`` is the loop's clock in seconds (wall clock since start in realtime
@@ -26,9 +27,11 @@ public (template)   hook (backend)         what the template adds
 ==================  =====================  ==================================================
 open()              _open()                no-op when already open; marks it open on success
 read(now)           _read(now)             open first; the hook must return a Measurement
-write(u_P, u_N,     _write(u_P, u_N, now)  open first; a non-finite (or non-numeric) command
-  now)                                     never reaches the hook: safe_state(), then
-                                           HalOperationError ``non_finite_kind``
+write(u_P, u_N,     _write_load(f, now),   open first; a non-finite (or non-numeric) command
+  now, load_force)  _write(u_P, u_N, now)  never reaches the hooks: safe_state(), then
+                                           HalOperationError ``non_finite_kind``; the load's
+                                           hook (default: nothing) before the valves'
+                                           hook
 safe_state()        _safe_state()          never raises (a failure is logged and counted);
                                            nothing to drive before open()
 close()             _close()               idempotent; safe_state() first, always; a failed
@@ -137,15 +140,18 @@ class Measurement:
     ``seq`` increases by one per new sample; a repeated ``seq`` means no new
     sample arrived since the last read. ``true_position`` is the simulated
     plant's true position (NaN on hardware): for metrics only, never used by the
-    controller.
+    controller. ``load_force`` is the force the perturbation actuator applies to the
+    carriage, N (its load cell or its controller's estimate; the simulated world's true
+    force), NaN where no load measurement is there (no load actuator, or none received).
 
     A plain record with fixed fields (compiled, a C struct: hal/base.pxd).
     """
 
-    __slots__ = ("t", "seq", "position", "p_P", "p_N", "velocity", "acceleration", "true_position")
+    __slots__ = ("t", "seq", "position", "p_P", "p_N", "velocity", "acceleration", "true_position", "load_force")
 
     def __init__(self, t: float, seq: int, position: float, p_P: float, p_N: float,
-                 velocity: float = NAN, acceleration: float = NAN, true_position: float = NAN):
+                 velocity: float = NAN, acceleration: float = NAN, true_position: float = NAN,
+                 load_force: float = NAN):
         self.t = t
         self.seq = seq
         self.position = position
@@ -154,14 +160,15 @@ class Measurement:
         self.velocity = velocity
         self.acceleration = acceleration
         self.true_position = true_position
+        self.load_force = load_force
 
     def _fields(self) -> tuple:
         return (self.t, self.seq, self.position, self.p_P, self.p_N, self.velocity, self.acceleration,
-                self.true_position)
+                self.true_position, self.load_force)
 
     def __repr__(self) -> str:
         return ("Measurement(t=%r, seq=%r, position=%r, p_P=%r, p_N=%r, velocity=%r, acceleration=%r, "
-                "true_position=%r)" % self._fields())
+                "true_position=%r, load_force=%r)" % self._fields())
 
     def __eq__(self, other):
         if type(other) is not type(self):
@@ -209,8 +216,15 @@ class BenchBackend:
         """Command the two servo-distributors, in volts (finite: the template checked). Required."""
         raise NotImplementedError(f"backend {self.name!r} has no _write()")
 
+    @cython.annotation_typing(False)  # compiled: C-dispatched hooks (hal/base.pxd), the objects as given
+    def _write_load(self, force: float, now: float) -> None:
+        """Command the perturbation actuator's force reference, N (finite: the template
+        checked), in the same cycle and just before :meth:`_write`. Default: nothing (a bench
+        without a load actuator; the loop then passes 0 N)."""
+
     def _safe_state(self) -> None:
-        """Drive both outputs to the safe value now (only called while open). Required."""
+        """Drive every output to the safe value now (only called while open): the load's
+        reference to 0 N first (where the backend drives a load), then both valves. Required."""
         raise NotImplementedError(f"backend {self.name!r} has no _safe_state()")
 
     def _close(self) -> None:
@@ -272,23 +286,28 @@ class BenchBackend:
         return m
 
     @cython.annotation_typing(False)  # compiled: the caller's objects, passed on unconverted
-    def write(self, u_P: float, u_N: float, now: float) -> None:
-        """Command the two servo-distributors, in volts. A non-finite command is not passed
-        on: the outputs go to the safe state, then HalOperationError (``non_finite_kind``)."""
+    def write(self, u_P: float, u_N: float, now: float, load_force: float = 0.0) -> None:
+        """Command the two servo-distributors, in volts, and the perturbation actuator's force
+        reference ``load_force``, N (0 N, the load's safe value, when the bench has no load
+        actuator or the load is not commanded): the load first, then the valves, in the same
+        call. A non-finite command (any of the three) is not passed on: the outputs go to the
+        safe state, then HalOperationError (``non_finite_kind``)."""
         self._hal_writes += 1
         if not self._hal_open:
             raise self._not_open("write")
         try:
-            finite = isfinite(u_P) and isfinite(u_N)
+            finite = isfinite(u_P) and isfinite(u_N) and isfinite(load_force)
         except (TypeError, OverflowError):  # not a number (or beyond a double): no voltage either
             finite = False
         if not finite:
             self._hal_non_finite_commands += 1
             err = self._template_error(HalOperationError(
-                f"{self.name} backend: non-finite command u_P={u_P!r}, u_N={u_N!r}", kind=self.non_finite_kind))
+                f"{self.name} backend: non-finite command u_P={u_P!r}, u_N={u_N!r}, load_force={load_force!r}",
+                kind=self.non_finite_kind))
             self.safe_state()
             raise err
         try:
+            self._write_load(load_force, now)
             self._write(u_P, u_N, now)
         except HalError:
             self._hal_errors += 1
@@ -297,7 +316,8 @@ class BenchBackend:
             raise self._translated("write", exc) from exc
 
     def safe_state(self) -> None:
-        """Drive both outputs to the safe value now (idempotent). Never raises: a failure is
+        """Drive every output to the safe value now (the load's reference to 0 N, both valves
+        to the safe voltage; idempotent). Never raises: a failure is
         logged and counted (``hal_safe_state_failures``). Before open(): nothing to drive."""
         self._hal_safe_states += 1
         if not self._hal_open:

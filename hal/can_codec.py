@@ -200,6 +200,9 @@ CMD_P = "EPNEU_CMD_P"
 CMD_N = "EPNEU_CMD_N"
 SENSORS = "EPNEU_SENSORS"
 STATUS = "EPNEU_STATUS"
+#: the perturbation actuator's frames (used when load.enabled)
+LOAD_CMD = "EPNEU_LOAD_CMD"
+LOAD_SENSOR = "EPNEU_LOAD_SENSOR"
 
 #: status.state values (VAL_ 769 state in the DBC)
 STATE_INIT, STATE_RUNNING, STATE_SAFE, STATE_FAULTED = 0, 1, 2, 3

@@ -8,6 +8,7 @@ cdef class WorldBase:
     cpdef double now(self) except? -1.0
     cpdef advance(self, double duration, double u)
     cpdef sample(self, seq)
+    cpdef command_load(self, force)
 
 
 cdef class ProtocolWorld(WorldBase):
@@ -16,13 +17,14 @@ cdef class ProtocolWorld(WorldBase):
     cpdef double now(self) except? -1.0
     cpdef advance(self, double duration, double u)
     cpdef sample(self, seq)
+    cpdef command_load(self, force)
 
 
 cdef class SimBackend(BenchBackend):
     cdef dict __dict__
     cdef public object world, _next
     cdef public WorldBase _world
-    cdef public double _period, _max_gap, _u
+    cdef public double _period, _max_gap, _u, _f_load
     cdef public long long samples, commands, _seq
     cdef public bint _ahead
 
@@ -30,4 +32,5 @@ cdef class SimBackend(BenchBackend):
     cpdef _advance_to(self, double target)
     cpdef _read(self, now)
     cpdef _write(self, u_P, u_N, now)
+    cpdef _write_load(self, force, now)
     cpdef _after_cycle(self, now)

@@ -36,7 +36,8 @@ class World(Protocol):
     sequence number (a world may return an earlier sample again: a dropout).
     ``sample_ahead``: False if sampling must happen at read time (fault injection that
     acts on the reader's thread). ``reset()``: back to the initial state. ``stats()``:
-    counters for the summary.
+    counters for the summary. Optional: ``command_load(force)``: the perturbation actuator's
+    force reference (N), held until the next one (a world without a commanded load ignores it).
     """
 
     t: float
@@ -69,6 +70,10 @@ class WorldBase:
     def sample(self, seq: int) -> Measurement:
         raise NotImplementedError(f"{type(self).__name__} has no sample()")
 
+    @cython.annotation_typing(False)
+    def command_load(self, force: float) -> None:
+        """The load's force reference, N, held from now on. Default: ignored (no commanded load)."""
+
 
 class ProtocolWorld(WorldBase):
     """A world that is not a :class:`WorldBase`, seen as one: its own methods, called."""
@@ -86,6 +91,12 @@ class ProtocolWorld(WorldBase):
     @cython.annotation_typing(False)
     def sample(self, seq):
         return self.world.sample(seq)
+
+    @cython.annotation_typing(False)
+    def command_load(self, force):
+        command = getattr(self.world, "command_load", None)
+        if command is not None:
+            command(force)
 
 
 def as_world_base(world) -> WorldBase:
@@ -114,6 +125,7 @@ class SimBackend(BenchBackend):
         self._period = float(period)
         self._max_gap = 1.5 * self._period
         self._u = 0.0       # the command held (V); 0 = the safe value, also before open()
+        self._f_load = 0.0  # the load's force reference held (N); 0 = its safe value
         self.reset_counters()
 
     def reset_counters(self):
@@ -125,6 +137,8 @@ class SimBackend(BenchBackend):
         self.world.reset()
         self._ahead = bool(getattr(self.world, "sample_ahead", True))
         self._u = 0.0
+        self._f_load = 0.0
+        self._world.command_load(0.0)
         self._seq = 0
         self._next = None   # the sample for the next read, taken after the last cycle
 
@@ -169,10 +183,20 @@ class SimBackend(BenchBackend):
         self._u = 0.5 * (u_P - u_N)
         self.commands += 1
 
+    @cython.annotation_typing(False)
+    def _write_load(self, force: float, now: float) -> None:
+        # held over the coming period like u; a world whose load is not commanded ignores it
+        self._f_load = force
+        self._world.command_load(force)
+
     def _safe_state(self) -> None:
+        # the load stops pushing in the same call as the valves close (issue 27)
+        self._f_load = 0.0
+        self._world.command_load(0.0)
         self._u = 0.0
 
     def _close(self) -> None:
+        self._f_load = 0.0
         self._u = 0.0
 
     def _wait_for_sample(self, timeout: float) -> bool:

@@ -28,14 +28,15 @@ cdef class Runtime:
     cdef public double period, duration, busy_wait, safe_v, loop_wall_s, trigger_timeout, _armed_at, start_delay_s, sync_timeout, _last_t
     cdef public SimClock clock
     cdef public CycleSink sink
-    cdef public bint overrun_fault, exit_on_fault, _stop, record_on_error_safe
+    cdef public bint overrun_fault, exit_on_fault, _stop, record_on_error_safe, load_on
+    cdef public object load_ref
     cdef public long overrun_streak_limit
     cdef public Supervisor sup
     cdef public Histogram compute, wakeup
     cdef public OnlineStats stats
     cdef public long long cycles, overruns, max_overrun_streak, repeated_faults
 
-    @cython.locals(safe=double, u=double, u_P=double, u_N=double, compute_us=double, y=double, y_true=double,
+    @cython.locals(safe=double, u=double, u_P=double, u_N=double, f_ref=double, f_cmd=double, compute_us=double, y=double, y_true=double,
                    pP=double, pN=double, sup=Supervisor, ctl=_Base, m=Measurement)
     cpdef _cycle(self, double t, long long k, double t0, double wake_us, long flags=*)
 

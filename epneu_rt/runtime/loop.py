@@ -45,6 +45,7 @@ from ..record import fields as F
 from ..record import jsonable
 from ..record.producer import sink_for
 from .clocks import SimClock, TimerClock, TriggerClock
+from .load import LoadReference
 from .metrics import OnlineStats
 from .supervisor import Supervisor
 
@@ -132,6 +133,10 @@ class Runtime:
         self.overrun_fault = lc["overrun_policy"] == "fault"
         self.overrun_streak_limit = lc["overrun_fault_streak"]
         self.safe_v = cfg["safety"]["safe_voltage"]
+        # the perturbation actuator (load.enabled): its force reference F_ext,ref(t) from the
+        # experiment's t = 0, written with the valves' commands; 0 N in the safe state
+        self.load_on = bool(cfg["load"]["enabled"])
+        self.load_ref = LoadReference(cfg["disturbance"]) if self.load_on else None
         self.exit_on_fault = cfg["safety"]["on_fault"] == "exit"
         self.sup = Supervisor(cfg)
         self.compute = Histogram()
@@ -271,6 +276,7 @@ class Runtime:
         safe = self.safe_v
         u = 0.0
         m = None
+        f_ref = self.load_ref.force(t) if self.load_on else math.nan   # N, beside the position reference
         try:
             got = hal.read(t)
             if not isinstance(got, Measurement):  # the contract; the compiled stages take nothing else
@@ -291,12 +297,14 @@ class Runtime:
         if sup.faulted:
             u_P = u_N = safe
             u = 0.0
+            f_cmd = 0.0             # the load stops pushing in the same write as the valves close
             ctl.applied(0.0)
             flags |= _FLAG_FAULTED
         else:
             u_P, u_N = u, -u
+            f_cmd = f_ref if self.load_on else 0.0
         try:
-            hal.write(u_P, u_N, t)
+            hal.write(u_P, u_N, t, f_cmd)
         except Exception as exc:
             self._fault_from(t, exc)
         compute_us = (time.perf_counter() - t0) * 1e6

@@ -135,4 +135,4 @@ class DelayedWorld(WorldWrapper):
             return m
         # the old content, a new frame: new seq; the true position stays the current one
         return Measurement(old.t, m.seq, old.position, old.p_P, old.p_N, old.velocity, old.acceleration,
-                           m.true_position)
+                           m.true_position, old.load_force)

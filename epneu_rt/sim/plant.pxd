@@ -6,8 +6,9 @@ cdef class Disturbance:
     cdef public list sines, steps
     cdef public double const
     cdef int _shape
-    cdef double _a, _w, _ph
+    cdef double _a, _w, _ph, _r0, _rk, _rt0
 
+    cpdef set_ramp(self, double t0, double duration, double f0, double f1)
     cpdef double force(self, double t)
     cpdef double rate(self, double t)
 

@@ -39,6 +39,10 @@ class Disturbance:
     ``force`` takes a short path for the common shapes (nothing, a constant, one
     sine plus a constant): the same floating-point operations in the same order as
     the general sum, without its loops.
+
+    :meth:`set_ramp` turns it into one period's piece of a force computed elsewhere (the
+    twin's perturbation actuator, epneu_rt/sim/load.py): linear from f0 at t0 to f1 at
+    t0 + duration.
     """
 
     def __init__(self, terms):   # a sequence of mappings (the disturbance section)
@@ -49,11 +53,21 @@ class Disturbance:
         self._shape = 2 if self.steps or len(self.sines) > 1 else len(self.sines)
         a, w, ph = self.sines[0] if self._shape == 1 else (0.0, 0.0, 0.0)
         self._a, self._w, self._ph = float(a), float(w), float(ph)
+        self._r0 = self._rk = self._rt0 = 0.0
+
+    def set_ramp(self, t0, duration, f0, f1):
+        """From now on F_ext(t) = f0 + (f1 - f0) (t - t0) / duration (the terms are dropped)."""
+        self._shape = 3
+        self._r0 = f0
+        self._rt0 = t0
+        self._rk = (f1 - f0) / duration if duration > 0.0 else 0.0
 
     def force(self, t):
         shape = self._shape
         if shape == 0:
             return self.const
+        if shape == 3:
+            return self._r0 + self._rk * (t - self._rt0)
         if shape == 1:
             return self.const + self._a * _sin(self._w * t + self._ph)
         f = self.const
@@ -65,6 +79,8 @@ class Disturbance:
         return f
 
     def rate(self, t):
+        if self._shape == 3:
+            return self._rk
         r = 0.0
         for a, w, ph in self.sines:
             r += a * w * _cos(w * t + ph)

@@ -8,3 +8,4 @@ cdef class WorldWrapper(WorldBase):
     cdef public WorldBase inner
 
     cpdef double now(self) except? -1.0
+    cpdef command_load(self, force)

@@ -14,6 +14,10 @@ class WorldWrapper(WorldBase):
     def now(self) -> float:
         return self.inner.now()
 
+    def command_load(self, force):
+        # the load node is not behind the valves' link: its reference passes straight through
+        self.inner.command_load(force)
+
     @property
     def t(self) -> float:
         return self.world.t
