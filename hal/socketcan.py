@@ -161,11 +161,18 @@ class SocketCanBackend(BenchBackend):
         self.tx_timeout_s = float(c.get("tx_timeout_s", 0.0))
         self.bus_options = dict(c.get("bus_options", {}) or {})
         self.safe_voltage = float(cfg.get("safety", {}).get("safe_voltage", 0.0))
+        # the perturbation actuator's node (load.enabled): its force reference goes out with the
+        # valves' commands (load first), its measured force comes back in Measurement.load_force
+        self.load_enabled = bool(cfg.get("load", {}).get("enabled", False))
+        self.id_load_cmd = int(ids.get("load_command", 0x103))
+        self.id_load_sensor = int(ids.get("load_sensor", 0x202))
         # the sensor node samples at the loop's rate (one frame per period)
         self._sample_period = 1.0 / float(cfg.get("loop", {}).get("rate_hz", 1000.0))
         used = [self.id_cmd_p, self.id_cmd_n, self.id_sensors, self.id_status]
+        if self.load_enabled:
+            used += [self.id_load_cmd, self.id_load_sensor]
         if len(set(used)) != len(used):
-            raise HalConfigError(f"can.ids: the four IDs must differ, got {[hex(i) for i in used]}")
+            raise HalConfigError(f"can.ids: the {len(used)} IDs in use must differ, got {[hex(i) for i in used]}")
         if self.bad_frames_window_s <= 0 or self.open_timeout_s < 0:
             raise HalConfigError("can.bad_frames_window_s must be > 0 and can.open_timeout_s >= 0")
         self._bad_limit = self.max_bad_frames_per_s * self.bad_frames_window_s
@@ -176,8 +183,19 @@ class SocketCanBackend(BenchBackend):
             self._c_cmd_n = self.layout[can_codec.CMD_N]
             self._c_sensors = self.layout[can_codec.SENSORS]
             self._c_status = self.layout[can_codec.STATUS]
+            if self.load_enabled:
+                self._c_load_cmd = self.layout[can_codec.LOAD_CMD]
+                self._c_load_sensor = self.layout[can_codec.LOAD_SENSOR]
         except can_codec.CodecError as exc:
             raise HalConfigError(str(exc)) from None
+        if self.load_enabled:
+            if self._c_load_cmd.signal_names != ("force", "counter", "sample_counter", "safe"):
+                raise HalConfigError(f"{self.dbc_path}: {can_codec.LOAD_CMD} must have signals force, counter, "
+                                     f"sample_counter, safe in this order, has {self._c_load_cmd.signal_names}")
+            if self._c_load_sensor.signal_names != ("force", "counter"):
+                raise HalConfigError(f"{self.dbc_path}: {can_codec.LOAD_SENSOR} must have signals force, counter "
+                                     f"in this order, has {self._c_load_sensor.signal_names}")
+            self._load_len = self._c_load_sensor.length
         for codec, wire in ((self._c_cmd_p, self.id_cmd_p), (self._c_cmd_n, self.id_cmd_n),
                             (self._c_sensors, self.id_sensors), (self._c_status, self.id_status)):
             if codec.frame_id != wire:
@@ -191,7 +209,8 @@ class SocketCanBackend(BenchBackend):
                 raise HalConfigError(f"{self.dbc_path}: {cc.name} must have signals voltage, counter, "
                                      f"sample_counter, safe in this order, has {cc.signal_names}")
         self._sensor_len = self._c_sensors.length
-        self._own_ids = frozenset((self.id_cmd_p, self.id_cmd_n, self.id_status))
+        self._own_ids = frozenset((self.id_cmd_p, self.id_cmd_n, self.id_status)
+                                  + ((self.id_load_cmd,) if self.load_enabled else ()))
         self.bus: can.BusABC | None = None
         self._reset_state()
 
@@ -201,6 +220,10 @@ class SocketCanBackend(BenchBackend):
         self._samples = SampleTracker(self._sample_period, self.stale_after_s)
         self._answered = True           # a command was sent since the last read()
         self._last_cmd = (self.safe_voltage, self.safe_voltage, 1)
+        self._load_ref = 0.0            # N, the load's reference sent with the next commands
+        self._load_force = math.nan     # N, the newest load measurement (NaN: none yet)
+        self._load_ts = 0.0             # its receive time (s, wall clock)
+        self._load_counter = -1
         self._cmd_counter = 0
         self._cmd_counter_total = 0
         self._last_tx_error: Exception | None = None
@@ -220,7 +243,8 @@ class SocketCanBackend(BenchBackend):
             "bad_length", "counter_jumps", "lost_samples", "duplicate_samples", "error_frames",
             "bus_off", "rx_errors", "tx_frames", "tx_failures", "tx_queue_full", "tx_errors",
             "tx_streak_max", "status_frames", "stale_reads", "drain_limit_hits", "bad_commands",
-            "unanswered_samples", "faults"), 0)
+            "unanswered_samples", "faults", "load_frames", "load_bad_length", "load_counter_jumps",
+            "load_stale_reads"), 0)
         self._counts["max_age_ms"] = 0.0
 
     def _stats(self) -> dict:
@@ -281,8 +305,10 @@ class SocketCanBackend(BenchBackend):
     def _start(self) -> None:
         """On the new bus: filters, the safe commands, the first sample (or the open fails)."""
         if self.interface == "socketcan" and self.kernel_filters:
-            self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False}
-                                  for i in (self.id_sensors, self.id_cmd_p, self.id_cmd_n)])
+            ids = (self.id_sensors, self.id_cmd_p, self.id_cmd_n)
+            if self.load_enabled:
+                ids += (self.id_load_sensor, self.id_load_cmd)
+            self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
         log.info("opened %s (%s), DBC %s, sensors %#x, commands %#x/%#x, status %#x",
                  self.channel, self.bus.channel_info, self.dbc_path, self.id_sensors, self.id_cmd_p,
                  self.id_cmd_n, self.id_status)
@@ -324,7 +350,10 @@ class SocketCanBackend(BenchBackend):
             log.exception("shutting down %s", self.channel)
 
     def _safe_state(self) -> None:
-        """Both commands to ``safety.safe_voltage`` with the safe flag; status SAFE/FAULTED."""
+        """The load's reference to 0 N (load.enabled: its frame first, safe flag set), both
+        commands to ``safety.safe_voltage`` with the safe flag, in the same call; status
+        SAFE/FAULTED."""
+        self._load_ref = 0.0
         if self.bus is None:
             return
         self._safe = True
@@ -352,6 +381,9 @@ class SocketCanBackend(BenchBackend):
                                          f"(id {msg.arbitration_id:#x}, data {msg.data.hex()})")
             return False
         aid = msg.arbitration_id
+        if aid == self.id_load_sensor and self.load_enabled and not msg.is_extended_id and not msg.is_remote_frame:
+            self._handle_load(msg)
+            return False
         if aid != self.id_sensors or msg.is_extended_id or msg.is_remote_frame:
             # (python-can's is_rx is False for every frame sent on this host, not only ours:
             # on vcan that is all of them, so own frames are told by their content)
@@ -375,6 +407,20 @@ class SocketCanBackend(BenchBackend):
         if problem is not None:
             self._bad_frame(problem)
         return new
+
+    def _handle_load(self, msg: can.Message) -> None:
+        """One load measurement frame: the newest force (optional input: never a fault)."""
+        st = self._counts
+        if len(msg.data) != self._load_len:
+            st["load_bad_length"] += 1
+            return
+        st["load_frames"] += 1
+        force, counter = self._c_load_sensor.decode(msg.data)
+        if self._load_counter >= 0 and (counter - self._load_counter) & 0xFF not in (0, 1):
+            st["load_counter_jumps"] += 1
+        self._load_counter = counter
+        self._load_force = force
+        self._load_ts = msg.timestamp or time.time()
 
     def _bad_frame(self, what: str) -> None:
         now = time.monotonic()
@@ -454,7 +500,14 @@ class SocketCanBackend(BenchBackend):
                                     f"(can.stale_after_s = {self.stale_after_s * 1e3:g} ms)", kind="stale")
         position, p_P, p_N, _counter = samples.latest
         self._answered = False
-        return Measurement(t=t, seq=samples.seq, position=position, p_P=float(p_P), p_N=float(p_N))
+        load = math.nan
+        if self.load_enabled and self._load_counter >= 0:
+            if time.time() - self._load_ts <= self.stale_after_s:
+                load = self._load_force
+            else:       # an old force is no measurement: NaN, counted (the load is optional)
+                self._counts["load_stale_reads"] += 1
+        return Measurement(t=t, seq=samples.seq, position=position, p_P=float(p_P), p_N=float(p_N),
+                           load_force=load)
 
     # --- transmit -------------------------------------------------------------------
     def _send(self, arbitration_id: int, data: bytes) -> int:
@@ -480,7 +533,9 @@ class SocketCanBackend(BenchBackend):
     def _send_commands(self, u_P: float, u_N: float, safe: int) -> None:
         c = self._cmd_counter = (self._cmd_counter + 1) & 0xFF
         echo = self._samples.read_counter
+        force = 0.0 if safe else self._load_ref
         try:
+            d_l = self._c_load_cmd.encode(force, c, echo, safe) if self.load_enabled else None
             d_p = self._c_cmd_p.encode(u_P, c, echo, safe)
             d_n = self._c_cmd_n.encode(u_N, c, echo, safe)
         except (ValueError, OverflowError, TypeError):
@@ -493,7 +548,9 @@ class SocketCanBackend(BenchBackend):
             raise HalOperationError(f"unencodable command u_P={u_P!r}, u_N={u_N!r}", kind="bad_command") from None
         self._answered = True
         self._last_cmd = (u_P, u_N, safe)
-        r = self._send(self.id_cmd_p, d_p) | self._send(self.id_cmd_n, d_n)
+        # the load's frame first: in a safe state it stops pushing no later than the valves close
+        r = self._send(self.id_load_cmd, d_l) if d_l is not None else 0
+        r |= self._send(self.id_cmd_p, d_p) | self._send(self.id_cmd_n, d_n)
         if r == 0:
             self._tx_streak = 0
             return
@@ -518,18 +575,23 @@ class SocketCanBackend(BenchBackend):
             st["status_frames"] += 1
         self._next_status = mono + self.status_period_s
 
-    def _write(self, u_P: float, u_N: float, now: float) -> None:
-        """Send the command pair (and the heartbeat when due).
+    def _write_load(self, force: float, now: float) -> None:
+        # sent with the valves' commands in _write (one counter, the same sample echoed)
+        self._load_ref = force
 
-        After :meth:`safe_state`, commands equal to the safe value keep the safe flag
-        (the loop holds the safe value after a fault); the first other command
+    def _write(self, u_P: float, u_N: float, now: float) -> None:
+        """Send the commands: the load's reference (load.enabled), then the pair (and the
+        heartbeat when due).
+
+        After :meth:`safe_state`, commands equal to the safe value (and 0 N to the load) keep
+        the safe flag (the loop holds the safe value after a fault); the first other command
         leaves the safe state (status RUNNING).
         """
         self._cmd_counter_total += 1
         mono = time.monotonic()
         safe = 0
         if self._safe:
-            if u_P == self.safe_voltage and u_N == self.safe_voltage:
+            if u_P == self.safe_voltage and u_N == self.safe_voltage and self._load_ref == 0.0:
                 safe = 1
             else:
                 self._safe = False

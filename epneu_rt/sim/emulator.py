@@ -1,10 +1,13 @@
 """Bench emulator: the ``sim`` backend's plant behind the bench's CAN frames.
 
-It plays the sensor node and the two servo-distributors: receives the command
-frames (``can.ids.command_p``/``command_n``), integrates the plant
+It plays the sensor node, the two servo-distributors and, with ``load.enabled``, the
+perturbation actuator's node: receives the command frames (``can.ids.command_p``/
+``command_n``; ``can.ids.load_command``: the load's force reference, applied through the
+load model ``plant.load_actuator`` from the next period on), integrates the plant
 (:class:`hal.sim.SimBackend`, so the same model, sensors, disturbance and
 ``sim.faults`` as the sim backend), sends sensor frames (``can.ids.sensors``),
-with the layout of the DBC (``can.dbc``). Sample k is taken at plant time
+and, with the load, a load measurement frame (``can.ids.load_sensor``: the force the
+load model applies) right after each, with the layout of the DBC (``can.dbc``). Sample k is taken at plant time
 ``k / rate`` (``loop.rate_hz`` unless ``--rate``); the command pair answering
 sample k (its ``sample_counter`` echoes k mod 256) governs ``[t_k, t_k+1)``.
 
@@ -69,6 +72,12 @@ class BenchEmulator:
         self.c_sensors = self.layout[can_codec.SENSORS]
         self.c_cmd = {self.id_cmd_p: self.layout[can_codec.CMD_P], self.id_cmd_n: self.layout[can_codec.CMD_N]}
         self.c_status = self.layout[can_codec.STATUS]
+        self.load_enabled = bool(cfg["load"]["enabled"])
+        if self.load_enabled:
+            self.id_load_cmd, self.id_load_sensor = c["ids"]["load_command"], c["ids"]["load_sensor"]
+            self.c_load_cmd = self.layout[can_codec.LOAD_CMD]
+            self.c_load_sensor = self.layout[can_codec.LOAD_SENSOR]
+        self.f_load = 0.0               # the load's force reference received last, N (0 = safe)
         self.rate_hz = float(rate_hz or cfg["loop"]["rate_hz"])
         self.dt = 1.0 / self.rate_hz
         self.lockstep = lockstep
@@ -90,7 +99,9 @@ class BenchEmulator:
         self.stats = dict.fromkeys((
             "sensor_frames", "resends", "command_frames", "command_pairs", "late_commands",
             "out_of_step", "bad_commands", "command_counter_jumps", "status_frames", "foreign_frames",
-            "error_frames", "tx_failures", "safe_commands", "overruns"), 0)
+            "error_frames", "tx_failures", "safe_commands", "overruns", "load_command_frames",
+            "load_safe_commands", "load_sensor_frames", "load_bad_commands"), 0)
+        self.load_max_abs_ref = 0.0     # the largest |reference| received, N
         self.first_command_wall = None
         self.last_command_wall = None
 
@@ -117,10 +128,11 @@ class BenchEmulator:
         self.close()
         return False
 
-    def _send_frame(self, data: bytes) -> None:
+    def _send_frame(self, data: bytes, arbitration_id: int | None = None) -> None:
         self._last_send = time.monotonic()
+        aid = self.id_sensors if arbitration_id is None else arbitration_id
         try:
-            self.bus.send(can.Message(arbitration_id=self.id_sensors, data=data, is_extended_id=False), timeout=0.01)
+            self.bus.send(can.Message(arbitration_id=aid, data=data, is_extended_id=False), timeout=0.01)
         except can.CanError as exc:
             self.stats["tx_failures"] += 1
             log.debug("sensor frame not sent: %s", exc)
@@ -132,6 +144,10 @@ class BenchEmulator:
         self._frame = self.c_sensors.encode(pos, m.p_P, m.p_N, self.k & 0xFF)
         self._send_frame(self._frame)
         self.stats["sensor_frames"] += 1
+        if self.load_enabled:
+            force = m.load_force if math.isfinite(m.load_force) else 0.0
+            self._send_frame(self.c_load_sensor.encode(force, self.k & 0xFF), self.id_load_sensor)
+            self.stats["load_sensor_frames"] += 1
 
     def resend(self) -> None:
         if self._frame is not None:
@@ -160,6 +176,16 @@ class BenchEmulator:
             self.last_command_wall = now
             if self.first_command_wall is None:
                 self.first_command_wall = now
+        elif self.load_enabled and aid == self.id_load_cmd and not msg.is_extended_id:
+            self.stats["load_command_frames"] += 1
+            if len(msg.data) != self.c_load_cmd.length:
+                self.stats["load_bad_commands"] += 1
+                return
+            force, _counter, _sample_counter, safe = self.c_load_cmd.decode(msg.data)
+            self.stats["load_safe_commands"] += safe
+            self.f_load = 0.0 if safe else force
+            if abs(self.f_load) > self.load_max_abs_ref:
+                self.load_max_abs_ref = abs(self.f_load)
         elif aid == self.id_status and not msg.is_extended_id and len(msg.data) == self.c_status.length:
             self.stats["status_frames"] += 1
             self.status = self.c_status.decode_dict(msg.data)
@@ -191,7 +217,10 @@ class BenchEmulator:
         if self.delay:
             self._delayed.append((u_P, u_N))
             u_P, u_N = self._delayed.pop(0)
-        self.plant.write(u_P, u_N, self.t)
+        if self.load_enabled:       # the load model's reference, held from sample k on like u
+            self.plant.write(u_P, u_N, self.t, self.f_load)
+        else:
+            self.plant.write(u_P, u_N, self.t)
         self.u = [u_P, u_N]
         self.k += 1
         self.t = self.k * self.dt
@@ -285,4 +314,5 @@ class BenchEmulator:
     def summary(self) -> dict:
         return {"mode": "lockstep" if self.lockstep else "free", "interface": self.interface,
                 "channel": self.channel, "samples": self.k + 1, "plant_time": self.t,
-                "last_u": list(self.u), "last_status": self.status, **self.stats}
+                "last_u": list(self.u), "last_status": self.status, "last_load_ref": self.f_load,
+                "load_max_abs_ref": self.load_max_abs_ref, **self.stats}
