@@ -147,8 +147,8 @@ class ShiftedBackend:
     def read(self, now):
         return self.b.read(now + self.offset)
 
-    def write(self, u_P, u_N, now):
-        self.b.write(u_P, u_N, now + self.offset)
+    def write(self, u_P, u_N, now, load_force=0.0):
+        self.b.write(u_P, u_N, now + self.offset, load_force)
 
     def after_cycle(self, now):
         self.b.after_cycle(now + self.offset)
@@ -294,7 +294,9 @@ class Server:
         self.pool = None
         self.rt_setup = None
         self.live = None            # the live view's bridge process (LiveBridge), when serving
-        idle_cfg = config_mod.replace(cfg, {"safety": {"on_fault": "stay"}})
+        # between experiments the load is not commanded (0 N): its reference starts with each
+        # experiment's t = 0 (issue 27)
+        idle_cfg = config_mod.replace(cfg, {"safety": {"on_fault": "stay"}, "load": {"enabled": False}})
         self.idle_cfg = idle_cfg
 
     # --- requests ---------------------------------------------------------------------
