@@ -11,6 +11,9 @@ is fine; a rotated set is read from its first file) and writes into ``DIR`` (def
 * ``control_pressure.png`` — u_P (V) vs t on top, p_N (bar, absolute) below (Fig. 4);
 * ``sigma_log.png`` — |sigma| (m) on a log scale, with a vertical line at tF
   (``metadata["design"]["tf"]``, else ``metadata["config"]["controller"]["tf"]``);
+* ``perturbation.png`` — the perturbation actuator's force reference F_ext,ref and the force
+  it obtained F_ext (N) vs t (the paper's Fig. 2), when the log has them (``load.enabled``:
+  the reference; the load's measurement, or the simulated true force);
 * ``summary.json`` — the printed summary as JSON.
 
 The summary's figures are those of :mod:`epneu_rt.runtime.metrics` (as in ``epneu-run``'s own
@@ -153,9 +156,9 @@ def _tf_from(metadata: dict):
 
 
 #: the fields the report reads
-COLUMNS = ("t", "y", "y_true", "y_ref", "sigma", "u", "u_P", "u_N", "p_N", "flags")
+COLUMNS = ("t", "y", "y_true", "y_ref", "sigma", "u", "u_P", "u_N", "p_N", "flags", "f_ext_ref", "f_ext")
 #: the series plotted, each an :class:`Envelope`
-SERIES = ("y", "y_true", "y_ref", "u_P", "p_N_bar", "abs_sigma", "abs_error")
+SERIES = ("y", "y_true", "y_ref", "u_P", "p_N_bar", "abs_sigma", "abs_error", "f_ext_ref", "f_ext")
 
 
 class Analysis:
@@ -194,6 +197,10 @@ class Analysis:
         self.sq_after = 0.0
         self.n_after = 0
         self.sup_all = None                   # nan-ignoring
+        # the perturbation actuator: F_ext - F_ext,ref where both are finite
+        self.load_n = 0
+        self.load_sq = 0.0
+        self.load_sup = 0.0
         self.flags = {bit: 0 for bit in FLAG_NAMES}
         # the final safe write after a stop (FLAG_SAFE_STOP): no control cycle, left out of
         # the numbers and figures; named when it is the log's last row
@@ -272,7 +279,15 @@ class Analysis:
                 self.flags[bit] += int(np.count_nonzero(f & bit))
         # figure series
         env = self.env
-        for name, series in (("y", "y"), ("y_true", "y_true"), ("y_ref", "y_ref"), ("u_P", "u_P")):
+        fr, fe = self.col(batch, "f_ext_ref"), self.col(batch, "f_ext")
+        if fr is not None and fe is not None:
+            d = (fe - fr)[np.isfinite(fe) & np.isfinite(fr)]
+            if d.size:
+                self.load_n += int(d.size)
+                self.load_sq += float(np.sum(d * d))
+                self.load_sup = max(self.load_sup, float(np.max(np.abs(d))))
+        for name, series in (("y", "y"), ("y_true", "y_true"), ("y_ref", "y_ref"), ("u_P", "u_P"),
+                             ("f_ext_ref", "f_ext_ref"), ("f_ext", "f_ext")):
             c = self.col(batch, name)
             if c is not None:
                 env[series].add(t, c)
@@ -342,6 +357,8 @@ class Analysis:
             out["flag_counts"] = {name: self.flags[bit] for bit, name in FLAG_NAMES.items()}
         out["faults"] = [{"t": _finite_or_none(f.get("t")), "kind": f.get("kind"), "detail": f.get("detail")}
                          for f in faults if isinstance(f, dict)]
+        out["load"] = ({"rms_error": math.sqrt(self.load_sq / self.load_n), "max_abs_error": self.load_sup,
+                        "cycles": self.load_n} if self.load_n else None)
         return out
 
 
@@ -398,6 +415,9 @@ def print_summary(s: dict, path: str, out_dir: str, stream=None) -> None:
                      f"{_fmt(s['rms_sigma_after_tf'], 1e3)} mm  [error = {s['tracking_error_source']}]")
     else:
         lines.append("  tracking: tF unknown (no design/config metadata)")
+    if s.get("load"):
+        lines.append(f"  load: rms(F_ext - F_ext,ref) = {_fmt(s['load']['rms_error'])} N, max |F_ext - F_ext,ref| = "
+                     f"{_fmt(s['load']['max_abs_error'])} N over {s['load']['cycles']} cycles")
     if s["faults"]:
         kinds = ", ".join(f"{f['kind']}@{_fmt(f['t'], spec='.3f')}s" for f in s["faults"][:10])
         more = f" (+{len(s['faults']) - 10} more)" if len(s["faults"]) > 10 else ""
@@ -413,7 +433,7 @@ def print_summary(s: dict, path: str, out_dir: str, stream=None) -> None:
 
 
 def make_figures(a: "Analysis", out_dir: str, tf: float | None) -> list[str]:
-    """The three figures, from an :class:`Analysis` (see :func:`analyse_log` for a log in memory)."""
+    """The four figures, from an :class:`Analysis` (see :func:`analyse_log` for a log in memory)."""
     import matplotlib
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
@@ -481,6 +501,27 @@ def make_figures(a: "Analysis", out_dir: str, tf: float | None) -> list[str]:
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     save(fig, "sigma_log.png")
+
+    # Fig. 2 style: the perturbation, reference and obtained
+    fig, ax = plt.subplots(figsize=(8, 4.2))
+    drawn = False
+    if a.has("f_ext_ref"):
+        ax.plot(*pts("f_ext_ref"), "r--", lw=1.2, label="F_ext,ref (reference sent to the load)")
+        drawn = True
+    if a.has("f_ext"):
+        ax.plot(*pts("f_ext"), "b-", lw=1.0, label="F_ext (obtained: measured, or the sim's true force)")
+        drawn = True
+    if not drawn:
+        ax.text(0.5, 0.5, "no load data in this log (load not commanded nor measured)", transform=ax.transAxes,
+                ha="center")
+    else:
+        ax.legend(loc="best", fontsize=8)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("external force (N)")
+    ax.set_title("Perturbation")
+    ax.grid(True, alpha=0.4)
+    fig.tight_layout()
+    save(fig, "perturbation.png")
     return written
 
 

@@ -198,6 +198,8 @@ class Summary:
     stop_reason: str | None
     build: dict
     serve: dict | None = field(default=None)
+    #: the perturbation actuator (load.enabled): rms/max of F_ext - F_ext,ref, N
+    load: dict | None = field(default=None)
 
     def to_json(self) -> dict:
         """The summary as JSON data (NaN -> null, tuples -> lists): equal to the file read back."""
@@ -205,6 +207,8 @@ class Summary:
                                              "record", "backend", "stop_reason", "build")}
         if self.serve is not None:
             d["serve"] = self.serve
+        if self.load is not None:
+            d["load"] = self.load
         return jsonable(d)
 
     def write(self, path: str) -> None:
@@ -261,6 +265,7 @@ def build_summary(cfg, runtime, design, pred, wall, rec_stats, backend_stats) ->
         backend=backend_stats,
         stop_reason=runtime.stop_reason,
         build=_build.status(),
+        load=runtime.stats.load() if runtime.load_on else None,
     )
 
 
@@ -301,6 +306,11 @@ def summary_text(s: Summary) -> str:
         + (f", {rec['dropped']} dropped" if rec.get("dropped") else "")
         + (f", {rec['lost']} lost" if rec.get("lost") else "") + ")",
     ]
+    if s.load is not None:
+        ld = s.load
+        lines.insert(4, f"  load: rms(F_ext - F_ext,ref) = {fmt(ld['rms_error'])} N, max |F_ext - F_ext,ref| = "
+                        f"{fmt(ld['max_abs_error'])} N, max |F_ext,ref| = {fmt(ld['max_abs_ref'])} N "
+                        f"({ld['cycles']} cycles measured)")
     fail = rec.get("failure")
     if fail:
         lines.append(f"  RECORDING FAILED (log incomplete) at t = {fmt(fail.get('t'))} s: {fail.get('reason')} "

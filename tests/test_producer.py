@@ -97,7 +97,7 @@ def test_after_a_failure_rows_are_counted_lost_and_release_frees_the_ring():
 
 
 def test_the_producer_refuses_a_ring_of_another_row():
-    with pytest.raises(ValueError, match="21 fields"):
+    with pytest.raises(ValueError, match="23 fields"):
         RingProducer(make_ring(2), 2, N + 1)
 
 

@@ -41,7 +41,7 @@ def significant(x: np.ndarray, bits: int) -> np.ndarray:
 
 def logged(rows) -> np.ndarray:
     """The rows as the log gives them back (epneu_rt/record/fields.py, written out here on its
-    own): the signals rounded to float32 (nine of them to 16 significant bits), the timing to
+    own): the signals rounded to float32 (eleven of them to 16 significant bits), the timing to
     whole microseconds, ``t`` from the
     message's log time (ns), ``u``, ``u_N`` and ``u_d`` rebuilt from u_P, flags and delta_hat."""
     a = np.array(rows, dtype=float)
@@ -49,7 +49,8 @@ def logged(rows) -> np.ndarray:
     col = FIELD_INDEX
     for name in ("y", "y_true", "y_ref", "sigma_star"):
         out[:, col[name]] = a[:, col[name]].astype(np.float32)
-    for name in ("sigma", "sigma_dot", "sigma_ddot", "v_hat", "p_P", "p_N", "u_P", "u_n", "delta_hat"):
+    for name in ("sigma", "sigma_dot", "sigma_ddot", "v_hat", "p_P", "p_N", "u_P", "u_n", "delta_hat", "f_ext_ref",
+                 "f_ext"):
         out[:, col[name]] = significant(a[:, col[name]], 16)
     for name in ("compute_us", "wakeup_us"):       # uint32: a negative time (never measured) is 0
         out[:, col[name]] = np.clip(np.rint(a[:, col[name]]), 0.0, 2.0 ** 32 - 1)
@@ -105,7 +106,7 @@ def test_round_trip_nan_schema_metadata_faults(tmp_path):
     signals = [FIELD_INDEX[n] for n in FIELD_NAMES if n not in ("t", "seq", "u", "u_N", "u_d", "flags",
                                                                  "compute_us", "wakeup_us")]
     bits = {n: 24 for n in FIELD_NAMES} | {n: 16 for n in ("sigma", "sigma_dot", "sigma_ddot", "v_hat", "p_P", "p_N",
-                                                            "u_P", "u_n", "delta_hat")}
+                                                            "u_P", "u_n", "delta_hat", "f_ext_ref", "f_ext")}
     for j in signals:
         b = bits[FIELD_NAMES[j]]
         assert np.allclose(log.data[:, j], expected[:, j], rtol=2.0 ** -b, atol=0.0, equal_nan=True), FIELD_NAMES[j]
@@ -150,8 +151,8 @@ def test_round_trip_nan_schema_metadata_faults(tmp_path):
                 assert f" {CYCLE_MSG_NAMES.get(name, name)}  #" not in text
             else:
                 assert f"{CYCLE_TYPES[name]} {CYCLE_MSG_NAMES.get(name, name)}  # {desc}" in text
-        assert "float64" not in text and text.count("float32 ") == 13
-        assert text.count("# @significant_bits ") == 9 and "# @significant_bits p_p 16: " in text
+        assert "float64" not in text and text.count("float32 ") == 15
+        assert text.count("# @significant_bits ") == 11 and "# @significant_bits p_p 16: " in text
         assert schemas["epneu_rt.Fault"].encoding == "jsonschema"
         decoded = [(m, d) for _s, ch, m, d in reader.iter_decoded_messages(topics=[CYCLE_TOPIC])]
         assert len(decoded) == len(rows)
@@ -424,6 +425,8 @@ def test_writer_scheduling_through_realtime_setup(tmp_path):
 
 # --- the former JSON log, damage, bounded memory ---------------------------------------------
 JSON_LOG = os.path.join(os.path.dirname(__file__), "data", "json-log-v1.mcap")
+#: the fields of the logs written before the load's two (issue 27: f_ext_ref, f_ext)
+OLD_FIELD_NAMES = FIELD_NAMES[:FIELD_NAMES.index("wakeup_us") + 1]
 
 
 def test_a_json_log_written_by_the_previous_code_is_read():
@@ -431,13 +434,13 @@ def test_a_json_log_written_by_the_previous_code_is_read():
     the code before the binary encoding (one JSON message per cycle, schemas inside chunks).
     Read back equal to an independent decoding of its JSON messages by mcap's own reader."""
     log = read_cycles(JSON_LOG)
-    assert not log.truncated and log.names == FIELD_NAMES and len(log) == 600
+    assert not log.truncated and log.names == OLD_FIELD_NAMES and len(log) == 600
     with open(JSON_LOG, "rb") as fh:
         reader = make_reader(fh)
         chans = {c.topic: c for c in reader.get_summary().channels.values()}
         assert chans[CYCLE_TOPIC].message_encoding == "json"
         msgs = [json.loads(m.data) for _s, _c, m in reader.iter_messages(topics=[CYCLE_TOPIC], log_time_order=False)]
-    expected = np.array([[np.nan if d[n] is None else d[n] for n in FIELD_NAMES] for d in msgs])
+    expected = np.array([[np.nan if d[n] is None else d[n] for n in OLD_FIELD_NAMES] for d in msgs])
     assert np.array_equal(log.data, expected, equal_nan=True)
     assert [f["kind"] for f in log.faults] == ["position_jump"] and log.faults[0]["t"] == pytest.approx(0.4)
     assert log.metadata["design"]["tf"] == 2.0 and "clock" in log.metadata
@@ -460,13 +463,13 @@ def test_a_float64_binary_log_written_by_the_previous_code_is_read_exactly():
 
     from epneu_rt.record.fields import CYCLE_MSG_NAMES
     log = read_cycles(F64_LOG)
-    assert not log.truncated and log.names == FIELD_NAMES and len(log) == 601
+    assert not log.truncated and log.names == OLD_FIELD_NAMES and len(log) == 601
     with open(F64_LOG, "rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         text = next(s for s in reader.get_summary().schemas.values() if s.name == "epneu_rt/msg/Cycle").data.decode()
         msgs = [d for _s, _c, _m, d in reader.iter_decoded_messages(topics=[CYCLE_TOPIC])]
     assert "float64 t " in text and "@derived" not in text
-    expected = np.array([[getattr(d, CYCLE_MSG_NAMES.get(n, n)) for n in FIELD_NAMES] for d in msgs], dtype=float)
+    expected = np.array([[getattr(d, CYCLE_MSG_NAMES.get(n, n)) for n in OLD_FIELD_NAMES] for d in msgs], dtype=float)
     assert np.array_equal(log.data, expected, equal_nan=True)
     assert [f["kind"] for f in log.faults] == ["position_jump"]
 

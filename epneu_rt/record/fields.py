@@ -26,6 +26,9 @@ CYCLE_FIELDS: tuple[tuple[str, str, str], ...] = (
     ("flags", "integer", "bit mask, see FLAG_*"),
     ("compute_us", "number", "read-to-write compute time of this cycle, us"),
     ("wakeup_us", "number", "wake-up latency after the deadline, us"),
+    ("f_ext_ref", "number", "force reference sent to the perturbation actuator F_ext,ref, N (NaN: load not commanded)"),
+    ("f_ext", "number", "force the perturbation actuator applies F_ext, N: its measurement (sim: the true force); "
+                        "NaN when absent"),
 )
 FIELD_NAMES = tuple(f[0] for f in CYCLE_FIELDS)
 
@@ -33,7 +36,7 @@ FIELD_NAMES = tuple(f[0] for f in CYCLE_FIELDS)
 # The loop's row keeps every value in float64; the message stores what a log needs, in fewer
 # bytes (issue 14: <= 250 MB/h at 1 kHz; docs/benchmarks.md, "Size"): the signals as float32
 # (24 significant bits: 2.4 nm on a 40 mm position), nine of them rounded further to 16
-# significant bits (CYCLE_SIGNIFICANT_BITS: 7.6 Pa at 5 bar, 0.15 mV at 10 V, below every
+# significant bits (CYCLE_SIGNIFICANT_BITS: 7.6 Pa at 5 bar, 0.15 mV at 10 V, 8 mN at 500 N, below every
 # sensor's and DAC's resolution), the timing figures in whole microseconds (the
 # loop's own histograms have 1 us bins), the integers last (their constant bytes compress with
 # the next message's header). What is exactly derivable from the rest is not stored; the
@@ -45,7 +48,7 @@ FIELD_NAMES = tuple(f[0] for f in CYCLE_FIELDS)
 #: ROS 2 primitive type of each field the cycle message stores, in message order
 CYCLE_TYPES: dict[str, str] = {
     **{name: "float32" for name in ("y", "y_true", "y_ref", "sigma", "sigma_dot", "sigma_ddot", "v_hat", "p_P",
-                                    "p_N", "u_P", "u_n", "delta_hat", "sigma_star")},
+                                    "p_N", "u_P", "u_n", "delta_hat", "sigma_star", "f_ext_ref", "f_ext")},
     "compute_us": "uint32", "wakeup_us": "uint32", "flags": "uint32", "seq": "int64"}
 #: float32 fields stored with fewer significant bits than float32's 24 (the rest of the mantissa
 #: zero, rounded to nearest even; ``# @significant_bits`` lines in the schema). 16 bits: relative
@@ -55,7 +58,7 @@ CYCLE_TYPES: dict[str, str] = {
 #: (y, y_true, y_ref, sigma_star) keep every float32 bit: the report's tracking error is
 #: y_true - y_ref, tens of micrometres, and needs the nanometres float32 gives at 40 mm.
 CYCLE_SIGNIFICANT_BITS: dict[str, int] = {name: 16 for name in ("sigma", "sigma_dot", "sigma_ddot", "v_hat", "p_P",
-                                                                 "p_N", "u_P", "u_n", "delta_hat")}
+                                                                 "p_N", "u_P", "u_n", "delta_hat", "f_ext_ref", "f_ext")}
 #: row fields the message does not store -> the reader's rule (epneu_rt.record.cdr.DERIVED)
 CYCLE_DERIVED: dict[str, str] = {"t": "log_time", "u": "applied_u_P", "u_N": "mirrored_u_P",
                                  "u_d": "negated_delta_hat"}

@@ -7,7 +7,7 @@ cdef class CycleSink:
     cpdef put(self, double t, long long seq, double y, double y_true, double y_ref, double sigma,
               double sigma_dot, double sigma_ddot, double v_hat, double p_P, double p_N, double u, double u_P,
               double u_N, double u_n, double u_d, double delta_hat, double sigma_star, long long flags,
-              double compute_us, double wakeup_us)
+              double compute_us, double wakeup_us, double f_ext_ref, double f_ext)
 
 
 cdef class TupleSink(CycleSink):
@@ -16,7 +16,7 @@ cdef class TupleSink(CycleSink):
     cpdef put(self, double t, long long seq, double y, double y_true, double y_ref, double sigma,
               double sigma_dot, double sigma_ddot, double v_hat, double p_P, double p_N, double u, double u_P,
               double u_N, double u_n, double u_d, double delta_hat, double sigma_star, long long flags,
-              double compute_us, double wakeup_us)
+              double compute_us, double wakeup_us, double f_ext_ref, double f_ext)
 
 
 cdef class RingProducer(CycleSink):
@@ -30,4 +30,4 @@ cdef class RingProducer(CycleSink):
     cpdef put(self, double t, long long seq, double y, double y_true, double y_ref, double sigma,
               double sigma_dot, double sigma_ddot, double v_hat, double p_P, double p_N, double u, double u_P,
               double u_N, double u_n, double u_d, double delta_hat, double sigma_star, long long flags,
-              double compute_us, double wakeup_us)
+              double compute_us, double wakeup_us, double f_ext_ref, double f_ext)

@@ -1,5 +1,5 @@
 # cython: boundscheck=False, wraparound=False
-# (the slot's index is (head % queue_size) * 21 + j, j < 21: always inside the ring)
+# (the slot's index is (head % queue_size) * 23 + j, j < 23: always inside the ring)
 """The loop's end of the recording: where each cycle's row goes, as one typed call.
 
 The loop hands every row to a :class:`CycleSink` with ``put(t, seq, y, ..., wakeup_us)``:
@@ -39,7 +39,7 @@ class CycleSink:
     """Takes one cycle's row per :meth:`put` call; :meth:`record` takes the same row as a tuple."""
 
     def put(self, t, seq, y, y_true, y_ref, sigma, sigma_dot, sigma_ddot, v_hat, p_P, p_N, u, u_P, u_N,
-            u_n, u_d, delta_hat, sigma_star, flags, compute_us, wakeup_us):
+            u_n, u_d, delta_hat, sigma_star, flags, compute_us, wakeup_us, f_ext_ref, f_ext):
         raise NotImplementedError
 
     def record(self, row):
@@ -54,9 +54,9 @@ class TupleSink(CycleSink):
         self.target = target
 
     def put(self, t, seq, y, y_true, y_ref, sigma, sigma_dot, sigma_ddot, v_hat, p_P, p_N, u, u_P, u_N,
-            u_n, u_d, delta_hat, sigma_star, flags, compute_us, wakeup_us):
+            u_n, u_d, delta_hat, sigma_star, flags, compute_us, wakeup_us, f_ext_ref, f_ext):
         self.target.record((t, seq, y, y_true, y_ref, sigma, sigma_dot, sigma_ddot, v_hat, p_P, p_N, u, u_P,
-                            u_N, u_n, u_d, delta_hat, sigma_star, flags, compute_us, wakeup_us))
+                            u_N, u_n, u_d, delta_hat, sigma_star, flags, compute_us, wakeup_us, f_ext_ref, f_ext))
 
 
 class RingProducer(CycleSink):
@@ -66,8 +66,8 @@ class RingProducer(CycleSink):
     waiting (still full: the row is dropped). Without it, never blocks; takes no lock, does no I/O."""
 
     def __init__(self, mm, queue_size: int, nfields: int, on_full=None):
-        if nfields != 21:
-            raise ValueError(f"the ring's row has 21 fields (FIELD_NAMES), not {nfields}")
+        if nfields != 23:
+            raise ValueError(f"the ring's row has 23 fields (FIELD_NAMES), not {nfields}")
         self.mm = mm
         self.q = int(queue_size)
         self.on_full = on_full
@@ -77,7 +77,7 @@ class RingProducer(CycleSink):
         self.dropped = 0        # rows not written: the ring was full
         self.lost = 0           # rows after a recording failure (not written)
         self.failed = False
-        self._pack_row = struct.Struct("<21d").pack_into
+        self._pack_row = struct.Struct("<23d").pack_into
         self._pack_u64 = _U64.pack_into
         self._unpack_u64 = _U64.unpack_from
         self._pack_i64 = _I64.pack_into
@@ -89,7 +89,7 @@ class RingProducer(CycleSink):
         self.failed = True
 
     def put(self, t, seq, y, y_true, y_ref, sigma, sigma_dot, sigma_ddot, v_hat, p_P, p_N, u, u_P, u_N,
-            u_n, u_d, delta_hat, sigma_star, flags, compute_us, wakeup_us):
+            u_n, u_d, delta_hat, sigma_star, flags, compute_us, wakeup_us, f_ext_ref, f_ext):
         if self.failed:
             self.lost += 1
             return
@@ -102,7 +102,7 @@ class RingProducer(CycleSink):
             if head - self.tail >= q:
                 self.dropped += 1
                 return
-        i = (head % q) * 21
+        i = (head % q) * 23
         if cython.compiled:   # C stores of C doubles into the slot
             s = self.slots
             s[i] = t
@@ -126,9 +126,12 @@ class RingProducer(CycleSink):
             s[i + 18] = flags
             s[i + 19] = compute_us
             s[i + 20] = wakeup_us
+            s[i + 21] = f_ext_ref
+            s[i + 22] = f_ext
         else:                 # the pure source: one struct call (takes ints as well)
             self._pack_row(self.mm, _SLOTS + 8 * i, t, seq, y, y_true, y_ref, sigma, sigma_dot, sigma_ddot, v_hat,
-                           p_P, p_N, u, u_P, u_N, u_n, u_d, delta_hat, sigma_star, flags, compute_us, wakeup_us)
+                           p_P, p_N, u, u_P, u_N, u_n, u_d, delta_hat, sigma_star, flags, compute_us, wakeup_us, f_ext_ref,
+                           f_ext)
         if head == 0:
             self._pack_i64(self.mm, _T0, self._time_ns() - int(t * 1e9))
             self._pack_u64(self.mm, _T0SET, 1)

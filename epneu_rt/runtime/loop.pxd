@@ -36,7 +36,7 @@ cdef class Runtime:
     cdef public OnlineStats stats
     cdef public long long cycles, overruns, max_overrun_streak, repeated_faults
 
-    @cython.locals(safe=double, u=double, u_P=double, u_N=double, f_ref=double, f_cmd=double, compute_us=double, y=double, y_true=double,
+    @cython.locals(safe=double, u=double, u_P=double, u_N=double, f_ref=double, f_cmd=double, f_ext=double, compute_us=double, y=double, y_true=double,
                    pP=double, pN=double, sup=Supervisor, ctl=_Base, m=Measurement)
     cpdef _cycle(self, double t, long long k, double t0, double wake_us, long flags=*)
 

@@ -316,18 +316,20 @@ class Runtime:
         if ctl.after_tf:
             flags |= _FLAG_AFTER_TF
         if m is None:
-            m_seq, y, y_true, pP, pN = -1, math.nan, math.nan, math.nan, math.nan
+            m_seq, y, y_true, pP, pN, f_ext = -1, math.nan, math.nan, math.nan, math.nan, math.nan
         else:
-            m_seq, y, y_true, pP, pN = m.seq, m.position, m.true_position, m.p_P, m.p_N
+            m_seq, y, y_true, pP, pN, f_ext = m.seq, m.position, m.true_position, m.p_P, m.p_N, m.load_force
             if self._last_seq == m_seq:
                 flags |= _FLAG_STALE
             self._last_seq = m_seq
         self._last_m = m
         self.stats.add(k, t, (y_true if y_true == y_true else y) - ctl.y_ref, u)
+        if self.load_on:
+            self.stats.add_load(f_cmd, f_ext)
         if self.sink is not None:      # one typed call: no tuple (epneu_rt/record/producer.py)
             self.sink.put(t, m_seq, y, y_true, ctl.y_ref, ctl.sigma, ctl.sigma_dot, ctl.sigma_ddot, ctl.v_hat,
                           pP, pN, u, u_P, u_N, ctl.u_n, ctl.u_d, ctl.delta_hat, ctl.sigma_star, flags,
-                          compute_us, wake_us)
+                          compute_us, wake_us, f_cmd if self.load_on else math.nan, f_ext)
         if self._watchdog is not None and not (flags & _FLAG_OVERRUN):
             self._watchdog()
         try:
@@ -361,7 +363,8 @@ class Runtime:
 
     def _record_stop(self, write_us=0.0):
         """After the last cycle and the final safe write: one more row showing that write
-        (u = 0, u_P = u_N = the safe value, flags ``FLAG_SAFE_STOP | FLAG_STALE``). No new
+        (u = 0, u_P = u_N = the safe value, the load's reference 0 N, flags
+        ``FLAG_SAFE_STOP | FLAG_STALE``). No new
         sample was read: the last cycle's sample is repeated (its seq, as any stale row), the
         controller's last state; ``compute_us`` = the safe write's duration, ``wakeup_us`` 0;
         the last cycle's time (the write follows that cycle within its period). Not a control
@@ -372,14 +375,14 @@ class Runtime:
         ctl, m = self.ctl, self._last_m
         nan = math.nan
         if m is None:
-            m_seq, y, y_true, pP, pN = -1, nan, nan, nan, nan
+            m_seq, y, y_true, pP, pN, f_ext = -1, nan, nan, nan, nan, nan
         else:
-            m_seq, y, y_true, pP, pN = m.seq, m.position, m.true_position, m.p_P, m.p_N
+            m_seq, y, y_true, pP, pN, f_ext = m.seq, m.position, m.true_position, m.p_P, m.p_N, m.load_force
         flags = F.FLAG_SAFE_STOP | F.FLAG_STALE | (F.FLAG_FAULTED if self.sup.faulted else 0)
         safe = self.safe_v
         self.sink.put(self._last_t, m_seq, y, y_true, ctl.y_ref, ctl.sigma, ctl.sigma_dot, ctl.sigma_ddot,
                       ctl.v_hat, pP, pN, 0.0, safe, safe, ctl.u_n, ctl.u_d, ctl.delta_hat, ctl.sigma_star, flags,
-                      write_us, 0.0)
+                      write_us, 0.0, 0.0 if self.load_on else nan, f_ext)
         self.stop_rows += 1
 
     def _sync(self):

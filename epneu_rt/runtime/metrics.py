@@ -76,6 +76,11 @@ class OnlineStats:
         self.tv = 0.0
         self.n_sat = 0
         self._u_prev = None
+        # the perturbation actuator: F_ext - F_ext,ref over the cycles that have both
+        self.n_load = 0
+        self.load_sq = 0.0
+        self.load_sup = 0.0
+        self.load_ref_sup = 0.0
 
     def add(self, k, t, sigma, u):
         a = abs(sigma)
@@ -99,6 +104,25 @@ class OnlineStats:
             self.tv += abs(u - self._u_prev)
         self._u_prev = u
         self.n += 1
+
+    def add_load(self, f_ref, f):
+        """One cycle's load reference and measured force (N); NaN in either: not counted."""
+        if f_ref != f_ref or f != f:
+            return
+        e = f - f_ref
+        self.n_load += 1
+        self.load_sq += e * e
+        if abs(e) > self.load_sup:
+            self.load_sup = abs(e)
+        if abs(f_ref) > self.load_ref_sup:
+            self.load_ref_sup = abs(f_ref)
+
+    def load(self) -> dict:
+        """rms and max of F_ext - F_ext,ref (N) over the cycles with both, None without any."""
+        if not self.n_load:
+            return {"rms_error": None, "max_abs_error": None, "max_abs_ref": None, "cycles": 0}
+        return {"rms_error": math.sqrt(self.load_sq / self.n_load), "max_abs_error": self.load_sup,
+                "max_abs_ref": self.load_ref_sup, "cycles": self.n_load}
 
     def tracking(self) -> dict:
         after = self.n_after > 0
