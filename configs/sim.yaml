@@ -6,7 +6,7 @@
 # the paper's gains) merged with configs/twin-tuned.yaml (the controller that holds on it);
 # tests/test_twin.py checks that the three stay one (and tests/test_twin_control.py its 8 cases).
 # The idealised plant of the paper's figures: configs/ideal.yaml (the embedded default).
-# Every key not written here takes its default (epneu_rt/config/schema.py; `epneu-run --print-config`).
+# Every key not written here takes its default (epneu_rt/config.py; `epneu-run --print-config`).
 hal:
   backend: sim
 loop:
@@ -68,6 +68,11 @@ plant:
     dead_zone: 0.02             # V, symmetric (0.2 % of 10 V)
     offset: 0.03                # V, null offset (0.3 % of 10 V)
   start: equilibrium            # at rest under F_ext(0), pressures balancing it
+  # the perturbation actuator: a cylinder under its vendor's PID, so F_ext lags and misses its
+  # reference, its rod adds mass and seal friction (docs/load_actuator.md, "The load actuator")
+  load_actuator: {kind: pid_cylinder}
+load:
+  enabled: true                 # the daemon commands the load: F_ext,ref = the disturbance section
 sim:
   substeps: 4
   delay_cycles: {command: 1, measurement: 1}   # one loop period each way (CAN frames)

@@ -44,7 +44,7 @@ from .schema import (DEFAULTS, FAULT_KINDS, FAULT_MODELS, PLANT_DEFAULTS, CanIds
                      CascadeSection, CompensationSection, ConstantDisturbance, ConstantReference,
                      Config, ControllerSection, DelayCyclesSection, DifferentiatorSection,
                      DisturbanceItem, FaultItem, HalSection, KalmanSection, LimitsSection,
-                     LiveSection, LoopSection, ModelOverrides, ObserverSection, PlantSection,
+                     LiveSection, LoadActuatorSection, LoadSection, LoopSection, ModelOverrides, ObserverSection, PlantSection,
                      RecordSection, Reference, SafetySection, SensorsSection, ServeSection,
                      SimSection, SineDisturbance, SineReference, SmoothStepReference,
                      StepDisturbance, ValveSection, defaults)
@@ -58,7 +58,7 @@ __all__ = [
     "DisturbanceItem", "SineDisturbance", "StepDisturbance", "ConstantDisturbance",
     "SensorsSection", "LimitsSection", "ValveSection", "PlantSection", "FaultItem",
     "DelayCyclesSection", "SimSection", "RecordSection", "LiveSection", "CanIdsSection",
-    "CanSection", "SafetySection", "ServeSection",
+    "CanSection", "SafetySection", "ServeSection", "LoadSection", "LoadActuatorSection",
     # fields
     "FrozenList", "FrozenDict", "as_dict", "Num", "Pos", "NonNeg", "Bool", "Str", "Int", "Vec",
     "ListOf", "Kinded", "ScalarMap", "Poly",

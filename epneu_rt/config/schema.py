@@ -209,6 +209,23 @@ class ValveSection(_Section):
     flow_scale: Pos = 1.0                  # multiplier of the flow polynomials' psi term per volt
 
 
+class LoadActuatorSection(_Section):
+    """``plant.load_actuator``: the twin's perturbation actuator (epneu_rt/sim/load.py,
+    docs/load_actuator.md). ``ideal``: F_ext is its reference exactly; ``pid_cylinder``: a
+    pneumatic cylinder under its vendor's PID (the other keys; ignored by ``ideal``)."""
+
+    kind: Literal["ideal", "pid_cylinder"] = "ideal"
+    kp: NonNeg = 0.0086                    # V/N, the PID's proportional gain
+    ki: NonNeg = 0.043                     # V/(N s)
+    kd: NonNeg = 0.0                       # V s/N
+    force_per_volt_s: Pos = 2900.0         # N/s of force build-up per V of valve opening
+    stiffness: NonNeg = 71500.0            # N/m, the load cylinder's air spring against the carriage
+    valve_limit: Pos = 10.0                # V, the valve's command range
+    valve_bandwidth_hz: NonNeg = 60.0      # Hz, first-order valve; 0 = no lag
+    rod_mass: NonNeg = 0.6                 # kg added to the carriage
+    seal_friction: NonNeg = 15.0           # N of Coulomb friction added to the carriage
+
+
 class PlantSection(_Section):
     mass: Annotated[float, Field(ge=0.01, le=1000.0)] = 3.4   # kg (Table I)
     friction: NonNeg = 50.0                # b_v, N s/m
@@ -228,6 +245,7 @@ class PlantSection(_Section):
     stribeck_velocity: Pos = 0.01          # m/s
     valve: ValveSection = _sub(ValveSection)
     start: Literal["equilibrium", "unbalanced"] = "equilibrium"
+    load_actuator: LoadActuatorSection = _sub(LoadActuatorSection)
 
     @model_validator(mode="after")
     def _cross(self):
@@ -332,6 +350,8 @@ class CanIdsSection(_Section):
     command_n: _CanId = 0x102
     sensors: _CanId = 0x201
     status: _CanId = 0x301
+    load_command: _CanId = 0x103           # EPNEU_LOAD_CMD, sent when load.enabled
+    load_sensor: _CanId = 0x202            # EPNEU_LOAD_SENSOR, read when load.enabled
 
 
 class CanSection(_Section):
@@ -350,6 +370,16 @@ class CanSection(_Section):
     kernel_filters: Bool = True            # let the kernel drop IDs we do not use
     tx_timeout_s: NonNeg = 0.0             # send() timeout; 0 = never block the loop
     bus_options: ScalarMap = Field(default_factory=FrozenDict)  # extra keyword arguments for can.Bus
+
+
+class LoadSection(_Section):
+    """The perturbation actuator on the bench (issue 27): with ``enabled`` the daemon sends it
+    the ``disturbance`` section as its force reference from each experiment's t = 0 (frame
+    EPNEU_LOAD_CMD), refuses to arm beyond its limits, and drives it to 0 N in every safe state."""
+
+    enabled: Bool = False
+    max_force: Pos = 1500.0                # N, |F_ext,ref| the load may be asked for
+    max_rate: Pos = 20000.0                # N/s, |dF_ext,ref/dt| (one period's change / period)
 
 
 class SafetySection(_Section):
@@ -402,6 +432,7 @@ class Config(_Section):
     sim: SimSection = _sub(SimSection)
     record: RecordSection = _sub(RecordSection)
     can: CanSection = _sub(CanSection)
+    load: LoadSection = _sub(LoadSection)
     safety: SafetySection = _sub(SafetySection)
     live: LiveSection = _sub(LiveSection)
     serve: ServeSection = _sub(ServeSection)
