@@ -45,11 +45,20 @@ can:
   channel: can0
   dbc: epneu.dbc            # next to this file, else the copy shipped in the package (hal/epneu.dbc)
   bitrate: 1000000
-  ids: {command_p: 0x101, command_n: 0x102, sensors: 0x201, status: 0x301}
+  ids: {command_p: 0x101, command_n: 0x102, sensors: 0x201, status: 0x301,
+        load_command: 0x103, load_sensor: 0x202}   # the load's two: used only with load.enabled
   stale_after_s: 0.005      # newest sensor frame older than 5 periods: fault "stale"
   max_tx_failures: 5        # writes in a row that lost a frame (ENOBUFS) before fault "tx_queue_full"
   max_bad_frames_per_s: 10.0  # wrong-length frames + counter jumps per second before fault "bad_frames"
   receive_own_messages: false
+# The perturbation actuator (issue 27): off until its controller node's frames are known (check
+# them as in 4. above against EPNEU_LOAD_CMD / EPNEU_LOAD_SENSOR). With `enabled: true` the daemon
+# sends the disturbance section as its force reference from each experiment's t = 0, refuses to arm
+# beyond max_force / max_rate, and sends it 0 N in every safe state, before the valves' safe value.
+load:
+  enabled: false
+  max_force: 1500.0         # N: the load cylinder's rating (80 mm bore at 3 bar differential ~ 1.5 kN)
+  max_rate: 20000.0         # N/s
 sensors:
   ideal: false              # the bench measures position and pressures only (Levant differentiator)
 safety:
