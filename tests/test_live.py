@@ -331,7 +331,7 @@ def test_the_layout_plots_the_papers_signals(name):
     assert sorted(leaves(layout["layout"])) == sorted(panels)
     paths = {p["value"] for cfg in panels.values() for p in cfg.get("paths", [])}
     # the message's field names (ROS 2 lower case: u_P is u_cmd_p, p_N is p_n in the message)
-    for field in ("y", "y_ref", "u_cmd_p", "p_n"):
+    for field in ("y", "y_ref", "u_cmd_p", "p_n", "f_ext_ref", "f_ext"):   # f_ext*: Fig. 2 (issue 27)
         assert f"{CYCLE_TOPIC}.{field}" in paths
     # sigma through the user script (below), by its message name
     assert any("(event.message as any).sigma" in s["sourceCode"] for s in layout["userNodes"].values())
