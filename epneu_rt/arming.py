@@ -33,12 +33,12 @@ def _prediction_cfg(cfg: dict, tf: float) -> dict:
     """The controller's own model of the bench, not the bench twin: no friction, an ideal valve,
     no delay or sensor offsets, no disturbance, exact states (and so no compensation of the
     valve's offset and dead band nor of friction, ``controller.compensation``: there is none
-    to compensate in this model)."""
+    to compensate in this model; no load actuator)."""
     from .config import replace as config_replace
     from .sim.effects import OFF_PLANT
 
     plant = {**controller_plant(cfg), **OFF_PLANT}
-    return config_replace(cfg, {"plant": plant, "disturbance": [],
+    return config_replace(cfg, {"plant": plant, "disturbance": [], "load": {"enabled": False},
                                 "sensors": {"ideal": True, "position_offset": 0.0, "pressure_offset": 0.0},
                                 "controller": {"tf": tf, "estimator": "exact", "compensation": COMPENSATION_OFF},
                                 "sim": {"faults": [], "delay_cycles": {"command": 0, "measurement": 0}}})

@@ -78,5 +78,5 @@ def delay_cycles(cfg) -> tuple[int, int]:
 
 OFF_PLANT = {"coulomb_friction": 0.0, "static_friction": 0.0,
              "valve": {"bandwidth_hz": 0.0, "damping": 0.7, "dead_zone": 0.0, "offset": 0.0, "flow_scale": 1.0},
-             "start": "unbalanced"}
+             "start": "unbalanced", "load_actuator": {"kind": "ideal"}}
 
