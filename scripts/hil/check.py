@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 
@@ -50,6 +51,14 @@ def parse_candump(path, drops=None):
             frames.append((ts, int(ident, 16), len(ident) == 8, remote,
                            b"" if remote else bytes.fromhex(data)))
     return frames
+
+
+def _in_wire_order(frames, decoded, fids):
+    """The decoded frames of ``fids`` in wire order (``decoded`` holds each ID's in order)."""
+    its = {fid: iter(decoded[fid]) for fid in fids}
+    for _ts, fid, ext, rtr, _data in frames:
+        if not ext and not rtr and fid in its:
+            yield next(its[fid])
 
 
 def main(argv=None) -> int:
@@ -164,6 +173,10 @@ def main(argv=None) -> int:
     capture_drops = max(drop_totals, default=0)
     by_id: dict[int, int] = {}
     decoded = {ids["command_p"]: [], ids["command_n"]: [], ids["sensors"]: [], ids["status"]: []}
+    # the perturbation actuator (issue 27): the daemon's load command, the load node's measurement
+    id_lc, id_ls = ids.get("load_command", 0x103), ids.get("load_sensor", 0x202)
+    load_on = (summary or {}).get("load") is not None
+    decoded[id_lc], decoded[id_ls] = [], []
     undecodable = []
     for ts, fid, ext, rtr, data in frames:
         by_id[fid] = by_id.get(fid, 0) + 1
@@ -181,13 +194,15 @@ def main(argv=None) -> int:
     # candump's own drop count is capture loss; beyond it, the daemon's frames are missing
     be = (summary or {}).get("backend", {})
     sent = be.get("tx_frames")
-    captured = len(cmd_p) + len(cmd_n) + len(status)
+    load_cmd, load_meas = decoded[id_lc], decoded[id_ls]
+    captured = len(cmd_p) + len(cmd_n) + len(status) + len(load_cmd)
     missing = None if sent is None else sent - captured
     result["wire"]["daemon_tx_frames"] = sent
     result["wire"]["missing_from_capture"] = missing
     check("the daemon's frames are on the wire (capture loss told apart)",
           missing is not None and 0 <= missing <= capture_drops and len(cmd_p) > 0 and status,
-          f"daemon sent {sent}, captured {captured} ({len(cmd_p)} P, {len(cmd_n)} N, {len(status)} status; "
+          f"daemon sent {sent}, captured {captured} ({len(cmd_p)} P, {len(cmd_n)} N, {len(status)} status, "
+          f"{len(load_cmd)} load; "
           f"{len(sensors)} sensor), candump reports {capture_drops} dropped"
           + (" (capture loss, not the daemon's)" if missing and 0 < missing <= capture_drops else ""))
     check("only the injected malformed frame is undecodable",
@@ -242,6 +257,62 @@ def main(argv=None) -> int:
               f"{matched} of {len(rec_u)} recorded cycles found in order among {len(wire_u)} wire commands"
               f" (capture drops {capture_drops})")
         result["wire"]["max_abs_u_V"] = max((abs(u) for u in wire_u), default=None)
+    # --- the load, both ways (issue 27) ------------------------------------------------------------
+    if load_on:
+        # each cycle: the load's frame, then P and N, with one counter
+        order = [(fid, d["counter"]) for (_ts, fid, ext, rtr, _data), d in zip(
+            [f for f in frames if not f[2] and not f[3] and f[1] in (id_lc, ids["command_p"])],
+            [x for x in _in_wire_order(frames, decoded, (id_lc, ids["command_p"]))])]
+        before = sum(1 for a, b in zip(order, order[1:]) if a[0] == id_lc and b[0] == ids["command_p"] and a[1] == b[1])
+        check("load command before the valves' in every cycle, one counter",
+              len(cmd_p) > 0 and len(load_cmd) >= len(cmd_p) - capture_drops and before >= len(cmd_p) - capture_drops,
+              f"{len(load_cmd)} load commands, {len(cmd_p)} P commands, {before} cycles load-then-P with the same counter")
+        check("load measurement frames from the load node (emulator), read by the daemon",
+              len(load_meas) >= (cycles or 0) - capture_drops and be.get("load_frames", 0) >= (cycles or 0) - capture_drops,
+              f"{len(load_meas)} on the wire, daemon read {be.get('load_frames')}, {cycles} cycles")
+        safe_load = [d for d in load_cmd if d["safe"]]
+        check("the safe state sends the load 0 N (safe flag), the last load command is 0 N",
+              bool(safe_load) and all(d["force"] == 0.0 for d in safe_load) and load_cmd[-1]["force"] == 0.0
+              and load_cmd[-1]["safe"],
+              f"{len(safe_load)} safe load frames, forces {sorted({d['force'] for d in safe_load})}, "
+              f"last {load_cmd[-1] if load_cmd else None}")
+        try:
+            stream = open_cycles(mcap_path)
+            fr, fe, fl = [], [], []
+            for b in stream.batches(("f_ext_ref", "f_ext", "flags")):
+                fr.extend(float(x) for x in b[:, 0])
+                fe.extend(float(x) for x in b[:, 1])
+                fl.extend(int(x) for x in b[:, 2])
+            live = [(r, e) for r, e, f in zip(fr, fe, fl) if not f & (FLAG_FAULTED | FLAG_SAFE_STOP)]
+            wire_f = [round(d["force"], 1) for d in load_cmd if not d["safe"]]
+            rec_f = [round(r, 1) for r, _e in live]
+            matched, j = 0, 0
+            for f in rec_f:
+                for i in range(j, min(len(wire_f), j + 8 + capture_drops)):
+                    if abs(f - wire_f[i]) <= 0.15:
+                        matched, j = matched + 1, i + 1
+                        break
+            check("wire load forces = recorded f_ext_ref (cantools vs MCAP)",
+                  len(rec_f) > 0 and matched >= len(rec_f) - capture_drops,
+                  f"{matched} of {len(rec_f)} recorded references found in order among {len(wire_f)} wire commands")
+            both = [(r, e) for r, e in live if math.isfinite(r) and math.isfinite(e)]
+            rms = math.sqrt(sum((e - r) ** 2 for r, e in both) / len(both)) if both else None
+            result["load"] = {"rms_error_N": rms, "max_abs_ref_N": max((abs(r) for r, _ in both), default=None),
+                              "cycles_measured": len(both)}
+            check("Fig. 2 from the log: reference and obtained force in the cycles",
+                  len(both) >= len(live) - 5 and rms is not None and fr[-1] == 0.0,
+                  f"{len(both)} of {len(live)} cycles with both, rms(F_ext - F_ext,ref) = {rms} N, "
+                  f"stop row f_ext_ref {fr[-1] if fr else None}")
+            import subprocess
+            rep_dir = os.path.join(out, "report")
+            r = subprocess.run([sys.executable, "-m", "epneu_rt.report", mcap_path, "--out", rep_dir],
+                               capture_output=True, text=True, timeout=300)
+            check("epneu-report draws Fig. 2 (perturbation.png) from the HIL's log",
+                  r.returncode == 0 and os.path.getsize(os.path.join(rep_dir, "perturbation.png")) > 0
+                  and "rms(F_ext - F_ext,ref)" in r.stdout, (r.stdout + r.stderr).strip().splitlines()[-3:])
+        except Exception as exc:  # noqa: BLE001 - report, do not crash the checker
+            check("load in the MCAP log", False, f"{type(exc).__name__}: {exc}")
+
     # --- the emulator -----------------------------------------------------------------------
     try:
         emu = json.load(open(os.path.join(out, "emulator.json"), encoding="utf-8"))
