@@ -9,6 +9,7 @@ does not; a daemon that really sent fewer frames than its cycles fails whatever 
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -28,10 +29,17 @@ def _u(k):
     return round(0.5 + 0.001 * (k % 300), 3)
 
 
-def _make_out(out, drop_frames=0, drop_reported=0, daemon_short=0):
+def _f(k):
+    return round(500.0 * math.sin(0.5 * k * 0.001), 1)
+
+
+def _make_out(out, drop_frames=0, drop_reported=0, daemon_short=0, load=False, safe_load_force=0.0):
     """A HIL result folder for a clean run of CYCLES cycles; ``drop_frames`` command frames
     removed from the capture, ``drop_reported`` the DROPCOUNT total candump printed,
-    ``daemon_short`` cycles whose commands the daemon never sent (its counter says so)."""
+    ``daemon_short`` cycles whose commands the daemon never sent (its counter says so).
+    ``load``: the daemon commanded the perturbation actuator (issue 27): a load command before
+    each command pair, a load measurement after each sensor frame, f_ext_ref/f_ext in the log;
+    ``safe_load_force``: the force the final safe load frame carries (0 N when correct)."""
     db = cantools.database.load_file(os.path.join(ROOT, "hal", "epneu.dbc"))
     out.mkdir()
     # the log: CYCLES control cycles and the final safe write
@@ -45,6 +53,8 @@ def _make_out(out, drop_frames=0, drop_reported=0, daemon_short=0):
         r[FIELD_INDEX["u_P"]] = 0.0 if stop else _u(k)
         r[FIELD_INDEX["u_N"]] = -r[FIELD_INDEX["u_P"]]
         r[FIELD_INDEX["flags"]] = FLAG_SAFE_STOP if stop else 0
+        r[FIELD_INDEX["f_ext_ref"]] = (0.0 if stop else _f(k)) if load else math.nan
+        r[FIELD_INDEX["f_ext"]] = _f(k) - 2.0 if load else math.nan
         rec.record(tuple(r))
     rec.close()
     # the wire: a sensor frame and a command pair per cycle, a status frame every 10
@@ -64,10 +74,16 @@ def _make_out(out, drop_frames=0, drop_reported=0, daemon_short=0):
     sent += 1
     for k in range(CYCLES + 1):
         frame(0x201, db.encode_message(0x201, {"position": 0.0, "p_P": 3e5, "p_N": 3e5, "counter": k & 0xFF}))
+        if load:
+            frame(0x202, db.encode_message(0x202, {"force": _f(k) - 2.0, "counter": k & 0xFF}))
         if k >= CYCLES - daemon_short and k < CYCLES:
             continue                    # the daemon did not send these
         safe = k == CYCLES
         u = 0.0 if safe else _u(k)
+        if load:
+            frame(0x103, db.encode_message(0x103, {"force": safe_load_force if safe else _f(k), "counter": (k + 1) & 0xFF,
+                                                   "sample_counter": k & 0xFF, "safe": int(safe)}))
+            sent += 1
         for fid, v in ((0x101, u), (0x102, -u)):
             frame(fid, db.encode_message(fid, {"voltage": v, "counter": (k + 1) & 0xFF,
                                                "sample_counter": k & 0xFF, "safe": int(safe)}))
@@ -87,14 +103,17 @@ def _make_out(out, drop_frames=0, drop_reported=0, daemon_short=0):
                                       f"(total drops {drop_reported})\n")
     (out / "candump.log").write_text("".join(lines))
     n_status = 1 + sum(1 for k in range(CYCLES + 1) if k % 10 == 0)
-    (out / "summary.json").write_text(json.dumps({
+    load_section = {"load": {"rms_error": 2.0, "max_abs_error": 2.0, "max_abs_ref": 100.0, "cycles": CYCLES}} if load else {}
+    (out / "summary.json").write_text(json.dumps({**load_section,
         "timing": {"cycles": CYCLES, "trigger": "sensor_frame", "wall_s": 1.0, "realtime_factor": 1.0},
         "tracking": {"sigma_at_tf": 1e-6, "max_abs_sigma_after_tf": 1e-4},
         "faults": [],
         "record": {"messages": CYCLES + 1, "stop_rows": 1, "dropped": 0, "lost": 0},
         "backend": {"bad_length": 1, "foreign_ids": 1, "error_frames": 0, "tx_failures": 0, "counter_jumps": 0,
-                    "rx_errors": 0, "tx_frames": sent, "status_frames": n_status}}))
-    (out / "emulator.json").write_text(json.dumps({"bad_commands": 0, "command_frames": sent - n_status}))
+                    "rx_errors": 0, "tx_frames": sent, "status_frames": n_status,
+                    "load_frames": CYCLES + 1 if load else 0}}))
+    n_load = CYCLES + 1 - daemon_short if load else 0
+    (out / "emulator.json").write_text(json.dumps({"bad_commands": 0, "command_frames": sent - n_status - n_load}))
     (out / "inner.rc").write_text("0\n")
     return out
 
@@ -130,3 +149,21 @@ def test_a_daemon_that_did_not_send_fails_whatever_candump_says(tmp_path):
     assert rc == 1
     # its own counter agrees with the capture, but the emulator (and the log) miss the commands
     assert any("emulator received every control cycle's command pair" in ln for ln in failed), text
+
+
+def test_the_load_both_ways_passes(tmp_path):
+    """The daemon commanded the load (issue 27): its frames before the valves', the node's
+    measurements, 0 N with the safe flag at the stop, the log's f_ext_ref on the wire, Fig. 2."""
+    rc, failed, text = _check(_make_out(tmp_path / "o", load=True))
+    assert rc == 0 and not failed, text
+    for name in ("load command before the valves' in every cycle", "load measurement frames from the load node",
+                 "the safe state sends the load 0 N", "wire load forces = recorded f_ext_ref",
+                 "Fig. 2 from the log", "epneu-report draws Fig. 2"):
+        assert f"[ok] {name}" in text, text
+    assert (tmp_path / "o" / "report" / "perturbation.png").stat().st_size > 0
+
+
+def test_a_safe_state_that_leaves_the_load_pushing_fails(tmp_path):
+    rc, failed, text = _check(_make_out(tmp_path / "o", load=True, safe_load_force=250.0))
+    assert rc == 1
+    assert any("the safe state sends the load 0 N" in ln for ln in failed), text
