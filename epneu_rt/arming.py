@@ -30,6 +30,7 @@ import numpy as np
 
 from .config import as_dict, controller_plant
 from .errors import ArmingError, DesignError
+from .runtime.load import load_violations
 from .simulate import COLUMNS, simulate
 
 TF_SCAN = (0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 7.5, 10.0)
@@ -42,12 +43,12 @@ def _prediction_cfg(cfg: dict, tf: float) -> dict:
     """The controller's own model of the bench, not the bench twin: no friction, an ideal valve,
     no delay or sensor offsets, no disturbance, exact states (and so no compensation of the
     valve's offset and dead band nor of friction, ``controller.compensation``: there is none
-    to compensate in this model)."""
+    to compensate in this model; no load actuator)."""
     from .config import replace as config_replace
     from .sim.effects import OFF_PLANT
 
     plant = {**controller_plant(cfg), **OFF_PLANT}
-    return config_replace(cfg, {"plant": plant, "disturbance": [],
+    return config_replace(cfg, {"plant": plant, "disturbance": [], "load": {"enabled": False},
                                 "sensors": {"ideal": True, "position_offset": 0.0, "pressure_offset": 0.0},
                                 "controller": {"tf": tf, "estimator": "exact", "compensation": COMPENSATION_OFF},
                                 "sim": {"faults": [], "delay_cycles": {"command": 0, "measurement": 0}}})
@@ -310,6 +311,9 @@ def check_feasible(cfg: dict, initial: tuple) -> dict:
 
     ``initial``: plant state (y, v, p_P, p_N) to predict from (see :func:`initial_plant`).
     """
+    load_bad = load_violations(cfg)     # the load actuator's limits (load.enabled only)
+    if load_bad:
+        raise ArmingError("refusing to arm: " + "; ".join(load_bad))
     ref_bad = reference_violations(cfg, horizon(cfg, cfg["controller"]["tf"]))
     if ref_bad:
         raise ArmingError("refusing to arm: " + "; ".join(ref_bad) + " (reference.*: no tF can follow it)")

@@ -136,6 +136,9 @@ class Runtime:
         self.compute, self.wakeup = seg.compute, seg.wakeup
         self.exit_on_fault = seg.exit_on_fault
         self.record_on_error_safe = seg.record_on_error_safe
+        # the perturbation actuator (load.enabled): the segment's force reference F_ext,ref(t)
+        # from its t = 0 (an experiment's), written with the valves' commands; 0 N when safe
+        self.load_on, self.load_ref = seg.load_on, seg.load_ref
         self.design, self.m0 = seg.design, seg.m0
         self._armed_at = seg.armed_at if seg.armed_at is not None else time.monotonic()
         self.k0 = k
@@ -405,6 +408,7 @@ class Runtime:
         th = t + self.hal_t0            # the backend's time: continuous across segments
         u = 0.0
         m = None
+        f_ref = self.load_ref.force(t) if self.load_on else math.nan   # N, beside the position reference
         try:
             got = hal.read(th)
             if not isinstance(got, Measurement):  # the contract; the compiled stages take nothing else
@@ -425,12 +429,14 @@ class Runtime:
         if sup.faulted:
             u_P = u_N = safe
             u = 0.0
+            f_cmd = 0.0             # the load stops pushing in the same write as the valves close
             ctl.applied(0.0)
             flags |= _FLAG_FAULTED
         else:
             u_P, u_N = u, -u
+            f_cmd = f_ref if self.load_on else 0.0
         try:
-            hal.write(u_P, u_N, th)
+            hal.write(u_P, u_N, th, f_cmd)
         except Exception as exc:
             self._fault_from(t, exc)
         compute_us = (time.perf_counter() - t0) * 1e6
@@ -442,18 +448,20 @@ class Runtime:
         if ctl.after_tf:
             flags |= _FLAG_AFTER_TF
         if m is None:
-            m_seq, y, y_true, pP, pN = -1, math.nan, math.nan, math.nan, math.nan
+            m_seq, y, y_true, pP, pN, f_ext = -1, math.nan, math.nan, math.nan, math.nan, math.nan
         else:
-            m_seq, y, y_true, pP, pN = m.seq, m.position, m.true_position, m.p_P, m.p_N
+            m_seq, y, y_true, pP, pN, f_ext = m.seq, m.position, m.true_position, m.p_P, m.p_N, m.load_force
             if self._last_seq == m_seq:
                 flags |= _FLAG_STALE
             self._last_seq = m_seq
         self._last_m = m
         self.stats.add(k, t, (y_true if y_true == y_true else y) - ctl.y_ref, u)
+        if self.load_on:
+            self.stats.add_load(f_cmd, f_ext)
         if self.sink is not None:      # one typed call: no tuple (epneu_rt/record/producer.py)
             self.sink.put(t, m_seq, y, y_true, ctl.y_ref, ctl.sigma, ctl.sigma_dot, ctl.sigma_ddot, ctl.v_hat,
                           pP, pN, u, u_P, u_N, ctl.u_n, ctl.u_d, ctl.delta_hat, ctl.sigma_star, flags,
-                          compute_us, wake_us)
+                          compute_us, wake_us, f_cmd if self.load_on else math.nan, f_ext)
         if self._watchdog is not None and not (flags & _FLAG_OVERRUN):
             self._watchdog()
         try:
@@ -487,7 +495,8 @@ class Runtime:
 
     def _record_stop(self, write_us=0.0):
         """After the last cycle and the final safe write: one more row showing that write
-        (u = 0, u_P = u_N = the safe value, flags ``FLAG_SAFE_STOP | FLAG_STALE``). No new
+        (u = 0, u_P = u_N = the safe value, the load's reference 0 N, flags
+        ``FLAG_SAFE_STOP | FLAG_STALE``). No new
         sample was read: the last cycle's sample is repeated (its seq, as any stale row), the
         controller's last state; ``compute_us`` = the safe write's duration, ``wakeup_us`` 0;
         the last cycle's time (the write follows that cycle within its period). Not a control
@@ -498,14 +507,14 @@ class Runtime:
         ctl, m = self.ctl, self._last_m
         nan = math.nan
         if m is None:
-            m_seq, y, y_true, pP, pN = -1, nan, nan, nan, nan
+            m_seq, y, y_true, pP, pN, f_ext = -1, nan, nan, nan, nan, nan
         else:
-            m_seq, y, y_true, pP, pN = m.seq, m.position, m.true_position, m.p_P, m.p_N
+            m_seq, y, y_true, pP, pN, f_ext = m.seq, m.position, m.true_position, m.p_P, m.p_N, m.load_force
         flags = F.FLAG_SAFE_STOP | F.FLAG_STALE | (F.FLAG_FAULTED if self.sup.faulted else 0)
         safe = self.safe_v
         self.sink.put(self._last_t, m_seq, y, y_true, ctl.y_ref, ctl.sigma, ctl.sigma_dot, ctl.sigma_ddot,
                       ctl.v_hat, pP, pN, 0.0, safe, safe, ctl.u_n, ctl.u_d, ctl.delta_hat, ctl.sigma_star, flags,
-                      write_us, 0.0)
+                      write_us, 0.0, 0.0 if self.load_on else nan, f_ext)
         self.stop_rows += 1
 
     def _sync(self):

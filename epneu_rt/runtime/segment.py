@@ -37,6 +37,7 @@ from __future__ import annotations
 import threading
 
 from ..record import jsonable
+from .load import LoadReference
 from .metrics import Histogram, OnlineStats
 from .supervisor import Supervisor
 
@@ -62,6 +63,9 @@ class Segment:
         self.then = then
         self.stop_row = stop_row     # False: no row of the safe write after its last cycle, whatever the recorder
         self.sup = Supervisor(cfg)
+        # the load actuator's reference from the segment's t = 0 (None: the load is not commanded)
+        self.load_on = bool(cfg["load"]["enabled"])
+        self.load_ref = LoadReference(cfg["disturbance"]) if self.load_on else None
         self.stats = OnlineStats(controller.tf, self.period, cfg["limits"]["u_max"])
         self.compute = Histogram()
         self.wakeup = Histogram()

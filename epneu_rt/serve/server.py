@@ -85,7 +85,9 @@ class Server:
         self.notifier = None
         self.pool = None
         self.live = None            # the live view's bridge process (LiveBridge), when serving
-        self.idle_cfg = config_mod.replace(cfg, {"safety": {"on_fault": "stay"}})
+        # between experiments the load is not commanded (0 N): its reference starts with each
+        # experiment's t = 0 (issue 27; the segment's LoadReference)
+        self.idle_cfg = config_mod.replace(cfg, {"safety": {"on_fault": "stay"}, "load": {"enabled": False}})
 
     def new_idle(self) -> Segment:
         return idle_segment(self.idle_cfg)
