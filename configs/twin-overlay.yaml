@@ -21,9 +21,5 @@ plant:
   stribeck_velocity: 0.01
   valve: {flow_scale: 0.1, bandwidth_hz: 60.0, damping: 0.7, dead_zone: 0.02, offset: 0.03}
   start: equilibrium
-  # the perturbation actuator under its vendor PID (docs/load_actuator.md)
-  load_actuator: {kind: pid_cylinder}
 sim:
   delay_cycles: {command: 1, measurement: 1}
-load:
-  enabled: true             # the daemon commands the load (F_ext,ref = the disturbance section)

@@ -59,12 +59,8 @@ plant:
     dead_zone: 0.02             # V, symmetric (0.2 % of 10 V)
     offset: 0.03                # V, null offset (0.3 % of 10 V)
   start: equilibrium            # at rest under F_ext(0), pressures balancing it
-  # the perturbation actuator under its vendor PID (docs/load_actuator.md)
-  load_actuator: {kind: pid_cylinder}
 sim:
   substeps: 4
   delay_cycles: {command: 1, measurement: 1}   # one loop period each way (CAN frames)
 record:
   path: runs/twin.mcap
-load:
-  enabled: true             # the daemon commands the load (F_ext,ref = the disturbance section)
