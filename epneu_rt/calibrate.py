@@ -356,7 +356,7 @@ class Experiment:
 
         # the daemon's per-sample checks with the configuration's safety limits: non-finite,
         # stale, stuck (bit-identical samples), position jump, stroke, pressures; always on here
-        self.sup = Supervisor(cfg)
+        self.sup = Supervisor(cfg["safety"], cfg["loop"]["rate_hz"], cfg["sensors"]["position_resolution"])
         self.sup.enabled = True
         self.u_max = float(cfg["limits"]["u_max"])
         lc = cfg["loop"]

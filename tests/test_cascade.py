@@ -169,6 +169,7 @@ def test_the_cascade_holds_the_8_cases_with_a_quiet_command(eight):
               f"{r['max_abs_u']:.2f}  {r['tv_u']:.0f}")
 
 
+@pytest.mark.slow     # 16 runs through epneu-run, ~13 s: CI's slow run; the flip alone is tested above
 def test_the_friction_flip_takes_the_sine_cases_error_down_by_a_third(eight, eight_flip):
     """With the flip (configs/twin-cascade.yaml as it is). Measured (docs/control.md, "The
     friction flip"): sup after tF 0.528-0.537 mm (sine; 0.884-0.887 without), the constant

@@ -62,7 +62,7 @@ class Segment:
         self.record_on_error_safe = cfg["record"].get("on_error", "safe") == "safe"
         self.then = then
         self.stop_row = stop_row     # False: no row of the safe write after its last cycle, whatever the recorder
-        self.sup = Supervisor(cfg)
+        self.sup = Supervisor(cfg["safety"], cfg["loop"]["rate_hz"], cfg["sensors"]["position_resolution"])
         # the load actuator's reference from the segment's t = 0 (None: the load is not commanded)
         self.load_on = bool(cfg["load"]["enabled"])
         self.load_ref = LoadReference(cfg["disturbance"]) if self.load_on else None

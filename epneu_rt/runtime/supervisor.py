@@ -48,16 +48,19 @@ ENVELOPE_MIN = 2.0e-3            # m
 
 
 class Supervisor:
-    def __init__(self, cfg):   # a mapping (the configuration)
-        s = cfg["safety"]
+    def __init__(self, safety, rate_hz, position_resolution):
+        """``safety``: the configuration's ``safety`` section; ``rate_hz``: the loop's rate
+        (``loop.rate_hz``); ``position_resolution``: the sensor's quantum, m
+        (``sensors.position_resolution``)."""
+        s = safety
         self.enabled = s["enabled"]
         self.y_lim = s["stroke_limit"] - s["stroke_margin"]
         self.v_max = s["v_max"]
         self.p_min, self.p_max = s["p_min"], s["p_max"]
         self.stale_cycles = s["stale_cycles"]
-        self.max_sat_cycles = max(1, int(round(s["max_saturated_s"] * cfg["loop"]["rate_hz"])))
+        self.max_sat_cycles = max(1, int(round(s["max_saturated_s"] * rate_hz)))
         self.max_obs = s["max_observer_output"]
-        self.jump_slack = 3e-6 + cfg["sensors"]["position_resolution"]
+        self.jump_slack = 3e-6 + position_resolution
         # the watchdog's constants, read per cycle as C fields rather than module globals
         self._window_s, self._growth, self._min_peak, self._envelope_min = (
             DIVERGENCE_WINDOW_S, DIVERGENCE_GROWTH, DIVERGENCE_MIN_PEAK, ENVELOPE_MIN)
