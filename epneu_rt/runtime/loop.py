@@ -50,11 +50,10 @@ from hal.base import HalError, Measurement
 
 from ..realtime import RealtimeSetup
 from ..record import fields as F
-from ..record import jsonable
 from ..record.producer import sink_for
 from .clocks import SimClock, TimerClock, TriggerClock
 from .metrics import Histogram  # noqa: F401  (imported from here too)
-from .segment import Segment
+from .segment import Segment, fault_list_of, timing_of
 
 if cython.compiled:  # the compiled cycle runs no bytecode, where Python would run pending handlers
     from cython.cimports.cpython.exc import PyErr_CheckSignals
@@ -576,13 +575,7 @@ class Runtime:
 
     # --- results --------------------------------------------------------------
     def timing(self) -> dict:
-        return {"mode": self.mode, "trigger": self.trigger, "rate_hz": 1.0 / self.period,
-                "cycles": self.cycles, "overruns": self.overruns,
-                "start_delay_s": self.start_delay_s if self.start_delay_s >= 0.0 else None,
-                "max_overrun_streak": self.max_overrun_streak, "repeated_faults": self.repeated_faults,
-                "compute_us": self.compute.summary(), "wakeup_latency_us": self.wakeup.summary(),
-                "realtime": dict(self.rt.granted), "realtime_warnings": list(self.rt.warnings)}
+        return timing_of(self, self.rt.granted, self.rt.warnings)
 
     def fault_list(self) -> list:
-        return [{"t": t, "kind": k, "detail": jsonable(d)}
-                for t, k, d in self.sup.faults]
+        return fault_list_of(self.sup)

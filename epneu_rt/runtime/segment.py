@@ -94,12 +94,22 @@ class Segment:
 
     def timing(self) -> dict:
         """As :meth:`epneu_rt.runtime.loop.Runtime.timing`, for this segment."""
-        return {"mode": self.mode, "trigger": self.trigger, "rate_hz": 1.0 / self.period,
-                "cycles": self.cycles, "overruns": self.overruns,
-                "start_delay_s": self.start_delay_s if self.start_delay_s >= 0.0 else None,
-                "max_overrun_streak": self.max_overrun_streak, "repeated_faults": self.repeated_faults,
-                "compute_us": self.compute.summary(), "wakeup_latency_us": self.wakeup.summary(),
-                "realtime": dict(self.realtime), "realtime_warnings": list(self.realtime_warnings)}
+        return timing_of(self, self.realtime, self.realtime_warnings)
 
     def fault_list(self) -> list:
-        return [{"t": t, "kind": k, "detail": jsonable(d)} for t, k, d in self.sup.faults]
+        return fault_list_of(self.sup)
+
+
+def timing_of(run, realtime, realtime_warnings) -> dict:
+    """A run's (a Runtime's or an ended segment's) timing, as the summary's ``timing``."""
+    return {"mode": run.mode, "trigger": run.trigger, "rate_hz": 1.0 / run.period,
+            "cycles": run.cycles, "overruns": run.overruns,
+            "start_delay_s": run.start_delay_s if run.start_delay_s >= 0.0 else None,
+            "max_overrun_streak": run.max_overrun_streak, "repeated_faults": run.repeated_faults,
+            "compute_us": run.compute.summary(), "wakeup_latency_us": run.wakeup.summary(),
+            "realtime": dict(realtime), "realtime_warnings": list(realtime_warnings)}
+
+
+def fault_list_of(sup) -> list:
+    """A supervisor's latched faults, as the summary's ``faults``."""
+    return [{"t": t, "kind": k, "detail": jsonable(d)} for t, k, d in sup.faults]
