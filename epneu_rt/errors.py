@@ -41,6 +41,16 @@ class ArmingError(EpneuError):
     """The controller refuses to arm: the predicted nominal motion breaks a limit."""
 
 
+class ControllerFault(EpneuError):
+    """A controller's own limit tripped (``epneu-calibrate``'s band around the start, say): the
+    loop latches a fault of ``kind`` with the text as its ``error`` (outputs to the safe value in
+    that cycle), as it does a ``HalError``'s kind."""
+
+    def __init__(self, kind: str, detail: str):
+        self.kind = kind
+        super().__init__(detail)
+
+
 class MissingExtra(EpneuError, ImportError):
     """A command needs an optional part of the installation (pyproject's
     ``[project.optional-dependencies]``: ``sweep``, ``report``, ``live``) that is not

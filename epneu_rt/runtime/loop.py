@@ -48,6 +48,7 @@ import cython
 
 from hal.base import HalError, Measurement
 
+from ..errors import ControllerFault
 from ..realtime import RealtimeSetup
 from ..record import fields as F
 from ..record.producer import sink_for
@@ -540,8 +541,9 @@ class Runtime:
             self._latch(t, "start_delay", delay_s=delay, limit_s=START_DELAY_LIMIT_S)
 
     def _fault_from(self, t, exc, kind_if_not_hal="backend_error"):
-        """The one mapping from an exception to a fault: a HalError names its own kind."""
-        if isinstance(exc, HalError):
+        """The one mapping from an exception to a fault: a HalError, or a controller's own limit
+        (ControllerFault: the calibration's), names its own kind."""
+        if isinstance(exc, (HalError, ControllerFault)):
             self._latch(t, exc.kind, error=str(exc))
         else:
             self._latch(t, kind_if_not_hal, error=f"{type(exc).__name__}: {exc}")
