@@ -22,6 +22,8 @@ from conftest import BIN, ROOT, epneu_run
 from epneu_rt import calibrate as C
 from epneu_rt import config
 from epneu_rt.assemble import build_backend
+from epneu_rt.record.fields import FLAG_FAULTED, FLAG_SAFE_STOP
+from epneu_rt.record.reader import read_cycles
 
 TWIN = os.path.join(ROOT, "configs", "twin.yaml")
 
@@ -128,20 +130,25 @@ def test_opening_from_the_mass_balance_of_both_chambers(ue, moving):
     assert est.n == len(t)
 
 
-# --- against the twin (sim backend, simulated time) --------------------------------------------
-def _run_twin(sets, **plan):
-    cfg = config.load(TWIN, ["loop.mode=fast", *sets])
+# --- against the twin (sim backend, simulated time), on the one loop ----------------------------
+def _session(sets, friction=False, record=None, **plan):
+    """The calibration's session on configs/twin.yaml in simulated time: the Runtime loop with the
+    staircase as its controller (``record``: the MCAP log's path, else none)."""
+    rec_sets = [f"record.path={record}"] if record else ["record.enabled=false"]
+    cfg = config.load(TWIN, ["loop.mode=fast", *rec_sets, *sets])
     p = C.Plan(**plan)
     p.check(cfg)
-    be = build_backend(cfg)
-    be.open()
-    exp = C.Experiment(be, cfg, p)
-    try:
-        rec = exp.run()
-    finally:
-        be.close()
-    fit, ws = C.calibrate(rec, C.ChamberModel.from_config(cfg), p)
-    return fit, ws, exp, rec
+    return C.CalibrationSession(cfg, p, C.ChamberModel.from_config(cfg), friction=friction), cfg
+
+
+def _run_twin(sets, **plan):
+    s, cfg = _session(sets, **plan)
+    run = s.execute()
+    assert run.completed and run.fault is None and run.stop_reason == "calibrated", (run.fault, run.stop_reason)
+    ctl = run.staircase
+    rec = ctl.rec_staircase
+    fit, ws = C.fit_staircase(rec, C.ChamberModel.from_config(cfg), s.plan.settle_s)
+    return fit, ws, ctl, rec
 
 
 @pytest.mark.parametrize("offset,dead_zone,load", [
@@ -155,13 +162,13 @@ def test_twin_values_recovered(offset, dead_zone, load):
     sets = [f"plant.valve.offset={offset}", f"plant.valve.dead_zone={dead_zone}"]
     if not load:
         sets.append("disturbance=[]")
-    fit, ws, exp, rec = _run_twin(sets)
+    fit, ws, ctl, rec = _run_twin(sets)
     _check_accuracy(fit, offset, dead_zone)
     assert fit.k_plus == pytest.approx(1.0, abs=0.05) and fit.k_minus == pytest.approx(1.0, abs=0.05)
     # short and safe: under 20 s, the carriage within the band, |u| at most the recentring command
     assert rec.t[-1] - rec.t[0] < 20.0
-    assert exp.max_excursion <= exp.plan.band_m
-    assert max(abs(u) for u in rec.u) <= max(exp.plan.amplitude, exp.plan.recentre_u)
+    assert ctl.max_excursion <= ctl.plan.band_m
+    assert max(abs(u) for u in rec.u) <= max(ctl.plan.amplitude, ctl.plan.recentre_u)
     assert len(ws) >= 40 and fit.n_above >= 3 and fit.n_below >= 3
 
 
@@ -181,31 +188,94 @@ def test_the_tool_does_not_read_the_plants_valve_values():
     assert C.ChamberModel.from_config(a) == C.ChamberModel.from_config(b)
 
 
-def test_abort_goes_to_zero_volts_in_the_same_cycle():
-    """A carriage leaving the band: the outputs are at 0 V from that cycle on, nothing after."""
-    cfg = config.load(TWIN, ["loop.mode=fast"])
-    plan = C.Plan(band_m=0.0005)
-    be = build_backend(cfg)
-    writes = []
+def _staged(session, on_write):
+    """The session's stages with the backend's writes seen by ``on_write(now, u_P, u_N)``."""
+    session.build()
+    be = session.backend
     real_write = be.write
 
-    def write(u_P, u_N, now):
-        writes.append((now, u_P))
-        real_write(u_P, u_N, now)
+    def write(u_P, u_N, now, load_force=0.0):
+        on_write(now, u_P, u_N)
+        real_write(u_P, u_N, now, load_force)
 
     be.write = write
-    be.open()
-    exp = C.Experiment(be, cfg, plan)
-    with pytest.raises(C.CalibrationAbort) as ei:
-        exp.run()
     try:
-        assert ei.value.kind == "calibration_band"
-        assert be._u == 0.0                   # the sim backend's held command: the safe value
-        # the sample that broke the band is the last recorded one; no command was written after it
-        assert exp.rec.t[-1] <= ei.value.t and writes[-1][0] < ei.value.t + 1e-9
-        assert abs(exp.rec.y[-1] - exp.y0) <= plan.band_m
+        session.arm()
+        session.start_recorder()
+        session.run()
     finally:
-        be.close()
+        rec_stats = session.close()
+    return session.result_of(rec_stats)
+
+
+def test_abort_goes_to_zero_volts_in_the_same_cycle(tmp_path):
+    """A carriage leaving the band: the loop latches the calibration's fault and writes 0 V in that
+    very cycle (the one whose sample broke the band), nothing else after it; the log has the fault."""
+    log_path = tmp_path / "cal.mcap"
+    s, _cfg = _session([], record=str(log_path), band_m=0.0005)
+    writes = []
+    run = _staged(s, lambda now, u_P, u_N: writes.append((now, u_P, u_N)))
+    ctl = run.staircase
+    assert run.fault is not None and run.fault[1] == "calibration_band", run.fault
+    assert run.stop_reason == "fault" and not run.completed
+    assert s.backend._u == 0.0                    # the sim backend's held command: the safe value
+    t_fault = run.fault[0]
+    # the sample that broke the band is not recorded (every recorded one is within it); the cycle
+    # that read it wrote 0 V
+    assert max(abs(y - ctl.y0) for y in ctl.rec.y) <= s.plan.band_m and ctl.max_excursion > s.plan.band_m
+    at_fault = [w for w in writes if abs(w[0] - t_fault) < 1e-9]
+    assert at_fault == [(pytest.approx(t_fault), 0.0, 0.0)]
+    assert all(w[0] <= t_fault + 1e-9 for w in writes)           # no cycle after it
+    assert any(w[1] != 0.0 for w in writes[:-1])                 # (the staircase did command before)
+    log = read_cycles(str(log_path))
+    assert [f["kind"] for f in log.faults][:1] == ["calibration_band"]
+    flags = log.column("flags").astype(int)
+    assert flags[-2] & FLAG_FAULTED and log.column("u_P")[-2] == 0.0 and log.column("u_N")[-2] == 0.0
+    assert flags[-1] & FLAG_SAFE_STOP
+
+
+def test_a_calibration_run_records_an_mcap_log_read_back(tmp_path):
+    """The staircase through the Runtime with record.enabled: the cycle log holds every cycle (then
+    the safe stop row), the commands the backend got, the samples the fit used, the plan as the
+    design in its metadata; and the fit on it is the one printed."""
+    log_path = tmp_path / "cal.mcap"
+    s, cfg = _session(["disturbance=[]"], record=str(log_path))
+    writes = []
+    run = _staged(s, lambda now, u_P, u_N: writes.append((now, u_P, u_N)))
+    assert run.completed and run.fault is None and not run.log_incomplete()
+    log = read_cycles(str(log_path))
+    assert not log.truncated and len(log) == run.cycles + 1 == len(writes) + 1
+    assert run.record["messages"] == len(log)
+    assert log.metadata["design"]["kind"] == "calibration" and log.metadata["design"]["plan"]["levels"] == 20
+    assert log.metadata["config"]["loop"]["mode"] == "fast"
+    u_P = log.column("u_P")
+    # (the log stores the commands to 16 significant bits: docs/architecture.md)
+    assert np.allclose(u_P[:-1], [w[1] for w in writes], rtol=2 ** -15, atol=0.0)
+    assert np.array_equal(log.column("u_N")[:-1], -u_P[:-1])
+    assert int(log.column("flags")[-1]) & FLAG_SAFE_STOP and u_P[-1] == 0.0
+    # the samples the fit read are the logged ones (float32 in the log): each new sample's row
+    rec = run.staircase.rec_staircase
+    seq = log.column("seq")
+    first = np.unique(seq[:-1], return_index=True)[1]
+    y_logged = log.column("y")[:-1][np.sort(first)]
+    assert len(y_logged) == len(rec.y)
+    assert np.allclose(y_logged, rec.y, rtol=2 ** -15, atol=1e-9)
+    fit, _ws = C.fit_staircase(rec, C.ChamberModel.from_config(cfg), s.plan.settle_s)
+    _check_accuracy(fit, 0.03, 0.02)
+
+
+@pytest.mark.parametrize("fault,kind", [("stuck", "sensor_stuck"), ("pressure_fail", "pressure_limit")])
+def test_a_sensor_fault_during_calibration_is_safe_within_one_cycle(fault, kind):
+    """The loop's Supervisor on the calibration's samples: the fault's cycle writes 0 V, no cycle
+    after it (the segment ends on a fault whatever safety.on_fault says)."""
+    s, _cfg = _session([f"sim.faults=[{{kind: {fault}, start: 2.0, duration: 0.2}}]", "safety.on_fault=stay"])
+    writes = []
+    run = _staged(s, lambda now, u_P, u_N: writes.append((now, u_P, u_N)))
+    assert run.fault is not None and run.fault[1] == kind and not run.completed
+    t_fault = run.fault[0]
+    assert 2.0 <= t_fault <= 2.1
+    assert writes[-1][0] == pytest.approx(t_fault) and writes[-1][1:] == (0.0, 0.0)
+    assert any(abs(w[1]) > 0.0 for w in writes if w[0] < t_fault)
 
 
 # --- the command line ------------------------------------------------------------------------------
@@ -443,18 +513,80 @@ def test_cli_bench_that_cannot_be_opened_exits_1(tmp_path):
 
 # --- friction (--friction) ----------------------------------------------------------------------------
 def _run_friction(sets):
-    cfg = config.load(TWIN, ["loop.mode=fast", *sets])
-    p = C.Plan()
-    be = build_backend(cfg)
-    be.open()
-    exp = C.Experiment(be, cfg, p)
-    model = C.ChamberModel.from_config(cfg)
-    try:
-        fit, _ws = C.calibrate(exp.run(), model, p)
-        rec = exp.run((fit.u_plus, fit.u_minus))
-    finally:
-        be.close()
-    return C.fit_friction(rec, model), rec, exp
+    """The staircase, the band's fit between the phases (in the cycle: simulated time), then the
+    friction phase, on one loop; the friction fit on its record."""
+    s, cfg = _session(sets, friction=True)
+    run = s.execute()
+    assert run.completed and run.staircase.inconclusive is None, (run.fault, run.staircase.inconclusive)
+    ctl = run.staircase
+    rec = ctl.rec_friction
+    return C.fit_friction(rec, C.ChamberModel.from_config(cfg)), rec, ctl
+
+
+def _friction_record(model, f_s, f_c, f_ext, rate=100.0, v_slide=0.035, dt=1e-3, repeats=2):
+    """A friction phase's record made from its model: per direction s, the drive force
+    S (p_P - p_N) rising at ``rate`` N/s through F_ext + s F_s, the carriage at rest until then and
+    from there y = rate tau^3 / (6 M) (the onset the fit corrects for), the breakaway span ending on
+    the first sample 3 um away; then a slide at ``v_slide`` with M a = 0 = drive - b_v v - F_ext
+    - s F_c; then rest. The pressures carry the drive force around 5 bar."""
+    rec = C.Record()
+    t, y = 0.0, 0.0
+
+    def add(drive, y_now):
+        nonlocal t
+        rec.t.append(t)
+        rec.y.append(y_now)
+        rec.p_P.append(5e5 + 0.5 * drive / model.S)
+        rec.p_N.append(5e5 - 0.5 * drive / model.S)
+        rec.u.append(0.0)
+        t += dt
+
+    for _rep in range(repeats):
+        for s in (1.0, -1.0):
+            level = f_ext + s * f_s
+            span = C.Span("breakaway", 0.0, len(rec.t), t0=t, direction=s)
+            rec.spans.append(span)
+            t_b = t + 0.25
+            y_st = y
+            while True:
+                tau = t - t_b
+                drive = level + s * rate * tau
+                y_now = y_st + (s * rate * tau ** 3 / (6.0 * model.M) if tau > 0.0 else 0.0)
+                add(drive, y_now)
+                if abs(y_now - y_st) >= 3e-6:
+                    break
+            span.i1 = len(rec.t)
+            y = rec.y[-1]
+            span = C.Span("slide", 0.0, len(rec.t), t0=t, direction=s)
+            rec.spans.append(span)
+            for _ in range(300):
+                y += s * v_slide * dt
+                add(f_ext + s * f_c + model.bv * s * v_slide, y)
+            span.i1 = len(rec.t)
+            rec.spans.append(C.Span("stop", 0.0, len(rec.t), t0=t))
+            for _ in range(300):
+                add(f_ext, y)
+            rec.spans[-1].i1 = len(rec.t)
+    return rec
+
+
+@pytest.mark.parametrize("f_s,f_c,f_ext", [(90.0, 60.0, 0.0), (45.0, 30.0, -150.0), (60.0, 60.0, 20.0)])
+def test_friction_fit_alone_on_synthetic_data(f_s, f_c, f_ext):
+    """fit_friction on a record made from its own model (no loop, no plant): the breakaway, the
+    Coulomb level and the constant load come back (the onset correction exact, the slides' median
+    away from the differentiator's edges exact); a load that changes between breakaways is refused."""
+    model = C.ChamberModel.from_config(config.load(TWIN))
+    ff = C.fit_friction(_friction_record(model, f_s, f_c, f_ext), model)
+    assert ff.static_friction == pytest.approx(f_s, abs=0.05)
+    assert ff.coulomb_friction == pytest.approx(f_c, abs=1e-6)
+    assert ff.external_force == pytest.approx(f_ext, abs=0.05)
+    assert len(ff.breakaway) == 4 and ff.n_sliding >= 4 * 250
+    rec = _friction_record(model, f_s, f_c, f_ext)
+    i = rec.spans[6].i0                 # the second + breakaway: 30 N more load from there
+    rec.p_P[i:] = [p + 15.0 / model.S for p in rec.p_P[i:]]
+    rec.p_N[i:] = [p - 15.0 / model.S for p in rec.p_N[i:]]
+    with pytest.raises(C.Inconclusive):
+        C.fit_friction(rec, model)
 
 
 @pytest.mark.parametrize("coulomb,static,load", [(60.0, 90.0, 0.0), (30.0, 45.0, -150.0), (60.0, 0.0, 0.0),
@@ -464,12 +596,12 @@ def test_friction_levels_of_the_twin(coulomb, static, load):
     3 % of the twin's values, and a constant load is told apart from the friction."""
     sets = [f"plant.coulomb_friction={coulomb}", f"plant.static_friction={static}",
             "disturbance=[]" if not load else f"disturbance=[{{kind: constant, amplitude: {load}}}]"]
-    ff, rec, exp = _run_friction(sets)
+    ff, rec, ctl = _run_friction(sets)
     f_s = max(static, coulomb)
     assert ff.static_friction == pytest.approx(f_s, rel=0.03)
     assert ff.coulomb_friction == pytest.approx(coulomb, rel=0.03)
     assert ff.external_force == pytest.approx(load, abs=3.0)
-    assert exp.max_excursion <= exp.plan.band_m and rec.t[-1] - rec.t[0] < 15.0
+    assert ctl.max_excursion <= ctl.plan.band_m and rec.t[-1] - rec.t[0] < 15.0
     assert max(abs(u) for u in rec.u) < 0.6
 
 
@@ -519,23 +651,11 @@ def test_limits_u_max_caps_every_command():
     """limits.u_max below the recentring command: every command written stays within it (and the
     valve's values still come out, the load off: the staircase is below it; with the twin's
     500 N sine a 0.15 V recentring cannot hold the carriage and the run aborts, safely)."""
-    cfg = config.load(TWIN, ["loop.mode=fast", "limits.u_max=0.15", "disturbance=[]"])
-    be = build_backend(cfg)
+    s, cfg = _session(["limits.u_max=0.15", "disturbance=[]"])
     seen = []
-    real_write = be.write
-
-    def write(u_P, u_N, now):
-        seen.append(max(abs(u_P), abs(u_N)))
-        real_write(u_P, u_N, now)
-
-    be.write = write
-    be.open()
-    plan = C.Plan()
-    exp = C.Experiment(be, cfg, plan)
-    try:
-        rec = exp.run()
-    finally:
-        be.close()
-    assert max(seen) == pytest.approx(0.15) and any(s.kind == "recentre" for s in rec.segments)
-    fit, _ws = C.calibrate(rec, C.ChamberModel.from_config(cfg), plan)
+    run = _staged(s, lambda now, u_P, u_N: seen.append(max(abs(u_P), abs(u_N))))
+    assert run.completed
+    rec = run.staircase.rec_staircase
+    assert max(seen) == pytest.approx(0.15) and any(sp.kind == "recentre" for sp in rec.spans)
+    fit, _ws = C.fit_staircase(rec, C.ChamberModel.from_config(cfg), s.plan.settle_s)
     _check_accuracy(fit, 0.03, 0.02)
