@@ -8,7 +8,7 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 RESEARCH = os.path.join(ROOT, "research")
-TOOLS = ["twin-probe", "twin-search", "twin-table", "study-output-feedback", "calibration-table"]
+TOOLS = ["twin-probe", "twin-search", "twin-table", "study-output-feedback", "calibration-table", "calibration-compare"]
 
 
 def _run(*args):
