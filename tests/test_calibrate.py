@@ -1,5 +1,6 @@
-"""epneu-calibrate (issue 12, item 3): the fit alone on synthetic data, the experiment against the
-bench twin with known valve values, the command line end to end (a real YAML file that
+"""epneu-calibrate (issue 12, item 3; on the one Runtime loop: issue 28 item 2): the fits alone on
+synthetic data, the experiment against the bench twin with known valve values (the staircase as the
+loop's controller: its MCAP log read back, faults safe in their cycle), the command line end to end (a real YAML file that
 ``epneu-run --config X --config cal.yaml`` loads), bad input, aborts, and over CAN against the
 bench emulator (python-can's virtual bus in lockstep; udp_multicast between two processes).
 
@@ -282,8 +283,12 @@ def test_a_sensor_fault_during_calibration_is_safe_within_one_cycle(fault, kind)
 @pytest.mark.slow
 def test_cli_writes_a_fragment_that_epneu_run_merges(tmp_path):
     out, summ = tmp_path / "cal.yaml", tmp_path / "cal.json"
-    r = _calibrate_cli("--config", "configs/twin.yaml", "--fast", "--output", str(out), "--summary", str(summ))
+    log_path = tmp_path / "cal.mcap"
+    r = _calibrate_cli("--config", "configs/twin.yaml", "--fast", "--output", str(out), "--summary", str(summ),
+                       "--set", f"record.path={log_path}")
     assert r.returncode == 0, r.stderr
+    log = read_cycles(str(log_path))             # the calibration's cycle log, read back
+    assert not log.truncated and log.metadata["design"]["kind"] == "calibration" and not log.faults
     text = out.read_text()
     assert text.startswith("# epneu-calibrate") and "configs/twin.yaml" in text and "2-sigma" in text
     frag = yaml.safe_load(text)
@@ -638,13 +643,20 @@ def test_cli_friction_keys_merge(tmp_path):
 def test_injected_sensor_faults_abort_with_the_daemons_checks(tmp_path, fault, kind):
     """The daemon's supervisor checks every sample (sim.faults at t = 2 s): the fault named, exit 3,
     nothing written. Without them a frozen sensor (``stuck``) gave a wrong calibration quietly."""
-    out = tmp_path / "cal.yaml"
+    out, log_path = tmp_path / "cal.yaml", tmp_path / "cal.mcap"
     r = _calibrate_cli("--config", "configs/twin.yaml", "--fast", "--output", str(out),
-                       "--set", f"sim.faults=[{{kind: {fault}, start: 2.0, duration: 0.2}}]")
+                       "--set", f"sim.faults=[{{kind: {fault}, start: 2.0, duration: 0.2}}]",
+                       "--set", f"record.path={log_path}")
     assert r.returncode == 3 and f": {kind}:" in r.stderr, r.stderr
     t_abort = float(r.stderr.split("aborted at t = ")[1].split(" s:")[0])
     assert 1.99 <= t_abort <= 2.1      # within a few cycles of the fault (a dropout: 5 stale ones)
     assert not out.exists()
+    # the run's log, as epneu-run's: the fault, and the safe value from the faulted cycle on
+    log = read_cycles(str(log_path))
+    assert log.faults[0]["kind"] == kind and log.faults[0]["t"] == pytest.approx(t_abort, abs=1e-3)
+    faulted = (log.column("flags").astype(int) & FLAG_FAULTED) != 0
+    assert faulted.any() and np.all(log.column("u_P")[faulted] == 0.0) and np.all(log.column("u_N")[faulted] == 0.0)
+    assert not faulted[:-1][log.column("t")[:-1] < t_abort - 1e-9].any()
 
 
 def test_limits_u_max_caps_every_command():
