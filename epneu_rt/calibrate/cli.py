@@ -109,9 +109,6 @@ def _calibrate(cfg, plan, model, args, out_path, summary_path, stop) -> int:
     from ..runtime.locks import LockHeld
     from .experiment import run_calibration
 
-    log.info("calibration: %d levels per sign up to %g V, %g s each (about %.1f s), band %g mm; log %s",
-             plan.levels, plan.amplitude, plan.hold_s, plan.duration(), plan.band_m * 1e3,
-             cfg["record"]["path"] if cfg["record"]["enabled"] else "off (record.enabled: false)")
     wall0 = time.perf_counter()
     try:
         session = run_calibration(cfg, plan, model, friction=args.friction, stop=stop,

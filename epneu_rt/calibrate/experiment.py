@@ -16,6 +16,8 @@ constant).
 """
 from __future__ import annotations
 
+import logging
+import os
 import time
 from dataclasses import asdict, dataclass
 
@@ -23,6 +25,8 @@ from ..errors import ConfigError
 from ..session import BenchUnavailable, Session, check_paths, held_locks
 from .fits import ChamberModel, fit_staircase
 from .staircase import Plan, Staircase
+
+log = logging.getLogger("epneu_rt.calibrate")
 
 
 @dataclass
@@ -98,9 +102,14 @@ class CalibrationSession(Session):
 
     def run(self, progress=None) -> None:
         """The loop, until the schedule ends (``Runtime.end_segment``), a fault or a stop. In
-        real time with the friction phase, the band's fit runs on a thread while the loop sleeps."""
+        real time with the friction phase the band's fit runs on a thread: the loop's timer
+        sleeps without the GIL (``other_threads``)."""
+        plan, cfg = self.plan, self.cfg
+        log.info("calibration: %d levels per sign up to %g V, %g s each (about %.1f s), band %g mm; log %s",
+                 plan.levels, plan.amplitude, plan.hold_s, plan.duration(), plan.band_m * 1e3,
+                 cfg["record"]["path"] if cfg["record"]["enabled"] else "off (record.enabled: false)")
         self._wall0 = time.perf_counter()
-        fast = self.cfg["loop"]["mode"] == "fast"
+        fast = cfg["loop"]["mode"] == "fast"
         self.runtime.run(until_stopped=True, other_threads=self.with_friction and not fast)
 
     def execute(self, progress=None) -> CalibrationRun:
@@ -132,8 +141,6 @@ def run_calibration(cfg: dict, plan: Plan, model: ChamberModel, *, friction: boo
     BenchUnavailable (exit 1). Returns the session (its ``result``: :class:`CalibrationRun`)."""
     check_paths(cfg, summary_path)
     if output_path is not None and cfg["record"]["enabled"]:
-        import os
-
         if os.path.abspath(cfg["record"]["path"]) == os.path.abspath(output_path):
             raise ConfigError("record.path", f"{cfg['record']['path']} is also --output")
     with held_locks(cfg):
