@@ -594,6 +594,69 @@ def test_friction_fit_alone_on_synthetic_data(f_s, f_c, f_ext):
         C.fit_friction(rec, model)
 
 
+def _drive(ctl, n, t0=0.0, seq0=0, y=0.0):
+    """``n`` cycles of the controller alone on a still carriage (a new sample each cycle)."""
+    from hal.base import Measurement
+
+    out = []
+    for k in range(n):
+        t = t0 + k * 1e-3
+        out.append(ctl.step(t, Measurement(t, seq0 + k, y, 5.0e5, 5.0e5)))
+    return out
+
+
+def test_the_band_fit_between_the_phases_on_a_worker_thread_keeps_the_loop_going():
+    """Real time (``fit_in_cycle`` False): while the band's fit runs on its thread, each cycle
+    commands 0 V (and still checks the band); Python's switch interval is a fifth of a period
+    meanwhile (the loop waits for the GIL at most that), restored after; the friction phase then
+    starts at the band's centre. Driven cycle by cycle: no clock, no timing."""
+    release, seen = threading.Event(), {}
+
+    def fit_between(rec):
+        seen["switch"] = sys.getswitchinterval()
+        seen["samples"] = len(rec.t)
+        release.wait(10.0)
+        return 0.010, -0.050                # u+, u-: the centre is -20 mV
+
+    ends = []
+    plan = C.Plan(levels=3, hold_s=0.2)
+    switch0 = sys.getswitchinterval()
+    ctl = C.Staircase(plan, 1000.0, 1.0, friction=True, fit_between=fit_between, fit_in_cycle=False,
+                      on_end=ends.append)
+    n_stair = int(round((plan.rest_s + 2 * plan.levels * plan.hold_s) * 1000)) + 1
+    u = _drive(ctl, n_stair)
+    assert max(abs(x) for x in u) == pytest.approx(plan.amplitude) and not ends
+    waiting = _drive(ctl, 50, t0=n_stair * 1e-3, seq0=n_stair)
+    assert waiting == [0.0] * 50 and seen["samples"] == len(ctl.rec_staircase.t)
+    assert seen["switch"] == pytest.approx(0.2e-3) and sys.getswitchinterval() == pytest.approx(0.2e-3)
+    release.set()
+    k = n_stair + 50
+    deadline = time.monotonic() + 60.0      # the thread ends (however slowly); then the friction phase
+    while True:
+        (u_k,) = _drive(ctl, 1, t0=k * 1e-3, seq0=k)
+        k += 1
+        if u_k != 0.0 or time.monotonic() > deadline:
+            break
+        time.sleep(1e-4)
+    assert u_k == pytest.approx(-0.020) and ctl.between == (0.010, -0.050)
+    assert sys.getswitchinterval() == switch0 and not ends
+    assert ctl.rec is ctl.rec_friction and len(ctl.rec_friction.t) >= 1
+
+
+def test_an_inconclusive_band_fit_between_the_phases_ends_the_run_at_0_v():
+    ends = []
+
+    def fit_between(rec):
+        raise C.Inconclusive("no flow measured")
+
+    plan = C.Plan(levels=3, hold_s=0.2)
+    ctl = C.Staircase(plan, 1000.0, 1.0, friction=True, fit_between=fit_between, on_end=ends.append)
+    n_stair = int(round((plan.rest_s + 2 * plan.levels * plan.hold_s) * 1000)) + 1
+    _drive(ctl, n_stair)
+    assert ends == ["inconclusive"] and ctl.outcome == "inconclusive" and "no flow" in str(ctl.inconclusive)
+    assert _drive(ctl, 5, t0=1.0, seq0=10 ** 6) == [0.0] * 5 and ctl.rec_friction is None
+
+
 @pytest.mark.parametrize("coulomb,static,load", [(60.0, 90.0, 0.0), (30.0, 45.0, -150.0), (60.0, 0.0, 0.0),
                                                  (100.0, 150.0, 80.0)])
 def test_friction_levels_of_the_twin(coulomb, static, load):

@@ -17,6 +17,7 @@ sample without commanding it; the next hold goes on in the same cycle with that 
 from __future__ import annotations
 
 import math
+import sys
 import threading
 from dataclasses import dataclass
 
@@ -263,14 +264,22 @@ class Staircase(_Base):
             except BaseException as exc:   # noqa: BLE001 - handed to the loop's thread below
                 box["error"] = exc
 
+        # the fit holds the GIL between numpy calls: at Python's 5 ms switch interval the loop
+        # would wait for it up to 5 ms a wake-up (a streak of ~20 missed cycles measured, which
+        # loop.overrun_policy: fault latches); a fifth of a period while it runs
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch, 0.2 * self.period))
         worker = threading.Thread(target=fit, name="epneu-calibrate-fit", daemon=True)
         worker.start()
         u = self._command(0.0, True)
-        while worker.is_alive():
-            m = yield u
-            if m.seq != self._last_seq:     # still watched: the band, the speed (not recorded)
-                self._last_seq = m.seq
-                self._check(m)
+        try:
+            while worker.is_alive():
+                m = yield u
+                if m.seq != self._last_seq:     # still watched: the band, the speed (not recorded)
+                    self._last_seq = m.seq
+                    self._check(m)
+        finally:
+            sys.setswitchinterval(switch)
         err = box.get("error")
         if isinstance(err, Inconclusive):
             self.inconclusive = err
