@@ -30,8 +30,12 @@ TWIN = os.path.join(ROOT, "configs", "twin.yaml")
 
 
 def _calibrate_cli(*args, timeout=300, **kw):
+    """epneu-calibrate as a process from the repository; no cycle log unless the test names one
+    (``--set record.path=...``: it would go to runs/run.mcap)."""
     exe = os.path.join(BIN, "epneu-calibrate")
     cmd = [exe] if os.path.exists(exe) else [sys.executable, "-m", "epneu_rt.calibrate"]
+    if not any(str(a).startswith("record.") for a in args):
+        args = (*args, "--set", "record.enabled=false")
     return subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT, **kw)
 
 
@@ -352,7 +356,8 @@ def test_cli_stop_signal_during_the_experiment(tmp_path):
     exe = os.path.join(BIN, "epneu-calibrate")
     cmd = [exe] if os.path.exists(exe) else [sys.executable, "-m", "epneu_rt.calibrate"]
     p = subprocess.Popen([*cmd, "--config", "configs/twin.yaml", "--set", "loop.overrun_policy=count",
-                          "--output", str(out)], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+                          "--set", f"record.path={tmp_path / 'cal.mcap'}", "--output", str(out)],
+                         cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
         for line in p.stderr:
             if "calibration:" in line:
@@ -365,6 +370,8 @@ def test_cli_stop_signal_during_the_experiment(tmp_path):
             p.kill()
     assert p.returncode == 3 and "stop" in err, err
     assert not out.exists()
+    log = read_cycles(str(tmp_path / "cal.mcap"))     # the log up to the stop, closed properly
+    assert not log.truncated and len(log) > 100 and int(log.column("flags")[-1]) & FLAG_SAFE_STOP
 
 
 # --- several --config files ---------------------------------------------------------------------------
@@ -424,7 +431,7 @@ def test_compensation_keys_and_bounds():
 
 # --- over CAN, against the bench emulator -----------------------------------------------------------------
 def _can_overrides(tmp_path, can, no_load=False):
-    over = {"hal": {"backend": "socketcan"}, "can": can,
+    over = {"hal": {"backend": "socketcan"}, "can": can, "record": {"path": str(tmp_path / "cal.mcap")},
             "loop": {"trigger": "sensor_frame", "priority": 0, "lock_memory": False, "trigger_timeout_s": 1.0}}
     if no_load:
         over["disturbance"] = []
@@ -464,6 +471,8 @@ def test_over_can_virtual_bus_against_the_emulator_in_lockstep(tmp_path, frictio
     assert es["command_pairs"] > 10000 and es["bad_commands"] == 0
     assert es["last_u"] == [0.0, 0.0]                 # left at the safe value
     assert json.loads(summ.read_text())["info"]["backend"] == "socketcan"
+    log = read_cycles(str(tmp_path / "cal.mcap"))     # the realtime loop's log over CAN
+    assert not log.truncated and not log.faults and len(log) > 10000 and log.metadata["run"]["backend"] == "socketcan"
     if friction:
         assert comp["static_friction"] == pytest.approx(90.0, rel=0.03)
         assert comp["coulomb_friction"] == pytest.approx(60.0, rel=0.03)
