@@ -1,5 +1,6 @@
-"""epneu-calibrate (issue 12, item 3): the fit alone on synthetic data, the experiment against the
-bench twin with known valve values, the command line end to end (a real YAML file that
+"""epneu-calibrate (issue 12, item 3; on the one Runtime loop: issue 28 item 2): the fits alone on
+synthetic data, the experiment against the bench twin with known valve values (the staircase as the
+loop's controller: its MCAP log read back, faults safe in their cycle), the command line end to end (a real YAML file that
 ``epneu-run --config X --config cal.yaml`` loads), bad input, aborts, and over CAN against the
 bench emulator (python-can's virtual bus in lockstep; udp_multicast between two processes).
 
@@ -22,13 +23,19 @@ from conftest import BIN, ROOT, epneu_run
 from epneu_rt import calibrate as C
 from epneu_rt import config
 from epneu_rt.assemble import build_backend
+from epneu_rt.record.fields import FLAG_FAULTED, FLAG_SAFE_STOP
+from epneu_rt.record.reader import read_cycles
 
 TWIN = os.path.join(ROOT, "configs", "twin.yaml")
 
 
 def _calibrate_cli(*args, timeout=300, **kw):
+    """epneu-calibrate as a process from the repository; no cycle log unless the test names one
+    (``--set record.path=...``: it would go to runs/run.mcap)."""
     exe = os.path.join(BIN, "epneu-calibrate")
     cmd = [exe] if os.path.exists(exe) else [sys.executable, "-m", "epneu_rt.calibrate"]
+    if not any(str(a).startswith("record.") for a in args):
+        args = (*args, "--set", "record.enabled=false")
     return subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT, **kw)
 
 
@@ -128,20 +135,25 @@ def test_opening_from_the_mass_balance_of_both_chambers(ue, moving):
     assert est.n == len(t)
 
 
-# --- against the twin (sim backend, simulated time) --------------------------------------------
-def _run_twin(sets, **plan):
-    cfg = config.load(TWIN, ["loop.mode=fast", *sets])
+# --- against the twin (sim backend, simulated time), on the one loop ----------------------------
+def _session(sets, friction=False, record=None, **plan):
+    """The calibration's session on configs/twin.yaml in simulated time: the Runtime loop with the
+    staircase as its controller (``record``: the MCAP log's path, else none)."""
+    rec_sets = [f"record.path={record}"] if record else ["record.enabled=false"]
+    cfg = config.load(TWIN, ["loop.mode=fast", *rec_sets, *sets])
     p = C.Plan(**plan)
     p.check(cfg)
-    be = build_backend(cfg)
-    be.open()
-    exp = C.Experiment(be, cfg, p)
-    try:
-        rec = exp.run()
-    finally:
-        be.close()
-    fit, ws = C.calibrate(rec, C.ChamberModel.from_config(cfg), p)
-    return fit, ws, exp, rec
+    return C.CalibrationSession(cfg, p, C.ChamberModel.from_config(cfg), friction=friction), cfg
+
+
+def _run_twin(sets, **plan):
+    s, cfg = _session(sets, **plan)
+    run = s.execute()
+    assert run.completed and run.fault is None and run.stop_reason == "calibrated", (run.fault, run.stop_reason)
+    ctl = run.staircase
+    rec = ctl.rec_staircase
+    fit, ws = C.fit_staircase(rec, C.ChamberModel.from_config(cfg), s.plan.settle_s)
+    return fit, ws, ctl, rec
 
 
 @pytest.mark.parametrize("offset,dead_zone,load", [
@@ -155,13 +167,13 @@ def test_twin_values_recovered(offset, dead_zone, load):
     sets = [f"plant.valve.offset={offset}", f"plant.valve.dead_zone={dead_zone}"]
     if not load:
         sets.append("disturbance=[]")
-    fit, ws, exp, rec = _run_twin(sets)
+    fit, ws, ctl, rec = _run_twin(sets)
     _check_accuracy(fit, offset, dead_zone)
     assert fit.k_plus == pytest.approx(1.0, abs=0.05) and fit.k_minus == pytest.approx(1.0, abs=0.05)
     # short and safe: under 20 s, the carriage within the band, |u| at most the recentring command
     assert rec.t[-1] - rec.t[0] < 20.0
-    assert exp.max_excursion <= exp.plan.band_m
-    assert max(abs(u) for u in rec.u) <= max(exp.plan.amplitude, exp.plan.recentre_u)
+    assert ctl.max_excursion <= ctl.plan.band_m
+    assert max(abs(u) for u in rec.u) <= max(ctl.plan.amplitude, ctl.plan.recentre_u)
     assert len(ws) >= 40 and fit.n_above >= 3 and fit.n_below >= 3
 
 
@@ -181,39 +193,106 @@ def test_the_tool_does_not_read_the_plants_valve_values():
     assert C.ChamberModel.from_config(a) == C.ChamberModel.from_config(b)
 
 
-def test_abort_goes_to_zero_volts_in_the_same_cycle():
-    """A carriage leaving the band: the outputs are at 0 V from that cycle on, nothing after."""
-    cfg = config.load(TWIN, ["loop.mode=fast"])
-    plan = C.Plan(band_m=0.0005)
-    be = build_backend(cfg)
-    writes = []
+def _staged(session, on_write):
+    """The session's stages with the backend's writes seen by ``on_write(now, u_P, u_N)``."""
+    session.build()
+    be = session.backend
     real_write = be.write
 
-    def write(u_P, u_N, now):
-        writes.append((now, u_P))
-        real_write(u_P, u_N, now)
+    def write(u_P, u_N, now, load_force=0.0):
+        on_write(now, u_P, u_N)
+        real_write(u_P, u_N, now, load_force)
 
     be.write = write
-    be.open()
-    exp = C.Experiment(be, cfg, plan)
-    with pytest.raises(C.CalibrationAbort) as ei:
-        exp.run()
     try:
-        assert ei.value.kind == "calibration_band"
-        assert be._u == 0.0                   # the sim backend's held command: the safe value
-        # the sample that broke the band is the last recorded one; no command was written after it
-        assert exp.rec.t[-1] <= ei.value.t and writes[-1][0] < ei.value.t + 1e-9
-        assert abs(exp.rec.y[-1] - exp.y0) <= plan.band_m
+        session.arm()
+        session.start_recorder()
+        session.run()
     finally:
-        be.close()
+        rec_stats = session.close()
+    return session.result_of(rec_stats)
+
+
+def test_abort_goes_to_zero_volts_in_the_same_cycle(tmp_path):
+    """A carriage leaving the band: the loop latches the calibration's fault and writes 0 V in that
+    very cycle (the one whose sample broke the band), nothing else after it; the log has the fault."""
+    log_path = tmp_path / "cal.mcap"
+    s, _cfg = _session([], record=str(log_path), band_m=0.0005)
+    writes = []
+    run = _staged(s, lambda now, u_P, u_N: writes.append((now, u_P, u_N)))
+    ctl = run.staircase
+    assert run.fault is not None and run.fault[1] == "calibration_band", run.fault
+    assert run.stop_reason == "fault" and not run.completed
+    assert s.backend._u == 0.0                    # the sim backend's held command: the safe value
+    t_fault = run.fault[0]
+    # the sample that broke the band is not recorded (every recorded one is within it); the cycle
+    # that read it wrote 0 V
+    assert max(abs(y - ctl.y0) for y in ctl.rec.y) <= s.plan.band_m and ctl.max_excursion > s.plan.band_m
+    at_fault = [w for w in writes if abs(w[0] - t_fault) < 1e-9]
+    assert at_fault == [(pytest.approx(t_fault), 0.0, 0.0)]
+    assert all(w[0] <= t_fault + 1e-9 for w in writes)           # no cycle after it
+    assert any(w[1] != 0.0 for w in writes[:-1])                 # (the staircase did command before)
+    log = read_cycles(str(log_path))
+    assert [f["kind"] for f in log.faults][:1] == ["calibration_band"]
+    flags = log.column("flags").astype(int)
+    assert flags[-2] & FLAG_FAULTED and log.column("u_P")[-2] == 0.0 and log.column("u_N")[-2] == 0.0
+    assert flags[-1] & FLAG_SAFE_STOP
+
+
+def test_a_calibration_run_records_an_mcap_log_read_back(tmp_path):
+    """The staircase through the Runtime with record.enabled: the cycle log holds every cycle (then
+    the safe stop row), the commands the backend got, the samples the fit used, the plan as the
+    design in its metadata; and the fit on it is the one printed."""
+    log_path = tmp_path / "cal.mcap"
+    s, cfg = _session(["disturbance=[]"], record=str(log_path))
+    writes = []
+    run = _staged(s, lambda now, u_P, u_N: writes.append((now, u_P, u_N)))
+    assert run.completed and run.fault is None and not run.log_incomplete()
+    log = read_cycles(str(log_path))
+    assert not log.truncated and len(log) == run.cycles + 1 == len(writes) + 1
+    assert run.record["messages"] == len(log)
+    assert log.metadata["design"]["kind"] == "calibration" and log.metadata["design"]["plan"]["levels"] == 20
+    assert log.metadata["config"]["loop"]["mode"] == "fast"
+    u_P = log.column("u_P")
+    # (the log stores the commands to 16 significant bits: docs/architecture.md)
+    assert np.allclose(u_P[:-1], [w[1] for w in writes], rtol=2 ** -15, atol=0.0)
+    assert np.array_equal(log.column("u_N")[:-1], -u_P[:-1])
+    assert int(log.column("flags")[-1]) & FLAG_SAFE_STOP and u_P[-1] == 0.0
+    # the samples the fit read are the logged ones (float32 in the log): each new sample's row
+    rec = run.staircase.rec_staircase
+    seq = log.column("seq")
+    first = np.unique(seq[:-1], return_index=True)[1]
+    y_logged = log.column("y")[:-1][np.sort(first)]
+    assert len(y_logged) == len(rec.y)
+    assert np.allclose(y_logged, rec.y, rtol=2 ** -15, atol=1e-9)
+    fit, _ws = C.fit_staircase(rec, C.ChamberModel.from_config(cfg), s.plan.settle_s)
+    _check_accuracy(fit, 0.03, 0.02)
+
+
+@pytest.mark.parametrize("fault,kind", [("stuck", "sensor_stuck"), ("pressure_fail", "pressure_limit")])
+def test_a_sensor_fault_during_calibration_is_safe_within_one_cycle(fault, kind):
+    """The loop's Supervisor on the calibration's samples: the fault's cycle writes 0 V, no cycle
+    after it (the segment ends on a fault whatever safety.on_fault says)."""
+    s, _cfg = _session([f"sim.faults=[{{kind: {fault}, start: 2.0, duration: 0.2}}]", "safety.on_fault=stay"])
+    writes = []
+    run = _staged(s, lambda now, u_P, u_N: writes.append((now, u_P, u_N)))
+    assert run.fault is not None and run.fault[1] == kind and not run.completed
+    t_fault = run.fault[0]
+    assert 2.0 <= t_fault <= 2.1
+    assert writes[-1][0] == pytest.approx(t_fault) and writes[-1][1:] == (0.0, 0.0)
+    assert any(abs(w[1]) > 0.0 for w in writes if w[0] < t_fault)
 
 
 # --- the command line ------------------------------------------------------------------------------
 @pytest.mark.slow
 def test_cli_writes_a_fragment_that_epneu_run_merges(tmp_path):
     out, summ = tmp_path / "cal.yaml", tmp_path / "cal.json"
-    r = _calibrate_cli("--config", "configs/twin.yaml", "--fast", "--output", str(out), "--summary", str(summ))
+    log_path = tmp_path / "cal.mcap"
+    r = _calibrate_cli("--config", "configs/twin.yaml", "--fast", "--output", str(out), "--summary", str(summ),
+                       "--set", f"record.path={log_path}")
     assert r.returncode == 0, r.stderr
+    log = read_cycles(str(log_path))             # the calibration's cycle log, read back
+    assert not log.truncated and log.metadata["design"]["kind"] == "calibration" and not log.faults
     text = out.read_text()
     assert text.startswith("# epneu-calibrate") and "configs/twin.yaml" in text and "2-sigma" in text
     frag = yaml.safe_load(text)
@@ -277,7 +356,8 @@ def test_cli_stop_signal_during_the_experiment(tmp_path):
     exe = os.path.join(BIN, "epneu-calibrate")
     cmd = [exe] if os.path.exists(exe) else [sys.executable, "-m", "epneu_rt.calibrate"]
     p = subprocess.Popen([*cmd, "--config", "configs/twin.yaml", "--set", "loop.overrun_policy=count",
-                          "--output", str(out)], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+                          "--set", f"record.path={tmp_path / 'cal.mcap'}", "--output", str(out)],
+                         cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
         for line in p.stderr:
             if "calibration:" in line:
@@ -290,6 +370,8 @@ def test_cli_stop_signal_during_the_experiment(tmp_path):
             p.kill()
     assert p.returncode == 3 and "stop" in err, err
     assert not out.exists()
+    log = read_cycles(str(tmp_path / "cal.mcap"))     # the log up to the stop, closed properly
+    assert not log.truncated and len(log) > 100 and int(log.column("flags")[-1]) & FLAG_SAFE_STOP
 
 
 # --- several --config files ---------------------------------------------------------------------------
@@ -349,7 +431,7 @@ def test_compensation_keys_and_bounds():
 
 # --- over CAN, against the bench emulator -----------------------------------------------------------------
 def _can_overrides(tmp_path, can, no_load=False):
-    over = {"hal": {"backend": "socketcan"}, "can": can,
+    over = {"hal": {"backend": "socketcan"}, "can": can, "record": {"path": str(tmp_path / "cal.mcap")},
             "loop": {"trigger": "sensor_frame", "priority": 0, "lock_memory": False, "trigger_timeout_s": 1.0}}
     if no_load:
         over["disturbance"] = []
@@ -389,6 +471,8 @@ def test_over_can_virtual_bus_against_the_emulator_in_lockstep(tmp_path, frictio
     assert es["command_pairs"] > 10000 and es["bad_commands"] == 0
     assert es["last_u"] == [0.0, 0.0]                 # left at the safe value
     assert json.loads(summ.read_text())["info"]["backend"] == "socketcan"
+    log = read_cycles(str(tmp_path / "cal.mcap"))     # the realtime loop's log over CAN
+    assert not log.truncated and not log.faults and len(log) > 10000 and log.metadata["run"]["backend"] == "socketcan"
     if friction:
         assert comp["static_friction"] == pytest.approx(90.0, rel=0.03)
         assert comp["coulomb_friction"] == pytest.approx(60.0, rel=0.03)
@@ -443,18 +527,143 @@ def test_cli_bench_that_cannot_be_opened_exits_1(tmp_path):
 
 # --- friction (--friction) ----------------------------------------------------------------------------
 def _run_friction(sets):
-    cfg = config.load(TWIN, ["loop.mode=fast", *sets])
-    p = C.Plan()
-    be = build_backend(cfg)
-    be.open()
-    exp = C.Experiment(be, cfg, p)
-    model = C.ChamberModel.from_config(cfg)
-    try:
-        fit, _ws = C.calibrate(exp.run(), model, p)
-        rec = exp.run((fit.u_plus, fit.u_minus))
-    finally:
-        be.close()
-    return C.fit_friction(rec, model), rec, exp
+    """The staircase, the band's fit between the phases (in the cycle: simulated time), then the
+    friction phase, on one loop; the friction fit on its record."""
+    s, cfg = _session(sets, friction=True)
+    run = s.execute()
+    assert run.completed and run.staircase.inconclusive is None, (run.fault, run.staircase.inconclusive)
+    ctl = run.staircase
+    rec = ctl.rec_friction
+    return C.fit_friction(rec, C.ChamberModel.from_config(cfg)), rec, ctl
+
+
+def _friction_record(model, f_s, f_c, f_ext, rate=100.0, v_slide=0.035, dt=1e-3, repeats=2):
+    """A friction phase's record made from its model: per direction s, the drive force
+    S (p_P - p_N) rising at ``rate`` N/s through F_ext + s F_s, the carriage at rest until then and
+    from there y = rate tau^3 / (6 M) (the onset the fit corrects for), the breakaway span ending on
+    the first sample 3 um away; then a slide at ``v_slide`` with M a = 0 = drive - b_v v - F_ext
+    - s F_c; then rest. The pressures carry the drive force around 5 bar."""
+    rec = C.Record()
+    t, y = 0.0, 0.0
+
+    def add(drive, y_now):
+        nonlocal t
+        rec.t.append(t)
+        rec.y.append(y_now)
+        rec.p_P.append(5e5 + 0.5 * drive / model.S)
+        rec.p_N.append(5e5 - 0.5 * drive / model.S)
+        rec.u.append(0.0)
+        t += dt
+
+    for _rep in range(repeats):
+        for s in (1.0, -1.0):
+            level = f_ext + s * f_s
+            span = C.Span("breakaway", 0.0, len(rec.t), t0=t, direction=s)
+            rec.spans.append(span)
+            t_b = t + 0.25
+            y_st = y
+            while True:
+                tau = t - t_b
+                drive = level + s * rate * tau
+                y_now = y_st + (s * rate * tau ** 3 / (6.0 * model.M) if tau > 0.0 else 0.0)
+                add(drive, y_now)
+                if abs(y_now - y_st) >= 3e-6:
+                    break
+            span.i1 = len(rec.t)
+            y = rec.y[-1]
+            span = C.Span("slide", 0.0, len(rec.t), t0=t, direction=s)
+            rec.spans.append(span)
+            for _ in range(300):
+                y += s * v_slide * dt
+                add(f_ext + s * f_c + model.bv * s * v_slide, y)
+            span.i1 = len(rec.t)
+            rec.spans.append(C.Span("stop", 0.0, len(rec.t), t0=t))
+            for _ in range(300):
+                add(f_ext, y)
+            rec.spans[-1].i1 = len(rec.t)
+    return rec
+
+
+@pytest.mark.parametrize("f_s,f_c,f_ext", [(90.0, 60.0, 0.0), (45.0, 30.0, -150.0), (60.0, 60.0, 20.0)])
+def test_friction_fit_alone_on_synthetic_data(f_s, f_c, f_ext):
+    """fit_friction on a record made from its own model (no loop, no plant): the breakaway, the
+    Coulomb level and the constant load come back (the onset correction exact, the slides' median
+    away from the differentiator's edges exact); a load that changes between breakaways is refused."""
+    model = C.ChamberModel.from_config(config.load(TWIN))
+    ff = C.fit_friction(_friction_record(model, f_s, f_c, f_ext), model)
+    assert ff.static_friction == pytest.approx(f_s, abs=0.05)
+    assert ff.coulomb_friction == pytest.approx(f_c, abs=1e-6)
+    assert ff.external_force == pytest.approx(f_ext, abs=0.05)
+    assert len(ff.breakaway) == 4 and ff.n_sliding >= 4 * 250
+    rec = _friction_record(model, f_s, f_c, f_ext)
+    i = rec.spans[6].i0                 # the second + breakaway: 30 N more load from there
+    rec.p_P[i:] = [p + 15.0 / model.S for p in rec.p_P[i:]]
+    rec.p_N[i:] = [p - 15.0 / model.S for p in rec.p_N[i:]]
+    with pytest.raises(C.Inconclusive):
+        C.fit_friction(rec, model)
+
+
+def _drive(ctl, n, t0=0.0, seq0=0, y=0.0):
+    """``n`` cycles of the controller alone on a still carriage (a new sample each cycle)."""
+    from hal.base import Measurement
+
+    out = []
+    for k in range(n):
+        t = t0 + k * 1e-3
+        out.append(ctl.step(t, Measurement(t, seq0 + k, y, 5.0e5, 5.0e5)))
+    return out
+
+
+def test_the_band_fit_between_the_phases_on_a_worker_thread_keeps_the_loop_going():
+    """Real time (``fit_in_cycle`` False): while the band's fit runs on its thread, each cycle
+    commands 0 V (and still checks the band); Python's switch interval is a fifth of a period
+    meanwhile (the loop waits for the GIL at most that), restored after; the friction phase then
+    starts at the band's centre. Driven cycle by cycle: no clock, no timing."""
+    release, seen = threading.Event(), {}
+
+    def fit_between(rec):
+        seen["switch"] = sys.getswitchinterval()
+        seen["samples"] = len(rec.t)
+        release.wait(10.0)
+        return 0.010, -0.050                # u+, u-: the centre is -20 mV
+
+    ends = []
+    plan = C.Plan(levels=3, hold_s=0.2)
+    switch0 = sys.getswitchinterval()
+    ctl = C.Staircase(plan, 1000.0, 1.0, friction=True, fit_between=fit_between, fit_in_cycle=False,
+                      on_end=ends.append)
+    n_stair = int(round((plan.rest_s + 2 * plan.levels * plan.hold_s) * 1000)) + 1
+    u = _drive(ctl, n_stair)
+    assert max(abs(x) for x in u) == pytest.approx(plan.amplitude) and not ends
+    waiting = _drive(ctl, 50, t0=n_stair * 1e-3, seq0=n_stair)
+    assert waiting == [0.0] * 50 and seen["samples"] == len(ctl.rec_staircase.t)
+    assert seen["switch"] == pytest.approx(0.2e-3) and sys.getswitchinterval() == pytest.approx(0.2e-3)
+    release.set()
+    k = n_stair + 50
+    deadline = time.monotonic() + 60.0      # the thread ends (however slowly); then the friction phase
+    while True:
+        (u_k,) = _drive(ctl, 1, t0=k * 1e-3, seq0=k)
+        k += 1
+        if u_k != 0.0 or time.monotonic() > deadline:
+            break
+        time.sleep(1e-4)
+    assert u_k == pytest.approx(-0.020) and ctl.between == (0.010, -0.050)
+    assert sys.getswitchinterval() == switch0 and not ends
+    assert ctl.rec is ctl.rec_friction and len(ctl.rec_friction.t) >= 1
+
+
+def test_an_inconclusive_band_fit_between_the_phases_ends_the_run_at_0_v():
+    ends = []
+
+    def fit_between(rec):
+        raise C.Inconclusive("no flow measured")
+
+    plan = C.Plan(levels=3, hold_s=0.2)
+    ctl = C.Staircase(plan, 1000.0, 1.0, friction=True, fit_between=fit_between, on_end=ends.append)
+    n_stair = int(round((plan.rest_s + 2 * plan.levels * plan.hold_s) * 1000)) + 1
+    _drive(ctl, n_stair)
+    assert ends == ["inconclusive"] and ctl.outcome == "inconclusive" and "no flow" in str(ctl.inconclusive)
+    assert _drive(ctl, 5, t0=1.0, seq0=10 ** 6) == [0.0] * 5 and ctl.rec_friction is None
 
 
 @pytest.mark.parametrize("coulomb,static,load", [(60.0, 90.0, 0.0), (30.0, 45.0, -150.0), (60.0, 0.0, 0.0),
@@ -464,12 +673,12 @@ def test_friction_levels_of_the_twin(coulomb, static, load):
     3 % of the twin's values, and a constant load is told apart from the friction."""
     sets = [f"plant.coulomb_friction={coulomb}", f"plant.static_friction={static}",
             "disturbance=[]" if not load else f"disturbance=[{{kind: constant, amplitude: {load}}}]"]
-    ff, rec, exp = _run_friction(sets)
+    ff, rec, ctl = _run_friction(sets)
     f_s = max(static, coulomb)
     assert ff.static_friction == pytest.approx(f_s, rel=0.03)
     assert ff.coulomb_friction == pytest.approx(coulomb, rel=0.03)
     assert ff.external_force == pytest.approx(load, abs=3.0)
-    assert exp.max_excursion <= exp.plan.band_m and rec.t[-1] - rec.t[0] < 15.0
+    assert ctl.max_excursion <= ctl.plan.band_m and rec.t[-1] - rec.t[0] < 15.0
     assert max(abs(u) for u in rec.u) < 0.6
 
 
@@ -506,36 +715,31 @@ def test_cli_friction_keys_merge(tmp_path):
 def test_injected_sensor_faults_abort_with_the_daemons_checks(tmp_path, fault, kind):
     """The daemon's supervisor checks every sample (sim.faults at t = 2 s): the fault named, exit 3,
     nothing written. Without them a frozen sensor (``stuck``) gave a wrong calibration quietly."""
-    out = tmp_path / "cal.yaml"
+    out, log_path = tmp_path / "cal.yaml", tmp_path / "cal.mcap"
     r = _calibrate_cli("--config", "configs/twin.yaml", "--fast", "--output", str(out),
-                       "--set", f"sim.faults=[{{kind: {fault}, start: 2.0, duration: 0.2}}]")
+                       "--set", f"sim.faults=[{{kind: {fault}, start: 2.0, duration: 0.2}}]",
+                       "--set", f"record.path={log_path}")
     assert r.returncode == 3 and f": {kind}:" in r.stderr, r.stderr
     t_abort = float(r.stderr.split("aborted at t = ")[1].split(" s:")[0])
     assert 1.99 <= t_abort <= 2.1      # within a few cycles of the fault (a dropout: 5 stale ones)
     assert not out.exists()
+    # the run's log, as epneu-run's: the fault, and the safe value from the faulted cycle on
+    log = read_cycles(str(log_path))
+    assert log.faults[0]["kind"] == kind and log.faults[0]["t"] == pytest.approx(t_abort, abs=1e-3)
+    faulted = (log.column("flags").astype(int) & FLAG_FAULTED) != 0
+    assert faulted.any() and np.all(log.column("u_P")[faulted] == 0.0) and np.all(log.column("u_N")[faulted] == 0.0)
+    assert not faulted[:-1][log.column("t")[:-1] < t_abort - 1e-9].any()
 
 
 def test_limits_u_max_caps_every_command():
     """limits.u_max below the recentring command: every command written stays within it (and the
     valve's values still come out, the load off: the staircase is below it; with the twin's
     500 N sine a 0.15 V recentring cannot hold the carriage and the run aborts, safely)."""
-    cfg = config.load(TWIN, ["loop.mode=fast", "limits.u_max=0.15", "disturbance=[]"])
-    be = build_backend(cfg)
+    s, cfg = _session(["limits.u_max=0.15", "disturbance=[]"])
     seen = []
-    real_write = be.write
-
-    def write(u_P, u_N, now):
-        seen.append(max(abs(u_P), abs(u_N)))
-        real_write(u_P, u_N, now)
-
-    be.write = write
-    be.open()
-    plan = C.Plan()
-    exp = C.Experiment(be, cfg, plan)
-    try:
-        rec = exp.run()
-    finally:
-        be.close()
-    assert max(seen) == pytest.approx(0.15) and any(s.kind == "recentre" for s in rec.segments)
-    fit, _ws = C.calibrate(rec, C.ChamberModel.from_config(cfg), plan)
+    run = _staged(s, lambda now, u_P, u_N: seen.append(max(abs(u_P), abs(u_N))))
+    assert run.completed
+    rec = run.staircase.rec_staircase
+    assert max(seen) == pytest.approx(0.15) and any(sp.kind == "recentre" for sp in rec.spans)
+    fit, _ws = C.fit_staircase(rec, C.ChamberModel.from_config(cfg), s.plan.settle_s)
     _check_accuracy(fit, 0.03, 0.02)
