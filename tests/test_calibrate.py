@@ -31,7 +31,7 @@ TWIN = os.path.join(ROOT, "configs", "twin.yaml")
 
 def _calibrate_cli(*args, timeout=300, **kw):
     """epneu-calibrate as a process from the repository; no cycle log unless the test names one
-    (``--set record.path=...``: it would go to runs/run.mcap)."""
+    (``--set record.path=...``: it would go beside --output)."""
     exe = os.path.join(BIN, "epneu-calibrate")
     cmd = [exe] if os.path.exists(exe) else [sys.executable, "-m", "epneu_rt.calibrate"]
     if not any(str(a).startswith("record.") for a in args):
@@ -743,3 +743,17 @@ def test_limits_u_max_caps_every_command():
     assert max(seen) == pytest.approx(0.15) and any(sp.kind == "recentre" for sp in rec.spans)
     fit, _ws = C.fit_staircase(rec, C.ChamberModel.from_config(cfg), s.plan.settle_s)
     _check_accuracy(fit, 0.03, 0.02)
+
+
+def test_cli_log_defaults_beside_the_output_not_over_the_last_run(tmp_path):
+    """With no record.path on the command line the calibration's log is --output's name with
+    .mcap: a calibration never overwrites the last experiment's runs/run.mcap."""
+    exe = os.path.join(BIN, "epneu-calibrate")
+    cmd = [exe] if os.path.exists(exe) else [sys.executable, "-m", "epneu_rt.calibrate"]
+    p = subprocess.run([*cmd, "--config", TWIN, "--fast", "--levels", "4", "--hold", "0.15",
+                        "--output", "cal.yaml"], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "cal.yaml").exists() and not (tmp_path / "runs").exists()
+    log = read_cycles(str(tmp_path / "cal.mcap"))
+    assert not log.truncated and len(log) > 100

@@ -12,6 +12,7 @@ import argparse
 import datetime as _dt
 import json
 import logging
+import os
 import sys
 import time
 from dataclasses import asdict
@@ -71,6 +72,10 @@ def _main(argv, stop) -> int:
     plan = Plan(amplitude=args.amplitude, levels=args.levels, hold_s=args.hold, band_m=args.band,
                 max_speed=args.max_speed)
     sets = [*(["loop.mode=fast"] if args.fast else []), *args.set]
+    if not any(s.split("=", 1)[0].strip() == "record.path" for s in args.set):
+        # the calibration's log beside its result (cal.yaml -> cal.mcap), never over the last
+        # experiment's runs/run.mcap; --set record.path=... names another
+        sets.append(f"record.path={os.path.splitext(args.output)[0]}.mcap")
     try:
         cfg = config_mod.load(args.config, sets)
         plan.check(cfg)
