@@ -133,11 +133,22 @@ def run_task(task: dict) -> dict:
 
 def warm_up() -> str:
     """Import what a run needs (run once on every worker before the tasks: the first task of
-    each worker then costs what the others do)."""
+    each worker then costs what the others do), then freeze what the process holds.
+
+    Each run's loop starts with ``gc.collect()`` (no collector pause inside the cycles). In a
+    worker that has imported Dask, scipy and pyarrow that full collection walks ~65 000
+    long-lived objects: 40-70 ms a call on this machine, more than a third of a run.
+    ``gc.freeze()`` after the imports moves them out of the collector's sight (as the serving
+    daemon does, epneu_rt/serve/bootstrap.py): a collection then walks only what the runs
+    made since, and still frees each run's garbage."""
+    import gc
+
     import scipy.optimize  # noqa: F401  (the equilibrium start's root: once here, not in the first run)
 
     from .. import arming, assemble, session, simulate  # noqa: F401
     from ..record import producer, ring  # noqa: F401
     from ..runtime import loop  # noqa: F401
 
+    gc.collect()
+    gc.freeze()
     return f"{socket.gethostname()}:{os.getpid()}"
