@@ -14,6 +14,7 @@ import math
 import random
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from epneu_rt import arming
@@ -56,6 +57,87 @@ def test_the_fast_prediction_is_simulates_bit_for_bit(base, sets):
     assert got == want
     for tf in (0.3, 1.0, 3.0):
         assert arming.predict(cfg, initial, tf) == arming.predict_by_simulate(cfg, initial, tf)
+
+
+def _spec_configs(name, pick):
+    ls = spec_mod.load(str(ROOT / "specs" / f"{name}.yaml"))
+    runs = spec_mod.expand(ls)
+    for t in tasks_for(ls, [runs[i] for i in pick(len(runs))], "/tmp"):
+        yield t["run_id"], task_mod.typed_config(t["base"], [*task_mod.forced_params(None), *t["params"]],
+                                                 t["base_text"])
+
+
+@pytest.mark.parametrize("name,pick", [
+    ("eight-cases", lambda n: range(0, n, 3)),                          # the 8 cases of each controller
+    ("bench-family", lambda n: [0, 1, 2, n // 2, n // 2 + 1, n - 1]),   # benches of both references
+])
+def test_the_plain_nominal_cycle_is_the_runtimes_bit_for_bit(name, pick):
+    """The prediction's own cycle (no Runtime) against simulate()'s, on the 8 cases and family
+    benches, each from its own first sample, with its own tF and a longer and a shorter one."""
+    for run_id, cfg in _spec_configs(name, pick):
+        initial = armed(cfg)
+        arming.clear_cache()
+        for tf in (None, 0.5, 7.5):
+            assert arming.predict(cfg, initial, tf) == arming.predict_by_simulate(cfg, initial, tf), (run_id, tf)
+
+
+class _SensorDiesAt:
+    """A world (hal.sim's protocol) whose sensors fail from ``t_fail`` on: ``sample`` raises."""
+
+    def __init__(self, world, t_fail):
+        self.world, self.t_fail = world, t_fail
+        self.sample_ahead = world.sample_ahead
+
+    @property
+    def t(self):
+        return self.world.t
+
+    def now(self):
+        return self.world.now()
+
+    def reset(self):
+        self.world.reset()
+
+    def advance(self, duration, u):
+        self.world.advance(duration, u)
+
+    def sample(self, seq):
+        if self.world.t >= self.t_fail:
+            raise OSError("sensor bus gone")
+        return self.world.sample(seq)
+
+    def stats(self):
+        return self.world.stats()
+
+
+def test_a_cycle_that_raises_runs_the_prediction_on_the_runtime(monkeypatch):
+    """A nominal run whose bench read raises from 0.5 s on: the Runtime latches the fault
+    (u = 0 from then on) and goes on; the plain cycle hands the whole run to it, so the rows
+    are the Runtime's."""
+    from hal.sim import SimBackend
+
+    setup = arming._nominal_setup
+
+    def failing_setup(c, duration, initial):
+        c2, backend, ctl = setup(c, duration, initial)
+        return c2, SimBackend(_SensorDiesAt(backend.world, 0.5), 1.0 / c2["loop"]["rate_hz"]), ctl
+
+    monkeypatch.setattr(arming, "_nominal_setup", failing_setup)
+    cfg = config_mod.load(IDEAL, FAST + ["loop.duration=1.0"])
+    initial = armed(cfg)
+    c = arming._prediction_cfg(cfg, cfg["controller"]["tf"])
+    runtime_run, calls = arming._nominal_run_on_runtime, []
+
+    def counted(*a):
+        calls.append(a)
+        return runtime_run(*a)
+    monkeypatch.setattr(arming, "_nominal_run_on_runtime", counted)
+    y, u, diverged = arming._nominal_run(c, 1.0, initial)
+    assert len(calls) == 1                              # handed over to the Runtime
+    want_y, want_u, want_div = runtime_run(c, 1.0, initial)
+    assert (u == want_u).all() and diverged == want_div
+    assert ((y == want_y) | (np.isnan(y) & np.isnan(want_y))).all()
+    assert u[400] != 0.0 and (u[501:] == 0.0).all()     # the fault latched near 0.5 s: safe since
 
 
 def _cfg(sets=()):
