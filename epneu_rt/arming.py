@@ -16,8 +16,9 @@ Both are pure functions of a few inputs, so a process that arms many runs (a swe
 keeps their results: :func:`predict` by :func:`prediction_key` (exactly what the nominal
 simulation reads: the prediction's configuration, its horizon and the initial state), the
 reference scan as running maxima per reference and loop period. A hit returns what the
-computation would (tests/test_sweep_speed.py). The nominal run keeps only its rows in memory,
-in the loop's own row sink (no per-cycle Python recorder): the same numbers as
+computation would (tests/test_sweep_speed.py). The nominal run is the Runtime's cycle without
+what the prediction never reads (:func:`_nominal_run`: read, step, write on the same backend
+and controller; no timing, statistics or row sink): the same numbers as
 :func:`epneu_rt.simulate.simulate`, which remains the reference (:func:`predict_by_simulate`).
 """
 from __future__ import annotations
