@@ -150,6 +150,7 @@ def test_the_embedded_cluster_listens_on_the_loopback_only():
 @pytest.mark.slow
 def test_a_task_whose_worker_dies_is_a_lost_row_not_a_crash():
     import dask
+    import distributed  # noqa: F401  (its defaults in dask's config first: set()'s exit would drop them)
 
     from epneu_rt.sweep.engine import Engine
     from epneu_rt.sweep.task import run_task
@@ -166,3 +167,48 @@ def test_a_task_whose_worker_dies_is_a_lost_row_not_a_crash():
     assert got[0]["run_id"] == "dies" and got[0]["status"] == "lost" and got[0]["exit_code"] is None
     assert "KilledWorker" in got[0]["error"], got[0]["error"]
     assert got[1]["run_id"] == "ok" and got[1]["exit_code"] == 0
+
+
+def test_batch_size_keeps_eight_tasks_a_worker_and_at_most_the_cap():
+    from epneu_rt.sweep.engine import BATCH_MAX, batch_size
+
+    assert batch_size(1, 2) == batch_size(15, 2) == 1
+    assert batch_size(160, 2) == 10
+    assert batch_size(1000, 2) == BATCH_MAX == 16
+    assert batch_size(10_000, 100) == 12
+    for n in (1, 7, 33, 1000):
+        for w in (1, 2, 5):
+            b = batch_size(n, w)
+            assert 1 <= b <= BATCH_MAX and (b == 1 or n // b >= 8 * w)
+
+
+def _echo(task):
+    import os
+    return {"run_id": task["run_id"], "exit_code": 0, "worker": os.getpid()}
+
+
+@pytest.mark.slow
+def test_runs_batched_into_dask_tasks_each_come_back_once_and_a_lost_batch_is_each_run_lost():
+    import dask
+    import distributed  # noqa: F401  (as above)
+
+    from epneu_rt.sweep.engine import Engine
+
+    tasks = [{"run_id": f"r{i}"} for i in range(23)]
+    got = []
+    with Engine(workers=2) as eng:
+        eng.map(tasks, got.append, fn=_echo, batch=4)
+    assert sorted(r["run_id"] for r in got) == sorted(t["run_id"] for t in tasks)
+    assert len({r["worker"] for r in got}) == 2            # both workers had batches
+    # the runs of one batch come back together, in their order
+    pos = {r["run_id"]: i for i, r in enumerate(got)}
+    for b in range(0, 23, 4):
+        ids = [f"r{i}" for i in range(b, min(b + 4, 23))]
+        assert [pos[i] for i in ids] == list(range(pos[ids[0]], pos[ids[0]] + len(ids)))
+    lost = []
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        with Engine(workers=1) as eng:
+            eng.map([{"run_id": "a"}, {"run_id": "dies"}, {"run_id": "c"}], lost.append,
+                    fn=lambda task: os._exit(1) if task["run_id"] == "dies" else _echo(task), batch=3)
+    assert [r["run_id"] for r in lost] == ["a", "dies", "c"]
+    assert all(r["status"] == "lost" and r["exit_code"] is None and "KilledWorker" in r["error"] for r in lost)

@@ -11,6 +11,21 @@ from typing import Callable
 from .task import run_task, warm_up
 
 CONNECT_TIMEOUT_S = 30.0   # --scheduler: connecting, and waiting for a first worker
+#: runs per Dask task, at most. A task costs the scheduler, the client and the worker a few ms
+#: of CPU each (docs/sweeps.md, "What a run costs"), on the cores the runs use; a run is
+#: ~0.1 s. Batches of up to 16 (about 2 s of work) make that cost negligible while a sweep
+#: still has >= 8 batches per worker to balance (:func:`batch_size`).
+BATCH_MAX = 16
+
+
+def batch_size(n_tasks: int, n_workers: int) -> int:
+    """Runs per Dask task: at least 8 tasks per worker, at most :data:`BATCH_MAX` runs each."""
+    return max(1, min(BATCH_MAX, n_tasks // (8 * max(1, n_workers))))
+
+
+def run_batch(tasks: list[dict], fn: Callable[[dict], dict] = run_task) -> list[dict]:
+    """``fn`` of each task in turn, in the worker: one Dask task for several runs."""
+    return [fn(t) for t in tasks]
 
 
 class EngineError(Exception):
@@ -76,17 +91,21 @@ class Engine:
         return f"{self.n_workers} worker(s), {where}"
 
     def map(self, tasks: list[dict], on_result: Callable[[dict], None], progress: bool = False,
-            fn: Callable[[dict], dict] = run_task) -> None:
-        """Run every task; ``on_result(result)`` in the order they complete. A task that the
-        engine loses (its worker died too often, cancelled) comes back as a result with
-        ``exit_code`` None and ``status`` "lost"."""
+            fn: Callable[[dict], dict] = run_task, batch: int | None = None) -> None:
+        """Run every task; ``on_result(result)`` in the order they complete (the runs of a
+        Dask task in their order). ``batch``: runs per Dask task (default :func:`batch_size`).
+        A task that the engine loses (its worker died too often, cancelled) comes back as a
+        result with ``exit_code`` None and ``status`` "lost" (each of its runs)."""
         from distributed import as_completed
 
         if not tasks:
             return
-        keys = [f"epneu-run-{t['run_id']}-{os.getpid()}-{time.monotonic_ns()}" for t in tasks]
-        futures = self.client.map(fn, tasks, key=keys, pure=False)
-        by_key = {f.key: t for f, t in zip(futures, tasks)}
+        size = batch or batch_size(len(tasks), self.n_workers)
+        batches = [tasks[i:i + size] for i in range(0, len(tasks), size)]
+        stamp = f"{os.getpid()}-{time.monotonic_ns()}"
+        keys = [f"epneu-run-{b[0]['run_id']}-{len(b)}-{stamp}" for b in batches]
+        futures = self.client.map(run_batch, batches, [fn] * len(batches), key=keys, pure=False)
+        by_key = {f.key: b for f, b in zip(futures, batches)}
         bar = None
         if progress:
             from tqdm import tqdm
@@ -95,13 +114,14 @@ class Engine:
             for fut, res in as_completed(futures, with_results=True, raise_errors=False):
                 if isinstance(res, BaseException) or fut.status == "error":
                     exc = res if isinstance(res, BaseException) else fut.exception()
-                    res = {"run_id": by_key[fut.key]["run_id"], "exit_code": None, "status": "lost",
-                           "error": f"engine: {type(exc).__name__}: {exc}", "summary": None,
-                           "wall_s": None, "worker": None}
+                    res = [{"run_id": t["run_id"], "exit_code": None, "status": "lost",
+                            "error": f"engine: {type(exc).__name__}: {exc}", "summary": None,
+                            "wall_s": None, "worker": None} for t in by_key[fut.key]]
                 fut.release()
-                on_result(res)
+                for r in res:
+                    on_result(r)
                 if bar is not None:
-                    bar.update(1)
+                    bar.update(len(res))
         except BaseException:
             self.client.cancel(futures)
             raise
