@@ -80,7 +80,7 @@ def main(argv=None) -> int:
         signal.signal(sig, lambda *_: stopping.append(1))
     import yaml
 
-    opts = dict(cfg["can"].get("bus_options", {}) or {})
+    opts = dict(cfg["can"]["bus_options"])
     for item in args.bus_option:
         key, _, value = item.partition("=")
         try:   # the configuration's YAML reading: duplicate keys and alias bombs refused

@@ -62,11 +62,15 @@ our servo-distributors is counted as ``command_conflicts``) plus error
 frames, so ``foreign_ids`` then counts only what gets through the filter. On
 other interfaces the backend filters itself and counts every foreign frame.
 
-Optional keys read with defaults (not yet in the validated config):
-``can.open_timeout_s`` (1.0), ``can.status_period_s`` (0.01, 0 = no
-heartbeat), ``can.kernel_filters`` (true), ``can.bad_frames_window_s`` (1.0),
-``can.tx_timeout_s`` (0.0), ``can.bus_options`` (extra keyword arguments for
-``can.Bus``, {}).
+The constructor takes plain, required keyword arguments, one per ``can.*`` key of the same
+name (plus ``safe_voltage``, ``load_enabled`` and the loop's ``sample_period_s``): this package
+imports nothing from ``epneu_rt``, so the defaults live once, in the configuration's schema, and
+the caller (:func:`epneu_rt.assemble.socketcan_backend`) passes the validated values.
+
+Why one module of ~600 lines: the backend is one object over one bus (open, drain, decode,
+send, the fault table above); its hooks share the counters and the fault precedence, and its
+pure helpers are the few functions at the top. The frame layout is :mod:`hal.can_codec`'s, the
+sample bookkeeping :mod:`hal.samples`'.
 """
 from __future__ import annotations
 
@@ -80,7 +84,6 @@ import time
 import can
 
 from . import can_codec
-from . import locate_dbc
 from .base import BenchBackend, HalConfigError, HalError, HalOperationError, HalTimeoutError, Measurement
 from .samples import SampleTracker
 
@@ -130,44 +133,49 @@ def _is_queue_full(exc: can.CanError) -> bool:
 
 
 class SocketCanBackend(BenchBackend):
-    """The bench over CAN. ``cfg`` is the whole validated configuration (a mapping: this
-    package does not import the configuration's code); ``dbc_path`` the frame layout, resolved
-    by the caller (default: ``can.dbc`` as given)."""
+    """The bench over CAN. Every argument is required and named as its ``can.*`` key (the
+    schema's defaults: epneu_rt/config/schema.py, ``CanSection``); ``ids``: ``can.ids`` (a mapping with
+    ``command_p``, ``command_n``, ``sensors``, ``status``, ``load_command``, ``load_sensor``);
+    ``dbc_path``: the frame layout, resolved by the caller; ``safe_voltage``:
+    ``safety.safe_voltage`` (V); ``load_enabled``: ``load.enabled``; ``sample_period_s``: the
+    sensor node's period, 1 / ``loop.rate_hz``."""
 
     name = "socketcan"
     supports_fast = False
     non_finite_kind = "bad_command"     # the fault code the status frame and the emulator know
 
-    def __init__(self, cfg: dict, *, dbc_path: str | None = None):
+    def __init__(self, *, interface: str, channel: str, dbc_path: str, bitrate: int, ids,
+                 stale_after_s: float, max_tx_failures: int, max_bad_frames_per_s: float,
+                 bad_frames_window_s: float, receive_own_messages: bool, open_timeout_s: float,
+                 status_period_s: float, kernel_filters: bool, tx_timeout_s: float, bus_options,
+                 safe_voltage: float, load_enabled: bool, sample_period_s: float):
         try:
-            c = cfg["can"]
-            ids = c["ids"]
-            self.interface = str(c["interface"])
-            self.channel = str(c["channel"])
-            self.dbc_path = locate_dbc(str(c["dbc"])) if dbc_path is None else dbc_path
-            self.bitrate = int(c["bitrate"])
+            self.interface = str(interface)
+            self.channel = str(channel)
+            self.dbc_path = str(dbc_path)
+            self.bitrate = int(bitrate)
             self.id_cmd_p, self.id_cmd_n = int(ids["command_p"]), int(ids["command_n"])
             self.id_sensors, self.id_status = int(ids["sensors"]), int(ids["status"])
-            self.stale_after_s = float(c["stale_after_s"])
-            self.max_tx_failures = int(c["max_tx_failures"])
-            self.max_bad_frames_per_s = float(c["max_bad_frames_per_s"])
-            self.receive_own_messages = bool(c["receive_own_messages"])
+            self.id_load_cmd, self.id_load_sensor = int(ids["load_command"]), int(ids["load_sensor"])
+            self.stale_after_s = float(stale_after_s)
+            self.max_tx_failures = int(max_tx_failures)
+            self.max_bad_frames_per_s = float(max_bad_frames_per_s)
+            self.receive_own_messages = bool(receive_own_messages)
+            self.open_timeout_s = float(open_timeout_s)
+            self.status_period_s = float(status_period_s)
+            self.kernel_filters = bool(kernel_filters)
+            self.bad_frames_window_s = float(bad_frames_window_s)
+            self.tx_timeout_s = float(tx_timeout_s)
+            self.bus_options = dict(bus_options)
+            self.safe_voltage = float(safe_voltage)
+            # the perturbation actuator's node (load.enabled): its force reference goes out with
+            # the valves' commands (load first), its measured force comes back in
+            # Measurement.load_force
+            self.load_enabled = bool(load_enabled)
+            # the sensor node samples at the loop's rate (one frame per period)
+            self._sample_period = float(sample_period_s)
         except (KeyError, TypeError, ValueError) as exc:
             raise HalConfigError(f"can: incomplete configuration ({exc!r})") from None
-        self.open_timeout_s = float(c.get("open_timeout_s", 1.0))
-        self.status_period_s = float(c.get("status_period_s", 0.01))
-        self.kernel_filters = bool(c.get("kernel_filters", True))
-        self.bad_frames_window_s = float(c.get("bad_frames_window_s", 1.0))
-        self.tx_timeout_s = float(c.get("tx_timeout_s", 0.0))
-        self.bus_options = dict(c.get("bus_options", {}) or {})
-        self.safe_voltage = float(cfg.get("safety", {}).get("safe_voltage", 0.0))
-        # the perturbation actuator's node (load.enabled): its force reference goes out with the
-        # valves' commands (load first), its measured force comes back in Measurement.load_force
-        self.load_enabled = bool(cfg.get("load", {}).get("enabled", False))
-        self.id_load_cmd = int(ids.get("load_command", 0x103))
-        self.id_load_sensor = int(ids.get("load_sensor", 0x202))
-        # the sensor node samples at the loop's rate (one frame per period)
-        self._sample_period = 1.0 / float(cfg.get("loop", {}).get("rate_hz", 1000.0))
         used = [self.id_cmd_p, self.id_cmd_n, self.id_sensors, self.id_status]
         if self.load_enabled:
             used += [self.id_load_cmd, self.id_load_sensor]

@@ -25,7 +25,7 @@ from epneu_rt.sim.load import IdealLoad, PidCylinderLoad
 from epneu_rt.sim.world import world_from_config
 from hal import DEFAULT_DBC, can_codec
 from hal.sim import SimBackend
-from hal.socketcan import SocketCanBackend
+from epneu_rt.assemble import socketcan_backend
 
 LAYOUT = can_codec.load(DEFAULT_DBC)
 LOAD_CMD = LAYOUT[can_codec.LOAD_CMD]
@@ -83,7 +83,7 @@ def test_can_load_command_before_the_valves_and_measurement_back():
     cfg = can_cfg()
     ids = cfg["can"]["ids"]
     peer = can.Bus(interface="virtual", channel=cfg["can"]["channel"])
-    be = SocketCanBackend(cfg)
+    be = socketcan_backend(cfg)
     try:
         be.open()
         peer.send(can.Message(arbitration_id=ids["sensors"], data=SENS.encode(0.0, 4e5, 3e5, 0), is_extended_id=False))
@@ -128,7 +128,7 @@ def test_can_without_load_sends_no_load_frame():
     cfg = can_cfg(load=False)
     ids = cfg["can"]["ids"]
     peer = can.Bus(interface="virtual", channel=cfg["can"]["channel"])
-    be = SocketCanBackend(cfg)
+    be = socketcan_backend(cfg)
     try:
         be.open()
         peer.send(can.Message(arbitration_id=ids["sensors"], data=SENS.encode(0.0, 4e5, 3e5, 0), is_extended_id=False))
@@ -271,7 +271,7 @@ def test_emulator_applies_the_commanded_load_and_sends_it_back():
     emu.open()
     th = threading.Thread(target=emu.run, kwargs={"duration": 0.4, "idle_exit": 1.0}, daemon=True)
     th.start()
-    be = SocketCanBackend(cfg)
+    be = socketcan_backend(cfg)
     be.open()
     be.safe_state()
     forces = [be.read(0.0).load_force]

@@ -133,6 +133,41 @@ def test_the_control_layer_writes_no_configuration_default_again():
     assert left == []
 
 
+#: what the scan still finds in epneu_rt/ and hal/, each with why: the exact list, so that a new
+#: default written again fails, and so does one removed without crossing it off here
+STILL_WRITTEN_TWICE = {
+    # control/cascade.py is the force cascade's branch's (issue 24)
+    "epneu_rt/control/cascade.py cascade_gains(force_integral_hz=...)",
+    # epneu-ctl is a client that reads no configuration (no pydantic at its start); its
+    # --socket default mirrors serve.socket's, checked equal by test_ctl_socket_default_is_the_schemas
+    "epneu_rt/ctl.py DEFAULT_SOCKET",
+    # the recorder's and the MCAP file's constructors: keyword defaults the record layer's own
+    # tests and tools lean on; the session passes record.* (epneu_rt/session.py), not yet required
+    "epneu_rt/record/mcapfile.py __init__(chunk_size=...)",
+    "epneu_rt/record/recorder.py __init__(queue_size=...)",
+    "epneu_rt/record/recorder.py __init__(chunk_size=...)",
+    "epneu_rt/record/recorder.py __init__(rotate_mb=...)",
+    "epneu_rt/record/recorder.py __init__(rotate_s=...)",
+    # sim/plant.py is the sweep branch's (issue 26: the per-run build path)
+    "epneu_rt/sim/plant.py __init__(substeps=...)",
+    # a sweep file's own schema (draws.seed), not the run configuration's sensors.seed
+    "epneu_rt/sweep/spec.py field seed",
+}
+
+
+def test_defaults_are_written_once_in_epneu_rt_and_hal():
+    found = {" ".join([h.split(" ", 1)[0].rsplit(":", 1)[0], h.split(" ", 1)[1]])
+             for h in defaults_written_twice(["epneu_rt", "hal"])}
+    assert sorted(found - STILL_WRITTEN_TWICE) == [], "written again"
+    assert sorted(STILL_WRITTEN_TWICE - found) == [], "no longer found: cross it off STILL_WRITTEN_TWICE"
+
+
+def test_ctl_socket_default_is_the_schemas():
+    from epneu_rt import ctl
+
+    assert ctl.DEFAULT_SOCKET == config.defaults().serve.socket
+
+
 def test_the_defaults_scan_finds_a_default_written_again(tmp_path):
     """The scan itself: schema defaults written again are found, other values are not."""
     (tmp_path / "pkg").mkdir()

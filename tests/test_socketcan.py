@@ -22,6 +22,7 @@ from epneu_rt import config
 from epneu_rt.sim.emulator import BenchEmulator
 from hal import can_codec
 from hal.base import HalConfigError, HalOperationError
+from epneu_rt.assemble import socketcan_backend
 from hal.socketcan import CAN_ERR_BUSOFF, CAN_ERR_CRTL, SocketCanBackend
 
 DBC = os.path.join(os.path.dirname(__file__), "..", "hal", "epneu.dbc")
@@ -77,7 +78,7 @@ def rig():
         can_over.setdefault("open_timeout_s", 0.0)
         cfg = make_cfg(**can_over)
         peer = Peer(cfg)
-        be = SocketCanBackend(cfg)
+        be = socketcan_backend(cfg)
         be.open()
         made.append((be, peer))
         peer.sensor()
@@ -97,19 +98,19 @@ def test_registry_and_config_errors():
     cfg = make_cfg()
     cfg = config.replace(cfg, {"can": {"ids": {"status": cfg["can"]["ids"]["sensors"]}}})
     with pytest.raises(HalConfigError, match="must differ"):
-        SocketCanBackend(cfg)
+        socketcan_backend(cfg)
     cfg = make_cfg(interface="no_such_interface")
     with pytest.raises(HalConfigError, match="no_such_interface"):
-        SocketCanBackend(cfg).open()
+        socketcan_backend(cfg).open()
     cfg = make_cfg(dbc="missing.dbc")
     with pytest.raises(ValueError, match="cannot load DBC"):
-        SocketCanBackend(cfg)
+        socketcan_backend(cfg)
 
 
 def test_open_waits_for_first_sample_and_sends_safe_commands():
     cfg = make_cfg(open_timeout_s=2.0)
     peer = Peer(cfg)
-    be = SocketCanBackend(cfg)
+    be = socketcan_backend(cfg)
     timer = threading.Timer(0.1, peer.sensor, kwargs={"position": 0.02})
     timer.start()
     try:
@@ -127,7 +128,7 @@ def test_open_waits_for_first_sample_and_sends_safe_commands():
 
 def test_open_fails_without_sensor_frames():
     cfg = make_cfg(open_timeout_s=0.2)
-    be = SocketCanBackend(cfg)
+    be = socketcan_backend(cfg)
     t0 = time.monotonic()
     with pytest.raises(HalOperationError) as ei:
         be.open()
@@ -208,7 +209,7 @@ def test_own_frames_looped_back_are_not_conflicts():
     """receive_own_messages (and udp_multicast, which always loops back): own frames are told apart."""
     cfg = make_cfg(open_timeout_s=0.0, receive_own_messages=True, status_period_s=0.0)
     peer = Peer(cfg)
-    be = SocketCanBackend(cfg)
+    be = socketcan_backend(cfg)
     be.open()
     try:
         peer.sensor()
@@ -333,7 +334,7 @@ def test_tx_queue_full_counted_then_fault_after_streak(rig, monkeypatch):
 
 def test_tx_queue_full_on_a_real_full_virtual_queue():
     cfg = make_cfg(open_timeout_s=0.0, max_tx_failures=2, status_period_s=0.0)
-    be = SocketCanBackend(cfg)
+    be = socketcan_backend(cfg)
     be.open()
     # a receiver whose queue holds 2 frames and never reads: the bus cannot deliver
     peer = Peer(cfg, rx_queue_size=2)
@@ -458,7 +459,7 @@ def test_kernel_filters_requested_on_socketcan(monkeypatch):
         return bus
 
     monkeypatch.setattr(can, "Bus", fake_bus)
-    be = SocketCanBackend(cfg)
+    be = socketcan_backend(cfg)
     be.open()
     be.close()
     ids = cfg["can"]["ids"]
@@ -494,7 +495,7 @@ def test_lockstep_with_emulator(plant):
     emu.open()
     th = threading.Thread(target=emu.run, kwargs={"duration": 0.5, "idle_exit": 1.0}, daemon=True)
     th.start()
-    be = SocketCanBackend(cfg)
+    be = socketcan_backend(cfg)
     be.open()
     be.safe_state()       # as the loop arms: safe state, one read, then cycles on samples
     seqs = [be.read(0.0).seq]
@@ -524,7 +525,7 @@ def test_free_running_emulator_and_timer_reads():
     stop = []
     th = threading.Thread(target=emu.run, kwargs={"stop": lambda: bool(stop)}, daemon=True)
     th.start()
-    be = SocketCanBackend(cfg)
+    be = socketcan_backend(cfg)
     try:
         be.open()
         t0 = time.monotonic()
@@ -649,7 +650,7 @@ def test_emulator_transport_delay_in_lockstep():
     emu.open()
     th = threading.Thread(target=emu.run, kwargs={"duration": 0.1, "idle_exit": 1.0}, daemon=True)
     th.start()
-    be = SocketCanBackend(cfg)
+    be = socketcan_backend(cfg)
     be.open()
     n = 0
     try:

@@ -5,6 +5,7 @@ Every effect at its off value must leave today's plant (the fast path) untouched
 effect is checked against what it should do, and the stick/slip integration against
 finer sub-steps.
 """
+import dataclasses
 import json
 import math
 import os
@@ -29,8 +30,10 @@ NO_FORCE: list = []
 
 
 def twin(sub=4, dist=NO_FORCE, **fx):
+    """The twin plant with the effects ``fx`` changed from the schema's values (all off)."""
     cfg = config.build({"disturbance": dist, "sim": {"substeps": sub}})
-    return TwinPlant(BenchParams.from_config(cfg["plant"]), Disturbance(cfg["disturbance"]), sub, PlantEffects(**fx))
+    effects = dataclasses.replace(PlantEffects.from_config(cfg), **fx)
+    return TwinPlant(BenchParams.from_config(cfg["plant"]), Disturbance(cfg["disturbance"]), sub, effects)
 
 
 def run_open_loop(p, u, T, dt=1e-3):
@@ -259,7 +262,7 @@ def test_command_delay_shifts_the_commands_the_valves_see():
     T = 1e-3
     us = [0.05 * math.sin(0.05 * k) for k in range(300)]
     for n in (1, 2, 4):
-        delayed = DelayedWorld(_world(cfg), T, command=n)
+        delayed = DelayedWorld(_world(cfg), T, command=n, measurement=0)
         direct = _world(cfg)
         delayed.reset()
         direct.reset()
@@ -273,7 +276,7 @@ def test_command_delay_by_time_not_by_call():
     """An overrun integrated in pieces, or a piece that straddles a change, sees the same commands."""
     cfg = config.build()
     T = 1e-3
-    a, b = DelayedWorld(_world(cfg), T, command=2), DelayedWorld(_world(cfg), T, command=2)
+    a, b = DelayedWorld(_world(cfg), T, 2, 0), DelayedWorld(_world(cfg), T, 2, 0)
     for w in (a, b):
         w.reset()
     for k in range(50):
@@ -283,7 +286,7 @@ def test_command_delay_by_time_not_by_call():
         b.advance(0.6 * T, u)
     # the same commands; only the sub-steps differ (pieces of 0.4 and 0.6 periods)
     assert a.plant.y == pytest.approx(b.plant.y, abs=1e-10)
-    c = DelayedWorld(_world(cfg), T, command=1)   # a delay one period shorter: visibly elsewhere
+    c = DelayedWorld(_world(cfg), T, command=1, measurement=0)   # a delay one period shorter: visibly elsewhere
     c.reset()
     for k in range(50):
         c.advance(T, 0.01 * k)
@@ -293,7 +296,7 @@ def test_command_delay_by_time_not_by_call():
 def test_measurement_delay_returns_the_sample_of_n_periods_ago():
     cfg = config.build({"sensors": {"ideal": True}})
     T = 1e-3
-    w = DelayedWorld(_world(cfg), T, measurement=3)
+    w = DelayedWorld(_world(cfg), T, command=0, measurement=3)
     w.reset()
     seen, truth = [], []
     for k in range(20):
@@ -313,7 +316,7 @@ def test_measurement_delay_across_a_gap_gives_the_current_content():
     speed_limit fault on the twin); then the delay resumes from there."""
     cfg = config.build({"sensors": {"ideal": True}})
     T = 1e-3
-    w = DelayedWorld(_world(cfg), T, measurement=1)
+    w = DelayedWorld(_world(cfg), T, command=0, measurement=1)
     w.reset()
     for k in range(10):
         w.sample(k)
@@ -342,11 +345,13 @@ def test_delay_config_runs_through_the_loop(tmp_path):
 def test_sensor_offsets():
     p = plant_from_config(config.build())
     p.y = 0.0123456789
-    base = {"ideal": False, "position_resolution": 1e-6, "pressure_noise": 0.0, "seed": 0}
+    # the schema's sensors section (its offsets: 0), noiseless
+    base = dict(config.as_dict(config.defaults())["sensors"], ideal=False, position_resolution=1e-6,
+                pressure_noise=0.0, seed=0)
     m = SensorModel(dict(base, position_offset=0.001, pressure_offset=2000.0)).sample(p, 0)
     assert m.position == pytest.approx(0.013346, abs=1e-12)
     assert m.p_P == p.p_P + 2000.0 and m.p_N == p.p_N + 2000.0 and m.true_position == p.y
-    m0 = SensorModel(base).sample(p, 0)   # no offset keys: as before
+    m0 = SensorModel(base).sample(p, 0)   # the schema's offsets (0): the readings untouched
     assert m0.position == pytest.approx(0.012346, abs=1e-12) and m0.p_P == p.p_P
     mi = SensorModel(dict(base, ideal=True, position_offset=-0.002)).sample(p, 0)
     assert mi.position == p.y - 0.002
@@ -435,7 +440,7 @@ def test_emulator_runs_the_twin_world():
     import threading
 
     from epneu_rt.sim.emulator import BenchEmulator
-    from hal.socketcan import SocketCanBackend
+    from epneu_rt.assemble import socketcan_backend
 
     data = config.load_file(str(ROOT / "configs/twin.yaml"))
     data["hal"] = {"backend": "socketcan"}
@@ -447,7 +452,7 @@ def test_emulator_runs_the_twin_world():
     emu.open()
     th = threading.Thread(target=emu.run, kwargs={"duration": 0.3, "idle_exit": 1.0}, daemon=True)
     th.start()
-    be = SocketCanBackend(cfg)
+    be = socketcan_backend(cfg)
     be.open()
     be.safe_state()
     n = 1

@@ -329,7 +329,7 @@ class LiveView:
 
     # -- server -----------------------------------------------------------------------
     def _start(self, opts: dict, name: str, services: list | None = None) -> None:
-        host, port = str(opts.get("bind", "127.0.0.1")), int(opts.get("port", 8765))
+        host, port = str(opts["bind"]), int(opts["port"])
         try:
             import foxglove
             from foxglove.websocket import ServerListener

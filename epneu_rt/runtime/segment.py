@@ -59,7 +59,7 @@ class Segment:
         self.duration = float(lc["duration"] if duration is None else duration)
         self.n_max = int(round(self.duration / self.period)) if self.duration > 0 else -1   # cycles; -1 none
         self.exit_on_fault = (cfg["safety"]["on_fault"] == "exit") if exit_on_fault is None else bool(exit_on_fault)
-        self.record_on_error_safe = cfg["record"].get("on_error", "safe") == "safe"
+        self.record_on_error_safe = cfg["record"]["on_error"] == "safe"
         self.then = then
         self.stop_row = stop_row     # False: no row of the safe write after its last cycle, whatever the recorder
         self.sup = Supervisor(cfg["safety"], cfg["loop"]["rate_hz"], cfg["sensors"]["position_resolution"])

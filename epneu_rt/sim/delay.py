@@ -21,9 +21,10 @@ _INF = math.inf
 
 
 class DelayedWorld(WorldWrapper):
-    """A world (hal.sim.World) seen through a link with a transport delay."""
+    """A world (hal.sim.World) seen through a link with a transport delay: ``command`` and
+    ``measurement`` in loop periods (``sim.delay_cycles``), ``period`` in s."""
 
-    def __init__(self, world, period: float, command: int = 0, measurement: int = 0):
+    def __init__(self, world, period: float, command: int, measurement: int):
         if command < 0 or measurement < 0:
             raise ValueError("sim.delay_cycles must be >= 0")
         WorldWrapper.__init__(self, world)

@@ -8,9 +8,9 @@ key                                effect                                       
 =================================  ==========================================================  ===========
 plant.coulomb_friction             Coulomb friction, N                                         0
 plant.static_friction              breakaway force (Stribeck peak), N; <= Coulomb: no peak     0
-plant.stribeck_velocity            Stribeck decay velocity, m/s                                (0.01)
+plant.stribeck_velocity            Stribeck decay velocity, m/s                                (any)
 plant.valve.bandwidth_hz           natural frequency of the 2nd-order spool, Hz; 0 = ideal     0
-plant.valve.damping                its damping ratio                                           (0.7)
+plant.valve.damping                its damping ratio                                           (any)
 plant.valve.dead_zone              symmetric dead band on the spool position, V                0
 plant.valve.offset                 null offset added to the command, V                         0
 plant.valve.flow_scale             multiplies the psi * u term (volts to flow)                 1.0
@@ -35,15 +35,16 @@ START_KINDS = ("unbalanced", "equilibrium")
 
 @dataclass(frozen=True)
 class PlantEffects:
-    coulomb_friction: float = 0.0
-    static_friction: float = 0.0
-    stribeck_velocity: float = 0.01
-    valve_bandwidth_hz: float = 0.0
-    valve_damping: float = 0.7
-    valve_dead_zone: float = 0.0
-    valve_offset: float = 0.0
-    flow_scale: float = 1.0
-    start: str = "equilibrium"
+    """The effects' values, every one given (:meth:`from_config`: the schema's, defaults there)."""
+    coulomb_friction: float
+    static_friction: float
+    stribeck_velocity: float
+    valve_bandwidth_hz: float
+    valve_damping: float
+    valve_dead_zone: float
+    valve_offset: float
+    flow_scale: float
+    start: str
 
     @classmethod
     def from_config(cls, cfg) -> "PlantEffects":

@@ -63,7 +63,7 @@ class BenchEmulator:
         c = cfg["can"]
         self.delay = int(delay)
         self._delayed = [(0.0, 0.0)] * self.delay
-        self.bus_options = dict(c.get("bus_options", {}) or {}) if bus_options is None else dict(bus_options)
+        self.bus_options = dict(c["bus_options"] if bus_options is None else bus_options)
         self.interface = interface or c["interface"]
         self.channel = channel or c["channel"]
         self.id_cmd_p, self.id_cmd_n = c["ids"]["command_p"], c["ids"]["command_n"]

@@ -55,7 +55,7 @@ class PidCylinderLoad:
 
     kind = "pid_cylinder"
 
-    def __init__(self, section, substeps: int = 4):
+    def __init__(self, section, substeps: int):
         s = section
         self.kp = float(s["kp"])                        # V/N
         self.ki = float(s["ki"])                        # V/(N s)
@@ -103,7 +103,7 @@ class PidCylinderLoad:
         return F
 
 
-def load_from_section(section, substeps: int = 4):
+def load_from_section(section, substeps: int):
     """The configured model (``plant.load_actuator``)."""
     kind = section["kind"]
     if kind == "ideal":

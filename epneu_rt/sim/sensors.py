@@ -27,17 +27,17 @@ class SensorModel:
 
     Calibration offsets (the bench twin): ``position_offset`` (m) is added to the
     position reading (before quantisation), ``pressure_offset`` (Pa) to both pressure
-    readings, ideal or not; 0 (the default) leaves the readings untouched.
+    readings, ideal or not; 0 (the schema's default) leaves the readings untouched.
     """
 
-    def __init__(self, section):   # a mapping (the sensors section)
+    def __init__(self, section):   # the ``sensors`` section (every key given: the schema's defaults)
         self.ideal = bool(section["ideal"])
         self.res = float(section["position_resolution"])
         self.noise = float(section["pressure_noise"])
         self.rng = random.Random(section["seed"])
         self._random = self.rng.random
-        self.y_off = float(section.get("position_offset", 0.0))
-        self.p_off = float(section.get("pressure_offset", 0.0))
+        self.y_off = float(section["position_offset"])
+        self.p_off = float(section["pressure_offset"])
         self.offsets = self.y_off != 0.0 or self.p_off != 0.0
 
     def sample(self, plant, seq):
