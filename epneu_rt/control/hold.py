@@ -82,16 +82,21 @@ class HoldController(_Base):
 
     kind = "hold"
 
-    def __init__(self, cfg, flow_ratio=1.0, u_limit=HOLD_U_LIMIT):   # no design: _Base.__init__ unused
-        """``flow_ratio``: :func:`flow_gain_ratio` of the controller's model (the gains follow)."""
-        self.period = 1.0 / cfg["loop"]["rate_hz"]
-        self.tf = float(cfg["controller"]["tf"])
-        self.u_max = float(cfg["limits"]["u_max"])
+    def __init__(self, *, rate_hz, tf, u_max, valve_offset, flow_ratio, u_limit=HOLD_U_LIMIT):
+        """Its own parameters, not the configuration (no design: _Base.__init__ unused):
+        ``rate_hz``: ``loop.rate_hz``; ``tf``: ``controller.tf`` (s: the loop's bookkeeping
+        reads it); ``u_max``: ``limits.u_max`` (V); ``valve_offset``:
+        ``controller.compensation.valve_offset`` (V); ``flow_ratio``: :func:`flow_gain_ratio`
+        of the controller's model (the gains follow); ``u_limit``: the hold's own authority
+        (V, :data:`HOLD_U_LIMIT`: not a configuration key)."""
+        self.period = 1.0 / float(rate_hz)
+        self.tf = float(tf)
+        self.u_max = float(u_max)
         self._reset_signals()
         self._comp_valve = False    # _Base.applied() reads it (the pure source has no C default)
         self.kp, self.kd = hold_gains(flow_ratio)
         self.u_limit = min(float(u_limit), self.u_max)
-        self.offset = float(cfg["controller"]["compensation"]["valve_offset"])
+        self.offset = float(valve_offset)
         dt = self.period
         tau = 1.0 / (2.0 * 3.141592653589793 * VELOCITY_CUTOFF_HZ)
         self._alpha = dt / (tau + dt)

@@ -40,7 +40,9 @@ def idle_controller(cfg):
     if cfg["serve"]["idle"] != "hold":
         return IdleController(cfg)
     model = controller_model_section(cfg["plant"], cfg["controller"]["model"])
-    return HoldController(cfg, flow_gain_ratio(model["psi_plus"], config_mod.PSI_PLUS))
+    return HoldController(rate_hz=cfg["loop"]["rate_hz"], tf=cfg["controller"]["tf"], u_max=cfg["limits"]["u_max"],
+                          valve_offset=cfg["controller"]["compensation"]["valve_offset"],
+                          flow_ratio=flow_gain_ratio(model["psi_plus"], config_mod.PSI_PLUS))
 
 
 def idle_segment(idle_cfg) -> Segment:
