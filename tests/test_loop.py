@@ -78,7 +78,7 @@ def test_controller_exception_latches_internal_error():
             raise ZeroDivisionError("division by zero")
 
     rt = _runtime(loop={"mode": "fast", "duration": 0.05})
-    rt.ctl = Boom(rt.cfg)
+    rt.ctl = Boom.from_config(rt.cfg)
     rt.arm()
     rt.run()
     assert rt.sup.fault[1] == "internal_error"

@@ -49,14 +49,19 @@ class _Base:
     ``bench``: the controller's model of the bench (:class:`~.model.BenchParams`);
     ``reference``: y_ref(t) (:mod:`.reference`); ``estimator``: the state estimator
     (:func:`.estimators.make_estimator`); ``rate_hz``: the loop's rate; ``u_max``: the
-    saturation (V). :func:`build_controller` makes them from a configuration; so does the
-    constructor given a whole configuration alone (``ISMC(cfg)``)."""
+    saturation (V). :func:`build_controller` makes them from a configuration, and so does
+    :meth:`from_config` for one kind (``ISMC.from_config(cfg)``)."""
 
     kind = "base"
 
-    def __init__(self, params, bench=None, reference=None, estimator=None, rate_hz=None, u_max=None):
-        if bench is None:
-            params, bench, reference, estimator, rate_hz, u_max = _parts(params)
+    @classmethod
+    def from_config(cls, cfg):
+        """This kind of controller from a validated configuration (a mapping of its shape): the
+        constructor's arguments made once, by :func:`_parts`, for every kind (ForceCascade's
+        ``if bench is None: ... _parts(params)`` preamble in control/cascade.py can go for it)."""
+        return cls(*_parts(cfg))
+
+    def __init__(self, params, bench, reference, estimator, rate_hz, u_max):
         self.period = 1.0 / rate_hz
         self._dt_max = 5.0 * self.period
         self.tf = float(params.tf)
@@ -275,9 +280,7 @@ class ISMC(_Base):
 
     kind = "ismc"
 
-    def __init__(self, params, bench=None, reference=None, estimator=None, rate_hz=None, u_max=None):
-        if bench is None:
-            params, bench, reference, estimator, rate_hz, u_max = _parts(params)
+    def __init__(self, params, bench, reference, estimator, rate_hz, u_max):
         super().__init__(params, bench, reference, estimator, rate_hz, u_max)
         o = params.observer
         self.observer = SuperTwistingObserver(o.k1, o.k2, o.G, o.rho, o.discretisation)
@@ -298,9 +301,7 @@ class ISMSign(_Base):
 
     kind = "ism_sign"
 
-    def __init__(self, params, bench=None, reference=None, estimator=None, rate_hz=None, u_max=None):
-        if bench is None:
-            params, bench, reference, estimator, rate_hz, u_max = _parts(params)
+    def __init__(self, params, bench, reference, estimator, rate_hz, u_max):
         super().__init__(params, bench, reference, estimator, rate_hz, u_max)
         self.gain = float(params.sign_gain)
 
