@@ -7,7 +7,7 @@ Why a process of its own: in a plain run the recorder's writer process serves th
 without one, while a Foxglove user connects once and wants the daemon's state between
 experiments too. Per-cycle publishing never runs in the loop's process (it would hold the GIL
 the loop needs), so the experiments' writers forward what they would have served
-(:class:`~epneu_rt.record.live.Forward`: unix datagrams, never blocking) and this process
+(:class:`~epneu_rt.record.forward.Forward`: unix datagrams, never blocking) and this process
 publishes it:
 
 * ``/epneu/cycle`` and ``/epneu/fault``: each experiment's messages, the same bytes as in its

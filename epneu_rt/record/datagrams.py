@@ -1,5 +1,5 @@
 """The live view's wire format between a serving daemon's experiment writer
-(:class:`~epneu_rt.record.live.Forward`, the sender) and the daemon's live-view process
+(:class:`~epneu_rt.record.forward.Forward`, the sender) and the daemon's live-view process
 (:class:`~epneu_rt.record.bridge.Bridge`, the receiver): unix datagrams, both ends here.
 
 A datagram is one kind byte, then:
