@@ -22,17 +22,18 @@ def run_cli():
 
 
 @pytest.fixture
-def epneu_run_here(capsys, caplog):
+def epneu_run_here(capsys, caplog, monkeypatch):
     """``epneu_run`` in this process: ``epneu-run ARGS`` through ``cli.main`` (what the console
     script calls, then exits with), for tests that gain nothing from a process of their own.
     Returns a ``subprocess.CompletedProcess`` (returncode, stdout, stderr); the daemon's log
     records go into stderr as the console script prints them (INFO and up, WARNING and up
-    with ``--quiet``), after what was printed there."""
+    with ``--quiet``), after what was printed there. Runs in the checkout, as ``epneu_run``."""
     import logging
 
     from epneu_rt import cli
 
     def run(*args):
+        monkeypatch.chdir(ROOT)
         capsys.readouterr()
         caplog.clear()
         level = logging.WARNING if "--quiet" in args else logging.INFO

@@ -103,8 +103,8 @@ def test_sigterm_during_realtime_run_leaves_readable_file(tmp_path):
     assert s["faults"] == []
 
 
-def test_print_config_round_trips():
-    r = epneu_run("--print-config", "--set", "controller.tf=4")
+def test_print_config_round_trips(epneu_run_here):
+    r = epneu_run_here("--print-config", "--set", "controller.tf=4")
     assert r.returncode == 0
     data = config.yaml_load(r.stdout)
     assert data["controller"]["tf"] == 4.0

@@ -99,7 +99,7 @@ def test_at_least_30_cases():
     assert len(CASES) >= 30
 
 
-def test_unreadable_dbc(tmp_path):
+def test_unreadable_dbc(tmp_path, epneu_run_here):
     if os.geteuid() == 0:
         # root reads mode-000 files; use a directory in place of the file instead
         dbc = tmp_path / "dir.dbc"
@@ -110,22 +110,22 @@ def test_unreadable_dbc(tmp_path):
         dbc.chmod(0)
     f = tmp_path / "c.yaml"
     f.write_text(f"hal: {{backend: socketcan}}\ncan: {{dbc: {dbc}}}\n")
-    r = epneu_run("--config", str(f), "--no-record")
+    r = epneu_run_here("--config", str(f), "--no-record")
     assert r.returncode == 2 and "can.dbc" in r.stderr
 
 
-def test_arming_refused_when_infeasible(tmp_path):
-    r = epneu_run("--fast", "--duration", "1", "--no-record", "--set", "controller.tf=0.05",
-                  "--set", "reference={kind: constant, value: 0.04}")
+def test_arming_refused_when_infeasible(tmp_path, epneu_run_here):
+    r = epneu_run_here("--fast", "--duration", "1", "--no-record", "--set", "controller.tf=0.05",
+                       "--set", "reference={kind: constant, value: 0.04}")
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "refusing to arm" in lines[0] and "would be feasible" in lines[0]
 
 
-def test_every_problem_is_reported_first_line_names_the_first(tmp_path):
+def test_every_problem_is_reported_first_line_names_the_first(tmp_path, epneu_run_here):
     f = tmp_path / "bad.yaml"
     f.write_text("controller:\n  tf: 0\n  observer: {k1: -1}\nsim:\n  faults: [{kind: nan}]\n")
-    r = epneu_run("--config", str(f), "--no-record")
+    r = epneu_run_here("--config", str(f), "--no-record")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert lines == ["epneu-run: config error: controller.tf: must be > 0, got 0",
@@ -133,10 +133,10 @@ def test_every_problem_is_reported_first_line_names_the_first(tmp_path):
                      "config error: sim.faults[0].start: required for kind 'nan'"]
 
 
-def test_print_config_has_every_key_with_its_default():
+def test_print_config_has_every_key_with_its_default(epneu_run_here):
     from epneu_rt import config
 
-    r = epneu_run("--print-config")
+    r = epneu_run_here("--print-config")
     assert r.returncode == 0
     data = config.yaml_load(r.stdout)
     assert data == {k: v for k, v in config.build().items() if k != "_base_dir"}

@@ -164,10 +164,11 @@ def test_report_refuses_a_flipped_bit_and_is_quiet_under_head(tmp_path):
     ("record.rotate_s=1e-9", "record.rotate_s"), ("controller.observer.k1=1e308", "controller.observer.k1"),
     ("controller.differentiator.L=1e308", "controller.differentiator.L"), ("loop.rate_hz=1", "loop.rate_hz"),
     ("sim.substeps=.nan", "sim.substeps")])
-def test_physically_meaningless_values_are_refused_naming_the_key(setting, key):
+def test_physically_meaningless_values_are_refused_naming_the_key(setting, key, epneu_run_here):
     # before: tracebacks (OverflowError, LinAlgError, ZeroDivisionError), or accepted and
-    # driven to the end stop with no fault (position_resolution 1e308); rate 1 Hz blamed tF
-    r = epneu_run("--fast", "--no-record", "--duration", "0.1", "--set", setting)
+    # driven to the end stop with no fault (position_resolution 1e308); rate 1 Hz blamed tF.
+    # In process: a configuration error needs no process of its own (13 cases)
+    r = epneu_run_here("--fast", "--no-record", "--duration", "0.1", "--set", setting)
     assert r.returncode == 2
     assert _one_line(r).startswith(f"epneu-run: config error: {key}:"), r.stderr
 

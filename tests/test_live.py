@@ -311,11 +311,11 @@ def test_live_configuration():
         config.load("configs/ideal.yaml", ["live.enabled=true", "record.enabled=false"])
 
 
-def test_bad_live_configuration_exits_2_naming_the_key(run_cli):
-    r = run_cli("--config", "configs/ideal.yaml", "--set", "live.port=70000", "--duration", "0.1")
+def test_bad_live_configuration_exits_2_naming_the_key(epneu_run_here):
+    r = epneu_run_here("--config", "configs/ideal.yaml", "--set", "live.port=70000", "--duration", "0.1")
     assert r.returncode == 2
     assert "live.port" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    r = run_cli("--config", "configs/ideal.yaml", "--set", "live.services=sometimes", "--duration", "0.1")
+    r = epneu_run_here("--config", "configs/ideal.yaml", "--set", "live.services=sometimes", "--duration", "0.1")
     assert r.returncode == 2
     assert "live.services" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
