@@ -63,10 +63,10 @@ def test_fast_10s_run_writes_10000_messages_and_matches_simulation(tmp_path):
     assert len(log) == 10001
 
 
-def test_set_changes_take_effect(tmp_path):
+def test_set_changes_take_effect(tmp_path, epneu_run_here):
     summ = tmp_path / "s.json"
-    r = epneu_run("--fast", "--duration", "1", "--no-record", "--summary", str(summ),
-                  "--set", "controller.tf=3", "--set", "reference={kind: constant, value: 0.04}")
+    r = epneu_run_here("--fast", "--duration", "1", "--no-record", "--summary", str(summ),
+                       "--set", "controller.tf=3", "--set", "reference={kind: constant, value: 0.04}")
     assert r.returncode == 0, r.stderr
     s = json.loads(summ.read_text())
     assert s["design"]["tf"] == 3.0
@@ -111,9 +111,9 @@ def test_print_config_round_trips(epneu_run_here):
     assert config.build(data)["controller"]["tf"] == 4.0
 
 
-def test_rotation_by_time_through_the_cli(tmp_path):
+def test_rotation_by_time_through_the_cli(tmp_path, epneu_run_here):
     out = tmp_path / "rot.mcap"
-    r = epneu_run("--fast", "--duration", "3", "--output", str(out), "--set", "record.rotate_s=1")
+    r = epneu_run_here("--fast", "--duration", "3", "--output", str(out), "--set", "record.rotate_s=1")
     assert r.returncode == 0, r.stderr
     files = sorted(p.name for p in tmp_path.glob("rot*.mcap"))
     assert files == ["rot.001.mcap", "rot.002.mcap", "rot.mcap"]
