@@ -45,7 +45,7 @@ def _check_stop_row(log, s, *, faulted=False):
     assert not (flags[-2] & FLAG_SAFE_STOP) and log.column("seq")[-2] >= 0
 
 
-def test_after_the_duration(tmp_path, epneu_run_here):
+def test_after_the_duration(tmp_path, epneu_run_here, capsys):
     out, summ = tmp_path / "d.mcap", tmp_path / "d.json"
     r = epneu_run_here("--fast", "--duration", "1", "--output", str(out), "--summary", str(summ))
     assert r.returncode == 0, r.stderr
@@ -56,11 +56,13 @@ def test_after_the_duration(tmp_path, epneu_run_here):
     _check_stop_row(log, s)
     # the control before the stop was not zero: the row shows a change
     assert log.column("u_P")[-2] != 0.0
-    rep = subprocess.run([os.path.join(BIN, "epneu-report"), str(out), "--out", str(tmp_path / "rep")],
-                         capture_output=True, text=True, timeout=120, cwd=ROOT)
-    assert rep.returncode == 0, rep.stderr
-    assert "1000 cycles" in rep.stdout
-    assert "the last row is the final safe write at t = 0.999 s: u_P = 0 V, u_N = 0 V" in rep.stdout
+    from epneu_rt import report   # epneu-report's main, in process (what its console script calls)
+
+    capsys.readouterr()
+    assert report.main([str(out), "--out", str(tmp_path / "rep")]) == 0
+    printed = capsys.readouterr().out
+    assert "1000 cycles" in printed
+    assert "the last row is the final safe write at t = 0.999 s: u_P = 0 V, u_N = 0 V" in printed
 
 
 @pytest.mark.slow
