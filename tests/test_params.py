@@ -141,9 +141,9 @@ STILL_WRITTEN_TWICE = {
     # epneu-ctl is a client that reads no configuration (no pydantic at its start); its
     # --socket default mirrors serve.socket's, checked equal by test_ctl_socket_default_is_the_schemas
     "epneu_rt/ctl.py DEFAULT_SOCKET",
-    # the recorder's and the MCAP file's constructors: keyword defaults the record layer's own
-    # tests and tools lean on; the session passes record.* (epneu_rt/session.py), not yet required
-    "epneu_rt/record/mcapfile.py __init__(chunk_size=...)",
+    # the recorder's constructor: keyword defaults the record layer's own tests, the HIL check's
+    # test (tests/test_hil_check.py, another branch's) and scripts/bench-sim lean on; the session
+    # passes every record.* key (epneu_rt/session.py). Not yet required
     "epneu_rt/record/recorder.py __init__(queue_size=...)",
     "epneu_rt/record/recorder.py __init__(chunk_size=...)",
     "epneu_rt/record/recorder.py __init__(rotate_mb=...)",

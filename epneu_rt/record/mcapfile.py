@@ -62,10 +62,10 @@ class McapFile:
     """Writes one MCAP file to ``fh`` (which it does not close).
 
     ``add_batch`` and ``add_message`` append to the chunk in progress; a chunk ends when its
-    records exceed ``chunk_size`` bytes (as ``Writer`` does), at :meth:`flush` and at
-    :meth:`finish`. ``chunks_ended`` counts them (a caller sees a chunk end as a change)."""
+    records exceed ``chunk_size`` bytes (``record.chunk_size``, which the writer passes; as
+    ``Writer`` does), at :meth:`flush` and at :meth:`finish`. ``chunks_ended`` counts them (a caller sees a chunk end as a change)."""
 
-    def __init__(self, fh: IO[bytes], *, chunk_size: int = 65536, compression: str = "zstd",
+    def __init__(self, fh: IO[bytes], *, chunk_size: int, compression: str = "zstd",
                  library: str = "epneu-rt", profile: str = "", level: int = FAST_ZSTD_LEVEL):
         if compression == "zstd" and zstandard is None:  # pragma: no cover
             compression = ""
