@@ -1,4 +1,6 @@
-"""scripts/hil/check.py tells capture loss from the daemon's own loss (issue 13).
+"""scripts/hil/check.py tells capture loss from the daemon's own loss (issue 13); check_fault.py
+checks the injected-fault run (issue 27: the load to 0 N in the safe cycle); controller_of.py gives
+the HIL daemon configs/sim.yaml's controller.
 
 A synthetic HIL result folder (what scripts/hil/inner leaves): a real MCAP log written by the
 Recorder, a candump log of frames encoded by cantools from the project's DBC, the daemon's
@@ -19,7 +21,7 @@ import pytest
 
 from conftest import ROOT
 from epneu_rt.record import Recorder
-from epneu_rt.record.fields import FIELD_INDEX, FIELD_NAMES, FLAG_SAFE_STOP
+from epneu_rt.record.fields import FIELD_INDEX, FIELD_NAMES, FLAG_FAULTED, FLAG_SAFE_STOP
 
 CYCLES = 400
 CHECK = os.path.join(ROOT, "scripts", "hil", "check.py")
@@ -167,3 +169,189 @@ def test_a_safe_state_that_leaves_the_load_pushing_fails(tmp_path):
     rc, failed, text = _check(_make_out(tmp_path / "o", load=True, safe_load_force=250.0))
     assert rc == 1
     assert any("the safe state sends the load 0 N" in ln for ln in failed), text
+
+
+# --- the injected-fault run (issue 27 item 5): scripts/hil/check_fault.py ----------------------------
+CHECK_FAULT = os.path.join(ROOT, "scripts", "hil", "check_fault.py")
+FAULT_CYCLE = 150                   # the sample that carries the position beyond the stroke
+
+
+def _make_fault_out(out, safe_load="same", valves_late=0, push_after=False, name_fault=True, drop_reported=0):
+    """A HIL result folder with OUT/fault as scripts/hil/fault leaves it: the daemon commands
+    the load, sample FAULT_CYCLE carries a position beyond the stroke, the daemon answers it with
+    the safe state and exits (code 3). ``safe_load``: "same" (the 0 N load frame first, in the
+    safe cycle: correct), "late" (one cycle after the valves' safe frames), "missing" (the load
+    keeps its reference); ``valves_late``: cycles of ordinary commands after the cause before the
+    safe cycle; ``push_after``: a non-zero load frame after the safe one; ``name_fault``: the
+    summary, log line and MCAP name the fault; ``drop_reported``: a DROPCOUNT in the capture."""
+    db = cantools.database.load_file(os.path.join(ROOT, "hal", "epneu.dbc"))
+    fdir = out / "fault"
+    fdir.mkdir(parents=True)
+    k_safe = FAULT_CYCLE + valves_late                  # the cycle that sends the safe state
+    last = k_safe + 3                                   # the daemon held the safe value, then stopped
+    lines, ts, counter = [], 2000.0, 0
+
+    def frame(fid, fields):
+        nonlocal ts
+        ts += 0.0002
+        lines.append(f"({ts:.6f}) vcan0 {fid:03X}#{db.encode_message(fid, fields).hex().upper()}\n")
+
+    def commands(k, u, force, safe, load_safe=None):
+        nonlocal counter
+        counter = (counter + 1) & 0xFF
+        ls = safe if load_safe is None else load_safe
+        frame(0x103, {"force": force, "counter": counter, "sample_counter": k & 0xFF, "safe": int(ls)})
+        for fid, v in ((0x101, u), (0x102, -u)):
+            frame(fid, {"voltage": v, "counter": counter, "sample_counter": k & 0xFF, "safe": int(safe)})
+
+    for k in range(last + 1):
+        y = 0.137 if k >= FAULT_CYCLE else 0.0369
+        frame(0x201, {"position": y, "p_P": 3e5, "p_N": 3e5, "counter": k & 0xFF})
+        frame(0x202, {"force": _f(k + 3000) - 2.0, "counter": k & 0xFF})
+        if k < k_safe:
+            commands(k, _u(k), _f(k + 3000), False)
+        elif k == k_safe:
+            if safe_load == "same":
+                commands(k, 0.0, 0.0, True)
+            else:                       # the valves close, the load keeps its reference this cycle
+                commands(k, 0.0, _f(k + 3000), True, load_safe=False)
+            frame(0x301, {"state": 2, "counter": 1, "fault": 0, "tx_failures": 0, "bad_frames": 0,
+                          "error_frames": 0, "cycles": k})
+        else:
+            late = safe_load == "missing" or (safe_load == "late" and k == k_safe) or (push_after and k == last)
+            force = _f(k + 3000) if late else 0.0
+            commands(k, 0.0, force, True, load_safe=not late)
+    if drop_reported:
+        lines.insert(len(lines) // 2, f"DROPCOUNT: dropped {drop_reported} CAN frames on 'vcan0' socket "
+                                      f"(total drops {drop_reported})\n")
+    (fdir / "candump.log").write_text("".join(lines))
+    kind = "position_jump" if name_fault else "internal_error"
+    fault = {"t": FAULT_CYCLE * 0.001, "kind": kind, "detail": {"position": 0.137, "previous": 0.0369}}
+    rec = Recorder(str(fdir / "fault.mcap"), metadata={"design": {"tf": 1.0}})
+    rec.start()
+    for k in range(k_safe + 2):
+        r = [0.0] * len(FIELD_NAMES)
+        r[FIELD_INDEX["t"]] = k * 0.001
+        r[FIELD_INDEX["seq"]] = k
+        stop, faulted = k == k_safe + 1, k == k_safe
+        live = not (stop or faulted)
+        r[FIELD_INDEX["u_P"]] = _u(k) if live else 0.0
+        r[FIELD_INDEX["u_N"]] = -r[FIELD_INDEX["u_P"]]
+        r[FIELD_INDEX["flags"]] = FLAG_SAFE_STOP | FLAG_FAULTED if stop else FLAG_FAULTED if faulted else 0
+        r[FIELD_INDEX["f_ext_ref"]] = _f(k + 3000) if live else 0.0
+        r[FIELD_INDEX["f_ext"]] = _f(k + 3000) - 2.0
+        if faulted:
+            rec.record_fault(fault["t"], kind, fault["detail"])
+        rec.record(tuple(r))
+    rec.close()
+    (fdir / "summary.json").write_text(json.dumps({"faults": [fault], "timing": {"cycles": k_safe + 1}}))
+    (fdir / "daemon.err").write_text(f"ERROR epneu_rt.runtime.loop: fault at t={fault['t']:.4f} s: {kind} "
+                                     f"{fault['detail']}\n")
+    (fdir / "emulator.json").write_text(json.dumps({"last_load_ref": 0.0 if safe_load != "missing" else 300.0,
+                                                    "load_safe_commands": 0 if safe_load == "missing" else 4,
+                                                    "load_max_abs_ref": 500.0}))
+    (fdir / "fault.rc").write_text("3\n")
+    return out
+
+
+def _check_fault(out):
+    r = subprocess.run([sys.executable, CHECK_FAULT, str(out)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    failed = [ln for ln in r.stdout.splitlines() if "[FAIL]" in ln]
+    return r.returncode, failed, r.stdout
+
+
+def test_fault_run_with_the_load_to_0_N_in_the_safe_cycle_passes(tmp_path):
+    rc, failed, text = _check_fault(_make_fault_out(tmp_path / "o"))
+    assert rc == 0 and not failed, text
+    for name in ("the injected cause on the wire", "the load was commanded when the fault came",
+                 "0 N load and safe valves in the same cycle, the load frame first",
+                 "the safe cycle answers the bad sample or the next", "no non-zero load command after it",
+                 "the summary names the fault", "the MCAP log names the fault", "MCAP readable to its end"):
+        assert f"[ok] {name}" in text, text
+    assert json.loads((tmp_path / "o" / "fault" / "fault-result.json").read_text())["passed"] is True
+
+
+def test_fault_run_with_the_load_0_N_one_cycle_after_the_valves_fails(tmp_path):
+    rc, failed, text = _check_fault(_make_fault_out(tmp_path / "o", safe_load="late"))
+    assert rc == 1
+    assert any("0 N load and safe valves in the same cycle" in ln for ln in failed), text
+
+
+def test_fault_run_without_a_0_N_load_frame_fails(tmp_path):
+    rc, failed, text = _check_fault(_make_fault_out(tmp_path / "o", safe_load="missing"))
+    assert rc == 1
+    assert any("a safe load frame at 0 N" in ln for ln in failed), text
+    assert any("the emulator's load node ended at 0 N" in ln for ln in failed), text
+
+
+def test_fault_run_with_the_load_pushing_again_after_the_safe_frame_fails(tmp_path):
+    rc, failed, text = _check_fault(_make_fault_out(tmp_path / "o", push_after=True))
+    assert rc == 1
+    assert any("no non-zero load command after it" in ln for ln in failed), text
+
+
+@pytest.mark.parametrize("late, fails", [(1, False), (2, True)])
+def test_fault_run_safe_state_at_most_one_cycle_after_the_cause(tmp_path, late, fails):
+    rc, failed, text = _check_fault(_make_fault_out(tmp_path / "o", valves_late=late))
+    assert (rc == 1) == fails, text
+    assert any("<= 1 cycle after the cause" in ln for ln in failed) == fails, text
+
+
+def test_fault_run_whose_log_does_not_name_the_fault_fails(tmp_path):
+    rc, failed, text = _check_fault(_make_fault_out(tmp_path / "o", name_fault=False))
+    assert rc == 1
+    assert any("the summary names the fault" in ln for ln in failed), text
+
+
+def test_fault_run_with_capture_drops_cannot_prove_the_order(tmp_path):
+    rc, failed, text = _check_fault(_make_fault_out(tmp_path / "o", drop_reported=1))
+    assert rc == 1
+    assert any("order not provable" in ln for ln in failed), text
+
+
+# --- the HIL's controller: configs/sim.yaml's (+ HIL_CONFIG), scripts/hil/controller_of.py -------------
+CONTROLLER_OF = os.path.join(ROOT, "scripts", "hil", "controller_of.py")
+
+
+def _hil_controller(tmp_path, *overlays):
+    out = tmp_path / "hil-controller.yaml"
+    r = subprocess.run([sys.executable, CONTROLLER_OF, str(out), *overlays], capture_output=True, text=True,
+                       timeout=120, cwd=ROOT)
+    return r, out
+
+
+def test_the_hil_daemon_runs_the_main_jobs_controller(tmp_path):
+    """The daemon's stack in the HIL (bench.yaml, the twin overlay, the file written) has the
+    controller section of configs/sim.yaml, which today is twin-tuned.yaml's (the stack before)."""
+    from epneu_rt import config as config_mod
+    from epneu_rt.config.fields import as_dict
+
+    r, out = _hil_controller(tmp_path)
+    assert r.returncode == 0, r.stderr
+    base = [os.path.join(ROOT, "configs", f) for f in ("bench.yaml", "twin-overlay.yaml")]
+    hil = as_dict(config_mod.load(base + [str(out)], []))
+    assert hil["controller"] == as_dict(config_mod.load([os.path.join(ROOT, "configs", "sim.yaml")], []))["controller"]
+    before = as_dict(config_mod.load(base + [os.path.join(ROOT, "configs", "twin-tuned.yaml")], []))
+    assert hil == before
+
+
+def test_hil_config_selects_the_cascade_over_sim_yaml(tmp_path):
+    from epneu_rt import config as config_mod
+    from epneu_rt.config.fields import as_dict
+
+    r, out = _hil_controller(tmp_path, "configs/twin-cascade.yaml")
+    assert r.returncode == 0, r.stderr
+    assert "force_cascade" in r.stdout
+    base = [os.path.join(ROOT, "configs", f) for f in ("bench.yaml", "twin-overlay.yaml")]
+    hil = as_dict(config_mod.load(base + [str(out)], []))
+    want = as_dict(config_mod.load([os.path.join(ROOT, "configs", f) for f in ("sim.yaml", "twin-cascade.yaml")], []))
+    assert hil["controller"] == want["controller"] and hil["controller"]["kind"] == "force_cascade"
+    assert hil["can"] == as_dict(config_mod.load(base, []))["can"]     # the link stays the HIL's
+
+
+def test_hil_config_with_a_bad_file_exits_2_naming_it(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("controller:\n  kind: no_such_controller\n")
+    r, _out = _hil_controller(tmp_path, str(bad))
+    assert r.returncode == 2
+    assert "controller.kind" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
