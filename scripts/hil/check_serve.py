@@ -85,7 +85,9 @@ def main(argv=None) -> int:
     if len(result["experiments"]) == 2:
         check("e002 ran with its override tF = 1.5 s", result["experiments"][1]["tf"] == 1.5, result["experiments"][1])
     result["checks"] = [{"name": n, "ok": ok, "detail": d} for n, ok, d in checks]
-    with open(os.path.join(out if os.path.isdir(out) else ".", "result.json"), "w", encoding="utf-8") as fh:
+    # no OUT/serve (the VM stopped before it): beside it in OUT, not in the working directory
+    where = os.path.join(out, "result.json") if os.path.isdir(out) else os.path.join(os.path.dirname(out), "serve-result.json")
+    with open(where, "w", encoding="utf-8") as fh:
         json.dump(result, fh, indent=2)
     for n, ok, d in checks:
         print(f"hil-serve: {'PASS' if ok else 'FAIL'} {n}" + ("" if ok else f": {d[:400]}"))
