@@ -125,6 +125,10 @@ class CascadeSection(_Section):
     # m/s: below this |v_hat| the piston sticks, and a reversal of the desired velocity feeds the
     # calibrated friction's flip forward (controller.compensation's Coulomb + breakaway); 0 = off
     stick_velocity: Annotated[float, Field(ge=0.0, le=0.1)] = 0.0
+    # the flip's level: `estimate` = F_hat held at the reversal, stepped by the calibrated
+    # Coulomb + breakaway; `last_slide` = the external force the last slide saw (F_hat minus the
+    # calibrated friction at v_hat), stepped by the breakaway alone (docs/control.md)
+    flip_target: Literal["estimate", "last_slide"] = "estimate"
 
 
 class ControllerSection(_Section):
