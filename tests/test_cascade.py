@@ -75,7 +75,7 @@ def test_the_section_has_its_defaults_and_print_config_shows_it():
     c = config.build()["controller"]["cascade"]
     assert c == {"force_bandwidth_hz": 15.0, "position_pole_hz": 4.0, "mode_damping": 0.3,
                  "force_integral_hz": 0.0, "integral_limit": 200.0, "air_spring": "keep", "predict_s": 0.0, "pressure_ceiling": 690000.0,
-                 "stick_velocity": 0.0}
+                 "stick_velocity": 0.0, "flip_target": "estimate"}
     r = epneu_run("--print-config")
     assert r.returncode == 0, r.stderr
     shown = r.stdout[r.stdout.index("cascade:"):]
@@ -119,10 +119,16 @@ REFS = {"sine": "{kind: sine, amplitude: 0.04, omega: 1.0}", "constant": "{kind:
 EIGHT = [(r, tf) for r in REFS for tf in (2.0, 3.0, 4.0, 5.0)]
 
 
-def _run(tmp, ref, tf, *sets):
+CASCADE = ("configs/sim.yaml", "configs/twin-cascade.yaml")
+# the twin with its load actuator (issue 27 item 3), the cascade calibrated on it
+LOADED = ("configs/sim.yaml", "configs/twin-load.yaml", "configs/twin-cascade.yaml", "configs/twin-load-cascade.yaml")
+
+
+def _run(tmp, ref, tf, *sets, configs=CASCADE):
     path = os.path.join(tmp, f"{ref}-{tf:g}-{len(sets)}.json")
     extra = [a for s in sets for a in ("--set", s)]
-    r = epneu_run("--config", "configs/sim.yaml", "--config", "configs/twin-cascade.yaml", "--fast", "--no-record",
+    files = [a for c in configs for a in ("--config", c)]
+    r = epneu_run(*files, "--fast", "--no-record",
                   "--quiet", "--summary", path, "--set", f"controller.tf={tf!r}", "--set", f"reference={REFS[ref]}",
                   *extra, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -199,6 +205,36 @@ def _flip_controller(*sets):
     return build_controller(cfg)
 
 
+def test_the_last_slide_flip_starts_from_the_load_the_slide_saw_and_steps_by_the_breakaway():
+    """flip_target last_slide: while sliding (|v_hat| > SLIDE_FACTOR stick_velocity) the load
+    is F_hat minus the calibrated friction at v_hat; at a reversal while stuck, P_d leaves the
+    law's value by that load - F_hat - F_s (F_s alone: from the load, the seals must be broken
+    loose, not turned round from a sliding F_c), whatever F_hat held while stuck."""
+    from epneu_rt.control.cascade import SLIDE_FACTOR
+    from epneu_rt.control.model import friction_force
+
+    ctl = _flip_controller("controller.cascade.flip_target=last_slide")
+    F_c, F_s = 59.53, 89.67
+    v_slide = 1.5 * SLIDE_FACTOR * ctl.stick_velocity
+    F_f = friction_force(v_slide, F_c, F_s, ctl.f_stribeck, ctl.f_smoothing)[0]
+    assert 59.0 < F_f < 90.0
+    assert ctl._friction_flip(100.0, 300.0, v_slide, 1e-3) == 100.0      # sliding: the law's P_d
+    assert ctl.F_load_slide == pytest.approx(300.0 - F_f)
+    # slowing down below SLIDE_FACTOR stick_velocity: the load seen is kept
+    assert ctl._friction_flip(100.0, 280.0, 0.5 * SLIDE_FACTOR * ctl.stick_velocity, 1e-3) == 100.0
+    assert ctl.F_load_slide == pytest.approx(300.0 - F_f)
+    # stuck, F_hat has followed P to 260 N; the reversal: from the slide's load, by -F_s
+    assert ctl._friction_flip(100.0, 260.0, 0.0, 1e-3) == 100.0
+    got = ctl._friction_flip(100.0, 260.0, 0.0, -1e-4)
+    assert got == pytest.approx(100.0 - 260.0 + (300.0 - F_f) - F_s)
+    assert ctl.stuck
+    # the default (estimate) from the same history: F_hat held, -(F_c + F_s)
+    ref = _flip_controller()
+    for args in ((100.0, 300.0, v_slide, 1e-3), (100.0, 280.0, 0.003, 1e-3), (100.0, 260.0, 0.0, 1e-3)):
+        ref._friction_flip(*args)
+    assert ref._friction_flip(100.0, 260.0, 0.0, -1e-4) == pytest.approx(100.0 - (F_c + F_s))
+
+
 def test_the_flip_steps_the_desired_force_by_the_calibrated_friction_at_a_reversal_while_stuck():
     """_friction_flip alone: stuck (|v_hat| below stick_velocity) when the desired velocity
     goes from + to -, P_d leaves the law's value by F_held - F_hat - (F_c + F_s), with F_hat held
@@ -266,3 +302,31 @@ def test_the_friction_feed_forward_is_a_rate_whose_sum_is_the_change_of_friction
     assert total == pytest.approx(want, rel=1e-9)
     assert want == pytest.approx(-2 * (59.5 + (89.7 - 59.5) * math.exp(-4)), rel=1e-9)
     assert ctl._friction_rate(dt, True, 0.0, 0.0, 0.0) == 0.0      # a gap: no rate from a stale value
+
+
+@pytest.fixture(scope="module")
+def eight_loaded(tmp_path_factory):
+    """The twin with its load actuator (plant.load_actuator pid_cylinder, the load commanded by
+    the daemon) and the cascade told what a user of that bench has: epneu-calibrate's friction
+    on it, the rod's mass, flip_target last_slide (configs/twin-load-cascade.yaml)."""
+    tmp = str(tmp_path_factory.mktemp("cascade-loaded"))
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        return list(pool.map(lambda c: _run(tmp, *c, configs=LOADED), EIGHT))
+
+
+@pytest.mark.slow     # 8 runs through epneu-run
+def test_with_the_load_actuator_the_cascade_holds_the_8_cases_within_half_a_millimetre(eight_loaded):
+    """Issue 27 item 3's condition (docs/control.md, "With the load actuator"): measured sup
+    after tF 0.431-0.480 mm (sine), 0.369-0.417 mm (constant), TV(u) 1586-1862 / 443-545 V,
+    max |u| <= 6.6 V, no fault; setting G on the same load model misses 0.5 mm in 3 of 8 (worst
+    0.589 mm). 0.5 mm is the issue's bound itself; TV(u) is bounded for regressions."""
+    assert len(eight_loaded) == 8
+    for r in eight_loaded:
+        assert r["faults"] == [], r
+        assert r["sup"] <= 0.5e-3 and abs(r["sigma_at_tf"]) <= 0.5e-3, r
+        assert r["max_abs_u"] <= 7.5, r
+        assert r["tv_u"] <= (2000.0 if r["ref"] == "sine" else 600.0), r
+    print("\nforce_cascade with the load actuator: ref tF |sigma(tF)| mm, sup after tF mm, max|u| V, TV(u) V")
+    for r in eight_loaded:
+        print(f"  {r['ref']:8s} {r['tf']:g}  {abs(r['sigma_at_tf']) * 1e3:.3f}  {r['sup'] * 1e3:.3f}  "
+              f"{r['max_abs_u']:.2f}  {r['tv_u']:.0f}")

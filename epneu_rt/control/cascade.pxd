@@ -9,8 +9,8 @@ cdef class ForceCascade(_Base):
     cdef public object cascade
     cdef public bint _kalman, keep_air_spring
     cdef public double k_f, k_p, k_d, k_i, integral_limit, pressure_ceiling, mass, bv, air_stiffness0
-    cdef public double P_d, P_hat, F_hat, P_pred, force_integral, _err_applied, stick_velocity, F_held, F_off, _vd_prev
-    cdef public bint stuck
+    cdef public double P_d, P_hat, F_hat, P_pred, force_integral, _err_applied, stick_velocity, F_held, F_off, _vd_prev, F_load_slide
+    cdef public bint stuck, flip_from_slide
     cdef public long predict_cycles, _hist_i, hold_cycles, _hold_left
     cdef public list _rate_hist
 

@@ -10,7 +10,8 @@ Structure, top to bottom, every cycle::
     position loop    P_d = M a_d + b_v v_d + F_hat - M (k_p e + k_d e')        e = y - y_d
     friction flip    [stick_velocity > 0: at a reversal of the desired velocity while the
                       piston sticks, F_hat held and P_d stepped by -(F_c + F_s) sign(v before),
-                      the calibrated friction, until the piston slides]
+                      the calibrated friction, until the piston slides; flip_target
+                      last_slide: from the load the last slide saw, by the breakaway F_s]
     force loop       B(p, sign u) u = M j_d + b_v a_d - A(p) + K_air v_d
                                       + k_f (P_d - P_pred) + k_i int (P_d - P_pred)
                                       [+ dF_f(v_d)/dt, the calibrated friction's rate]
@@ -53,6 +54,7 @@ from .model import friction_force, solve_input
 
 GUARD_BAND = 0.3e5    # Pa: the band below pressure_ceiling where the filling command fades out
 STICK_HOLD_S = 0.1    # s: the friction's flip held at most this long if the piston does not slide
+SLIDE_FACTOR = 3.0    # |v_hat| above this many stick_velocity: sliding, the load seen (flip_target last_slide)
 GUARD_LOOKAHEAD = 0.005   # s: the link's delay (2 cycles) and the spool's lag (2 zeta / w_n = 3.7 ms)
 
 
@@ -127,6 +129,7 @@ class ForceCascade(_Base):
         # there is none, and the loops run alone
         self.stick_velocity = float(c.stick_velocity) if self._comp_friction else 0.0    # m/s
         self.hold_cycles = int(round(STICK_HOLD_S / self.period))
+        self.flip_from_slide = c.flip_target == "last_slide"
         if self._comp_valve:
             # tried (the calibrated offset and dead band inverted): no better on the twin
             # (docs/control.md); a value given would be silently unused
@@ -146,6 +149,7 @@ class ForceCascade(_Base):
         self.F_held = self.F_off = self._vd_prev = 0.0
         self._hold_left = 0
         self.stuck = False
+        self.F_load_slide = 0.0
 
     def _arm_extra(self, x0):
         self._reset_cascade()
@@ -266,11 +270,19 @@ class ForceCascade(_Base):
         held at its value then and P_d steps by -(F_c + F_s) sign(v_d before) (the calibrated
         friction, one side to the other), until the piston slides (F_hat takes over: it
         then holds the friction of the new direction) or STICK_HOLD_S has passed (F_hat, which
-        followed P meanwhile, takes over where the step left P)."""
+        followed P meanwhile, takes over where the step left P). With ``flip_target:
+        last_slide`` the held force is the load the last slide saw (F_hat - F_f(v_hat), the
+        calibrated Stribeck curve, while |v_hat| > SLIDE_FACTOR stick_velocity) and the step
+        is the breakaway F_s alone: the level that just breaks the piston loose in the new
+        direction, whatever the seals held while it stuck before the reversal."""
         sv = self.stick_velocity
         prev = self._vd_prev
         self._vd_prev = v_d
         moving = v > sv or v < -sv
+        if self.flip_from_slide and (v > SLIDE_FACTOR * sv or v < -SLIDE_FACTOR * sv):
+            # sliding: F_hat holds the load and the seals' friction at v; the load alone
+            self.F_load_slide = F_hat - friction_force(v, self.f_coulomb, self.f_static, self.f_stribeck,
+                                                       self.f_smoothing)[0]
         if self._hold_left > 0:
             if moving:
                 self._hold_left = 0
@@ -281,8 +293,15 @@ class ForceCascade(_Base):
         self.stuck = False
         if not moving and ((prev > 0.0 and v_d < 0.0) or (prev < 0.0 and v_d > 0.0)):
             self._hold_left = self.hold_cycles
-            self.F_held = F_hat
-            self.F_off = -(self.f_coulomb + self.f_static) if prev > 0.0 else (self.f_coulomb + self.f_static)
+            if self.flip_from_slide:
+                # the load as the last slide saw it, and the breakaway in the new direction:
+                # the force that just breaks the piston loose, whatever the seals held while
+                # it stuck before the reversal
+                self.F_held = self.F_load_slide
+                self.F_off = -self.f_static if prev > 0.0 else self.f_static
+            else:
+                self.F_held = F_hat
+                self.F_off = -(self.f_coulomb + self.f_static) if prev > 0.0 else (self.f_coulomb + self.f_static)
             self.stuck = True
             return P_d - F_hat + self.F_held + self.F_off
         return P_d
