@@ -85,7 +85,8 @@ def test_the_section_has_its_defaults_and_print_config_shows_it():
 
 @pytest.mark.parametrize("setting, key", [("controller.cascade.mode_damping=-1", "controller.cascade.mode_damping"),
                                           ("controller.cascade.air_spring=maybe", "controller.cascade.air_spring"),
-                                          ("controller.cascade.position_pole_hz=50", "position_pole_hz")])
+                                          ("controller.cascade.position_pole_hz=50", "position_pole_hz"),
+                                          ("controller.cascade.flip_target=sideways", "controller.cascade.flip_target")])
 def test_a_bad_cascade_key_exits_2_naming_it(setting, key):
     r = epneu_run("--config", "configs/sim.yaml", "--config", "configs/twin-cascade.yaml", "--fast",
                   "--no-record", "--quiet", "--set", "loop.duration=0.1", "--set", setting)
