@@ -49,7 +49,7 @@ def main(argv=None):
     ap.add_argument("--damping", type=float, default=0.3)
     ap.add_argument("--air", type=float, default=71.7e3)
     a = ap.parse_args(argv)
-    k_f, k_p, k_d, _ = cascade_gains(a.bandwidth, a.pole, a.damping, M, BV, a.air)
+    k_f, k_p, k_d, _ = cascade_gains(a.bandwidth, a.pole, a.damping, M, BV, a.air, 0.0)
     dF = a.static - a.coulomb
     print(f"gains k_f {k_f:.1f} 1/s, k_p {k_p:.0f} 1/s^2, k_d {k_d:.1f} 1/s; drop F_s - F_c = {dF:.2f} N")
     print(f"static stiffness (M k_p + F_hat frozen, the air spring's mode): {dF / (M * k_p) * 1e3:.3f} mm "

@@ -28,7 +28,7 @@ def test_the_gains_place_the_poles_asked_for(f_force, f_pos, zeta, K):
     """The linearised loop with cascade_gains' gains has exactly the poles the design names: a
     real one at -2 pi position_pole_hz and a pair of damping mode_damping, the three summing to
     k_f + b_v/M (the polynomial is built independently of the placement)."""
-    k_f, k_p, k_d, k_i = cascade_gains(f_force, f_pos, zeta, M, BV, K)
+    k_f, k_p, k_d, k_i = cascade_gains(f_force, f_pos, zeta, M, BV, K, 0.0)
     assert k_f == pytest.approx(2 * math.pi * f_force) and k_i == 0.0
     roots = np.roots(closed_loop_polynomial(k_f, k_p, k_d, M, BV, K))
     real = roots[np.abs(roots.imag) < 1e-9].real
@@ -43,8 +43,8 @@ def test_the_gains_place_the_poles_asked_for(f_force, f_pos, zeta, K):
 def test_keeping_the_air_spring_takes_velocity_gain_from_the_loop():
     """Same poles with and without the air spring: kept, the loop's own velocity gain k_d is
     lower by K/(M k_f) (the chambers supply that feedback without the link's delay)."""
-    kept = cascade_gains(15.0, 7.0, 0.3, M, BV, K_AIR)
-    cancelled = cascade_gains(15.0, 7.0, 0.3, M, BV, 0.0)
+    kept = cascade_gains(15.0, 7.0, 0.3, M, BV, K_AIR, 0.0)
+    cancelled = cascade_gains(15.0, 7.0, 0.3, M, BV, 0.0, 0.0)
     assert kept[1] == pytest.approx(cancelled[1])
     assert cancelled[2] - kept[2] == pytest.approx(K_AIR / (M * kept[0]))
 
@@ -58,7 +58,7 @@ def test_the_integral_gain_is_a_pi_zero_at_force_integral_hz():
                                        ((15.0, 7.0, 0.0), "mode_damping"), ((15.0, 20.0, 0.3), "position_pole_hz")])
 def test_impossible_gains_name_the_key(args, key):
     with pytest.raises(DesignError, match=key):
-        cascade_gains(*args, M, BV, K_AIR)
+        cascade_gains(*args, M, BV, K_AIR, 0.0)
 
 
 def test_air_stiffness_is_k_s2_p_over_v():
@@ -112,7 +112,7 @@ def test_the_cascade_arms_and_reports_its_gains():
     design = ctl.arm(0.0, Measurement(0.0, 0, 0.0, p, p))
     g = design["cascade"]
     assert g["air_stiffness"] == pytest.approx(K_AIR, rel=2e-3)
-    assert (g["k_f"], g["k_p"], g["k_d"]) == pytest.approx(cascade_gains(15.0, 7.0, 0.3, M, BV, g["air_stiffness"])[:3])
+    assert (g["k_f"], g["k_p"], g["k_d"]) == pytest.approx(cascade_gains(15.0, 7.0, 0.3, M, BV, g["air_stiffness"], 0.0)[:3])
 
 
 # --- the 8 cases on the twin, through epneu-run ----------------------------------------------------

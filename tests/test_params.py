@@ -127,17 +127,12 @@ def defaults_written_twice(folders, root=None) -> list[str]:
 
 
 def test_the_control_layer_writes_no_configuration_default_again():
-    # cascade_gains' force_integral_hz=0.0: control/cascade.py is being changed on the force
-    # cascade's branch (issue 24); it goes there
-    left = [h for h in defaults_written_twice(["epneu_rt/control"]) if "cascade_gains(force_integral_hz" not in h]
-    assert left == []
+    assert defaults_written_twice(["epneu_rt/control"]) == []
 
 
 #: what the scan still finds in epneu_rt/ and hal/, each with why: the exact list, so that a new
 #: default written again fails, and so does one removed without crossing it off here
 STILL_WRITTEN_TWICE = {
-    # control/cascade.py is the force cascade's branch's (issue 24)
-    "epneu_rt/control/cascade.py cascade_gains(force_integral_hz=...)",
     # epneu-ctl is a client that reads no configuration (no pydantic at its start); its
     # --socket default mirrors serve.socket's, checked equal by test_ctl_socket_default_is_the_schemas
     "epneu_rt/ctl.py DEFAULT_SOCKET",
@@ -148,10 +143,8 @@ STILL_WRITTEN_TWICE = {
     "epneu_rt/record/recorder.py __init__(chunk_size=...)",
     "epneu_rt/record/recorder.py __init__(rotate_mb=...)",
     "epneu_rt/record/recorder.py __init__(rotate_s=...)",
-    # sim/plant.py is the sweep branch's (issue 26: the per-run build path)
-    "epneu_rt/sim/plant.py __init__(substeps=...)",
     # a sweep file's own schema (draws.seed), not the run configuration's sensors.seed
-    "epneu_rt/sweep/spec.py field seed",
+    "epneu_rt/sweep/schema.py field seed",
 }
 
 

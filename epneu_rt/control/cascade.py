@@ -48,7 +48,7 @@ from __future__ import annotations
 import math
 
 from ..errors import DesignError
-from .controller import _Base, _parts
+from .controller import _Base
 from .model import friction_force, solve_input
 
 
@@ -59,7 +59,7 @@ GUARD_LOOKAHEAD = 0.005   # s: the link's delay (2 cycles) and the spool's lag (
 
 
 def cascade_gains(force_bandwidth_hz, position_pole_hz, mode_damping, mass, viscous, air_stiffness,
-                  force_integral_hz=0.0):
+                  force_integral_hz):
     """(k_f, k_p, k_d, k_i) placing the linearised loop's poles (no delay, ideal spool, exact
     states; :func:`closed_loop_polynomial`): k_f = 2 pi force_bandwidth_hz fixes the sum of
     the three poles at k_f + b_v/M; the slow real pole is -2 pi position_pole_hz, the pair
@@ -109,9 +109,7 @@ class ForceCascade(_Base):
 
     kind = "force_cascade"
 
-    def __init__(self, params, bench=None, reference=None, estimator=None, rate_hz=None, u_max=None):
-        if bench is None:
-            params, bench, reference, estimator, rate_hz, u_max = _parts(params)
+    def __init__(self, params, bench, reference, estimator, rate_hz, u_max):
         super().__init__(params, bench, reference, estimator, rate_hz, u_max)
         # the Kalman estimator filters P and estimates F and dF/dt; any other estimator: F_hat
         # = P - M a - b_v v from the measured P and the estimated a, v (exact states: exact)

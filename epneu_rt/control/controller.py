@@ -57,8 +57,7 @@ class _Base:
     @classmethod
     def from_config(cls, cfg):
         """This kind of controller from a validated configuration (a mapping of its shape): the
-        constructor's arguments made once, by :func:`_parts`, for every kind (ForceCascade's
-        ``if bench is None: ... _parts(params)`` preamble in control/cascade.py can go for it)."""
+        constructor's arguments made once, by :func:`_parts`, for every kind."""
         return cls(*_parts(cfg))
 
     def __init__(self, params, bench, reference, estimator, rate_hz, u_max):

@@ -59,6 +59,9 @@ STUCK_S = 1.0
 WRITER_COMMAND = "from epneu_rt.record.writer import main; main()"
 
 
+#: how long the recorder waits for its writer process to report ready, s
+WRITER_START_TIMEOUT_S = 120.0
+
 class RecordingError(EpneuError, OSError):
     """The recorder could not start or the writer process failed."""
 
@@ -171,11 +174,15 @@ class Recorder:
             self._proc.stdin.flush()
         except OSError:
             pass
-        line = self._read_line(timeout=30.0)
+        # A writer that fails says so or exits at once (EOF ends the wait); the wait only bounds
+        # a slow start: its imports took 43 s in the HIL's emulated VM on a loaded host (docs/hil.md)
+        line = self._read_line(timeout=WRITER_START_TIMEOUT_S)
         if not line.startswith(b"READY"):
+            alive = self._proc.poll() is None
             self._proc.kill()
             self._proc.wait()
-            msg = line.decode(errors="replace").strip() or "writer process exited"
+            msg = line.decode(errors="replace").strip() or (
+                f"writer process not ready within {WRITER_START_TIMEOUT_S:.0f} s" if alive else "writer process exited")
             raise RecordingError(f"recorder: cannot record to {self.path}: {msg}")
         self.live_url = line[len(b"READY"):].decode(errors="replace").strip() or None
         self._install_hot_path()

@@ -90,7 +90,7 @@ class Disturbance:
 class Plant:
     """Eq. (1) integrated in simulated time. State: y, v, p_P, p_N at time t."""
 
-    def __init__(self, params: BenchParams, disturbance: Disturbance, substeps: int = 4):
+    def __init__(self, params: BenchParams, disturbance: Disturbance, substeps: int):
         self.model = BenchModel(params)
         self.disturbance = disturbance
         self.substeps = int(substeps)

@@ -10,7 +10,7 @@ import pytest
 import cascade_stribeck as cs
 from epneu_rt.control.cascade import cascade_gains
 
-GAINS = cascade_gains(15.0, 7.0, 0.3, cs.M, cs.BV, 71.7e3)[:3]
+GAINS = cascade_gains(15.0, 7.0, 0.3, cs.M, cs.BV, 71.7e3, 0.0)[:3]
 
 
 def test_the_frozen_drop_settles_at_the_loops_static_stiffness_after_an_overshoot():
