@@ -12,6 +12,11 @@ against 64 sub-steps). Hard end stops at +-plant.stroke: position clamped,
 velocity into the stop zeroed. Chamber pressures are kept between
 plant.exhaust_pressure and plant.supply_pressure, where the flow polynomials
 hold (outside, a 5th-order fit extrapolates to nonsense).
+
+Over 500 lines, for a reason: one job, the plant's motion. The ideal plant of eq. (1) and the
+twin's (stick/slip friction with its events located inside a step, the spool, the effects)
+share the state and the RK4 step: ``TwinPlant`` overrides ``Plant`` stage by stage, and the two
+read best side by side; the disturbance they integrate is the 60 lines above them.
 """
 from __future__ import annotations
 
