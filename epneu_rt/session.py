@@ -430,9 +430,14 @@ class Session:
         return build_summary(self.cfg, self.runtime, self.design, self.prediction, self.wall_s, rec_stats,
                              self.backend.stats())
 
-    def execute(self, progress=None) -> Summary:
-        """build -> arm -> recorder -> run -> close -> Summary, each stage skipped once a stop
-        is requested (the run then ends safely before the loop, with a summary)."""
+    def outcome(self, rec_stats: dict):
+        """What :meth:`execute` returns once the session closed: the :class:`Summary` here; a
+        subclass its own (the calibration's run)."""
+        return self.summary(rec_stats)
+
+    def execute(self, progress=None):
+        """build -> arm -> recorder -> run -> close -> :meth:`outcome` (a Summary), each stage
+        skipped once a stop is requested (the run then ends safely before the loop)."""
         self.build()
         try:
             self.arm()
@@ -444,7 +449,7 @@ class Session:
                 log.info("stop requested (%s) before the loop started: stopping safely", self.stop.reason)
         finally:
             rec_stats = self.close()
-        return self.summary(rec_stats)
+        return self.outcome(rec_stats)
 
 
 def run_experiment(cfg: dict, *, stop=None, summary_path: str | None = None, progress=None) -> Summary:

@@ -210,7 +210,7 @@ def _staged(session, on_write):
         session.run()
     finally:
         rec_stats = session.close()
-    return session.result_of(rec_stats)
+    return session.outcome(rec_stats)
 
 
 def test_abort_goes_to_zero_volts_in_the_same_cycle(tmp_path):

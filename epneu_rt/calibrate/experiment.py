@@ -112,19 +112,7 @@ class CalibrationSession(Session):
         fast = cfg["loop"]["mode"] == "fast"
         self.runtime.run(until_stopped=True, other_threads=self.with_friction and not fast)
 
-    def execute(self, progress=None) -> CalibrationRun:
-        self.build()
-        try:
-            self.arm()
-            if not self.stop.requested:
-                self.start_recorder()
-            if not self.stop.requested:
-                self.run()
-        finally:
-            rec_stats = self.close()
-        return self.result_of(rec_stats)
-
-    def result_of(self, rec_stats: dict) -> CalibrationRun:
+    def outcome(self, rec_stats: dict) -> CalibrationRun:   # Session.execute's last stage
         """The run's :class:`CalibrationRun` once the session closed (``rec_stats``: the recorder's)."""
         rt = self.runtime
         if rt is None:                      # a stop before the bench was opened
