@@ -25,7 +25,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 # The modules of the cycle: read (hal.sim, plant, sensors, the world and the link's delay) ->
 # supervise -> estimate, control (estimators, kalman, controller, cascade, model, design, reference) ->
-# loop bookkeeping (loop, metrics) -> record (the ring's producer).
+# loop bookkeeping (loop, metrics) -> record (the ring's producer); the arming prediction's
+# nominal cycle (nominal).
 HOT_MODULES = [
     "hal.base",
     "epneu_rt.sim.plant",
@@ -45,6 +46,7 @@ HOT_MODULES = [
     "epneu_rt.runtime.metrics",
     "epneu_rt.runtime.clocks",
     "epneu_rt.runtime.loop",
+    "epneu_rt.nominal",
     "epneu_rt.record.producer",
 ]
 

@@ -216,55 +216,36 @@ def _nominal_run_on_runtime(c, duration: float, initial: tuple) -> tuple:
     return y_true, u, metrics.diverged(y_true - y_ref) or len(y_true) < n
 
 
-class _Irregular(Exception):
-    """The nominal run did something the plain cycle below does not model (a read, step or
-    write raised): the Runtime's cycle, which latches it as a fault, runs it instead."""
-
-
 def _nominal_run(c, duration: float, initial: tuple) -> tuple:
     """(y_true, u, diverged) of :func:`_nominal_run_on_runtime`, without the Runtime.
 
     The nominal run has no supervisor, no recorder, no load, no faults and no delay, so each
     of its cycles is the Runtime's ``read -> step -> write -> after_cycle`` on the same
     backend and controller and nothing else (no timing, statistics, flags or row sink: what
-    the prediction never reads). The same calls in the same order give the same numbers bit
-    for bit (tests/test_sweep_speed.py, against :func:`predict_by_simulate`), at about 60 %
-    of the Runtime's cost per cycle. Anything the plain cycle does not model (an exception
-    from the backend or the controller: the Runtime latches it, outputs safe, and goes on)
-    runs the whole prediction on the Runtime instead."""
-    from hal.base import Measurement
-
+    the prediction never reads): :func:`epneu_rt.nominal.run`, compiled. The same
+    calls in the same order give the same numbers bit for bit (tests/test_sweep_speed.py,
+    against :func:`predict_by_simulate`). Anything the plain cycle does not model (an
+    exception from the backend or the controller: the Runtime latches it, outputs safe, and
+    goes on) runs the whole prediction on the Runtime instead."""
+    from . import nominal
     from .runtime import metrics
 
     c2, backend, ctl = _nominal_setup(c, duration, initial)
     period = 1.0 / c2["loop"]["rate_hz"]
     n = int(round(duration * c2["loop"]["rate_hz"]))
-    ys, refs, us = [], [], []
+    y_true, y_ref, u = np.empty(n), np.empty(n), np.empty(n)
     try:
         try:
             backend.open()
             backend.safe_state()
             m0 = backend.read(0.0)
             ctl.arm(0.0, m0)
-            read, step, write, after = backend.read, ctl.step, backend.write, backend.after_cycle
-            y_add, r_add, u_add = ys.append, refs.append, us.append
-            for k in range(n):
-                t = k * period
-                m = read(t)
-                if not isinstance(m, Measurement):
-                    raise _Irregular
-                u = step(t, m)
-                write(u, -u, t, 0.0)
-                y_add(m.true_position)
-                r_add(ctl.y_ref)
-                u_add(u)
-                after(t)
+            nominal.run(backend, ctl, n, period, y_true, y_ref, u)
             backend.safe_state()
         finally:
             backend.close()
     except Exception:       # the Runtime's cycle handles it (a fault, u = 0 from then on)
         return _nominal_run_on_runtime(c, duration, initial)
-    y_true, y_ref, u = np.array(ys), np.array(refs), np.array(us)
     return y_true, u, metrics.diverged(y_true - y_ref) or len(y_true) < n
 
 

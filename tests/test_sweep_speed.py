@@ -1,6 +1,7 @@
 """A sweep's run costs its loop (issue 26 item 1), and stays the run epneu-run makes:
 
 * the arming prediction through the loop's row sink equals the one through simulate(), bit for bit;
+* its compiled nominal cycle (epneu_rt.nominal): the sim cycle written out equals the HAL's calls;
 * its cache key: every input the nominal run reads misses the cache when changed, equal inputs
   hit it, and every input left out of the key is shown not to change the prediction;
 * the reference scan read off running maxima equals the scan;
@@ -138,6 +139,111 @@ def test_a_cycle_that_raises_runs_the_prediction_on_the_runtime(monkeypatch):
     assert (u == want_u).all() and diverged == want_div
     assert ((y == want_y) | (np.isnan(y) & np.isnan(want_y))).all()
     assert u[400] != 0.0 and (u[501:] == 0.0).all()     # the fault latched near 0.5 s: safe since
+
+
+def _nominal_parts(cfg, tf=None):
+    """(prediction configuration, horizon, initial state) of ``cfg``'s arming prediction."""
+    tf = cfg["controller"]["tf"] if tf is None else tf
+    return arming._prediction_cfg(cfg, tf), arming.horizon(cfg, tf), armed(cfg)
+
+
+def _opened(c, duration, initial):
+    """The nominal run's backend and controller, opened and armed as arming._nominal_run does."""
+    _, backend, ctl = arming._nominal_setup(c, duration, initial)
+    backend.open()
+    backend.safe_state()
+    ctl.arm(0.0, backend.read(0.0))
+    return backend, ctl
+
+
+def _cycles(run, backend, ctl, n):
+    rows = np.empty(n), np.empty(n), np.empty(n)
+    assert run(backend, ctl, n, 1e-3, *rows) == n
+    return rows
+
+
+@pytest.mark.parametrize("name,pick", [
+    ("eight-cases", lambda n: range(1, n, 5)),
+    ("bench-family", lambda n: [3, n - 2]),
+])
+def test_the_written_out_sim_cycle_is_the_hals_calls_bit_for_bit(name, pick):
+    """epneu_rt.nominal: on the plain sim bench every nominal run has, the cycle written out
+    (_run_plain) against the same cycles through the HAL's own read/write/after_cycle
+    (_run_calls): the same rows and the same plant state and backend state after, bit for
+    bit; and arming takes the written-out cycle there (so the bit-for-bit tests above cover it)."""
+    from epneu_rt import nominal
+
+    for run_id, cfg in _spec_configs(name, pick):
+        c, duration, initial = _nominal_parts(cfg)
+        n = int(round(duration * cfg["loop"]["rate_hz"]))
+        b1, ctl1 = _opened(c, duration, initial)
+        b2, ctl2 = _opened(c, duration, initial)
+        world = nominal.plain_world(b1)
+        assert world is not None, run_id
+        got = _cycles(lambda b, *a: nominal._run_plain(b, world.plant, *a), b1, ctl1, n)
+        want = _cycles(nominal._run_calls, b2, ctl2, n)
+        for g, w in zip(got, want):
+            assert (g == w).all(), run_id
+        p1, p2 = b1.world.plant, b2.world.plant
+        assert (p1.t, p1.y, p1.v, p1.p_P, p1.p_N) == (p2.t, p2.y, p2.v, p2.p_P, p2.p_N), run_id
+        assert (b1._seq, b1._u, b1._next) == (b2._seq, b2._u, b2._next), run_id
+        b1.close()
+        b2.close()
+
+
+def test_a_backend_that_is_not_the_plain_sim_takes_the_hals_calls():
+    """A method replaced on the backend, a world that is not a SimWorld, sensors that are not
+    ideal: no written-out cycle (nominal.plain_world is None)."""
+    from hal.sim import SimBackend
+
+    from epneu_rt import nominal
+
+    cfg = config_mod.load(IDEAL, FAST + ["loop.duration=1.0"])
+    c, duration, initial = _nominal_parts(cfg)
+    backend, _ = _opened(c, duration, initial)
+    assert nominal.plain_world(backend) is not None
+    backend.after_cycle = backend.after_cycle
+    assert nominal.plain_world(backend) is None
+    backend, _ = _opened(c, duration, initial)
+    assert nominal.plain_world(SimBackend(_SensorDiesAt(backend.world, 0.5), 1e-3)) is None
+    backend.world.sensors.ideal = False
+    assert nominal.plain_world(backend) is None
+
+
+def test_a_non_finite_command_runs_the_prediction_on_the_runtime(monkeypatch):
+    """A nominal run whose controller asks for a non-finite command from the first cycle: the
+    written-out cycle stops (nominal.Irregular, as the HAL's write refuses it), the Runtime
+    runs the prediction (its write refuses it too, the fault latched, u = 0) and its rows are
+    the prediction's."""
+    from epneu_rt import nominal
+
+    setup = arming._nominal_setup
+
+    def nan_offset(c, duration, initial):
+        c2, backend, ctl = setup(c, duration, initial)
+        ctl._comp_valve, ctl.valve_offset = True, math.nan    # u = opening - offset: NaN
+        return c2, backend, ctl
+
+    monkeypatch.setattr(arming, "_nominal_setup", nan_offset)
+    cfg = config_mod.load(TWIN, FAST + ["loop.duration=1.0"])
+    c, duration, initial = _nominal_parts(cfg)
+    backend, ctl = arming._nominal_setup(c, duration, initial)[1:]
+    backend.open()
+    ctl.arm(0.0, backend.read(0.0))
+    with pytest.raises(nominal.Irregular, match="non-finite command"):
+        _cycles(nominal.run, backend, ctl, 10)
+    runtime_run, calls = arming._nominal_run_on_runtime, []
+
+    def counted(*a):
+        calls.append(a)
+        return runtime_run(*a)
+    monkeypatch.setattr(arming, "_nominal_run_on_runtime", counted)
+    y, u, diverged = arming._nominal_run(c, duration, initial)
+    assert len(calls) == 1
+    want_y, want_u, want_div = runtime_run(c, duration, initial)
+    assert np.array_equal(u, want_u, equal_nan=True) and diverged == want_div
+    assert np.array_equal(y, want_y, equal_nan=True)
+    assert math.isnan(u[0]) and (u[1:] == 0.0).all()    # the first write refused: safe since
 
 
 def _cfg(sets=()):
