@@ -375,3 +375,22 @@ def test_a_values_json_reads_back_as_epneu_run_reads_it():
         typed = json.loads(text)
         cli = config_mod.parse_set(f"k={text}")[1]
         assert cli == typed and type(cli) is type(typed), text
+
+
+def test_the_kept_riccati_solution_is_the_solved_one():
+    """control.design.riccati keeps its solutions per weight (a sweep's worker designs the
+    same Q for every run): the same M as solving again, bit for bit, a new array each call,
+    and a weight that has no solution still refused each time."""
+    from epneu_rt.control import design as dm
+    from epneu_rt.errors import DesignError
+
+    for q in ([1.0, 1.0, 1.0], [1e8, 1.778279e7, 1199.29], np.diag([2.0, 3.0, 4.0])):
+        first = dm.riccati(q)
+        again = dm.riccati(q)
+        assert np.array_equal(first, dm._solve_riccati(q)) and np.array_equal(again, first)
+        again[0, 0] = -1.0
+        assert np.array_equal(dm.riccati(q), first)              # the kept one is not the caller's
+        assert np.array_equal(dm.lqr_gain(q), (dm.B.T @ dm._solve_riccati(q)).ravel())
+    for _ in range(2):
+        with pytest.raises(DesignError):
+            dm.riccati([0.0, 0.0, 0.0])

@@ -50,8 +50,25 @@ def _weight(q, name="Q") -> np.ndarray:
     return q
 
 
+_RICCATI: dict = {}       # (shape, bytes of q) -> M: a sweep's worker designs the same Q per run
+RICCATI_KEPT = 32
+
+
 def riccati(q) -> np.ndarray:
-    """M solving 0 = MA + A'M - MBB'M + Q (R = 1) for the integrator chain."""
+    """M solving 0 = MA + A'M - MBB'M + Q (R = 1) for the integrator chain (a new array; the
+    solutions of the last :data:`RICCATI_KEPT` weights are kept: the same q gives the same M,
+    bit for bit, without solving again)."""
+    qa = np.array(q, dtype=float, ndmin=1)
+    key = (qa.shape, qa.tobytes())
+    M = _RICCATI.get(key)
+    if M is None:
+        M = _RICCATI[key] = _solve_riccati(q)
+        while len(_RICCATI) > RICCATI_KEPT:
+            del _RICCATI[next(iter(_RICCATI))]
+    return M.copy()
+
+
+def _solve_riccati(q) -> np.ndarray:
     Q = _weight(q)
     try:
         M = solve_continuous_are(A, B, Q, np.eye(1))
