@@ -18,8 +18,9 @@ simulation reads: the prediction's configuration, its horizon and the initial st
 reference scan as running maxima per reference and loop period. A hit returns what the
 computation would (tests/test_sweep_speed.py). The nominal run is the Runtime's cycle without
 what the prediction never reads (:func:`_nominal_run`: read, step, write on the same backend
-and controller; no timing, statistics or row sink): the same numbers as
-:func:`epneu_rt.simulate.simulate`, which remains the reference (:func:`predict_by_simulate`).
+and controller, made in C by :mod:`epneu_rt.nominal`; no timing, statistics or row sink):
+the same numbers as :func:`epneu_rt.simulate.simulate`, which remains the reference
+(:func:`predict_by_simulate`).
 """
 from __future__ import annotations
 
