@@ -1,0 +1,322 @@
+#!/usr/bin/env python3
+r"""The force cascade's loop on the twin WITH its load actuator (issue 27 item 3), linearised.
+
+Extends research/loop_analysis.py (whose pieces it uses: the main chambers, the spool, the
+link's delays, the zero-order hold, :func:`loop_analysis.analyse_loop`) by the second actuator
+of ``plant.load_actuator: pid_cylinder`` (epneu_rt/sim/load.py) and by the force cascade's
+own controller (epneu_rt/control/cascade.py with the Kalman estimator), both linear:
+
+* **The load cylinder on the carriage**: its rod's mass on the carriage's
+  (M_c = plant.mass + rod_mass), and its force F_L (towards -y, eq. (1)'s F_ext) with
+  dF_L/dt = g c + K_L v (g = force_per_volt_s, K_L = its air spring ``stiffness``), the valve
+  opening c first order at valve_bandwidth_hz, c_cmd = kp (F_ref - F_L) + ki int(F_ref - F_L)
+  (the vendor PI; kd = 0). Below the PI's crossover (kp g = 24.9 rad/s, 4 Hz) the PI takes the
+  air spring away (F_L follows F_ref whatever y does); above it the carriage carries
+  K_L on top of the main chambers' K_air: the loop's mode sees K_air + K_L.
+* **The cascade after tF at a constant reference** (desired motion at rest, no friction
+  flip: a reversal is not small-signal): the Kalman filter's steady-state correct/predict
+  (its own Ad, K), P_d = M (-k_p e - k_d v_hat) + F_hat, rate = k_f (P_d - P_hat),
+  u = (rate / M - psi) / phi with psi the chambers' leak at the operating point (keep: the
+  air-spring part cancels, v_d = 0). Checked against ``build_controller(cfg)`` stepped with
+  small measurement perturbations (research/tests/test_loaded_loop.py).
+
+The seals' Coulomb friction is not in it (the carriage sliding), nor the valve's dead band.
+
+    .venv/bin/python research/loaded_loop.py --config CFG [--set KEY=VALUE ...]
+
+prints the placed gains, the loop's margins and closed-loop poles with and without the load
+actuator, and a table over the placement keys (force_bandwidth_hz, position_pole_hz,
+mode_damping) with the placement told K_air (what cascade_gains does today) or
+K_air + K_L (the load cylinder's data sheet).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+import control as ct
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent))
+import loop_analysis as la  # noqa: E402
+
+
+@dataclass(frozen=True)
+class LoadCylinder:
+    """``plant.load_actuator`` (pid_cylinder) as the linear model sees it (SI; kd = 0)."""
+
+    kp: float = 0.0086                 # V/N
+    ki: float = 0.043                  # V/(N s)
+    gain: float = 2900.0               # force_per_volt_s, N/s per V
+    stiffness: float = 71500.0         # N/m
+    valve_hz: float = 60.0             # first-order valve; 0 = none
+    rod_mass: float = 0.6              # kg
+
+    @classmethod
+    def from_section(cls, s) -> "LoadCylinder":
+        return cls(kp=s["kp"], ki=s["ki"], gain=s["force_per_volt_s"], stiffness=s["stiffness"],
+                   valve_hz=s["valve_bandwidth_hz"], rod_mass=s["rod_mass"])
+
+
+def plant_continuous_loaded(bench: la.Bench, op: la.OperatingPoint, load: LoadCylinder | None) -> ct.StateSpace:
+    """Eq. (1) linearised with the load cylinder on the carriage: inputs (opening V, F_ref N),
+    outputs (y, p_P, p_N). States (y, v, p_P, p_N[, F_L, c, int e]). ``load`` None: the exact
+    F_ext (F_ref is the force itself), the carriage's mass alone."""
+    S = bench.area
+    base = la.plant_continuous(bench, op, with_load=True)
+    if load is None:
+        return base
+    M = bench.mass + load.rod_mass
+    A4 = np.array(base.A, dtype=float)
+    A4[1, 1] = -bench.friction / M
+    A4[1, 2], A4[1, 3] = S / M, -S / M
+    n = 7
+    A = np.zeros((n, n))
+    A[:4, :4] = A4
+    A[1, 4] = -1.0 / M                         # F_L pushes towards -y
+    A[4, 1] = load.stiffness                   # dF_L/dt = g c + K_L v
+    A[4, 5] = load.gain
+    wv = 2.0 * math.pi * load.valve_hz
+    # c' = wv (kp (F_ref - F_L) + ki I - c), I' = F_ref - F_L  (no valve lag: c = the command,
+    # approximated by a valve 100 times faster than the loop period, so the states stay)
+    wv = wv if wv > 0.0 else 2.0 * math.pi * 1e5
+    A[5, 4], A[5, 5], A[5, 6] = -wv * load.kp, -wv, wv * load.ki
+    A[6, 4] = -1.0
+    B = np.zeros((n, 2))
+    B[:4, 0] = np.asarray(base.B)[:, 0]
+    B[5, 1] = wv * load.kp
+    B[6, 1] = 1.0
+    C = np.zeros((3, n))
+    C[0, 0] = C[1, 2] = C[2, 3] = 1.0
+    return ct.ss(A, B, C, np.zeros((3, 2)), inputs=["opening", "F_ref"], outputs=["y", "p_P", "p_N"])
+
+
+def plant_discrete_loaded(bench: la.Bench, op: la.OperatingPoint, load: LoadCylinder | None) -> ct.StateSpace:
+    """u (V, written) and F_ref (N, not delayed) -> (y, p_P, p_N) as read: command delay, ZOH,
+    spool on u, the loaded plant, measurement delay."""
+    sp = la.spool(bench)
+    pc = plant_continuous_loaded(bench, op, load)
+    n = sp.nstates
+    if n:
+        A = np.block([[sp.A, np.zeros((n, pc.nstates))], [pc.B[:, :1] @ sp.C, pc.A]])
+        B = np.block([[sp.B, np.zeros((n, 1))], [pc.B[:, :1] @ sp.D, pc.B[:, 1:]]])
+        C = np.hstack([np.zeros((3, n)), pc.C])
+    else:
+        A, B, C = pc.A, pc.B, pc.C
+    disc = ct.c2d(ct.ss(A, B, C, np.zeros((3, 2))), bench.period, "zoh")
+    dc, dm = la.delay(bench.delay_command, bench.period, 1), la.delay(bench.delay_measurement, bench.period, 3)
+    inp = ct.append(dc, ct.ss([], [], [], [[1.0]], bench.period))
+    return ct.series(inp, disc, dm)
+
+
+@dataclass(frozen=True)
+class CascadeGains:
+    """The cascade's linear law: k_f (1/s), k_p (1/s^2), k_d (1/s) from cascade_gains; the
+    controller's mass M (kg); the Kalman filter's Ad (6x6) and K (6x2); the valve gain of the
+    controller's model B = M phi (N/(s V)) and the chambers' leak in psi (d(M psi)/dp_P,
+    d(M psi)/dp_N, N/(s Pa))."""
+
+    period: float
+    mass: float
+    area: float
+    k_f: float
+    k_p: float
+    k_d: float
+    kalman_Ad: np.ndarray
+    kalman_K: np.ndarray
+    valve_gain: float
+    leak_P: float
+    leak_N: float
+
+
+def cascade_gains_from_config(cfg, op: la.OperatingPoint, extra_stiffness: float = 0.0) -> CascadeGains:
+    """The force cascade's linear gains for ``cfg`` at ``op``, through epneu-rt's own code
+    (cascade_gains, the Kalman filter's gains, the controller's model). ``extra_stiffness``
+    (N/m) is added to the air spring the placement is told (0: what arming does today)."""
+    from epneu_rt.control.cascade import air_stiffness, cascade_gains
+    from epneu_rt.control.kalman import KalmanEstimator
+    from epneu_rt.control.model import BenchModel, BenchParams, controller_model_section
+    from epneu_rt.control.params import section
+
+    c = cfg["controller"]
+    if c["kind"] != "force_cascade" or c["estimator"] != "kalman":
+        raise ValueError("cascade_gains_from_config covers controller.kind force_cascade with the kalman estimator")
+    params = section(c)
+    cc = params.cascade
+    if cc.force_integral_hz or cc.predict_s or cc.air_spring != "keep":
+        raise ValueError("the linear law covers force_integral_hz 0, predict_s 0, air_spring keep")
+    bp = BenchParams.from_config(controller_model_section(cfg["plant"], c["model"]))
+    model = BenchModel(bp)
+    T = 1.0 / cfg["loop"]["rate_hz"]
+    est = KalmanEstimator.from_params(bp, params.kalman, T)
+    Ad, Kk, _P = est._gains(T)
+    K_air = air_stiffness(model, op.y, op.p_P, op.p_N)
+    k_f, k_p, k_d, _k_i = cascade_gains(cc.force_bandwidth_hz, cc.position_pole_hz, cc.mode_damping,
+                                        bp.mass, bp.friction, K_air + extra_stiffness, 0.0)
+    M = bp.mass
+
+    def Mpsi(pP, pN):
+        return M * model.psi_phi(op.y, 0.0, pP, pN, 0.0, 0.0)[0]
+
+    h = 1.0
+    leak_P = (Mpsi(op.p_P + h, op.p_N) - Mpsi(op.p_P - h, op.p_N)) / (2 * h)
+    leak_N = (Mpsi(op.p_P, op.p_N + h) - Mpsi(op.p_P, op.p_N - h)) / (2 * h)
+    _, phi_p, phi_n = model.psi_phi(op.y, 0.0, op.p_P, op.p_N, 0.0, 0.0)
+    return CascadeGains(period=T, mass=M, area=bp.area, k_f=k_f, k_p=k_p, k_d=k_d,
+                        kalman_Ad=np.array(Ad), kalman_K=np.array(Kk),
+                        valve_gain=M * 0.5 * (phi_p + phi_n), leak_P=leak_P, leak_N=leak_N)
+
+
+def cascade_controller(g: CascadeGains) -> ct.StateSpace:
+    """The cascade after tF at a constant reference as a discrete LTI system (y, p_P, p_N)
+    deviations -> u (V). States: the Kalman filter's prior (y, v, P, dP, F, dF)."""
+    Ad, K = g.kalman_Ad, g.kalman_K
+    S = g.area
+    Cm = np.zeros((2, 6))
+    Cm[0, 0] = 1.0
+    Cm[1, 2] = 1.0
+    Zm = np.array([[1.0, 0.0, 0.0], [0.0, S, -S]])       # z = (y, S (p_P - p_N)) from (y, p_P, p_N)
+    I6 = np.eye(6)
+    Xc_x = I6 - K @ Cm                                     # corrected estimate = Xc_x x + Xc_m m
+    Xc_m = K @ Zm
+    A = Ad @ Xc_x
+    B = Ad @ Xc_m
+    M = g.mass
+    # rate = k_f (M (-k_p y_hat - k_d v_hat) + F_hat - P_hat); u = (rate - M psi) / (M phi)
+    w = np.array([-M * g.k_p, -M * g.k_d, -1.0, 0.0, 1.0, 0.0]) * g.k_f
+    Cu = w @ Xc_x / g.valve_gain
+    Du = (w @ Xc_m - np.array([0.0, g.leak_P, g.leak_N])) / g.valve_gain
+    return ct.ss(A, B, Cu[None, :], Du[None, :], g.period, inputs=["y", "p_P", "p_N"], outputs=["u"])
+
+
+def closed_loop(P2: ct.StateSpace, C: ct.StateSpace) -> ct.StateSpace:
+    """The loop closed at u (u = C y), input F_ref, outputs (y, u): for the poles and a load
+    step through the vendor PI."""
+    Ap, Bu, Bf, Cp = P2.A, P2.B[:, :1], P2.B[:, 1:], P2.C
+    Ac, Bc, Cc, Dc = C.A, C.B, C.C, C.D
+    A = np.block([[Ap + Bu @ Dc @ Cp, Bu @ Cc], [Bc @ Cp, Ac]])
+    B = np.vstack([Bf, np.zeros((Ac.shape[0], 1))])
+    Cy = np.hstack([Cp[:1], np.zeros((1, Ac.shape[0]))])
+    Cu = np.hstack([Dc @ Cp, Cc])
+    return ct.ss(A, B, np.vstack([Cy, Cu]), np.zeros((2, 1)), P2.dt)
+
+
+@dataclass
+class LoadedReport:
+    margins: la.LoopReport
+    mode_hz: float               # the least damped oscillatory closed-loop pole's frequency
+    mode_zeta: float             # and its damping ratio (negative: unstable)
+    max_abs_pole: float
+
+
+def analyse(P2: ct.StateSpace, C: ct.StateSpace, f_min_hz: float = 2.0) -> LoadedReport:
+    """Margins at the valve command (F_ref input dropped) and the least damped oscillatory
+    closed-loop pole above ``f_min_hz`` (frequency, damping ratio from its z-plane position)."""
+    P = P2[:, 0]
+    r = la.analyse_loop(P, C)
+    poles = np.linalg.eigvals(closed_loop(P2, C).A)
+    T = P2.dt
+    best = (math.nan, math.inf)
+    for z in poles:
+        if abs(z) < 1e-9:
+            continue
+        s = np.log(z) / T
+        f = abs(s.imag) / (2 * math.pi)
+        if f < f_min_hz:
+            continue
+        zeta = -s.real / abs(s)
+        if zeta < best[1]:
+            best = (f, zeta)
+    return LoadedReport(r, best[0], best[1], float(np.abs(poles).max()))
+
+
+def load_bench(cfg):
+    s = cfg["plant"]["load_actuator"]
+    return LoadCylinder.from_section(s) if s["kind"] == "pid_cylinder" else None
+
+
+def report(cfg, out=sys.stdout) -> dict:
+    b = la.bench_from_config(cfg)
+    op = la.operating_point(b, 0.0, 0.0)
+    load = load_bench(cfg)
+    lc = load or LoadCylinder()
+    k_air = la.air_spring_stiffness(b, op)
+    res = {"k_air": k_air, "k_load": lc.stiffness}
+    print(f"operating point: mid-stroke, {op.p_P/1e5:.4f} bar; main air spring {k_air/1e3:.1f} kN/m, "
+          f"load cylinder's {lc.stiffness/1e3:.1f} kN/m above its PI's crossover "
+          f"({lc.kp*lc.gain:.1f} rad/s = {lc.kp*lc.gain/2/math.pi:.2f} Hz), carriage + rod "
+          f"{b.mass:g} + {lc.rod_mass:g} kg", file=out)
+    for K, M in ((k_air, b.mass), (k_air + lc.stiffness, b.mass + lc.rod_mass)):
+        print(f"  carriage mode on {K/1e3:.1f} kN/m, {M:g} kg: {math.sqrt(K/M)/2/math.pi:.1f} Hz", file=out)
+    cc = cfg["controller"]["cascade"]
+    print("\n| placement keys (force Hz / position Hz / zeta) | placement told | k_f 1/s | k_p 1/s^2 | k_d 1/s | plant | "
+          "stable | PM deg | GM dB | crossover Hz | least damped mode Hz | its zeta |", file=out)
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|", file=out)
+    rows = []
+    keys = [(cc["force_bandwidth_hz"], cc["position_pole_hz"], cc["mode_damping"])]
+    for kk in ((15.0, 7.0, 0.3), (15.0, 7.0, 0.5), (15.0, 7.0, 0.7), (12.0, 7.0, 0.3), (12.0, 5.0, 0.5),
+               (15.0, 5.0, 0.5), (10.0, 5.0, 0.5), (15.0, 7.0, 0.2)):
+        if kk not in keys:
+            keys.append(kk)
+    plants = (("unloaded (exact F_ext, 3.4 kg)", None, b),
+              ("loaded (pid_cylinder)", lc, b))
+    for kk in keys:
+        for told_name, extra in (("K_air", 0.0), ("K_air + K_L", lc.stiffness)):
+            c2 = _with_keys(cfg, *kk)
+            try:
+                g = cascade_gains_from_config(c2, op, extra)
+            except Exception as exc:          # a placement the keys' checks refuse
+                print(f"| {kk[0]:g} / {kk[1]:g} / {kk[2]:g} | {told_name} | refused: {exc} |", file=out)
+                continue
+            C = cascade_controller(g)
+            for pname, ld, bb in plants:
+                P2 = plant_discrete_loaded(bb, op, ld)
+                r = analyse(P2, C)
+                m = r.margins
+                rows.append(dict(keys=kk, told=told_name, plant=pname, k_f=g.k_f, k_p=g.k_p, k_d=g.k_d,
+                                 stable=m.stable, pm=m.phase_margin_deg, gm=m.gain_margin_db,
+                                 wc=m.gain_crossover_hz, mode_hz=r.mode_hz, mode_zeta=r.mode_zeta))
+                print(f"| {kk[0]:g} / {kk[1]:g} / {kk[2]:g} | {told_name} | {g.k_f:.1f} | {g.k_p:.0f} | {g.k_d:.1f} | "
+                      f"{pname} | {'yes' if m.stable else 'NO'} | {la._fmt(m.phase_margin_deg, '.1f')} | "
+                      f"{la._fmt(m.gain_margin_db, '.1f')} | {la._fmt(m.gain_crossover_hz, '.1f')} | "
+                      f"{r.mode_hz:.1f} | {r.mode_zeta:.3f} |", file=out)
+    res["rows"] = rows
+    return res
+
+
+def _with_keys(cfg, fb, fp, zeta):
+    """cfg with the three placement keys replaced (a plain-dict copy)."""
+    import copy
+
+    c2 = copy.deepcopy(_plain(cfg))
+    c2["controller"]["cascade"].update(force_bandwidth_hz=fb, position_pole_hz=fp, mode_damping=zeta)
+    return c2
+
+
+def _plain(x):
+    if isinstance(x, dict) or hasattr(x, "items"):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    return x
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--config", action="append", required=True)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    a = ap.parse_args(argv)
+    from epneu_rt import config
+
+    report(config.load(a.config if len(a.config) > 1 else a.config[0], list(a.set)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,109 @@
+"""research/loaded_loop.py: its linear cascade against epneu-rt's own ForceCascade stepped with
+small signals, and its loaded plant against the sim backend's twin with the load cylinder."""
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
+
+import loaded_loop as ll
+import loop_analysis as la
+
+ROOT = Path(__file__).resolve().parents[2]
+T = 1e-3
+LOADED_CASCADE = [str(ROOT / "configs" / n) for n in
+                  ("sim.yaml", "twin-load.yaml", "twin-cascade.yaml", "twin-load-cascade.yaml")]
+
+
+def _cfg(*sets):
+    from epneu_rt import config
+
+    return config.load(LOADED_CASCADE, list(sets))
+
+
+def test_the_linear_cascade_is_the_real_controller_for_small_signals():
+    """The loaded cascade (friction values 0: no flip, a reversal is not small-signal; reference
+    0 so the desired motion is at rest) stepped by epneu_rt itself about the operating point,
+    against cascade_controller()."""
+    from hal.base import Measurement
+    from epneu_rt.control.controller import build_controller
+
+    cfg = _cfg("reference={kind: constant, value: 0.0}", "controller.compensation.coulomb_friction=0",
+               "controller.compensation.static_friction=0")
+    b = la.bench_from_config(cfg)
+    op = la.operating_point(b)
+    C = ll.cascade_controller(ll.cascade_gains_from_config(cfg, op))
+    ctl = build_controller(cfg)
+    ctl.arm(0.0, Measurement(0.0, 0, op.y, op.p_P, op.p_N))
+    rng = np.random.default_rng(3)
+    n = 400
+    dm = np.column_stack([1e-7 * rng.standard_normal(n).cumsum(), 20.0 * rng.standard_normal(n),
+                          20.0 * rng.standard_normal(n)])
+    u_real = np.array([ctl.step(k * T, Measurement(k * T, k, op.y + dm[k, 0], op.p_P + dm[k, 1],
+                                                   op.p_N + dm[k, 2])) for k in range(n)])
+    x = np.zeros(C.nstates)
+    u_lin = np.empty(n)
+    for k in range(n):
+        u_lin[k] = (C.C @ x + C.D @ dm[k])[0]
+        x = C.A @ x + C.B @ dm[k]
+    assert np.abs(u_real).max() > 1e-3              # the test drove something
+    assert np.abs(u_real - u_lin).max() <= 1e-3 * np.abs(u_real).max()
+
+
+def _plant_error(*extra):
+    """Max relative error of plant_discrete_loaded() against the sim backend's plant with
+    plant.load_actuator pid_cylinder (friction and the rod's seals off, ideal sensors, no link
+    delay) under a small random command: (position, pressure difference)."""
+    from epneu_rt.assemble import build_backend
+
+    cfg = _cfg("plant.coulomb_friction=0", "plant.static_friction=0", "plant.valve.dead_zone=0",
+               "plant.valve.offset=0", "plant.load_actuator.seal_friction=0", "sim.delay_cycles.command=0",
+               "sim.delay_cycles.measurement=0", "sensors.ideal=true", "disturbance=[]", "load.enabled=false",
+               *extra)
+    b = la.bench_from_config(cfg)
+    op = la.operating_point(b)
+    P = ll.plant_discrete_loaded(b, op, ll.load_bench(cfg))
+    world = build_backend(cfg).world
+    world.reset()
+    plant = world.plant
+    n = 300
+    u = 1e-2 * np.random.default_rng(5).standard_normal(n)
+    y_real, y_lin = np.empty((n, 3)), np.empty((n, 3))
+    x = np.zeros(P.nstates)
+    for k in range(n):
+        y_real[k] = (plant.y, plant.p_P, plant.p_N)
+        world.advance(T, u[k])
+        y_lin[k] = P.C @ x
+        x = P.A @ x + (P.B @ [u[k], 0.0]).ravel()
+    d = y_real - np.array([op.y, op.p_P, op.p_N])
+    assert np.abs(d[:, 0]).max() > 1e-7 and np.abs(d[:, 1] - d[:, 2]).max() > 1.0   # it moved
+    dp_real, dp_lin = d[:, 1] - d[:, 2], y_lin[:, 1] - y_lin[:, 2]
+    return (np.abs(d[:, 0] - y_lin[:, 0]).max() / np.abs(d[:, 0]).max(),
+            np.abs(dp_real - dp_lin).max() / np.abs(dp_real).max())
+
+
+def test_the_loaded_linear_plant_is_the_twin_with_its_load_cylinder_for_small_signals():
+    """Without the load cylinder's air spring the two agree to 0.1 % (the rod's mass, the
+    PI, its valve: exact); with it, within 3 % on the position and 8 % on the pressure
+    difference, what the sim's one-step model of the load leaves: it holds the carriage's
+    velocity of the period's start in dF_L/dt = g c + K_L v (epneu_rt/sim/load.py), half a
+    period of lag on the spring's force that the continuous model does not have."""
+    e_y, e_dp = _plant_error("plant.load_actuator.stiffness=0")
+    assert e_y <= 1e-3 and e_dp <= 1e-3
+    e_y, e_dp = _plant_error()
+    assert e_y <= 0.03 and e_dp <= 0.08
+
+
+def test_the_load_cylinder_is_a_spring_above_its_pi_and_none_at_rest():
+    """The vendor PI takes the load cylinder's air spring away at low frequency (F_L follows its
+    reference whatever y does) and leaves it above the PI's crossover: F_L / y from the loaded
+    continuous plant's load states alone."""
+    lc = ll.LoadCylinder()
+    wv = 2 * np.pi * lc.valve_hz
+    # F_L/y = K_L s / (s + g kp wv/(s + wv) + g ki wv/(s (s + wv))) (dF = g c + K_L s y)
+    def FL_over_y(f):
+        s = 2j * np.pi * f
+        c_over_F = -(lc.kp + lc.ki / s) * wv / (s + wv)
+        return lc.stiffness * s / (s - lc.gain * c_over_F)
+    assert abs(FL_over_y(0.01)) < 0.01 * lc.stiffness
+    assert abs(FL_over_y(40.0)) == __import__("pytest").approx(lc.stiffness, rel=0.15)
