@@ -376,16 +376,26 @@ def test_config_keys_and_defaults():
     assert config.build(sets=["plant.valve.bandwidth_hz=60"])["plant"]["valve"]["bandwidth_hz"] == 60.0
 
 
-def test_main_job_is_the_twin_with_the_tuned_controller():
-    """configs/sim.yaml (the README's main job) is configs/twin.yaml with configs/twin-tuned.yaml
-    merged over it, written out as one file: the three must not drift apart."""
-    merged = config.as_dict(config.load([str(ROOT / "configs/twin.yaml"), str(ROOT / "configs/twin-tuned.yaml")]))
+MAIN_JOB_CHAIN = ("configs/twin.yaml", "configs/twin-tuned.yaml", "configs/twin-load.yaml", "configs/twin-cascade.yaml",
+                  "configs/twin-load-cascade.yaml")
+
+
+def test_main_job_is_the_twin_with_its_load_and_the_loaded_cascade():
+    """configs/sim.yaml (the README's main job) is configs/twin.yaml with the overlays merged
+    over it (setting G, the load actuator, the force cascade, its loaded-bench calibration),
+    written out as one file: they must not drift apart. The former main job, setting G on the
+    exact F_ext, stays twin.yaml + twin-tuned.yaml."""
+    merged = config.as_dict(config.load([str(ROOT / c) for c in MAIN_JOB_CHAIN]))
     main = config.as_dict(config.load(str(ROOT / "configs/sim.yaml")))
     for c in (merged, main):
         c.pop("_base_dir", None)
         c["record"].pop("path")
     assert main == merged
     assert main["plant"]["coulomb_friction"] > 0 and main["plant"]["valve"]["bandwidth_hz"] > 0
+    assert main["plant"]["load_actuator"]["kind"] == "pid_cylinder" and main["load"]["enabled"]
+    assert main["controller"]["kind"] == "force_cascade"
+    former = config.as_dict(config.load([str(ROOT / "configs/twin.yaml"), str(ROOT / "configs/twin-tuned.yaml")]))
+    assert former["controller"]["kind"] == "ismc" and former["plant"]["load_actuator"]["kind"] == "ideal"
 
 
 def test_twin_config_runs_every_effect():
