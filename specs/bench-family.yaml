@@ -12,7 +12,10 @@ name: bench-family
 description: 200 benches around the twin x {sine, constant}, within 0.5 mm after tF, no fault
 base: ../configs/sim.yaml
 overrides:
-  controller.model.mass: 3.4        # the controller keeps the nominal mass when the bench's differs
+  # the controller keeps the nominal mass when the bench's differs: the 3.4 kg carriage plus the
+  # load cylinder's 0.6 kg rod (configs/sim.yaml's model; a base without the load model, e.g.
+  # setting G on configs/twin.yaml + twin-tuned.yaml: --set controller.model.mass=3.4)
+  controller.model.mass: 4.0
 draws:
   n: 200
   seed: 24
