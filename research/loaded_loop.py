@@ -24,10 +24,9 @@ The seals' Coulomb friction is not in it (the carriage sliding), nor the valve's
 
     .venv/bin/python research/loaded_loop.py --config CFG [--set KEY=VALUE ...]
 
-prints the placed gains, the loop's margins and closed-loop poles with and without the load
-actuator, and a table over the placement keys (force_bandwidth_hz, position_pole_hz,
-mode_damping) with the placement told K_air (what cascade_gains does today) or
-K_air + K_L (the load cylinder's data sheet).
+prints the configured cascade's margins and least damped modes with and without the load
+cylinder, the placement told x K_L of the load cylinder's air spring
+(x = 0 ... 1), and a lower force bandwidth instead.
 """
 from __future__ import annotations
 
@@ -138,7 +137,9 @@ class CascadeGains:
 def cascade_gains_from_config(cfg, op: la.OperatingPoint, extra_stiffness: float = 0.0) -> CascadeGains:
     """The force cascade's linear gains for ``cfg`` at ``op``, through epneu-rt's own code
     (cascade_gains, the Kalman filter's gains, the controller's model). ``extra_stiffness``
-    (N/m) is added to the air spring the placement is told (0: what arming does today)."""
+    (N/m) is added to the air spring the placement is told (0: what arming does; a trial key
+    controller.cascade.load_stiffness that did this in the daemon was measured and removed,
+    docs/load_actuator.md)."""
     from epneu_rt.control.cascade import air_stiffness, cascade_gains
     from epneu_rt.control.kalman import KalmanEstimator
     from epneu_rt.control.model import BenchModel, BenchParams, controller_model_section
@@ -241,6 +242,19 @@ def load_bench(cfg):
     return LoadCylinder.from_section(s) if s["kind"] == "pid_cylinder" else None
 
 
+def modes(P2: ct.StateSpace, C: ct.StateSpace, split_hz: float = 15.0) -> tuple:
+    """The least damped closed-loop mode below and above ``split_hz`` (0.5 Hz up): ((f, zeta),
+    (f, zeta)); below: the position loop's and the vendor PI's, above: the force loop's."""
+    poles = np.linalg.eigvals(closed_loop(P2, C).A)
+    s = np.log(poles[np.abs(poles) > 1e-9]) / P2.dt
+    f = np.abs(s.imag) / (2 * math.pi)
+    z = -s.real / np.abs(s)
+    lo = [(fi, zi) for fi, zi in zip(f, z) if 0.5 < fi < split_hz]
+    hi = [(fi, zi) for fi, zi in zip(f, z) if fi >= split_hz]
+    pick = lambda xs: min(xs, key=lambda t: t[1]) if xs else (math.nan, math.nan)   # noqa: E731
+    return pick(lo), pick(hi)
+
+
 def report(cfg, out=sys.stdout) -> dict:
     b = la.bench_from_config(cfg)
     op = la.operating_point(b, 0.0, 0.0)
@@ -255,38 +269,51 @@ def report(cfg, out=sys.stdout) -> dict:
     for K, M in ((k_air, b.mass), (k_air + lc.stiffness, b.mass + lc.rod_mass)):
         print(f"  carriage mode on {K/1e3:.1f} kN/m, {M:g} kg: {math.sqrt(K/M)/2/math.pi:.1f} Hz", file=out)
     cc = cfg["controller"]["cascade"]
-    print("\n| placement keys (force Hz / position Hz / zeta) | placement told | k_f 1/s | k_p 1/s^2 | k_d 1/s | plant | "
-          "stable | PM deg | GM dB | crossover Hz | least damped mode Hz | its zeta |", file=out)
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|", file=out)
-    rows = []
-    keys = [(cc["force_bandwidth_hz"], cc["position_pole_hz"], cc["mode_damping"])]
-    for kk in ((15.0, 7.0, 0.3), (15.0, 7.0, 0.5), (15.0, 7.0, 0.7), (12.0, 7.0, 0.3), (12.0, 5.0, 0.5),
-               (15.0, 5.0, 0.5), (10.0, 5.0, 0.5), (15.0, 7.0, 0.2)):
-        if kk not in keys:
-            keys.append(kk)
-    plants = (("unloaded (exact F_ext, 3.4 kg)", None, b),
-              ("loaded (pid_cylinder)", lc, b))
-    for kk in keys:
-        for told_name, extra in (("K_air", 0.0), ("K_air + K_L", lc.stiffness)):
-            c2 = _with_keys(cfg, *kk)
-            try:
-                g = cascade_gains_from_config(c2, op, extra)
-            except Exception as exc:          # a placement the keys' checks refuse
-                print(f"| {kk[0]:g} / {kk[1]:g} / {kk[2]:g} | {told_name} | refused: {exc} |", file=out)
-                continue
-            C = cascade_controller(g)
-            for pname, ld, bb in plants:
-                P2 = plant_discrete_loaded(bb, op, ld)
-                r = analyse(P2, C)
-                m = r.margins
-                rows.append(dict(keys=kk, told=told_name, plant=pname, k_f=g.k_f, k_p=g.k_p, k_d=g.k_d,
-                                 stable=m.stable, pm=m.phase_margin_deg, gm=m.gain_margin_db,
-                                 wc=m.gain_crossover_hz, mode_hz=r.mode_hz, mode_zeta=r.mode_zeta))
-                print(f"| {kk[0]:g} / {kk[1]:g} / {kk[2]:g} | {told_name} | {g.k_f:.1f} | {g.k_p:.0f} | {g.k_d:.1f} | "
-                      f"{pname} | {'yes' if m.stable else 'NO'} | {la._fmt(m.phase_margin_deg, '.1f')} | "
-                      f"{la._fmt(m.gain_margin_db, '.1f')} | {la._fmt(m.gain_crossover_hz, '.1f')} | "
-                      f"{r.mode_hz:.1f} | {r.mode_zeta:.3f} |", file=out)
-    res["rows"] = rows
+    print(f"\nthe configuration's cascade ({cc['force_bandwidth_hz']:g} / {cc['position_pole_hz']:g} Hz, "
+          f"zeta {cc['mode_damping']:g}, controller mass {cfg['controller']['model']['mass'] or b.mass:g} kg, "
+          f"the placement told K_air alone):", file=out)
+    print("| plant | stable | PM deg | GM dB | crossover Hz | least damped mode < 15 Hz: Hz, zeta | >= 15 Hz: Hz, zeta |",
+          file=out)
+    print("|---|---|---|---|---|---|---|", file=out)
+    g = cascade_gains_from_config(cfg, op)
+    C = cascade_controller(g)
+    res["configured"] = {}
+    for pname, ld in (("without the load cylinder (exact F_ext, the carriage alone)", None),
+                      ("with the load cylinder (pid_cylinder)", lc)):
+        P2 = plant_discrete_loaded(b, op, ld)
+        m = la.analyse_loop(P2[:, 0], C)
+        lo, hi = modes(P2, C)
+        res["configured"][pname] = (m, lo, hi)
+        print(f"| {pname} | {'yes' if m.stable else 'NO'} | {la._fmt(m.phase_margin_deg, '.1f')} | "
+              f"{la._fmt(m.gain_margin_db, '.1f')} | {la._fmt(m.gain_crossover_hz, '.1f')} | "
+              f"{lo[0]:.2f}, {lo[1]:.3f} | {hi[0]:.1f}, {hi[1]:.3f} |", file=out)
+    print(f"\nthe load cylinder's air spring told to the placement (x K_L added to K_air), the loaded plant; "
+          f"k_f, k_p unchanged (k_f = {g.k_f:.1f} 1/s, k_f M k_p = {g.k_f*g.mass*g.k_p:.3g} N/(m s)):", file=out)
+    print("| x | told N/m | k_d 1/s | stable | PM deg | GM dB | mode < 15 Hz: Hz, zeta | mode >= 15 Hz: Hz, zeta |",
+          file=out)
+    print("|---|---|---|---|---|---|---|---|", file=out)
+    P2 = plant_discrete_loaded(b, op, lc)
+    res["told"] = []
+    for x in (0.0, 0.25, 0.5, 0.75, 1.0):
+        gx = cascade_gains_from_config(cfg, op, x * lc.stiffness)
+        Cx = cascade_controller(gx)
+        m = la.analyse_loop(P2[:, 0], Cx)
+        lo, hi = modes(P2, Cx)
+        res["told"].append((x, gx.k_d, m, lo, hi))
+        print(f"| {x:g} | {x*lc.stiffness:.0f} | {gx.k_d:.1f} | {'yes' if m.stable else 'NO'} | "
+              f"{la._fmt(m.phase_margin_deg, '.1f')} | {la._fmt(m.gain_margin_db, '.1f')} | {lo[0]:.2f}, {lo[1]:.3f} | "
+              f"{hi[0]:.1f}, {hi[1]:.3f} |", file=out)
+    print("\nthe force loop's bandwidth instead (K_air alone told, the loaded plant):", file=out)
+    print("| force_bandwidth_hz | k_f M k_p N/(m s) | PM deg | GM dB | mode >= 15 Hz: Hz, zeta |", file=out)
+    print("|---|---|---|---|---|", file=out)
+    for fb in (15.0, 13.0, 12.0, 11.0):
+        c2 = _with_keys(cfg, fb, cc["position_pole_hz"], cc["mode_damping"])
+        gx = cascade_gains_from_config(c2, op, 0.0)
+        Cx = cascade_controller(gx)
+        m = la.analyse_loop(P2[:, 0], Cx)
+        _lo, hi = modes(P2, Cx)
+        print(f"| {fb:g} | {gx.k_f*gx.mass*gx.k_p:.3g} | {la._fmt(m.phase_margin_deg, '.1f')} | "
+              f"{la._fmt(m.gain_margin_db, '.1f')} | {hi[0]:.1f}, {hi[1]:.3f} |", file=out)
     return res
 
 
