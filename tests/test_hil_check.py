@@ -322,7 +322,9 @@ def _hil_controller(tmp_path, *overlays):
 
 def test_the_hil_daemon_runs_the_main_jobs_controller(tmp_path):
     """The daemon's stack in the HIL (bench.yaml, the twin overlay, the file written) has the
-    controller section of configs/sim.yaml, which today is twin-tuned.yaml's (the stack before)."""
+    controller section of configs/sim.yaml, which today is the loaded force cascade's: twin-tuned.yaml
+    with twin-cascade.yaml and twin-load-cascade.yaml over it (the stack before, with setting G,
+    was twin-tuned.yaml alone)."""
     from epneu_rt import config as config_mod
     from epneu_rt.config.fields import as_dict
 
@@ -331,7 +333,8 @@ def test_the_hil_daemon_runs_the_main_jobs_controller(tmp_path):
     base = [os.path.join(ROOT, "configs", f) for f in ("bench.yaml", "twin-overlay.yaml")]
     hil = as_dict(config_mod.load(base + [str(out)], []))
     assert hil["controller"] == as_dict(config_mod.load([os.path.join(ROOT, "configs", "sim.yaml")], []))["controller"]
-    before = as_dict(config_mod.load(base + [os.path.join(ROOT, "configs", "twin-tuned.yaml")], []))
+    before = as_dict(config_mod.load(base + [os.path.join(ROOT, "configs", f) for f in
+                                             ("twin-tuned.yaml", "twin-cascade.yaml", "twin-load-cascade.yaml")], []))
     assert hil == before
 
 

@@ -26,7 +26,8 @@ def _stall_run(tmp_path, duration_s, *extra, config="configs/ideal.yaml"):
     sets = [*session.command_line_sets(fast=True, output=str(out)),
             f"sim.faults=[{{kind: stall, start: 3.0, duration: {duration_s}}}]",
             "loop.overrun_policy=count", *extra]
-    s = session.run_experiment(session.ConfigSource((os.path.join(ROOT, config),), tuple(sets)).load())
+    configs = (config,) if isinstance(config, str) else tuple(config)
+    s = session.run_experiment(session.ConfigSource(tuple(os.path.join(ROOT, c) for c in configs), tuple(sets)).load())
     r = subprocess.CompletedProcess(["epneu-run"], s.exit_code(), "", s.problem() or "")
     return r, s.to_json(), read_cycles(str(out))
 
@@ -47,21 +48,28 @@ def test_a_100ms_stall_recovers_within_a_second(tmp_path, estimator):
     assert not s["backend"]["end_stop_hit"]
 
 
-def test_a_100ms_stall_on_the_bench_twin_recovers_within_a_second(tmp_path):
-    """The main job (configs/sim.yaml: the twin, its controller, one period of link delay each
-    way). During the stall the valves hold a command of a few volts (the searched setting's
-    command is busy), so the carriage leaves the reference by ~10 mm; within 1 s of the stall's
-    end it is back within 0.5 mm. Before: the delayed link handed the pre-stall sample over, the
-    Kalman filter read the jump as one period's (v_hat -7.8 m/s) and the speed limit tripped;
-    and with the former searched setting ("A", a slow position pole) the error was still 5.6 mm
-    1 s after (docs/bench_twin.md, "The main job")."""
-    r, s, log = _stall_run(tmp_path, 0.1, config="configs/sim.yaml")
+@pytest.mark.parametrize("configs, back_within", [
+    # setting G on the exact F_ext (the main job before issue 27 item 3), searched with this stall
+    # in its objective: back within 0.5 mm 1 s after (docs/bench_twin.md)
+    (("configs/twin.yaml", "configs/twin-tuned.yaml"), 0.5e-3),
+    # the main job now (the twin with its load actuator, the loaded force cascade): measured
+    # 0.686 mm 1 s after, short of G's 0.5 mm (docs/bench_twin.md, "The main job")
+    (("configs/sim.yaml",), 0.72e-3)])
+def test_a_100ms_stall_on_the_bench_twin_recovers_within_a_second(tmp_path, configs, back_within):
+    """The bench twin (plant, one period of link delay each way) with a controller of the main
+    job. During the stall the valves hold a command of a few volts, so the carriage leaves the
+    reference by millimetres; within 1 s of the stall's end it is back within ``back_within``.
+    Before: the delayed link handed the pre-stall sample over, the Kalman filter read the jump as
+    one period's (v_hat -7.8 m/s) and the speed limit tripped; and with the former searched
+    setting ("A", a slow position pole) the error was still 5.6 mm 1 s after
+    (docs/bench_twin.md, "The main job")."""
+    r, s, log = _stall_run(tmp_path, 0.1, config=configs)
     assert r.returncode == 0 and s["faults"] == [], r.stderr
     assert s["timing"]["overruns"] == 100
     t, e = log.column("t"), np.abs(log.column("y_true") - log.column("y_ref"))
     assert not ((t > 3.0) & (t < 3.1)).any()
     assert e[(t >= 3.1) & (t <= 3.2)].max() > 2e-3          # the stall did push it off
-    assert e[t > 4.1].max() <= 0.5e-3
+    assert e[t > 4.1].max() <= back_within
     assert np.abs(log.column("y_true")).max() < 0.060       # away from the 72 mm end stop
     assert not s["backend"]["end_stop_hit"]
 

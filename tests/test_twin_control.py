@@ -3,7 +3,7 @@
 what the console script calls; tests/test_session.py holds its summary equal to the file the
 console script writes), with
 
-* configs/sim.yaml, the main job: the twin with configs/twin-tuned.yaml's controller
+* configs/sim.yaml, the main job: the twin with its load actuator and the loaded force cascade
   (docs/bench_twin.md, "The main job"), which meets the issue's target (|sigma(tF)| <= 0.5 mm
   and sup after tF <= 0.5 mm in all 8, no fault, |u| <= 10 V);
 * configs/twin.yaml with the former tuned setting (research/notes/twin-attempts.md, "After", "Tuned"): the
@@ -70,13 +70,18 @@ def twin_main():
 
 
 def test_main_job_meets_the_issues_target_in_the_8_cases(twin_main, twin_best):
-    """configs/sim.yaml's 8 cases (docs/bench_twin.md, "The main job", gives the measured table;
-    the former tuned setting's TV(u) is 570-2170 V)."""
+    """configs/sim.yaml's 8 cases: the twin with its load actuator and the force cascade
+    (docs/bench_twin.md, "The main job", gives the measured table: sup after tF 0.431-0.480 mm
+    sine, 0.369-0.417 mm constant, max |u| 1.83-6.58 V, TV(u) 1586-1862 / 443-545 V; setting G
+    on the same load model misses 0.5 mm in 3 of 8, worst 0.589 mm; the former tuned setting's
+    TV(u) is 570-2170 V). 0.5 mm is issue 12's target itself; TV(u) and |u| bounded for
+    regressions, within 5 % of the measured worst."""
     assert len(twin_main) == 8
     for r in twin_main:
         assert r["faults"] == [], r
-        assert r["max_abs_u"] <= 10.0, r
+        assert r["max_abs_u"] <= 7.0, r
         assert abs(r["sigma_at_tf"]) <= 5e-4 and r["sup"] <= 5e-4, r
+        assert r["tv_u"] <= (1950.0 if r["ref"] == "sine" else 575.0), r
     # and well under half the former tuned setting's worst case
     assert max(r["sup"] for r in twin_main) < 0.5 * max(r["sup"] for r in twin_best)
     print("\nthe main job (configs/sim.yaml): ref tF |sigma(tF)| mm, sup after tF mm, max|u| V, TV(u) V")
@@ -106,23 +111,31 @@ def test_valve_compensation_cancels_the_twin_valves_dead_band_and_offset():
     assert off[0]["faults"] == [] and off[0]["sup"] > 5e-4, off
 
 
-def test_the_hil_overlay_is_the_twin_and_the_main_jobs_controller():
+def test_the_hil_overlay_is_the_twin_and_the_main_jobs_controller(tmp_path):
     """configs/twin-overlay.yaml (what scripts/hil-vcan merges over bench.yaml for the emulator
-    and the daemon) and configs/twin-tuned.yaml (the daemon's controller) carry exactly the main
-    job's (configs/sim.yaml's) plant, sensors, link and controller; the HIL's single case with
-    them on the sim backend meets the HIL's twin bounds (issue 12's 0.5 mm at tF and after;
-    measured 0.012 / 0.377 mm)."""
+    and the daemon) with the controller section of configs/sim.yaml (scripts/hil/controller_of.py,
+    the daemon's) carry exactly the main job's plant, sensors, link and controller, except the
+    load actuator: the overlay's is the exact `ideal` one (the HIL commands the load through it,
+    HIL_LOAD=1; docs/load_actuator.md), the main job's the vendor-PID cylinder. The HIL's single
+    case with them on the sim backend meets the HIL's twin bounds (issue 12's 0.5 mm at tF and
+    after; measured 0.046 / 0.372 mm with the force cascade, G's was 0.012 / 0.377 mm)."""
+    import yaml
+
     from epneu_rt import config
 
     main = config.as_dict(config.load("configs/sim.yaml"))
-    hil = config.as_dict(config.load(["configs/bench.yaml", "configs/twin-overlay.yaml", "configs/twin-tuned.yaml"]))
+    ctl = tmp_path / "controller.yaml"
+    ctl.write_text(yaml.safe_dump({"controller": main["controller"]}))
+    hil = config.as_dict(config.load(["configs/bench.yaml", "configs/twin-overlay.yaml", str(ctl)]))
     for section in ("plant", "sensors"):
-        assert hil[section] == main[section], section
+        want = dict(main[section])
+        got = dict(hil[section])
+        if section == "plant":
+            assert got.pop("load_actuator")["kind"] == "ideal" and want.pop("load_actuator")["kind"] == "pid_cylinder"
+        assert got == want, section
     assert hil["sim"]["delay_cycles"] == main["sim"]["delay_cycles"]
-    for key in ("model", "compensation", "observer", "kalman", "estimator", "tracking_q", "q", "psi_form"):
-        assert hil["controller"][key] == main["controller"][key], key
-    files = tuple(os.path.join(ROOT, c) for c in ("configs/twin.yaml", "configs/twin-overlay.yaml",
-                                                  "configs/twin-tuned.yaml"))
+    assert hil["controller"] == main["controller"]
+    files = (os.path.join(ROOT, "configs/twin.yaml"), os.path.join(ROOT, "configs/twin-overlay.yaml"), str(ctl))
     summary = session.run_experiment(session.ConfigSource(files, session.command_line_sets(
         duration=4.0, fast=True, no_record=True)).load())
     assert summary.exit_code() == 0, summary.problem()
