@@ -1,6 +1,7 @@
-# Issue 24's force cascade on the twin with its load actuator (issue 27 item 3), an overlay over
-# the main job, the load model and the cascade:
-#   epneu-run --config configs/sim.yaml --config configs/twin-load.yaml \
+# Issue 24's force cascade on the twin with its load actuator (issue 27 item 3): with the
+# overlays before it, the main job, configs/sim.yaml (which is this chain written out; merged
+# over sim.yaml it changes nothing):
+#   epneu-run --config configs/twin.yaml --config configs/twin-tuned.yaml --config configs/twin-load.yaml \
 #             --config configs/twin-cascade.yaml --config configs/twin-load-cascade.yaml [--fast]
 # What changes against twin-cascade.yaml, all from what a user of this bench has:
 # * the friction values are epneu-calibrate's on the bench WITH the load actuator attached

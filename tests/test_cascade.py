@@ -1,6 +1,6 @@
 """The force cascade (controller.kind force_cascade, issue 24 item 2): its design math alone,
 its configuration keys, and the 8 cases on the bench twin through `epneu-run --fast`
-(configs/sim.yaml with configs/twin-cascade.yaml; simulated time and seeded noise, so the
+(configs/twin.yaml + twin-tuned.yaml with configs/twin-cascade.yaml; simulated time and seeded noise, so the
 figures are the same on any machine)."""
 import concurrent.futures
 import json
@@ -19,6 +19,9 @@ from epneu_rt.errors import DesignError
 
 M, BV = 3.4, 50.0
 K_AIR = 71695.0     # N/m: the air spring at the u = 0 equilibrium (5.016 bar), y = 0
+# the twin with the exact F_ext and setting G: the main job before issue 27 item 3 (configs/sim.yaml
+# is now the loaded twin with this cascade), the base the overlays below were measured on
+UNLOADED = ("configs/twin.yaml", "configs/twin-tuned.yaml")
 
 
 # --- design math, alone ------------------------------------------------------------------------
@@ -88,7 +91,8 @@ def test_the_section_has_its_defaults_and_print_config_shows_it():
                                           ("controller.cascade.position_pole_hz=50", "position_pole_hz"),
                                           ("controller.cascade.flip_target=sideways", "controller.cascade.flip_target")])
 def test_a_bad_cascade_key_exits_2_naming_it(setting, key):
-    r = epneu_run("--config", "configs/sim.yaml", "--config", "configs/twin-cascade.yaml", "--fast",
+    r = epneu_run("--config", "configs/twin.yaml", "--config", "configs/twin-tuned.yaml", "--config",
+                  "configs/twin-cascade.yaml", "--fast",
                   "--no-record", "--quiet", "--set", "loop.duration=0.1", "--set", setting)
     assert r.returncode == 2, (r.returncode, r.stderr)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
@@ -96,14 +100,14 @@ def test_a_bad_cascade_key_exits_2_naming_it(setting, key):
 
 
 def test_compensation_values_with_the_cascade_are_refused_not_ignored():
-    cfg = config.load(["configs/sim.yaml", "configs/twin-cascade.yaml"],
+    cfg = config.load([*UNLOADED, "configs/twin-cascade.yaml"],
                       ["controller.compensation.valve_offset=0.03"], typed=False)
     with pytest.raises(DesignError, match="compensation"):
         build_controller(cfg)
 
 
 def test_the_cascade_arms_and_reports_its_gains():
-    cfg = config.load(["configs/sim.yaml", "configs/twin-cascade.yaml"], typed=False)
+    cfg = config.load([*UNLOADED, "configs/twin-cascade.yaml"], typed=False)
     ctl = build_controller(cfg)
     assert isinstance(ctl, ForceCascade) and ctl.kind == "force_cascade"
     from hal.base import Measurement
@@ -120,9 +124,9 @@ REFS = {"sine": "{kind: sine, amplitude: 0.04, omega: 1.0}", "constant": "{kind:
 EIGHT = [(r, tf) for r in REFS for tf in (2.0, 3.0, 4.0, 5.0)]
 
 
-CASCADE = ("configs/sim.yaml", "configs/twin-cascade.yaml")
-# the twin with its load actuator (issue 27 item 3), the cascade calibrated on it
-LOADED = ("configs/sim.yaml", "configs/twin-load.yaml", "configs/twin-cascade.yaml", "configs/twin-load-cascade.yaml")
+CASCADE = (*UNLOADED, "configs/twin-cascade.yaml")
+# the twin with its load actuator (issue 27 item 3), the cascade calibrated on it: configs/sim.yaml
+LOADED = (*UNLOADED, "configs/twin-load.yaml", "configs/twin-cascade.yaml", "configs/twin-load-cascade.yaml")
 
 
 def _run(tmp, ref, tf, *sets, configs=CASCADE):
@@ -202,7 +206,7 @@ def test_the_friction_flip_takes_the_sine_cases_error_down_by_a_third(eight, eig
 
 
 def _flip_controller(*sets):
-    cfg = config.load(["configs/sim.yaml", "configs/twin-cascade.yaml"], list(sets), typed=False)
+    cfg = config.load([*UNLOADED, "configs/twin-cascade.yaml"], list(sets), typed=False)
     return build_controller(cfg)
 
 
@@ -292,7 +296,7 @@ def test_the_friction_feed_forward_is_a_rate_whose_sum_is_the_change_of_friction
     F_f(before), not a force added every cycle."""
     from epneu_rt.control.model import friction_force
 
-    cfg = config.load(["configs/sim.yaml", "configs/twin-cascade.yaml"],
+    cfg = config.load([*UNLOADED, "configs/twin-cascade.yaml"],
                       ["controller.compensation={coulomb_friction: 59.5, static_friction: 89.7, "
                        "stribeck_velocity: 0.01, friction_smoothing: 0.001, friction_velocity: nominal}"], typed=False)
     ctl = build_controller(cfg)
