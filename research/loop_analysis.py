@@ -827,11 +827,13 @@ def mm_(x):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--config", default="configs/sim.yaml")
+    ap.add_argument("--config", action="append", metavar="FILE",
+                    help="repeatable, merged in order; default configs/twin.yaml + configs/twin-tuned.yaml "
+                         "(setting G; configs/sim.yaml is the force cascade now: research/loaded_loop.py)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--load", type=float, default=0.0, help="external force at the operating point, N")
     a = ap.parse_args(argv)
-    report(load_config(a.config, a.set), load=a.load)
+    report(load_config(a.config or ["configs/twin.yaml", "configs/twin-tuned.yaml"], a.set), load=a.load)
     return 0
 
 

@@ -16,7 +16,8 @@ def test_one_bench_is_calibrated_and_run_with_its_calibration(tmp_path):
     (i, bench), = cascade_family.benches(1)[0]
     out = tmp_path / "fam.json"
     r = subprocess.run([sys.executable, os.path.join(ROOT, "research", "cascade_family.py"), "--config",
-                        "configs/sim.yaml", "--config", "configs/twin-cascade.yaml", "--n", "1", "--json", str(out)],
+                        "configs/twin.yaml", "--config", "configs/twin-tuned.yaml", "--config", "configs/twin-cascade.yaml",
+                        "--set", "controller.model.mass=3.4", "--n", "1", "--json", str(out)],
                        capture_output=True, text=True, cwd=ROOT, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     d = json.loads(out.read_text())

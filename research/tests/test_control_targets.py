@@ -39,6 +39,17 @@ def test_every_run_of_the_table_is_a_valid_configuration(tmp_path):
             assert c["sim"]["faults"][0]["kind"] == "stall" and c["sim"]["faults"][0]["duration"] == 0.01
         if name.startswith("eight18"):
             assert c["controller"]["kind"] == "ism_sign"
+        # the main job commands its load through pid_cylinder, which refuses a step at arming:
+        # the steps run as the exact force (the load not commanded), the rest as configured
+        if name.startswith("step "):
+            assert c["load"]["enabled"] is False and c["plant"]["load_actuator"]["kind"] == "ideal"
+        else:
+            assert c["load"]["enabled"] is True and c["plant"]["load_actuator"]["kind"] == "pid_cylinder"
+    steps = [j for j in ct_.jobs_for(path, cfg, [], str(tmp_path), load_steps="pid_cylinder", only="steps")]
+    assert [j[0] for j in steps] == ["step 150 safety on", "step 300 safety on", "step 150 safety off",
+                                     "step 300 safety off"]
+    for _name, cfg_path, sets, _ in steps:
+        assert config.load(cfg_path, sets)["plant"]["load_actuator"]["kind"] == "pid_cylinder"
 
 
 def test_family_figures_from_known_rows():

@@ -101,7 +101,8 @@ def test_observer_nonlinearity_is_linear_inside_its_boundary_layer_and_square_ro
 def _sim_cfg(*sets):
     from epneu_rt import config
 
-    return config.load(str(ROOT / "configs" / "sim.yaml"),
+    # setting G on the twin (the main job before issue 27 item 3; configs/sim.yaml is now the force cascade)
+    return config.load([str(ROOT / "configs" / "twin.yaml"), str(ROOT / "configs" / "twin-tuned.yaml")],
                        ["reference={kind: constant, value: 0.0}", "controller.compensation.valve_offset=0",
                         "controller.compensation.valve_dead_zone=0", *sets])
 
