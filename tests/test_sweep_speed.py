@@ -28,6 +28,8 @@ from epneu_rt.sweep import tasks_for
 ROOT = Path(__file__).resolve().parents[1]
 IDEAL = str(ROOT / "configs" / "ideal.yaml")
 TWIN = str(ROOT / "configs" / "sim.yaml")
+# setting G (ismc), the main job before issue 27 item 3: its valve offset is the handle for a NaN
+G_TWIN = [str(ROOT / "configs" / "twin.yaml"), str(ROOT / "configs" / "twin-tuned.yaml")]
 FAST = ["loop.mode=fast", "record.enabled=false"]
 
 
@@ -225,7 +227,7 @@ def test_a_non_finite_command_runs_the_prediction_on_the_runtime(monkeypatch):
         return c2, backend, ctl
 
     monkeypatch.setattr(arming, "_nominal_setup", nan_offset)
-    cfg = config_mod.load(TWIN, FAST + ["loop.duration=1.0"])
+    cfg = config_mod.load(G_TWIN, FAST + ["loop.duration=1.0"])
     c, duration, initial = _nominal_parts(cfg)
     backend, ctl = arming._nominal_setup(c, duration, initial)[1:]
     backend.open()
