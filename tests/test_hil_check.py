@@ -35,13 +35,18 @@ def _f(k):
     return round(500.0 * math.sin(0.5 * k * 0.001), 1)
 
 
-def _make_out(out, drop_frames=0, drop_reported=0, daemon_short=0, load=False, safe_load_force=0.0):
+def _make_out(out, drop_frames=0, drop_reported=0, daemon_short=0, load=False, safe_load_force=0.0,
+              load_late=False):
     """A HIL result folder for a clean run of CYCLES cycles; ``drop_frames`` command frames
     removed from the capture, ``drop_reported`` the DROPCOUNT total candump printed,
     ``daemon_short`` cycles whose commands the daemon never sent (its counter says so).
     ``load``: the daemon commanded the perturbation actuator (issue 27): a load command before
-    each command pair, a load measurement after each sensor frame, f_ext_ref/f_ext in the log;
-    ``safe_load_force``: the force the final safe load frame carries (0 N when correct)."""
+    each command pair, a load measurement before each sensor frame (the emulator's order: the
+    sensor frame triggers the cycle), f_ext_ref/f_ext in the log;
+    ``safe_load_force``: the force the final safe load frame carries (0 N when correct);
+    ``load_late``: the emulator's order before the fix, the HIL's with the cascade: each load
+    frame after the commands answering its sample, so each cycle logs the previous sample's
+    force (the first none) and the daemon reads one load frame fewer than its cycles."""
     db = cantools.database.load_file(os.path.join(ROOT, "hal", "epneu.dbc"))
     out.mkdir()
     # the log: CYCLES control cycles and the final safe write
@@ -56,7 +61,10 @@ def _make_out(out, drop_frames=0, drop_reported=0, daemon_short=0, load=False, s
         r[FIELD_INDEX["u_N"]] = -r[FIELD_INDEX["u_P"]]
         r[FIELD_INDEX["flags"]] = FLAG_SAFE_STOP if stop else 0
         r[FIELD_INDEX["f_ext_ref"]] = (0.0 if stop else _f(k)) if load else math.nan
-        r[FIELD_INDEX["f_ext"]] = _f(k) - 2.0 if load else math.nan
+        if load_late:               # the previous sample's force, read a cycle late
+            r[FIELD_INDEX["f_ext"]] = _f(k - 1) - 2.0 if k > 0 else math.nan
+        else:
+            r[FIELD_INDEX["f_ext"]] = _f(k) - 2.0 if load else math.nan
         rec.record(tuple(r))
     rec.close()
     # the wire: a sensor frame and a command pair per cycle, a status frame every 10
@@ -75,9 +83,9 @@ def _make_out(out, drop_frames=0, drop_reported=0, daemon_short=0, load=False, s
     status(0, 0)
     sent += 1
     for k in range(CYCLES + 1):
-        frame(0x201, db.encode_message(0x201, {"position": 0.0, "p_P": 3e5, "p_N": 3e5, "counter": k & 0xFF}))
-        if load:
+        if load and not load_late:
             frame(0x202, db.encode_message(0x202, {"force": _f(k) - 2.0, "counter": k & 0xFF}))
+        frame(0x201, db.encode_message(0x201, {"position": 0.0, "p_P": 3e5, "p_N": 3e5, "counter": k & 0xFF}))
         if k >= CYCLES - daemon_short and k < CYCLES:
             continue                    # the daemon did not send these
         safe = k == CYCLES
@@ -90,6 +98,8 @@ def _make_out(out, drop_frames=0, drop_reported=0, daemon_short=0, load=False, s
             frame(fid, db.encode_message(fid, {"voltage": v, "counter": (k + 1) & 0xFF,
                                                "sample_counter": k & 0xFF, "safe": int(safe)}))
             sent += 1
+        if load_late:
+            frame(0x202, db.encode_message(0x202, {"force": _f(k) - 2.0, "counter": k & 0xFF}))
         if k % 10 == 0:
             status(2 if safe else 1, k // 10 + 1)
             sent += 1
@@ -113,7 +123,7 @@ def _make_out(out, drop_frames=0, drop_reported=0, daemon_short=0, load=False, s
         "record": {"messages": CYCLES + 1, "stop_rows": 1, "dropped": 0, "lost": 0},
         "backend": {"bad_length": 1, "foreign_ids": 1, "error_frames": 0, "tx_failures": 0, "counter_jumps": 0,
                     "rx_errors": 0, "tx_frames": sent, "status_frames": n_status,
-                    "load_frames": CYCLES + 1 if load else 0}}))
+                    "load_frames": (CYCLES - 1 if load_late else CYCLES + 1) if load else 0}}))
     n_load = CYCLES + 1 - daemon_short if load else 0
     (out / "emulator.json").write_text(json.dumps({"bad_commands": 0, "command_frames": sent - n_status - n_load}))
     (out / "inner.rc").write_text("0\n")
@@ -160,9 +170,21 @@ def test_the_load_both_ways_passes(tmp_path):
     assert rc == 0 and not failed, text
     for name in ("load command before the valves' in every cycle", "load measurement frames from the load node",
                  "the safe state sends the load 0 N", "wire load forces = recorded f_ext_ref",
+                 "each cycle's measured load is its own sample's",
                  "Fig. 2 from the log", "epneu-report draws Fig. 2"):
         assert f"[ok] {name}" in text, text
     assert (tmp_path / "o" / "report" / "perturbation.png").stat().st_size > 0
+
+
+def test_load_frames_a_cycle_late_fail(tmp_path):
+    """The HIL with the force cascade before the emulator's fix: each load frame on the wire after
+    the commands answering its sample, the log's force one sample late, the daemon one load frame
+    short. The per-cycle check names it (and the count check, as in that run)."""
+    rc, failed, text = _check(_make_out(tmp_path / "o", load=True, load_late=True))
+    assert rc == 1
+    assert any("each cycle's measured load is its own sample's" in ln for ln in failed), text
+    assert any("load measurement frames from the load node" in ln for ln in failed), text
+    assert "0 of 400 cycles read the load frame of the sample they answer" in text, text
 
 
 def test_a_safe_state_that_leaves_the_load_pushing_fails(tmp_path):

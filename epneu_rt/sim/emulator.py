@@ -7,7 +7,8 @@ load model ``plant.load_actuator`` from the next period on), integrates the plan
 (:class:`hal.sim.SimBackend`, so the same model, sensors, disturbance and
 ``sim.faults`` as the sim backend), sends sensor frames (``can.ids.sensors``),
 and, with the load, a load measurement frame (``can.ids.load_sensor``: the force the
-load model applies) right after each, with the layout of the DBC (``can.dbc``). Sample k is taken at plant time
+load model applies) right before each (the sensor frame is the daemon's trigger: its cycle
+then reads the force of its own sample), with the layout of the DBC (``can.dbc``). Sample k is taken at plant time
 ``k / rate`` (``loop.rate_hz`` unless ``--rate``); the command pair answering
 sample k (its ``sample_counter`` echoes k mod 256) governs ``[t_k, t_k+1)``.
 
@@ -21,9 +22,9 @@ Two modes:
 * lockstep (``--lockstep``): sends sample k, waits for the command pair that
   echoes k, then advances the plant and sends sample k+1, so a run does not
   depend on the host's speed. While it waits, it retransmits sample k every
-  ``--resend`` s with the same bytes (the daemon counts those as
-  ``duplicate_samples``, not as faults), which also covers a daemon that
-  starts after the emulator.
+  ``--resend`` s with the same bytes, its load frame first (the daemon counts
+  those as ``duplicate_samples``, not as faults), which also covers a daemon
+  that starts after the emulator.
 
 ``--delay N`` adds a transport delay of N periods between a command's arrival
 and the valves acting on it (lockstep or free-running), to measure how much
@@ -94,13 +95,14 @@ class BenchEmulator:
         self.u = [0.0, 0.0]             # u_P, u_N in force
         self._got = {}                  # id -> (voltage, sample_counter, safe) received since last tick
         self._frame = None              # bytes of the sensor frame last sent
+        self._load_frame = None         # bytes of the load measurement frame last sent
         self._last_cmd_counter = {}
         self.status = None              # last decoded status frame (dict)
         self.stats = dict.fromkeys((
             "sensor_frames", "resends", "command_frames", "command_pairs", "late_commands",
             "out_of_step", "bad_commands", "command_counter_jumps", "status_frames", "foreign_frames",
             "error_frames", "tx_failures", "safe_commands", "overruns", "load_command_frames",
-            "load_safe_commands", "load_sensor_frames", "load_bad_commands"), 0)
+            "load_safe_commands", "load_sensor_frames", "load_bad_commands", "load_resends"), 0)
         self.load_max_abs_ref = 0.0     # the largest |reference| received, N
         self.first_command_wall = None
         self.last_command_wall = None
@@ -142,15 +144,28 @@ class BenchEmulator:
         m = self.m
         pos = m.position if math.isfinite(m.position) else 0.8388607  # NaN: far out of range
         self._frame = self.c_sensors.encode(pos, m.p_P, m.p_N, self.k & 0xFF)
+        if self.load_enabled:
+            # The load's frame of sample k goes out BEFORE the sensor frame: the sensor frame is
+            # the daemon's trigger (loop.trigger sensor_frame), and one socket's frames arrive in
+            # order, so the cycle that wakes on sample k has sample k's force already queued.
+            # Sent after it (as before), a daemon quicker than this node's second send read
+            # sample k-1's force in cycle k, and the last cycle's load frame was never read:
+            # the HIL's 3999 load frames for 4000 cycles (docs/hil.md).
+            force = m.load_force if math.isfinite(m.load_force) else 0.0
+            self._load_frame = self.c_load_sensor.encode(force, self.k & 0xFF)
+            self._send_frame(self._load_frame, self.id_load_sensor)
+            self.stats["load_sensor_frames"] += 1
         self._send_frame(self._frame)
         self.stats["sensor_frames"] += 1
-        if self.load_enabled:
-            force = m.load_force if math.isfinite(m.load_force) else 0.0
-            self._send_frame(self.c_load_sensor.encode(force, self.k & 0xFF), self.id_load_sensor)
-            self.stats["load_sensor_frames"] += 1
 
     def resend(self) -> None:
+        """Retransmit sample k (lockstep, while waiting for its answer): the load's frame too,
+        first, with the same bytes, so that a daemon that arms for longer than its
+        ``can.stale_after_s`` still gets a fresh force with the sample it answers."""
         if self._frame is not None:
+            if self.load_enabled and self._load_frame is not None:
+                self._send_frame(self._load_frame, self.id_load_sensor)
+                self.stats["load_resends"] += 1
             self._send_frame(self._frame)
             self.stats["resends"] += 1
 

@@ -284,17 +284,57 @@ def main(argv=None) -> int:
                 fe.extend(float(x) for x in b[:, 1])
                 fl.extend(int(x) for x in b[:, 2])
             live = [(r, e) for r, e, f in zip(fr, fe, fl) if not f & (FLAG_FAULTED | FLAG_SAFE_STOP)]
-            wire_f = [round(d["force"], 1) for d in load_cmd if not d["safe"]]
+            # each non-safe load command on the wire, with the load measurement last seen on the
+            # wire before it (the daemon answers sample s once it has read it: that measurement
+            # is what its cycle could read)
+            answered, last_meas = [], (None, None)
+            meas_it, cmd_it = iter(load_meas), iter(load_cmd)
+            for _ts, fid, ext, rtr, _data in frames:
+                if ext or rtr:
+                    continue
+                if fid == id_ls:
+                    d = next(meas_it)
+                    last_meas = (d["counter"], d["force"])
+                elif fid == id_lc:
+                    d = next(cmd_it)
+                    if not d["safe"]:
+                        answered.append((d["force"], d["sample_counter"]) + last_meas)
+            wire_f = [round(a[0], 1) for a in answered]
             rec_f = [round(r, 1) for r, _e in live]
-            matched, j = 0, 0
-            for f in rec_f:
+            matched, j, rows_to_wire = 0, 0, []
+            for row, f in enumerate(rec_f):
                 for i in range(j, min(len(wire_f), j + 8 + capture_drops)):
                     if abs(f - wire_f[i]) <= 0.15:
                         matched, j = matched + 1, i + 1
+                        rows_to_wire.append((row, i))
                         break
             check("wire load forces = recorded f_ext_ref (cantools vs MCAP)",
                   len(rec_f) > 0 and matched >= len(rec_f) - capture_drops,
                   f"{matched} of {len(rec_f)} recorded references found in order among {len(wire_f)} wire commands")
+            # The force a cycle logs is its own sample's: the load node's frame with the counter of
+            # the sample the cycle answers is on the wire before the answer, and the log's f_ext is
+            # its force (the DBC's 0.1 N step). A load frame that comes after the sensor frame
+            # that triggers the cycle is read a cycle late, or, the last one, never (issue 27's
+            # 3999 load frames for 4000 cycles): this counts it. A capture drop can hide one
+            # cycle's frame (of either kind): allowed twice per dropped frame.
+            own, late, other, wrong = 0, 0, 0, []
+            for row, i in rows_to_wire:
+                _f_ref, s, c_meas, f_meas = answered[i]
+                if c_meas != s:
+                    late += 1
+                elif math.isfinite(live[row][1]) and abs(live[row][1] - f_meas) <= 0.051:
+                    own += 1
+                else:       # on the wire in time, yet not what the daemon had read (its socket's turn)
+                    other += 1
+                    if len(wrong) < 3:
+                        wrong.append((row, live[row][1], f_meas))
+            check("each cycle's measured load is its own sample's (load frame before the trigger, "
+                  "MCAP f_ext = that frame)",
+                  len(live) > 0 and own >= len(live) - 2 * capture_drops,
+                  f"{own} of {len(live)} cycles read the load frame of the sample they answer; {late} answered "
+                  f"before that frame was on the wire, {other} logged another force"
+                  + (f" (row, logged, frame: {wrong})" if wrong else "")
+                  + f" (capture drops {capture_drops})")
             both = [(r, e) for r, e in live if math.isfinite(r) and math.isfinite(e)]
             rms = math.sqrt(sum((e - r) ** 2 for r, e in both) / len(both)) if both else None
             result["load"] = {"rms_error_N": rms, "max_abs_ref_N": max((abs(r) for r, _ in both), default=None),
