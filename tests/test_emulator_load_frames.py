@@ -77,7 +77,7 @@ def test_the_load_frame_of_sample_k_goes_out_before_its_sensor_frame():
             assert [f.arbitration_id for f in frames] == [ids["load_sensor"], ids["sensors"]], (k, frames)
             force, counter = LOAD_SENSOR.decode(frames[0].data)
             assert counter == SENS.decode(frames[1].data)[3] == k & 0xFF
-            assert force == pytest.approx(emu.m.load_force, abs=0.051)     # the DBC's 0.1 N step
+            assert force == LOAD_SENSOR.decode(LOAD_SENSOR.encode(emu.m.load_force, 0))[0]
             seen.append(force)
             if k == 30:       # waiting for the answer: both frames again, the same bytes, load first
                 emu.resend()
@@ -135,3 +135,52 @@ def test_each_cycle_reads_its_own_samples_force_even_after_a_long_arming():
     finally:
         be.close()
         emu.close()
+
+
+def test_the_emulator_plays_the_sims_load_actuator():
+    """configs/sim.yaml with the load model (configs/twin-load.yaml: ``pid_cylinder``): the
+    emulator's load frames carry the force the sim backend's plant achieves for the same
+    commands (the valves' and the load's reference, each held from the sample it answers on),
+    and its sensor frames the same positions: the HIL's load is the sim's, lag and miss included."""
+    from epneu_rt.sim.world import world_from_config
+    from hal.sim import SimBackend
+
+    root = os.path.join(os.path.dirname(__file__), "..", "configs")
+    channel = f"emuload-{os.getpid()}-{next(_channels)}"
+    cfg = config.load([os.path.join(root, f) for f in ("sim.yaml", "twin-load.yaml")],
+                      ["hal.backend=socketcan", "can.interface=virtual", f"can.channel={channel}"])
+    assert cfg["plant"]["load_actuator"]["kind"] == "pid_cylinder" and cfg["load"]["enabled"]
+    ids = cfg["can"]["ids"]
+    dt = 1.0 / cfg["loop"]["rate_hz"]
+    sim = SimBackend(world_from_config(cfg), dt)
+    sim.open()
+    m = sim.read(0.0)
+    peer = can.Bus(interface="virtual", channel=channel)
+    emu = BenchEmulator(cfg, lockstep=True, resend_s=10.0)
+    emu.open()
+    forces, refs = [], []
+    try:
+        emu.send_sample()
+        for k in range(400):
+            frames = {f.arbitration_id: f for f in _drain(peer)}
+            f_emu = LOAD_SENSOR.decode(frames[ids["load_sensor"]].data)[0]
+            y_emu = SENS.decode(frames[ids["sensors"]].data)[0]
+            # the sim's values through the frame's codec (the DBC's 0.1 N and 0.1 um steps)
+            assert f_emu == LOAD_SENSOR.decode(LOAD_SENSOR.encode(m.load_force, 0))[0], k
+            assert y_emu == SENS.decode(SENS.encode(m.position, m.p_P, m.p_N, 0))[0], k
+            forces.append(m.load_force)
+            u, f_ref = 0.3 * math.sin(20.0 * k * dt), 500.0 * math.sin(0.5 * k * dt) + (200.0 if k >= 100 else 0.0)
+            refs.append(f_ref)
+            _answer(peer, ids, k, u=u, force=f_ref, counter=k + 1)
+            assert emu.step_lockstep(1.0)
+            # the sim gets the commands as the frames carry them (the DBC's 1 mV and 0.1 N steps)
+            u_q = CMD_P.decode(CMD_P.encode(u, 0, 0, 0))[0]
+            f_q = LOAD_CMD.decode(LOAD_CMD.encode(f_ref, 0, 0, 0))[0]
+            sim.write(u_q, -u_q, k * dt, f_q)
+            m = sim.read((k + 1) * dt)
+    finally:
+        emu.close()
+        sim.close()
+        peer.shutdown()
+    # the vendor PID lags its reference's 200 N step (not the exact force of an ideal load)
+    assert forces[110] < refs[110] - 20.0

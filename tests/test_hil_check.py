@@ -335,26 +335,64 @@ def test_fault_run_with_capture_drops_cannot_prove_the_order(tmp_path):
 CONTROLLER_OF = os.path.join(ROOT, "scripts", "hil", "controller_of.py")
 
 
-def _hil_controller(tmp_path, *overlays):
+def _hil_controller(tmp_path, *overlays, world=False):
     out = tmp_path / "hil-controller.yaml"
-    r = subprocess.run([sys.executable, CONTROLLER_OF, str(out), *overlays], capture_output=True, text=True,
+    extra = ["--plant", str(tmp_path / "hil-world.yaml")] if world else []
+    r = subprocess.run([sys.executable, CONTROLLER_OF, str(out), *extra, *overlays], capture_output=True, text=True,
                        timeout=120, cwd=ROOT)
     return r, out
 
 
 def test_the_hil_daemon_runs_the_main_jobs_controller(tmp_path):
-    """The daemon's stack in the HIL (bench.yaml, the twin overlay, the file written) has the
-    controller section of configs/sim.yaml, which today is twin-tuned.yaml's (the stack before)."""
+    """The daemon's stack in the HIL (bench.yaml, the twin overlay, the files written) has the
+    controller section of configs/sim.yaml, which today is twin-tuned.yaml's (the stack before);
+    the emulator's world (bench.yaml, the overlay, the plant file) is the overlay's, which
+    configs/sim.yaml's plant is today."""
     from epneu_rt import config as config_mod
     from epneu_rt.config.fields import as_dict
 
-    r, out = _hil_controller(tmp_path)
+    r, out = _hil_controller(tmp_path, world=True)
     assert r.returncode == 0, r.stderr
+    world = str(tmp_path / "hil-world.yaml")
     base = [os.path.join(ROOT, "configs", f) for f in ("bench.yaml", "twin-overlay.yaml")]
-    hil = as_dict(config_mod.load(base + [str(out)], []))
+    hil = as_dict(config_mod.load(base + [world, str(out)], []))
     assert hil["controller"] == as_dict(config_mod.load([os.path.join(ROOT, "configs", "sim.yaml")], []))["controller"]
     before = as_dict(config_mod.load(base + [os.path.join(ROOT, "configs", "twin-tuned.yaml")], []))
     assert hil == before
+    emulator = ["--set", "load.enabled=true"]
+    assert as_dict(config_mod.load(base + [world], emulator[1:])) == as_dict(config_mod.load(base, emulator[1:]))
+
+
+def test_hil_config_plays_the_loaded_cascade(tmp_path):
+    """HIL_CONFIG = the merged loaded cascade (the main job's probable next configs/sim.yaml):
+    the daemon runs its controller (kind, cascade section, compensation, the model's mass), its
+    reference and disturbance; the emulator plays its plant, the load model pid_cylinder
+    included; the link and the safety stay the HIL's."""
+    from epneu_rt import config as config_mod
+    from epneu_rt.config.fields import as_dict
+    from epneu_rt.sim.world import load_modelled
+
+    overlays = ["configs/twin-load.yaml", "configs/twin-cascade.yaml", "configs/twin-load-cascade.yaml"]
+    r, out = _hil_controller(tmp_path, *overlays, world=True)
+    assert r.returncode == 0, r.stderr
+    assert "force_cascade" in r.stdout and "pid_cylinder" in r.stdout
+    world = str(tmp_path / "hil-world.yaml")
+    want = as_dict(config_mod.load([os.path.join(ROOT, "configs", "sim.yaml")]
+                                   + [os.path.join(ROOT, f) for f in overlays], []))
+    base = [os.path.join(ROOT, "configs", f) for f in ("bench.yaml", "twin-overlay.yaml")]
+    daemon = as_dict(config_mod.load(base + [world, str(out)], ["load.enabled=true"]))
+    for key in ("controller", "reference", "disturbance"):
+        assert daemon[key] == want[key], key
+    c = daemon["controller"]
+    assert c["kind"] == "force_cascade" and c["model"]["mass"] == 4.0
+    assert c["cascade"]["flip_target"] == "last_slide" and c["compensation"]["coulomb_friction"] == 109.91
+    emu_cfg = config_mod.load(base + [world], ["load.enabled=true", "can.channel=vcan0"])
+    assert as_dict(emu_cfg)["plant"] == want["plant"] and as_dict(emu_cfg)["sensors"] == want["sensors"]
+    assert as_dict(emu_cfg)["sim"]["delay_cycles"] == want["sim"]["delay_cycles"]
+    assert emu_cfg["plant"]["load_actuator"]["kind"] == "pid_cylinder" and load_modelled(emu_cfg)
+    bench = as_dict(config_mod.load(base, []))
+    for key in ("can", "safety", "loop"):
+        assert daemon[key] == bench[key], key
 
 
 def test_hil_config_selects_the_cascade_over_sim_yaml(tmp_path):
