@@ -6,6 +6,10 @@ for the injected frames), the MCAP file (readable, one message per cycle and the
 write), and the wire: every frame candump saw is decoded with cantools against the DBC,
 independently of the daemon's own codec -- command pairs consistent (u_N = -u_P, |u| <= 10 V),
 status frames valid, and the command voltages on the wire equal the u_P the daemon recorded.
+With the load commanded: the load's frames both ways, 0 N in the safe state, the recorded
+reference on the wire, and each cycle's logged force the load frame of the very sample it
+answers (on the wire before the answer: a load frame that trails the sensor frame, the
+trigger, is read a cycle late), Fig. 2 from the log.
 
 Capture loss is not the daemon's loss: candump runs with a large receive buffer (``-r``) and
 its drop counter (``-d``: ``DROPCOUNT`` lines, the kernel's SO_RXQ_OVFL count of frames its
