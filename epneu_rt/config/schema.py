@@ -129,6 +129,11 @@ class CascadeSection(_Section):
     # Coulomb + breakaway; `last_slide` = the external force the last slide saw (F_hat minus the
     # calibrated friction at v_hat), stepped by the breakaway alone (docs/control.md)
     flip_target: Literal["estimate", "last_slide"] = "estimate"
+    # s: at a breakaway (the measured position moved breakaway_detect from where the piston
+    # stuck) a valve-level pulse this long takes the calibrated Stribeck drop F_s - F_c out of
+    # P, bypassing the force loop (docs/control.md, "Round 4"); 0 = off
+    breakaway_pulse_s: Annotated[float, Field(ge=0.0, le=0.05)] = 0.0
+    breakaway_detect: Annotated[float, Field(gt=0.0, le=1.0e-3)] = 2.0e-6   # m: moved this far: broken loose
 
 
 class ControllerSection(_Section):
