@@ -13,6 +13,9 @@ cdef class ForceCascade(_Base):
     cdef public bint stuck, flip_from_slide
     cdef public long predict_cycles, _hist_i, hold_cycles, _hold_left
     cdef public list _rate_hist
+    cdef public double stribeck_drop, breakaway_detect, drop_decay, drop_offset, pulse_step, rest_position
+    cdef public long pulse_cycles, _rest, _pulse_left, breakaways
+    cdef public bint breakaway_armed
 
     @cython.locals(tr=double, dt=double, gap=bint, y_r=double, yd_r=double, ydd_r=double, yddd_r=double,
                    y=double, v=double, a=double, F_hat=double, P_hat=double, F_rate=double,
@@ -20,11 +23,13 @@ cdef class ForceCascade(_Base):
                    v_d=double, a_d=double, j_d=double, e=double, e_dot=double, M=double,
                    P_d=double, hist=list, P_pred=double, err=double, rate=double, model=BenchModel,
                    psi=double, phi_p=double, phi_n=double, u=double, kSv=double, room_P=double, room_N=double,
-                   cap=double, lim=double)
+                   cap=double, lim=double, pulse_rate=double)
     cpdef double step(self, double t, Measurement m) except? -1.0
     cpdef applied(self, double u)
     @cython.locals(sv=double, prev=double, moving=bint)
     cpdef double _friction_flip(self, double P_d, double F_hat, double v, double v_d) except? -1.0
+    @cython.locals(rate=double, moved=double)
+    cpdef double _breakaway(self, double position, double v_want) except? -1.0
     @cython.locals(mode=long, vf=double, F=double, _dF=double, prev=double)
     cpdef double _friction_rate(self, double dt, bint gap, double v_d, double yd_r, double v) except? -1.0
     @cython.locals(err=double, fi=double, lim=double)

@@ -56,6 +56,8 @@ GUARD_BAND = 0.3e5    # Pa: the band below pressure_ceiling where the filling co
 STICK_HOLD_S = 0.1    # s: the friction's flip held at most this long if the piston does not slide
 SLIDE_FACTOR = 3.0    # |v_hat| above this many stick_velocity: sliding, the load seen (flip_target last_slide)
 GUARD_LOOKAHEAD = 0.005   # s: the link's delay (2 cycles) and the spool's lag (2 zeta / w_n = 3.7 ms)
+REST_CYCLES = 10      # cycles the measured position stays within breakaway_detect: stuck, the detector armed
+BREAKAWAY_DECAY_S = 0.01   # s: after the pulse, the drop handed back to F_hat (which follows it while sliding)
 
 
 def cascade_gains(force_bandwidth_hz, position_pole_hz, mode_damping, mass, viscous, air_stiffness,
@@ -128,6 +130,14 @@ class ForceCascade(_Base):
         self.stick_velocity = float(c.stick_velocity) if self._comp_friction else 0.0    # m/s
         self.hold_cycles = int(round(STICK_HOLD_S / self.period))
         self.flip_from_slide = c.flip_target == "last_slide"
+        # the breakaway pulse (docs/control.md, "Round 4"): the calibrated Stribeck drop taken out
+        # of P at the valve, bypassing the force loop, when the measured position shows the piston
+        # broke loose; it needs the friction values (no drop known: off)
+        drop = self.f_static - self.f_coulomb if self._comp_friction else 0.0
+        self.stribeck_drop = drop if drop > 0.0 else 0.0    # N
+        self.pulse_cycles = int(round(float(c.breakaway_pulse_s) / self.period)) if self.stribeck_drop > 0.0 else 0
+        self.breakaway_detect = float(c.breakaway_detect)    # m
+        self.drop_decay = math.exp(-self.period / BREAKAWAY_DECAY_S)
         if self._comp_valve:
             # tried (the calibrated offset and dead band inverted): no better on the twin
             # (docs/control.md); a value given would be silently unused
@@ -148,6 +158,10 @@ class ForceCascade(_Base):
         self._hold_left = 0
         self.stuck = False
         self.F_load_slide = 0.0
+        self.drop_offset = self.pulse_step = self.rest_position = 0.0
+        self._rest = self._pulse_left = 0
+        self.breakaway_armed = False
+        self.breakaways = 0
 
     def _arm_extra(self, x0):
         self._reset_cascade()
@@ -199,6 +213,10 @@ class ForceCascade(_Base):
         P_d = M * (a_d - self.k_p * e - self.k_d * e_dot) + self.bv * v_d + F_hat
         if self.stick_velocity > 0.0:
             P_d = self._friction_flip(P_d, F_hat, v, v_d if self.f_mode != 1 else yd_r)
+        pulse_rate = 0.0
+        if self.pulse_cycles:
+            pulse_rate = self._breakaway(m.position, v_d if self.f_mode != 1 else yd_r)
+            P_d += self.drop_offset
         self.P_d = P_d
         # force loop (N/s): feed-forward of the desired motion's force rate, proportional and
         # integral action on the filtered force error
@@ -213,7 +231,7 @@ class ForceCascade(_Base):
         err = P_d - P_pred
         # (not dF_hat/dt: the estimate's rate is its noisiest output; fed forward it made a
         # 2 V rms command on the twin)
-        rate = M * j_d + self.bv * a_d + self.k_f * err + self.k_i * self.force_integral
+        rate = M * j_d + self.bv * a_d + self.k_f * err + self.k_i * self.force_integral + pulse_rate
         if self._comp_friction and not self.stick_velocity > 0.0:
             rate += self._friction_rate(dt, gap, v_d, yd_r, v)
         self._err_applied = err
@@ -303,6 +321,41 @@ class ForceCascade(_Base):
             self.stuck = True
             return P_d - F_hat + self.F_held + self.F_off
         return P_d
+
+    def _breakaway(self, position, v_want):
+        """The breakaway pulse: the valve-level force rate (N/s) that takes the calibrated
+        Stribeck drop F_s - F_c out of P within breakaway_pulse_s, fired on the first cycle the
+        measured position has moved breakaway_detect from where the piston came to rest; the
+        same drop is held in P_d (``drop_offset``) so that the force loop does not put it back,
+        then handed to F_hat over BREAKAWAY_DECAY_S as the piston slides. Back at rest the offset
+        is gone (while stuck F_hat follows P: an offset in P_d would be integrated) and the
+        detector re-arms at the rest position."""
+        rate = 0.0
+        if self._pulse_left > 0:
+            self._pulse_left -= 1
+            self.drop_offset += self.pulse_step
+            rate = self.pulse_step / self.period
+        else:
+            self.drop_offset *= self.drop_decay
+        moved = position - self.rest_position
+        if -self.breakaway_detect < moved < self.breakaway_detect:
+            self._rest += 1
+            if self._rest == REST_CYCLES:
+                # still for REST_CYCLES: stuck (by the position, not v_hat and its noise); the
+                # drop's offset goes (F_hat follows P while stuck) and the detector arms here
+                self.breakaway_armed = True
+                self.drop_offset = 0.0
+        else:
+            if self.breakaway_armed and self._pulse_left == 0 and -self.f_stribeck < v_want < self.f_stribeck:
+                self.breakaways += 1
+                self.pulse_step = (-self.stribeck_drop if moved > 0.0 else self.stribeck_drop) / self.pulse_cycles
+                self._pulse_left = self.pulse_cycles - 1
+                self.drop_offset += self.pulse_step
+                rate = self.pulse_step / self.period
+            self.breakaway_armed = False
+            self.rest_position = position
+            self._rest = 0
+        return rate
 
     def _friction_rate(self, dt, gap, v_d, yd_r, v):
         """The rate of the calibrated seal friction (controller.compensation: Coulomb and
