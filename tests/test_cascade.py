@@ -75,18 +75,23 @@ def test_the_section_has_its_defaults_and_print_config_shows_it():
     c = config.build()["controller"]["cascade"]
     assert c == {"force_bandwidth_hz": 15.0, "position_pole_hz": 4.0, "mode_damping": 0.3,
                  "force_integral_hz": 0.0, "integral_limit": 200.0, "air_spring": "keep", "predict_s": 0.0, "pressure_ceiling": 690000.0,
-                 "stick_velocity": 0.0, "flip_target": "estimate"}
+                 "stick_velocity": 0.0, "flip_target": "estimate", "breakaway_pulse_s": 0.0, "breakaway_detect": 2.0e-6}
     r = epneu_run("--print-config")
     assert r.returncode == 0, r.stderr
+    import yaml
+    assert yaml.safe_load(r.stdout)["controller"]["cascade"] == c
     shown = r.stdout[r.stdout.index("cascade:"):]
-    for key, value in c.items():
-        assert f"{key}: {value}" in shown, key
+    for key in c:
+        assert f"{key}: " in shown, key
 
 
 @pytest.mark.parametrize("setting, key", [("controller.cascade.mode_damping=-1", "controller.cascade.mode_damping"),
                                           ("controller.cascade.air_spring=maybe", "controller.cascade.air_spring"),
                                           ("controller.cascade.position_pole_hz=50", "position_pole_hz"),
-                                          ("controller.cascade.flip_target=sideways", "controller.cascade.flip_target")])
+                                          ("controller.cascade.flip_target=sideways", "controller.cascade.flip_target"),
+                                          ("controller.cascade.breakaway_pulse_s=-0.001", "controller.cascade.breakaway_pulse_s"),
+                                          ("controller.cascade.breakaway_pulse_s=0.5", "controller.cascade.breakaway_pulse_s"),
+                                          ("controller.cascade.breakaway_detect=0", "controller.cascade.breakaway_detect")])
 def test_a_bad_cascade_key_exits_2_naming_it(setting, key):
     r = epneu_run("--config", "configs/sim.yaml", "--config", "configs/twin-cascade.yaml", "--fast",
                   "--no-record", "--quiet", "--set", "loop.duration=0.1", "--set", setting)
@@ -329,5 +334,92 @@ def test_with_the_load_actuator_the_cascade_holds_the_8_cases_within_half_a_mill
         assert r["tv_u"] <= (2000.0 if r["ref"] == "sine" else 600.0), r
     print("\nforce_cascade with the load actuator: ref tF |sigma(tF)| mm, sup after tF mm, max|u| V, TV(u) V")
     for r in eight_loaded:
+        print(f"  {r['ref']:8s} {r['tf']:g}  {abs(r['sigma_at_tf']) * 1e3:.3f}  {r['sup'] * 1e3:.3f}  "
+              f"{r['max_abs_u']:.2f}  {r['tv_u']:.0f}")
+
+
+# --- the breakaway pulse (controller.cascade.breakaway_pulse_s; docs/control.md, "Round 4") ------
+PULSE = ("controller.cascade.breakaway_pulse_s=0.003",)
+
+
+def test_the_breakaway_pulse_takes_the_calibrated_drop_out_at_the_valve_when_the_position_moves():
+    """_breakaway alone: after REST_CYCLES cycles with the measured position still, a move of
+    breakaway_detect fires a pulse: for breakaway_pulse_s / T cycles a force rate of
+    -(F_s - F_c) / breakaway_pulse_s (N/s, the direction against the move), the same drop held in
+    P_d (drop_offset), then handed back to F_hat over BREAKAWAY_DECAY_S; back at rest the offset
+    is gone and the detector re-arms."""
+    from epneu_rt.control.cascade import BREAKAWAY_DECAY_S, REST_CYCLES
+
+    ctl = _flip_controller(*PULSE)
+    drop = 89.67 - 59.53
+    T = ctl.period
+    assert ctl.pulse_cycles == 3 and ctl.stribeck_drop == pytest.approx(drop)
+    y0, det = 0.010, ctl.breakaway_detect
+    assert det == 2e-6
+    slow = 0.5 * ctl.f_stribeck
+    # at rest, not yet armed: nothing (the first sample is a move from the reset's 0: REST_CYCLES after it)
+    for k in range(REST_CYCLES + 1):
+        assert ctl._breakaway(y0, slow) == 0.0
+        assert ctl.breakaway_armed == (k == REST_CYCLES)
+    assert ctl.breakaway_armed and ctl.drop_offset == 0.0
+    # a move smaller than breakaway_detect: still at rest
+    assert ctl._breakaway(y0 + 0.5 * det, slow) == 0.0
+    # it breaks loose upwards: three cycles of -drop/3 per cycle
+    rates = [ctl._breakaway(y0 + det * (1 + k), slow) for k in range(3)]
+    assert rates == pytest.approx([-drop / 3 / T] * 3)
+    assert ctl.drop_offset == pytest.approx(-drop) and ctl.breakaways == 1 and not ctl.breakaway_armed
+    # sliding on: no second pulse; the offset decays at BREAKAWAY_DECAY_S
+    assert ctl._breakaway(y0 + 10 * det, slow) == 0.0
+    assert ctl.drop_offset == pytest.approx(-drop * math.exp(-T / BREAKAWAY_DECAY_S))
+    # stuck again: after REST_CYCLES the offset goes and the detector re-arms; a move down fires +drop
+    for _ in range(REST_CYCLES):
+        ctl._breakaway(y0 + 10 * det, slow)
+    assert ctl.breakaway_armed and ctl.drop_offset == 0.0
+    assert ctl._breakaway(y0 + 8 * det, -slow) == pytest.approx(drop / 3 / T)
+    assert ctl.breakaways == 2
+
+
+def test_the_breakaway_pulse_waits_for_a_slow_desired_motion_and_needs_friction_values():
+    """No pulse while the desired velocity is past the calibrated Stribeck velocity
+    (controller.compensation.stribeck_velocity: there the piston slides on, the drop is F_hat's);
+    off by default, and off without friction values (no drop known)."""
+    from epneu_rt.control.cascade import REST_CYCLES
+
+    ctl = _flip_controller(*PULSE)
+    for _ in range(REST_CYCLES + 1):
+        ctl._breakaway(0.0, 0.0)
+    assert ctl.breakaway_armed
+    assert ctl._breakaway(1e-5, 2.0 * ctl.f_stribeck) == 0.0 and ctl.breakaways == 0
+    assert _flip_controller().pulse_cycles == 0
+    assert _flip_controller(*PULSE, "controller.compensation.coulomb_friction=0.0",
+                            "controller.compensation.static_friction=0.0").pulse_cycles == 0
+
+
+@pytest.fixture(scope="module")
+def eight_pulse(tmp_path_factory):
+    tmp = str(tmp_path_factory.mktemp("cascade-pulse"))
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        return list(pool.map(lambda c: _run(tmp, *c, *PULSE), EIGHT))
+
+
+@pytest.mark.slow     # 8 runs through epneu-run
+def test_the_breakaway_pulse_takes_the_constant_cases_within_0_3_mm(eight_pulse):
+    """configs/twin-cascade.yaml with breakaway_pulse_s 0.003. Measured (docs/control.md, "Round
+    4"): the constant cases 0.194-0.219 mm after tF (0.514-0.582 without the pulse): issue 24's
+    0.3 mm met there; the sine cases 0.486-0.596 mm (0.528-0.537 without): NOT met, sine tF = 4
+    worse than without. max |u| <= 3.74 V, no fault. The bounds are the measured figures with a
+    small margin, so a regression shows."""
+    assert len(eight_pulse) == 8
+    for r in eight_pulse:
+        assert r["faults"] == [], r
+        assert r["max_abs_u"] <= 4.0, r
+        if r["ref"] == "constant":
+            assert r["sup"] <= 0.23e-3, r
+            assert r["tv_u"] <= 1050.0, r
+        else:
+            assert r["sup"] <= 0.61e-3, r
+            assert r["tv_u"] <= 720.0, r
+    print("\nforce_cascade with the breakaway pulse: ref tF |sigma(tF)| mm, sup after tF mm, max|u| V, TV(u) V")
+    for r in eight_pulse:
         print(f"  {r['ref']:8s} {r['tf']:g}  {abs(r['sigma_at_tf']) * 1e3:.3f}  {r['sup'] * 1e3:.3f}  "
               f"{r['max_abs_u']:.2f}  {r['tv_u']:.0f}")
