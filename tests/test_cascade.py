@@ -407,7 +407,7 @@ def test_the_breakaway_pulse_takes_the_constant_cases_within_0_3_mm(eight_pulse)
     """configs/twin-cascade.yaml with breakaway_pulse_s 0.003. Measured (docs/control.md, "Round
     4"): the constant cases 0.194-0.219 mm after tF (0.514-0.582 without the pulse): issue 24's
     0.3 mm met there; the sine cases 0.486-0.596 mm (0.528-0.537 without): NOT met, sine tF = 4
-    worse than without. max |u| <= 3.74 V, no fault. The bounds are the measured figures with a
+    worse than without. max |u| <= 3.72 V, no fault. The bounds are the measured figures with a
     small margin, so a regression shows."""
     assert len(eight_pulse) == 8
     for r in eight_pulse:
