@@ -423,3 +423,29 @@ def test_the_breakaway_pulse_takes_the_constant_cases_within_0_3_mm(eight_pulse)
     for r in eight_pulse:
         print(f"  {r['ref']:8s} {r['tf']:g}  {abs(r['sigma_at_tf']) * 1e3:.3f}  {r['sup'] * 1e3:.3f}  "
               f"{r['max_abs_u']:.2f}  {r['tv_u']:.0f}")
+
+
+@pytest.fixture(scope="module")
+def eight_pulse_last_slide(tmp_path_factory):
+    tmp = str(tmp_path_factory.mktemp("cascade-pulse-ls"))
+    sets = (*PULSE, "controller.cascade.flip_target=last_slide")
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        return list(pool.map(lambda c: _run(tmp, *c, *sets), EIGHT))
+
+
+@pytest.mark.slow     # 8 runs through epneu-run
+def test_the_breakaway_pulse_with_the_last_slide_flip_holds_the_8_cases_within_half_a_millimetre(eight_pulse_last_slide):
+    """breakaway_pulse_s 0.003 and flip_target last_slide (the flip aims at the breakaway level
+    the last slide implies, so its step arrives there slowly: the bound's low-rate regime).
+    Measured (docs/control.md, "Round 4"): sine 0.465-0.488 mm, constant 0.194-0.219 mm after
+    tF, worst 0.488 (G 0.492, the flip alone 0.582); max |u| <= 5.17 V, no fault. Issue 24's
+    0.3 mm is NOT met in the sine cases; the bounds are the measured figures with a small margin."""
+    assert len(eight_pulse_last_slide) == 8
+    for r in eight_pulse_last_slide:
+        assert r["faults"] == [], r
+        assert r["max_abs_u"] <= 5.5, r
+        assert r["sup"] <= (0.5e-3 if r["ref"] == "sine" else 0.23e-3), r
+    print("\nforce_cascade, breakaway pulse + last_slide: ref tF |sigma(tF)| mm, sup after tF mm, max|u| V, TV(u) V")
+    for r in eight_pulse_last_slide:
+        print(f"  {r['ref']:8s} {r['tf']:g}  {abs(r['sigma_at_tf']) * 1e3:.3f}  {r['sup'] * 1e3:.3f}  "
+              f"{r['max_abs_u']:.2f}  {r['tv_u']:.0f}")
