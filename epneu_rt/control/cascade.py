@@ -12,8 +12,13 @@ Structure, top to bottom, every cycle::
                       piston sticks, F_hat held and P_d stepped by -(F_c + F_s) sign(v before),
                       the calibrated friction, until the piston slides; flip_target
                       last_slide: from the load the last slide saw, by the breakaway F_s]
+    breakaway pulse  [breakaway_pulse_s > 0: the measured position moves breakaway_detect from
+                      where it rested, the desired velocity within the Stribeck velocity: the
+                      calibrated drop F_s - F_c out of P at valve level (a force-rate pulse) and
+                      in P_d, handed to F_hat as the piston slides; docs/control.md "Round 4"]
     force loop       B(p, sign u) u = M j_d + b_v a_d - A(p) + K_air v_d
                                       + k_f (P_d - P_pred) + k_i int (P_d - P_pred)
+                                      [+ the breakaway pulse's rate]
                                       [+ dF_f(v_d)/dt, the calibrated friction's rate]
                      P_pred = P_hat + the force the commands in flight will make (predict_s)
     pressure guard   the chamber being filled kept under pressure_ceiling
