@@ -99,9 +99,15 @@ CASES = {
                 "controller.cascade={position_pole_hz: 7.0, predict_s: 0.003, force_integral_hz: 1.0, stick_velocity: 0.002}",
                 "controller.compensation={valve_offset: 0.0, valve_dead_zone: 0.0, coulomb_friction: 59.5, "
                 "static_friction: 89.7}", "sim.faults=[{kind: stall, start: 1.5, duration: 0.1}]"],
+    # the cascade's breakaway pulse (docs/control.md, "Round 4"): the constant reference's
+    # sticks as the desired motion comes to rest fire it
+    "cascade_pulse": ["controller.kind=force_cascade", "controller.kalman.r_pressure=300.0",
+                      "controller.cascade={position_pole_hz: 7.0, stick_velocity: 0.002, breakaway_pulse_s: 0.003}",
+                      "controller.compensation={valve_offset: 0.0, valve_dead_zone: 0.0, coulomb_friction: 59.5, "
+                      "static_friction: 89.7}", "reference={kind: constant, value: 0.04}"],
 }
 CONFIGS = {"twin": "configs/sim.yaml", "twin_stall": "configs/sim.yaml",
-           "cascade": "configs/sim.yaml"}   # the rest: configs/ideal.yaml
+           "cascade": "configs/sim.yaml", "cascade_pulse": "configs/sim.yaml"}   # the rest: configs/ideal.yaml
 
 
 @pytest.mark.skipif(_build.pure_requested(), reason="EPNEU_PURE_PYTHON set: nothing compiled to compare")
