@@ -7,7 +7,7 @@ daemon's loop on the sim backend, supervisor off), and print issue 24's figures 
 * simulated stalls 5/10/20 ms at 3.0, 3.6, 5.5 s
 * other references
 
-Usage: research/cascade_probe.py [--config overlay.yaml ...] [--set key=value ...]
+Usage: research/cascade_probe.py [--base file.yaml ...] [--config overlay.yaml ...] [--set key=value ...]
        [--only eight,quick,loads,stalls,refs]
 (run with the worktree's venv python; EPNEU_PURE_PYTHON=1 while a hot module is being edited).
 """
@@ -61,8 +61,12 @@ def peak_frequency(t, u, tf):
 OVERLAYS: list = []
 
 
-def run(sets, duration=10.0, overlays=None):
-    files = [os.path.join(ROOT, "configs/sim.yaml"), *(OVERLAYS if overlays is None else overlays)]
+BASE = ["configs/sim.yaml"]
+
+
+def run(sets, duration=10.0, overlays=None, base=None):
+    files = [os.path.join(ROOT, f) for f in (BASE if base is None else base)]
+    files += list(OVERLAYS if overlays is None else overlays)
     r = simulate(config.load(files, sets, typed=False), duration)
     t, s, u = r.col("t"), r.col("sigma_true"), r.col("u")
     tf = r.design["tf"]
@@ -78,9 +82,9 @@ def _pool(jobs):
 
 
 def _job(j):
-    name, sets, overlays = j
+    name, sets, overlays, base = j
     try:
-        return name, run(sets, overlays=overlays)
+        return name, run(sets, overlays=overlays, base=base)
     except Exception as exc:  # a design error is a row, not a crash
         return name, {"error": repr(exc)}
 
@@ -89,6 +93,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--config", action="append", default=[], help="overlay files merged over configs/sim.yaml")
+    ap.add_argument("--base", action="append", default=[],
+                    help="files in place of configs/sim.yaml (the unloaded twin: configs/twin.yaml, "
+                         "configs/twin-tuned.yaml), overlays merged over them")
     ap.add_argument("--only", default="eight,loads,stalls,refs")
     a = ap.parse_args(argv)
     base = list(a.set)
@@ -114,7 +121,7 @@ def main(argv=None):
     if "refs" in parts:
         for name, ref in OTHER_REFS.items():
             jobs.append((f"ref {name}", base + [f"reference={ref}"]))
-    jobs = [(n, s, list(a.config)) for n, s in jobs]
+    jobs = [(n, s, list(a.config), list(a.base) or BASE) for n, s in jobs]
     for name, r in _pool(jobs):
         if "error" in r:
             print(f"{name:26s} ERROR {r['error']}")

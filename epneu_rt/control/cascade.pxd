@@ -15,7 +15,8 @@ cdef class ForceCascade(_Base):
     cdef public list _rate_hist
     cdef public double stribeck_drop, breakaway_detect, drop_decay, drop_offset, pulse_step, rest_position
     cdef public long pulse_cycles, _rest, _pulse_left, breakaways
-    cdef public bint breakaway_armed
+    cdef public bint breakaway_armed, rate_capped
+    cdef public double breakaway_rate_limit, breakaway_rate_band, level_up, level_down, t_level_up, t_level_down
 
     @cython.locals(tr=double, dt=double, gap=bint, y_r=double, yd_r=double, ydd_r=double, yddd_r=double,
                    y=double, v=double, a=double, F_hat=double, P_hat=double, F_rate=double,
@@ -23,13 +24,15 @@ cdef class ForceCascade(_Base):
                    v_d=double, a_d=double, j_d=double, e=double, e_dot=double, M=double,
                    P_d=double, hist=list, P_pred=double, err=double, rate=double, model=BenchModel,
                    psi=double, phi_p=double, phi_n=double, u=double, kSv=double, room_P=double, room_N=double,
-                   cap=double, lim=double, pulse_rate=double)
+                   cap=double, lim=double, pulse_rate=double, v_want=double)
     cpdef double step(self, double t, Measurement m) except? -1.0
     cpdef applied(self, double u)
     @cython.locals(sv=double, prev=double, moving=bint)
     cpdef double _friction_flip(self, double P_d, double F_hat, double v, double v_d) except? -1.0
     @cython.locals(rate=double, moved=double)
-    cpdef double _breakaway(self, double position, double v_want) except? -1.0
+    cpdef double _breakaway(self, double position, double v_want, double P_hat, double tr) except? -1.0
+    @cython.locals(lim=double, band=double, d=double, level=double, floor=double)
+    cpdef double _approach(self, double rate, double P_pred, double P_d, double e, double v_want, double tr) except? -1.0
     @cython.locals(mode=long, vf=double, F=double, _dF=double, prev=double)
     cpdef double _friction_rate(self, double dt, bint gap, double v_d, double yd_r, double v) except? -1.0
     @cython.locals(err=double, fi=double, lim=double)

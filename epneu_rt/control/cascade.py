@@ -16,6 +16,13 @@ Structure, top to bottom, every cycle::
                       where it rested, the desired velocity within the Stribeck velocity: the
                       calibrated drop F_s - F_c out of P at valve level (a force-rate pulse) and
                       in P_d, handed to F_hat as the piston slides; docs/control.md "Round 4"]
+    approach         [breakaway_rate_limit > 0: while the position rests behind the desired
+                      motion and a breakaway in that direction was seen within LEVEL_AGE_S,
+                      its level predicted (the last breakaway's measured P there, relative to
+                      the load the last slide saw): P_d raised at once to breakaway_rate_band
+                      short of it, then, within the band, the force rate below set to the
+                      limit until the piston goes; otherwise, within the band of a level, the
+                      rate capped at the limit; docs/control.md "Round 5"]
     force loop       B(p, sign u) u = M j_d + b_v a_d - A(p) + K_air v_d
                                       + k_f (P_d - P_pred) + k_i int (P_d - P_pred)
                                       [+ the breakaway pulse's rate]
@@ -63,6 +70,7 @@ SLIDE_FACTOR = 3.0    # |v_hat| above this many stick_velocity: sliding, the loa
 GUARD_LOOKAHEAD = 0.005   # s: the link's delay (2 cycles) and the spool's lag (2 zeta / w_n = 3.7 ms)
 REST_CYCLES = 10      # cycles the measured position stays within breakaway_detect: stuck, the detector armed
 BREAKAWAY_DECAY_S = 0.01   # s: after the pulse, the drop handed back to F_hat (which follows it while sliding)
+LEVEL_AGE_S = 0.2     # s: a breakaway level older than this (the teeth of one slow stretch are 40-100 ms apart) is not approached
 
 
 def cascade_gains(force_bandwidth_hz, position_pole_hz, mode_damping, mass, viscous, air_stiffness,
@@ -143,6 +151,11 @@ class ForceCascade(_Base):
         self.pulse_cycles = int(round(float(c.breakaway_pulse_s) / self.period)) if self.stribeck_drop > 0.0 else 0
         self.breakaway_detect = float(c.breakaway_detect)    # m
         self.drop_decay = math.exp(-self.period / BREAKAWAY_DECAY_S)
+        # the rate limit near the predicted breakaway (docs/control.md, "Round 5"): the bound
+        # (research/cascade_breakaway_bound.py) says the slip grows with the force rate at the
+        # moment the piston goes; the level is learnt from the breakaways themselves
+        self.breakaway_rate_limit = float(c.breakaway_rate_limit)    # N/s
+        self.breakaway_rate_band = float(c.breakaway_rate_band)      # N
         if self._comp_valve:
             # tried (the calibrated offset and dead band inverted): no better on the twin
             # (docs/control.md); a value given would be silently unused
@@ -167,6 +180,11 @@ class ForceCascade(_Base):
         self._rest = self._pulse_left = 0
         self.breakaway_armed = False
         self.breakaways = 0
+        # the breakaway levels, P at the last breakaway upwards / downwards less the load the
+        # last slide saw then (N); NaN: none seen yet, no limit in that direction
+        self.level_up = self.level_down = math.nan
+        self.t_level_up = self.t_level_down = -1.0e9
+        self.rate_capped = False
 
     def _arm_extra(self, x0):
         self._reset_cascade()
@@ -219,8 +237,9 @@ class ForceCascade(_Base):
         if self.stick_velocity > 0.0:
             P_d = self._friction_flip(P_d, F_hat, v, v_d if self.f_mode != 1 else yd_r)
         pulse_rate = 0.0
-        if self.pulse_cycles:
-            pulse_rate = self._breakaway(m.position, v_d if self.f_mode != 1 else yd_r)
+        v_want = v_d if self.f_mode != 1 else yd_r
+        if self.pulse_cycles or self.breakaway_rate_limit > 0.0:
+            pulse_rate = self._breakaway(m.position, v_want, P_hat, tr)
             P_d += self.drop_offset
         self.P_d = P_d
         # force loop (N/s): feed-forward of the desired motion's force rate, proportional and
@@ -239,6 +258,8 @@ class ForceCascade(_Base):
         rate = M * j_d + self.bv * a_d + self.k_f * err + self.k_i * self.force_integral + pulse_rate
         if self._comp_friction and not self.stick_velocity > 0.0:
             rate += self._friction_rate(dt, gap, v_d, yd_r, v)
+        if self.breakaway_rate_limit > 0.0:
+            rate = self._approach(rate, P_pred, P_d, e, v_want, tr)
         self._err_applied = err
         self.u_n = rate / M
         self.delta_hat = -F_rate / M
@@ -300,7 +321,7 @@ class ForceCascade(_Base):
         prev = self._vd_prev
         self._vd_prev = v_d
         moving = v > sv or v < -sv
-        if self.flip_from_slide and (v > SLIDE_FACTOR * sv or v < -SLIDE_FACTOR * sv):
+        if (self.flip_from_slide or self.breakaway_rate_limit > 0.0) and (v > SLIDE_FACTOR * sv or v < -SLIDE_FACTOR * sv):
             # sliding: F_hat holds the load and the seals' friction at v; the load alone
             self.F_load_slide = F_hat - friction_force(v, self.f_coulomb, self.f_static, self.f_stribeck,
                                                        self.f_smoothing)[0]
@@ -327,14 +348,16 @@ class ForceCascade(_Base):
             return P_d - F_hat + self.F_held + self.F_off
         return P_d
 
-    def _breakaway(self, position, v_want):
+    def _breakaway(self, position, v_want, P_hat, tr):
         """The breakaway pulse: the valve-level force rate (N/s) that takes the calibrated
         Stribeck drop F_s - F_c out of P within breakaway_pulse_s, fired on the first cycle the
         measured position has moved breakaway_detect from where the piston came to rest; the
         same drop is held in P_d (``drop_offset``) so that the force loop does not put it back,
         then handed to F_hat over BREAKAWAY_DECAY_S as the piston slides. Back at rest the offset
         is gone (while stuck F_hat follows P: an offset in P_d would be integrated) and the
-        detector re-arms at the rest position."""
+        detector re-arms at the rest position. Every detected breakaway also records its level
+        for the rate limit (:meth:`_rate_limit`): P_hat then, less the load the last slide saw.
+        With breakaway_pulse_s 0 there is no pulse, only the detector and the levels."""
         rate = 0.0
         if self._pulse_left > 0:
             self._pulse_left -= 1
@@ -351,7 +374,15 @@ class ForceCascade(_Base):
                 self.breakaway_armed = True
                 self.drop_offset = 0.0
         else:
-            if self.breakaway_armed and self._pulse_left == 0 and -self.f_stribeck < v_want < self.f_stribeck:
+            if self.breakaway_armed:
+                if moved > 0.0:
+                    self.level_up = P_hat - self.F_load_slide
+                    self.t_level_up = tr
+                else:
+                    self.level_down = P_hat - self.F_load_slide
+                    self.t_level_down = tr
+            if self.pulse_cycles and self.breakaway_armed and self._pulse_left == 0 \
+                    and -self.f_stribeck < v_want < self.f_stribeck:
                 self.breakaways += 1
                 self.pulse_step = (-self.stribeck_drop if moved > 0.0 else self.stribeck_drop) / self.pulse_cycles
                 self._pulse_left = self.pulse_cycles - 1
@@ -360,6 +391,54 @@ class ForceCascade(_Base):
             self.breakaway_armed = False
             self.rest_position = position
             self._rest = 0
+        return rate
+
+    def _approach(self, rate, P_pred, P_d, e, v_want, tr):
+        """The force rate (N/s) near a predicted breakaway, while the piston rests (the
+        breakaway detector armed). The bound (research/cascade_breakaway_bound.py) says the
+        slip grows with the force rate at the moment the piston goes, and the stuck time costs
+        v_ref x its length: so fast to the level, slow across it. The level for direction d is
+        the last breakaway's there plus the load the last slide saw (the load's drift since
+        allowed for). If the piston rests behind the desired motion (d = sign v_want, d e < 0)
+        and that level is fresh (LEVEL_AGE_S): more than breakaway_rate_band short of it, P_d
+        is raised to band short of it (the force loop's rate k_f); within the band or past it,
+        the rate is d breakaway_rate_limit until the piston goes. Otherwise a rate past the
+        limit is capped within the band of a known level in its direction. Far from a level,
+        sliding, or none seen yet: the rate as the loops ask it."""
+        self.rate_capped = False
+        if not self.breakaway_armed:
+            return rate
+        lim = self.breakaway_rate_limit
+        band = self.breakaway_rate_band
+        d = 0.0
+        level = math.nan
+        if v_want > 0.0 and e < 0.0 and tr - self.t_level_up < LEVEL_AGE_S:
+            d = 1.0
+            level = self.level_up + self.F_load_slide
+        elif v_want < 0.0 and e > 0.0 and tr - self.t_level_down < LEVEL_AGE_S:
+            d = -1.0
+            level = self.level_down + self.F_load_slide
+        if d != 0.0 and level == level:
+            if d * (level - P_pred) > band:
+                floor = level - d * band
+                if d * (floor - P_d) > 0.0:
+                    # P_d raised to the floor: the force loop's share of the difference
+                    rate += self.k_f * (floor - P_d)
+                    self._err_applied += floor - P_d
+                    self.P_d = floor
+                return rate
+            self.rate_capped = True
+            return d * lim
+        if rate > lim:
+            level = self.level_up + self.F_load_slide
+            if level == level and P_pred > level - band:
+                self.rate_capped = True
+                return lim
+        elif rate < -lim:
+            level = self.level_down + self.F_load_slide
+            if level == level and P_pred < level + band:
+                self.rate_capped = True
+                return -lim
         return rate
 
     def _friction_rate(self, dt, gap, v_d, yd_r, v):
@@ -386,6 +465,8 @@ class ForceCascade(_Base):
         if self.k_i == 0.0:
             return
         err = self._err_applied
+        if self.rate_capped:
+            return    # the valve was asked less than the loop wanted: no wind-up either
         if self.saturated and (err > 0.0) == (self.u_unsat > 0.0):
             return
         fi = self.force_integral + dt * err
