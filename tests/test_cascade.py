@@ -78,7 +78,8 @@ def test_the_section_has_its_defaults_and_print_config_shows_it():
     c = config.build()["controller"]["cascade"]
     assert c == {"force_bandwidth_hz": 15.0, "position_pole_hz": 4.0, "mode_damping": 0.3,
                  "force_integral_hz": 0.0, "integral_limit": 200.0, "air_spring": "keep", "predict_s": 0.0, "pressure_ceiling": 690000.0,
-                 "stick_velocity": 0.0, "flip_target": "estimate", "breakaway_pulse_s": 0.0, "breakaway_detect": 2.0e-6}
+                 "stick_velocity": 0.0, "flip_target": "estimate", "breakaway_pulse_s": 0.0, "breakaway_detect": 2.0e-6,
+                 "breakaway_rate_limit": 0.0, "breakaway_rate_band": 20.0}
     r = epneu_run("--print-config")
     assert r.returncode == 0, r.stderr
     import yaml
@@ -94,7 +95,10 @@ def test_the_section_has_its_defaults_and_print_config_shows_it():
                                           ("controller.cascade.flip_target=sideways", "controller.cascade.flip_target"),
                                           ("controller.cascade.breakaway_pulse_s=-0.001", "controller.cascade.breakaway_pulse_s"),
                                           ("controller.cascade.breakaway_pulse_s=0.5", "controller.cascade.breakaway_pulse_s"),
-                                          ("controller.cascade.breakaway_detect=0", "controller.cascade.breakaway_detect")])
+                                          ("controller.cascade.breakaway_detect=0", "controller.cascade.breakaway_detect"),
+                                          ("controller.cascade.breakaway_rate_limit=-100", "controller.cascade.breakaway_rate_limit"),
+                                          ("controller.cascade.breakaway_rate_limit=fast", "controller.cascade.breakaway_rate_limit"),
+                                          ("controller.cascade.breakaway_rate_band=-1", "controller.cascade.breakaway_rate_band")])
 def test_a_bad_cascade_key_exits_2_naming_it(setting, key):
     r = epneu_run("--config", "configs/twin.yaml", "--config", "configs/twin-tuned.yaml", "--config",
                   "configs/twin-cascade.yaml", "--fast",
@@ -453,3 +457,93 @@ def test_the_breakaway_pulse_with_the_last_slide_flip_holds_the_8_cases_within_h
     for r in eight_pulse_last_slide:
         print(f"  {r['ref']:8s} {r['tf']:g}  {abs(r['sigma_at_tf']) * 1e3:.3f}  {r['sup'] * 1e3:.3f}  "
               f"{r['max_abs_u']:.2f}  {r['tv_u']:.0f}")
+
+
+# --- the rate-limited approach (controller.cascade.breakaway_rate_limit; docs/control.md, "Round 5") --
+LIMIT = ("controller.cascade.breakaway_rate_limit=1000.0",)
+
+
+def _armed(ctl, y0=0.010, P=-400.0, tr=5.0):
+    """The detector armed at y0: REST_CYCLES + 1 samples at rest."""
+    from epneu_rt.control.cascade import REST_CYCLES
+
+    for _ in range(REST_CYCLES + 1):
+        ctl._breakaway(y0, 0.0, P, tr)
+    assert ctl.breakaway_armed
+
+
+def test_each_breakaway_records_its_level_per_direction_relative_to_the_last_slides_load():
+    """With the rate limit on and no pulse, the detector still runs: a move of
+    breakaway_detect from rest records P_hat then, less the load the last slide saw, as the
+    level of that direction (and its time); no pulse fires. Off by default: no level kept."""
+    ctl = _flip_controller(*LIMIT)
+    assert ctl.pulse_cycles == 0 and ctl.breakaway_rate_limit == 1000.0 and ctl.breakaway_rate_band == 20.0
+    assert ctl.level_up != ctl.level_up and ctl.level_down != ctl.level_down    # NaN: none seen yet
+    ctl.F_load_slide = 120.0
+    _armed(ctl)
+    det = ctl.breakaway_detect
+    assert ctl._breakaway(0.010 + 1.5 * det, 0.0, 310.0, 5.1) == 0.0    # upwards at P_hat 310 N
+    assert ctl.level_up == pytest.approx(190.0) and ctl.t_level_up == 5.1 and ctl.breakaways == 0
+    assert ctl.level_down != ctl.level_down
+    ctl.F_load_slide = 100.0
+    _armed(ctl, y0=0.011)
+    ctl._breakaway(0.011 - 1.5 * det, 0.0, -60.0, 5.3)                  # downwards at -60 N
+    assert ctl.level_down == pytest.approx(-160.0) and ctl.t_level_down == 5.3
+    assert ctl.level_up == pytest.approx(190.0)
+    assert _flip_controller().breakaway_rate_limit == 0.0
+
+
+def test_the_approach_is_fast_to_the_band_then_at_the_limit_until_the_piston_goes():
+    """While the piston rests behind the desired motion and a fresh level (LEVEL_AGE_S) is
+    known in that direction: more than the band short of level + the last slide's load, P_d
+    is raised to band short of it (the force loop's k_f times the difference added to the
+    rate); within the band or past it, the rate is the limit in that direction; sliding, no
+    level, or ahead of the desired motion: the rate as asked."""
+    from epneu_rt.control.cascade import LEVEL_AGE_S
+
+    ctl = _flip_controller(*LIMIT)
+    ctl.arm(0.0, _rest_measurement())
+    ctl.F_load_slide = 100.0
+    ctl.level_up, ctl.t_level_up = 200.0, 5.0          # predicted upward breakaway at 300 N
+    ctl.level_down, ctl.t_level_down = -200.0, 5.0     # downward at -100 N
+    _armed(ctl)
+    k_f = ctl.k_f
+    # behind (e < 0) while the desired motion goes up, 60 N short: P_d raised to 280 N
+    rate = ctl._approach(50.0, 240.0, 250.0, -1e-4, 0.005, 5.05)
+    assert rate == pytest.approx(50.0 + k_f * 30.0) and ctl.P_d == 280.0 and not ctl.rate_capped
+    # the law's P_d already past the floor: the rate as asked
+    assert ctl._approach(50.0, 240.0, 290.0, -1e-4, 0.005, 5.05) == 50.0
+    # within the band, and past the level: the limit, whatever the loops ask
+    for P_pred, asked in ((285.0, 4000.0), (285.0, -300.0), (310.0, 20.0)):
+        assert ctl._approach(asked, P_pred, 250.0, -1e-4, 0.005, 5.05) == 1000.0 and ctl.rate_capped
+    # downwards, within the band of -100 N
+    assert ctl._approach(-50.0, -90.0, -95.0, 1e-4, -0.005, 5.05) == -1000.0
+    # ahead of the desired motion, or the level stale: only the cap within the band
+    assert ctl._approach(300.0, 285.0, 250.0, +1e-4, 0.005, 5.05) == 300.0
+    assert ctl._approach(4000.0, 285.0, 250.0, +1e-4, 0.005, 5.05) == 1000.0
+    assert ctl._approach(4000.0, 250.0, 250.0, +1e-4, 0.005, 5.05) == 4000.0     # far from it
+    assert ctl._approach(300.0, 240.0, 250.0, -1e-4, 0.005, 5.0 + LEVEL_AGE_S + 0.01) == 300.0
+    # sliding (the detector not armed): nothing
+    ctl._breakaway(0.0105, 0.0, 0.0, 5.1)
+    assert not ctl.breakaway_armed
+    assert ctl._approach(4000.0, 285.0, 250.0, -1e-4, 0.005, 5.1) == 4000.0 and not ctl.rate_capped
+
+
+def _rest_measurement():
+    from hal.base import Measurement
+    p = 5.0157e5
+    return Measurement(0.0, 0, 0.0, p, p)
+
+
+@pytest.mark.slow     # 2 runs through epneu-run
+def test_the_rate_limit_on_the_main_job_takes_sine_tf2_down_but_not_the_8_cases(tmp_path):
+    """configs/sim.yaml (the loaded twin) with breakaway_rate_limit 500 N/s. Measured
+    (docs/control.md, "Round 5"): sine tF = 2 0.480 -> 0.437 mm, sine tF = 3 0.474 -> 0.565 mm
+    (the 8 cases' worst; without the limit 0.480): it does NOT beat the main job's setting.
+    The bounds are the measured figures with a small margin, so a regression shows."""
+    out = [_run(str(tmp_path), "sine", tf, "controller.cascade.breakaway_rate_limit=500.0", configs=("configs/sim.yaml",))
+           for tf in (2.0, 3.0)]
+    for r in out:
+        assert r["faults"] == [], r
+    assert out[0]["sup"] <= 0.45e-3, out[0]
+    assert out[1]["sup"] <= 0.58e-3, out[1]

@@ -106,9 +106,12 @@ CASES = {
                       "controller.cascade={position_pole_hz: 7.0, stick_velocity: 0.002, breakaway_pulse_s: 0.003}",
                       "controller.compensation={valve_offset: 0.0, valve_dead_zone: 0.0, coulomb_friction: 59.5, "
                       "static_friction: 89.7}", "reference={kind: constant, value: 0.04}"],
+    # the cascade's rate-limited approach to the breakaway (docs/control.md, "Round 5") on the main job
+    "cascade_rate_limit": ["controller.cascade.breakaway_rate_limit=500.0"],
 }
 CONFIGS = {"twin": "configs/sim.yaml", "twin_stall": "configs/sim.yaml",
-           "cascade": "configs/sim.yaml", "cascade_pulse": "configs/sim.yaml"}   # the rest: configs/ideal.yaml
+           "cascade": "configs/sim.yaml", "cascade_pulse": "configs/sim.yaml",
+           "cascade_rate_limit": "configs/sim.yaml"}   # the rest: configs/ideal.yaml
 
 
 @pytest.mark.skipif(_build.pure_requested(), reason="EPNEU_PURE_PYTHON set: nothing compiled to compare")
