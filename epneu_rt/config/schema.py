@@ -134,10 +134,11 @@ class CascadeSection(_Section):
     # P, bypassing the force loop (docs/control.md, "Round 4"); 0 = off
     breakaway_pulse_s: Annotated[float, Field(ge=0.0, le=0.05)] = 0.0
     breakaway_detect: Annotated[float, Field(gt=0.0, le=1.0e-3)] = 2.0e-6   # m: moved this far: broken loose
-    # N/s: while the piston sticks (the measured position at rest) and the predicted force P
-    # is within breakaway_rate_band of the breakaway level predicted for that direction (the
-    # last breakaway's measured P there, relative to the load the last slide saw), the force
-    # rate asked of the valve is capped at this (docs/control.md, "Round 5"); 0 = off
+    # N/s: while the piston sticks (the measured position at rest) behind the desired motion
+    # and a breakaway in that direction was seen lately, P_d is raised fast to
+    # breakaway_rate_band short of its level (the last breakaway's measured P there, relative
+    # to the load the last slide saw), then the force rate asked of the valve is this until
+    # the piston goes; otherwise capped at this within the band (docs/control.md, "Round 5"); 0 = off
     breakaway_rate_limit: Annotated[float, Field(ge=0.0, le=1.0e5)] = 0.0
     breakaway_rate_band: Annotated[float, Field(ge=0.0, le=1000.0)] = 20.0   # N: below the predicted level
 
