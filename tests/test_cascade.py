@@ -367,23 +367,23 @@ def test_the_breakaway_pulse_takes_the_calibrated_drop_out_at_the_valve_when_the
     slow = 0.5 * ctl.f_stribeck
     # at rest, not yet armed: nothing (the first sample is a move from the reset's 0: REST_CYCLES after it)
     for k in range(REST_CYCLES + 1):
-        assert ctl._breakaway(y0, slow) == 0.0
+        assert ctl._breakaway(y0, slow, 0.0, 0.0) == 0.0
         assert ctl.breakaway_armed == (k == REST_CYCLES)
     assert ctl.breakaway_armed and ctl.drop_offset == 0.0
     # a move smaller than breakaway_detect: still at rest
-    assert ctl._breakaway(y0 + 0.5 * det, slow) == 0.0
+    assert ctl._breakaway(y0 + 0.5 * det, slow, 0.0, 0.0) == 0.0
     # it breaks loose upwards: three cycles of -drop/3 per cycle
-    rates = [ctl._breakaway(y0 + det * (1 + k), slow) for k in range(3)]
+    rates = [ctl._breakaway(y0 + det * (1 + k), slow, 0.0, 0.0) for k in range(3)]
     assert rates == pytest.approx([-drop / 3 / T] * 3)
     assert ctl.drop_offset == pytest.approx(-drop) and ctl.breakaways == 1 and not ctl.breakaway_armed
     # sliding on: no second pulse; the offset decays at BREAKAWAY_DECAY_S
-    assert ctl._breakaway(y0 + 10 * det, slow) == 0.0
+    assert ctl._breakaway(y0 + 10 * det, slow, 0.0, 0.0) == 0.0
     assert ctl.drop_offset == pytest.approx(-drop * math.exp(-T / BREAKAWAY_DECAY_S))
     # stuck again: after REST_CYCLES the offset goes and the detector re-arms; a move down fires +drop
     for _ in range(REST_CYCLES):
-        ctl._breakaway(y0 + 10 * det, slow)
+        ctl._breakaway(y0 + 10 * det, slow, 0.0, 0.0)
     assert ctl.breakaway_armed and ctl.drop_offset == 0.0
-    assert ctl._breakaway(y0 + 8 * det, -slow) == pytest.approx(drop / 3 / T)
+    assert ctl._breakaway(y0 + 8 * det, -slow, 0.0, 0.0) == pytest.approx(drop / 3 / T)
     assert ctl.breakaways == 2
 
 
@@ -395,9 +395,9 @@ def test_the_breakaway_pulse_waits_for_a_slow_desired_motion_and_needs_friction_
 
     ctl = _flip_controller(*PULSE)
     for _ in range(REST_CYCLES + 1):
-        ctl._breakaway(0.0, 0.0)
+        ctl._breakaway(0.0, 0.0, 0.0, 0.0)
     assert ctl.breakaway_armed
-    assert ctl._breakaway(1e-5, 2.0 * ctl.f_stribeck) == 0.0 and ctl.breakaways == 0
+    assert ctl._breakaway(1e-5, 2.0 * ctl.f_stribeck, 0.0, 0.0) == 0.0 and ctl.breakaways == 0
     assert _flip_controller().pulse_cycles == 0
     assert _flip_controller(*PULSE, "controller.compensation.coulomb_friction=0.0",
                             "controller.compensation.static_friction=0.0").pulse_cycles == 0
