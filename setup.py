@@ -23,7 +23,7 @@ from setuptools.command.build_ext import build_ext as _build_ext
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
-# The modules of the cycle: read (hal.sim, plant, sensors, the world and the link's delay) ->
+# The modules of the cycle: read (hal.sim, plant, sensors, the load actuator, the world and the link's delay) ->
 # supervise -> estimate, control (estimators, kalman, controller, cascade, model, design, reference) ->
 # loop bookkeeping (loop, metrics) -> record (the ring's producer); the arming prediction's
 # nominal cycle (nominal).
@@ -34,6 +34,7 @@ HOT_MODULES = [
     "epneu_rt.sim.world",
     "epneu_rt.sim.wrapper",
     "epneu_rt.sim.delay",
+    "epneu_rt.sim.load",
     "hal.sim",
     "epneu_rt.runtime.supervisor",
     "epneu_rt.control.estimators",

@@ -33,7 +33,21 @@ import math
 KINDS = ("ideal", "pid_cylinder")
 
 
-class IdealLoad:
+class LoadModel:
+    """The base of the load models: ``force``, the force now (N); ``reset(force)``;
+    ``step(duration, reference, velocity)``, the force at the end. Compiled (load.pxd), the
+    world's calls into a model are C calls with C doubles."""
+
+    kind = ""
+
+    def reset(self, force: float = 0.0) -> None:
+        raise NotImplementedError(f"{type(self).__name__} has no reset()")
+
+    def step(self, duration: float, reference: float, velocity: float) -> float:
+        raise NotImplementedError(f"{type(self).__name__} has no step()")
+
+
+class IdealLoad(LoadModel):
     """F_ext = the reference, held."""
 
     kind = "ideal"
@@ -49,7 +63,7 @@ class IdealLoad:
         return self.force
 
 
-class PidCylinderLoad:
+class PidCylinderLoad(LoadModel):
     """The load cylinder and its vendor PID (module doc). ``section``: the
     ``plant.load_actuator`` mapping."""
 

@@ -22,6 +22,8 @@ from .load import load_from_section
 from .plant import Disturbance, Plant, TwinPlant
 from .sensors import SensorModel
 
+_NAN = math.nan
+
 
 class SimWorld(WorldBase):
     """Plant + sensors (+ the perturbation actuator). ``sample_ahead``: the sample for the next
@@ -65,14 +67,14 @@ class SimWorld(WorldBase):
 
     def advance(self, duration: float, u: float) -> None:
         load = self.load
+        plant = self.plant
         if load is not None and duration > 0.0:
-            plant = self.plant
             t0 = plant.t
             f0 = load.force
             f1 = load.step(duration, self.load_reference(), plant.v)
             plant.disturbance.set_ramp(t0, duration, f0, f1)
-            plant._F_t = math.nan      # the plant's cached F_ext belongs to the last ramp
-        self.plant.advance(duration, u)
+            plant._F_t = _NAN          # the plant's cached F_ext belongs to the last ramp
+        plant.advance(duration, u)
 
     def reset(self) -> None:
         if self.load is not None:
@@ -91,7 +93,8 @@ class SimWorld(WorldBase):
     def sample(self, seq):
         m = self.sensors.sample(self.plant, seq)
         # the force on the carriage now (a load cell's reading; the sim's is exact)
-        m.load_force = self.load.force if self.load is not None else self.plant.force_now()
+        load = self.load
+        m.load_force = load.force if load is not None else self.plant.force_now()
         return m
 
     def stats(self) -> dict:
