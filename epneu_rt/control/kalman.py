@@ -56,6 +56,10 @@ def _van_loan(A, Qc, dt):
     return Ad, Ad @ E[:n, n:]
 
 
+_GAINS: dict = {}          # the filter's numbers and dt -> (Ad, K, P): a sweep's worker builds the same filter per run
+GAINS_KEPT = 32
+
+
 def _steady_state(Ad, C, Qd, R):
     """(P, K): a-priori steady-state covariance and correction gain, or DesignError."""
     try:
@@ -114,6 +118,20 @@ class KalmanEstimator:
         got = self._cache.get(key)
         if got is not None:
             return got
+        # the same numbers give the same gains, bit for bit: solved once per process (the
+        # covariance kept read-only, shared by the filters that ask for it)
+        shared = (self.M, self.bv, self.S, self.q_p, self.q_f, self.r_y, self.r_p, key)
+        got = _GAINS.get(shared)
+        if got is None:
+            got = _GAINS[shared] = self._solve_gains(dt)
+            while len(_GAINS) > GAINS_KEPT:
+                del _GAINS[next(iter(_GAINS))]
+        if len(self._cache) < 8:
+            self._cache[key] = got
+        return got
+
+    def _solve_gains(self, dt):
+        """(Ad as rows, K as (position, P) pairs, the a-priori covariance P) for the step ``dt``."""
         M, bv, S = self.M, self.bv, self.S
         n = 6
         A = np.zeros((n, n))
@@ -130,10 +148,8 @@ class KalmanEstimator:
         C[1, 2] = 1.0
         R = np.diag([self.r_y ** 2, 2.0 * (S * self.r_p) ** 2])
         P, K = _steady_state(Ad, C, Qd, R)
-        got = ([list(map(float, r)) for r in Ad], [(float(a), float(b)) for a, b in K], P)
-        if len(self._cache) < 8:
-            self._cache[key] = got
-        return got
+        P.setflags(write=False)
+        return [list(map(float, r)) for r in Ad], [(float(a), float(b)) for a, b in K], P
 
     def _use(self, dt):
         """Take the gains for ``dt`` into the scalars that :meth:`step` reads."""
