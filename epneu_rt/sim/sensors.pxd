@@ -4,6 +4,10 @@ from hal.base cimport Measurement
 from epneu_rt.sim.plant cimport Plant
 
 
+@cython.locals(q=double)
+cdef double _quantised(double y, double res) except? -1.0
+
+
 cdef class SensorModel:
     cdef public bint ideal
     cdef public double res, noise

@@ -9,12 +9,24 @@ import cython
 from hal.base import Measurement
 
 if cython.compiled:  # C's libm, the same functions Python's math module calls
-    from cython.cimports.libc.math import cos as _cos, log as _log, sin as _sin, sqrt as _sqrt
+    from cython.cimports.libc.math import cos as _cos, isinf as _isinf, log as _log, rint as _rint, sin as _sin
+    from cython.cimports.libc.math import sqrt as _sqrt
 else:
     from math import cos as _cos, log as _log, sin as _sin, sqrt as _sqrt
 
 _TWOPI = 2.0 * math.pi  # as random.TWOPI
 _NAN = math.nan
+
+
+def _quantised(y, res):
+    """``round(y / res) * res`` (y not NaN, res > 0). Compiled, without a Python int between:
+    C's rint in the default rounding mode is Python's round, half to even, on the same double
+    (exact: a double's integer value converts back exactly), ``+ 0.0`` makes rint's -0.0 the
+    +0 of Python's int 0; an infinite quotient takes Python's round (its OverflowError)."""
+    q = y / res
+    if cython.compiled and not _isinf(q):
+        return (_rint(q) + 0.0) * res
+    return round(q) * res
 
 
 class SensorModel:
@@ -52,7 +64,7 @@ class SensorModel:
             m.position = y
         else:
             res = self.res
-            m.position = round(y / res) * res if res > 0.0 and y == y else y
+            m.position = _quantised(y, res) if res > 0.0 and y == y else y
         m.p_P = m.p_P + self.p_off
         m.p_N = m.p_N + self.p_off
         return m
@@ -62,7 +74,7 @@ class SensorModel:
         if self.ideal:
             return Measurement(plant.t, seq, y, plant.p_P, plant.p_N, plant.v, plant.acceleration(), y)
         res = self.res
-        yq = round(y / res) * res if res > 0.0 and y == y else y
+        yq = _quantised(y, res) if res > 0.0 and y == y else y
         s = self.noise
         if s > 0.0:
             rng = self.rng
