@@ -35,6 +35,17 @@ def _f(k):
     return round(500.0 * math.sin(0.5 * k * 0.001), 1)
 
 
+def _row(k, u_P, flags, f_ext_ref, f_ext):
+    """One synthetic cycle row of cycle k (1 ms apart): u_N = -u_P, every other field 0."""
+    r = [0.0] * len(FIELD_NAMES)
+    r[FIELD_INDEX["t"]] = k * 0.001
+    r[FIELD_INDEX["seq"]] = k
+    r[FIELD_INDEX["u_P"]], r[FIELD_INDEX["u_N"]] = u_P, -u_P
+    r[FIELD_INDEX["flags"]] = flags
+    r[FIELD_INDEX["f_ext_ref"]], r[FIELD_INDEX["f_ext"]] = f_ext_ref, f_ext
+    return tuple(r)
+
+
 def _make_out(out, drop_frames=0, drop_reported=0, daemon_short=0, load=False, safe_load_force=0.0,
               load_late=False):
     """A HIL result folder for a clean run of CYCLES cycles; ``drop_frames`` command frames
@@ -53,19 +64,13 @@ def _make_out(out, drop_frames=0, drop_reported=0, daemon_short=0, load=False, s
     rec = Recorder(str(out / "hil.mcap"), metadata={"design": {"tf": 1.0}})
     rec.start()
     for k in range(CYCLES + 1):
-        r = [0.0] * len(FIELD_NAMES)
-        r[FIELD_INDEX["t"]] = k * 0.001
-        r[FIELD_INDEX["seq"]] = k
         stop = k == CYCLES
-        r[FIELD_INDEX["u_P"]] = 0.0 if stop else _u(k)
-        r[FIELD_INDEX["u_N"]] = -r[FIELD_INDEX["u_P"]]
-        r[FIELD_INDEX["flags"]] = FLAG_SAFE_STOP if stop else 0
-        r[FIELD_INDEX["f_ext_ref"]] = (0.0 if stop else _f(k)) if load else math.nan
         if load_late:               # the previous sample's force, read a cycle late
-            r[FIELD_INDEX["f_ext"]] = _f(k - 1) - 2.0 if k > 0 else math.nan
+            f_ext = _f(k - 1) - 2.0 if k > 0 else math.nan
         else:
-            r[FIELD_INDEX["f_ext"]] = _f(k) - 2.0 if load else math.nan
-        rec.record(tuple(r))
+            f_ext = _f(k) - 2.0 if load else math.nan
+        rec.record(_row(k, 0.0 if stop else _u(k), FLAG_SAFE_STOP if stop else 0,
+                        (0.0 if stop else _f(k)) if load else math.nan, f_ext))
     rec.close()
     # the wire: a sensor frame and a command pair per cycle, a status frame every 10
     lines, sent = [], 0
@@ -252,19 +257,13 @@ def _make_fault_out(out, safe_load="same", valves_late=0, push_after=False, name
     rec = Recorder(str(fdir / "fault.mcap"), metadata={"design": {"tf": 1.0}})
     rec.start()
     for k in range(k_safe + 2):
-        r = [0.0] * len(FIELD_NAMES)
-        r[FIELD_INDEX["t"]] = k * 0.001
-        r[FIELD_INDEX["seq"]] = k
         stop, faulted = k == k_safe + 1, k == k_safe
         live = not (stop or faulted)
-        r[FIELD_INDEX["u_P"]] = _u(k) if live else 0.0
-        r[FIELD_INDEX["u_N"]] = -r[FIELD_INDEX["u_P"]]
-        r[FIELD_INDEX["flags"]] = FLAG_SAFE_STOP | FLAG_FAULTED if stop else FLAG_FAULTED if faulted else 0
-        r[FIELD_INDEX["f_ext_ref"]] = _f(k + 3000) if live else 0.0
-        r[FIELD_INDEX["f_ext"]] = _f(k + 3000) - 2.0
         if faulted:
             rec.record_fault(fault["t"], kind, fault["detail"])
-        rec.record(tuple(r))
+        rec.record(_row(k, _u(k) if live else 0.0,
+                        FLAG_SAFE_STOP | FLAG_FAULTED if stop else FLAG_FAULTED if faulted else 0,
+                        _f(k + 3000) if live else 0.0, _f(k + 3000) - 2.0))
     rec.close()
     (fdir / "summary.json").write_text(json.dumps({"faults": [fault], "timing": {"cycles": k_safe + 1}}))
     (fdir / "daemon.err").write_text(f"ERROR epneu_rt.runtime.loop: fault at t={fault['t']:.4f} s: {kind} "
