@@ -422,9 +422,9 @@ class ForceCascade(_Base):
             if d * (level - P_pred) > band:
                 floor = level - d * band
                 if d * (floor - P_d) > 0.0:
-                    # P_d raised to the floor: the force loop's share of the difference
+                    # P_d raised to the floor: the force loop's share of the difference (its
+                    # integral keeps the law's own error: step() sets _err_applied after this)
                     rate += self.k_f * (floor - P_d)
-                    self._err_applied += floor - P_d
                     self.P_d = floor
                 return rate
             self.rate_capped = True
