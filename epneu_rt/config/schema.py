@@ -141,6 +141,10 @@ class CascadeSection(_Section):
     # the piston goes; otherwise capped at this within the band (docs/control.md, "Round 5"); 0 = off
     breakaway_rate_limit: Annotated[float, Field(ge=0.0, le=1.0e5)] = 0.0
     breakaway_rate_band: Annotated[float, Field(ge=0.0, le=1000.0)] = 20.0   # N: below the predicted level
+    # the Kalman's force estimate F_hat across a gap in the samples (a stall): `shift` = moved by
+    # the pneumatic force's change over the gap (the acceleration estimate held); `hold` = held,
+    # the acceleration following the measured P (the held command moved P, not the load: docs/control.md, "Round 6b")
+    gap_force: Literal["shift", "hold"] = "shift"
 
 
 class ControllerSection(_Section):
