@@ -18,10 +18,10 @@ the last command), the controller's signals and the plant's true state beside th
         [--every 1] [--set KEY=VALUE ...] [--config C ...]
 
 ``--summary``: only the decomposition figures (the error at the stall's end, the peak after it
-and when, sup after tF). ``--oracle``: at the gap the Kalman's state is set to the plant's true
-one (y, v, P, dP/dt = 0, F), i.e. a perfect re-synchronisation: what is left is the motion
-during the stall and the loop's answer to the true error (the floor of any estimator-side
-recovery).
+and when, sup after tF). ``--oracle N``: from the gap on, for N cycles, the Kalman's state is set
+to the plant's true one at the sample's time before each step (y, v, P, dP/dt = 0, F = P - b_v v
+- M a), i.e. a perfect re-synchronisation: what is left is the motion during the stall and the
+loop's answer to the true error (the floor of any estimator-side recovery).
 """
 from __future__ import annotations
 
@@ -49,8 +49,12 @@ class _Rec:
         self.faults.append((t, kind, detail))
 
 
-def run(cfg_paths, sets, start, duration, oracle=False):
-    """One run of the configuration with the stall; returns (rows as an array, columns, ctl)."""
+def run(cfg_paths, sets, start, duration, oracle=0, estimator_class=None, before_step=None):
+    """One run of the configuration with the stall; returns (rows as an array, columns, ctl).
+    ``estimator_class``: f(the configured estimator's class) -> a subclass to use instead (a
+    variant of its ``resync``, for studies); ``before_step``: f(ctl, t, m) called before every
+    step (a study's change of the controller's attributes; if it returns a number, that command
+    (V) is sent instead of the controller's)."""
     sets = list(sets) + [f"sim.faults=[{{kind: stall, start: {start}, duration: {duration}}}]"]
     cfg = config.load(cfg_paths, sets, typed=False)
     c = copy.deepcopy(dict(cfg))
@@ -62,28 +66,37 @@ def run(cfg_paths, sets, start, duration, oracle=False):
     base = type(build_controller(c))
     rows = []
 
+    truth = {}      # loop time -> the plant's (y, v, P, F) then (F: what the piston sees besides P, b_v v)
+    oracle_left = [0]
+
     class Traced(base):
         def step(self, t, m):
-            u = base.step(self, t, m)
             P = plant.S * (plant.p_P - plant.p_N)
             fx = P - self.bv * plant.v - self.mass * plant.acceleration()
+            truth[round(t, 6)] = (plant.y, plant.v, P, fx)
+            if oracle:
+                if self.t_prev is not None and t - self.t_prev > self._dt_max:
+                    oracle_left[0] = oracle
+                if oracle_left[0] > 0:
+                    # the sample read is the plant now right after the gap (the simulated link
+                    # hands the freshest content over), then one period old as usual
+                    src = round(t if oracle_left[0] == oracle else t - self.period, 6)
+                    ty, tv, tP, tF = truth[src]
+                    self.estimator.x = [ty, tv, tP, 0.0, tF, 0.0]
+                    oracle_left[0] -= 1
+            forced = before_step(self, t, m) if before_step is not None else None
+            u = base.step(self, t, m)
+            if forced is not None:
+                u = forced
+                self.applied(u)
             y_d = self.y_ref + self.xs1
             rows.append((t, plant.y, plant.y - y_d, self.y_hat - y_d, plant.v, self.v_hat, P, self.P_hat,
                          self.P_d, self.F_hat, fx, u, self.y_ref))
             return u
 
     ctl = Traced.from_config(c)
-    if oracle:
-        kal = type(ctl.estimator)
-
-        class OracleKalman(kal):
-            def resync(self, m):
-                # the plant now (the sample read is one period older: 1 ms of motion off)
-                P = plant.S * (plant.p_P - plant.p_N)
-                F = P - self.bv * plant.v - self.M * plant.acceleration()
-                self.x = [plant.y, plant.v, P, 0.0, F, 0.0]
-
-        ctl.estimator = OracleKalman(c)
+    if estimator_class is not None:
+        ctl.estimator = estimator_class(type(ctl.estimator))(c)
     runtime = Runtime(c, backend, ctl, recorder=_Rec())
     runtime.arm()
     try:
@@ -102,11 +115,12 @@ def summary(L, ctl, start, duration):
     win = after & (t < start + duration + 0.3)
     k = int(np.argmax(np.abs(sig) * win))
     tr = metrics.tracking(t, sig, ctl.tf)
+    j = int(np.argmax(np.abs(sig) * (t > ctl.tf)))
     before = (t < start) & (t > start - 0.1)
     return {"e_before_max_mm": 1e3 * np.abs(sig[before]).max(),
             "e_at_end_mm": 1e3 * e[i0], "v_err_at_end_mm_s": 1e3 * (L[i0, 5] - L[i0, 4]),
             "peak_mm": 1e3 * abs(sig[k]), "peak_at_s": t[k] - t[i0],
-            "sup_after_tf_mm": 1e3 * tr["max_abs_sigma_after_tf"]}
+            "sup_after_tf_mm": 1e3 * tr["max_abs_sigma_after_tf"], "sup_at_s": t[j]}
 
 
 def main(argv=None):
@@ -119,7 +133,8 @@ def main(argv=None):
     ap.add_argument("--to", dest="t_to", type=float, default=0.15, help="s relative to the stall's end")
     ap.add_argument("--every", type=int, default=1, help="print every n-th cycle")
     ap.add_argument("--summary", action="store_true")
-    ap.add_argument("--oracle", action="store_true", help="the Kalman set to the plant's true state at the gap")
+    ap.add_argument("--oracle", type=int, default=0, metavar="N",
+                    help="the Kalman's state set to the plant's true one (at the sample's time) for N cycles from the gap")
     a = ap.parse_args(argv)
     L, cols, ctl = run(a.config or ["configs/sim.yaml"], a.set, a.start, a.duration, a.oracle)
     s = summary(L, ctl, a.start, a.duration)
