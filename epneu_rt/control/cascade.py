@@ -161,6 +161,10 @@ class ForceCascade(_Base):
             # (docs/control.md); a value given would be silently unused
             raise DesignError("controller.compensation: kind force_cascade uses no valve compensation "
                               "(set valve_offset and valve_dead_zone to 0)")
+        # across a stall (docs/control.md, "Round 6b"): F_hat held, not moved with P (the held
+        # command moved P). The Kalman's state only: another estimator (the arming prediction's
+        # exact states) has no force state to hold, and re-synchronises as before
+        self.gap_hold_force = c.gap_force == "hold" and self._kalman
         self.mass = bench.mass
         self.bv = bench.friction
         self._reset_cascade()

@@ -20,7 +20,7 @@ cdef class _Base:
     cdef public double valve_offset, valve_dead_zone, f_coulomb, f_static, f_stribeck, f_smoothing
     cdef public double _inv_M, friction_hat, _f_prev, opening
     cdef public long f_mode
-    cdef public bint _comp_valve, _comp_friction
+    cdef public bint _comp_valve, _comp_friction, gap_hold_force
 
     @cython.locals(t_prev=object, dt=double, gap=bint)
     cpdef double _cycle_dt(self, double t, Measurement m) except? -1.0

@@ -89,6 +89,7 @@ class _Base:
         self.f_mode = {"nominal": 0, "reference": 1, "estimated": 2}[comp.friction_velocity]
         self._comp_friction = self.f_coulomb > 0.0 or self.f_static > 0.0
         self._inv_M = 1.0 / bench.mass
+        self.gap_hold_force = False     # a kind that wants F_hat held across a gap sets it
         self._reset_signals()
 
     def _reset_signals(self):
@@ -150,6 +151,8 @@ class _Base:
             resync = getattr(self.estimator, "resync", None)
             if resync is None:
                 self.estimator.reset(m)
+            elif self.gap_hold_force:
+                resync(m, True)     # the force estimate held (force_cascade's gap_force: hold)
             else:
                 resync(m)
             dt = self.period

@@ -194,14 +194,20 @@ class KalmanEstimator:
         self.force_rate = 0.0
         self._use(self.period)
 
-    def resync(self, m) -> None:
+    def resync(self, m, hold_force: bool = False) -> None:
         """After a gap in the samples: restart from the measured position and pneumatic force
         with the velocity and the acceleration held (the external force moves with the
         pneumatic force, so the acceleration estimate does not jump; the filter corrects it
-        from there). Its random-walk model cannot predict over a gap; the rates are dropped."""
+        from there). Its random-walk model cannot predict over a gap; the rates are dropped.
+
+        ``hold_force`` (``controller.cascade.gap_force: hold``): the external force is held
+        instead and the acceleration follows the measured P. Over a stall the valves hold their
+        command, which moves P, not the load or the seals' friction: the change of P is a real
+        acceleration of the piston (docs/control.md, "Round 6b: after a stall")."""
         P = self.S * (m.p_P - m.p_N)
         self._x0 = m.position
-        self._x4 += P - self._x2
+        if not hold_force:
+            self._x4 += P - self._x2
         self._x2 = P
         self._x3 = 0.0
         self._x5 = 0.0
