@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import os
 
 import numpy as np
 
@@ -34,6 +35,14 @@ from epneu_rt import config
 from epneu_rt.assemble import build_backend, build_controller
 from epneu_rt.runtime.loop import Runtime
 from epneu_rt.runtime import metrics
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _path(p):
+    """A configuration path as given, or relative to the repository (the tool runs from anywhere)."""
+    return p if os.path.isabs(p) or os.path.exists(p) else os.path.join(ROOT, p)
 
 
 class _Rec:
@@ -56,7 +65,7 @@ def run(cfg_paths, sets, start, duration, oracle=0, estimator_class=None, before
     step (a study's change of the controller's attributes; if it returns a number, that command
     (V) is sent instead of the controller's)."""
     sets = list(sets) + [f"sim.faults=[{{kind: stall, start: {start}, duration: {duration}}}]"]
-    cfg = config.load(cfg_paths, sets, typed=False)
+    cfg = config.load([_path(p) for p in cfg_paths], sets, typed=False)
     c = copy.deepcopy(dict(cfg))
     c["loop"] = dict(c["loop"], mode="fast")
     c["hal"] = dict(c["hal"], backend="sim")
