@@ -18,6 +18,8 @@ Variants (the Kalman's re-synchronisation at the gap, then the loop's answer):
     oracle3        the Kalman's state set to the plant's true one for 3 cycles from the gap
     damped z=Z n=N F held, then for N cycles the loop's gains placed with mode_damping Z
     kd0 n=N        F held, k_d = 0 for N cycles (the air spring's damping alone)
+    kp0 n=20, kp/2 n=50  F held, k_p = 0 / halved for N cycles: the step of k_p e at the gap
+                   taken out (what a desired motion re-joined at the measured position does first)
     bang U         the true velocity error (plant) driven to 0 at U volts from the gap (not a
                    controller: what an immediate full answer does after the held command)
 """
@@ -91,9 +93,9 @@ def resync_variant(vmode):
     return make
 
 
-def gains_after_gap(n, z=None, kd_scale=1.0):
+def gains_after_gap(n, z=None, kd_scale=1.0, kp_scale=1.0):
     """A before_step hook: for n cycles from the gap, the loop's gains placed with mode_damping
-    z (None: as configured) and k_d scaled."""
+    z (None: as configured), k_d and k_p scaled."""
     s = {"left": 0, "g": None}
 
     def f(ctl, t, m):
@@ -102,7 +104,7 @@ def gains_after_gap(n, z=None, kd_scale=1.0):
             c = ctl.cascade
             kf, kp, kd = cascade_gains(c.force_bandwidth_hz, c.position_pole_hz, c.mode_damping if z is None else z,
                                        ctl.mass, ctl.bv, ctl.air_stiffness0, 0.0)[:3]
-            s["r"] = (kf, kp, kd * kd_scale)
+            s["r"] = (kf, kp * kp_scale, kd * kd_scale)
         if ctl.t_prev is not None and t - ctl.t_prev > ctl._dt_max:
             s["left"] = n
         if s["left"] > 0:
@@ -144,6 +146,8 @@ VARIANTS = {
     "damped z=0.5 n=40": (HOLD, {"before_step": lambda: gains_after_gap(40, 0.5)}),
     "damped z=0.7 n=40": (HOLD, {"before_step": lambda: gains_after_gap(40, 0.7)}),
     "kd0 n=40": (HOLD, {"before_step": lambda: gains_after_gap(40, None, 0.0)}),
+    "kp0 n=20": (HOLD, {"before_step": lambda: gains_after_gap(20, None, 1.0, 0.0)}),
+    "kp/2 n=50": (HOLD, {"before_step": lambda: gains_after_gap(50, None, 1.0, 0.5)}),
     "bang 5": ([], {"before_step": lambda: bang(5.0)}),
     "bang 10": ([], {"before_step": lambda: bang(10.0)}),
 }
