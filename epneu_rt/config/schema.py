@@ -212,6 +212,9 @@ class SensorsSection(_Section):
     seed: Int(ge=0) = 0
     position_offset: Num = 0.0             # m, added to the measured position
     pressure_offset: Num = 0.0             # Pa, added to each measured pressure
+    # N, standard deviation of the load cell's reading (Measurement.load_force, the perturbation
+    # actuator's force); 0 = exact (docs/control.md, "Round 6a")
+    load_force_noise: NonNeg = 0.0
 
 
 class LimitsSection(_Section):
