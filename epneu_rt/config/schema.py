@@ -141,6 +141,14 @@ class CascadeSection(_Section):
     # the piston goes; otherwise capped at this within the band (docs/control.md, "Round 5"); 0 = off
     breakaway_rate_limit: Annotated[float, Field(ge=0.0, le=1.0e5)] = 0.0
     breakaway_rate_band: Annotated[float, Field(ge=0.0, le=1000.0)] = 20.0   # N: below the predicted level
+    # the load on the carriage: `estimate` = the Kalman's force state alone (F_hat); `measured` =
+    # the load cell's reading (Measurement.load_force) low-passed at load_force_filter_hz, fed
+    # forward into P_d and a known input of the Kalman, whose force state estimates the rest;
+    # no reading (NaN) falls back to the estimate, no fault (docs/control.md, "Round 6a")
+    load_force: Literal["estimate", "measured"] = "estimate"
+    # Hz: the first-order low-pass on the reading (research/loaded_loop_loadcell.py: the highest
+    # corner whose 2 N of load-cell noise puts no more into u than the pressure sensors' 300 Pa)
+    load_force_filter_hz: Annotated[float, Field(gt=0.0, le=500.0)] = 30.0
 
 
 class ControllerSection(_Section):
