@@ -14,6 +14,11 @@ cdef class SensorModel:
     cdef public object rng, _random
     cdef public double y_off, p_off
     cdef public bint offsets
+    cdef public double load_noise
+    cdef public object load_rng
+
+    @cython.locals(s=double)
+    cpdef double load_reading(self, double force) except? -1.0
 
     cpdef Measurement sample(self, Plant plant, seq)
     @cython.locals(y=double, res=double)

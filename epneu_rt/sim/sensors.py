@@ -40,6 +40,12 @@ class SensorModel:
     Calibration offsets (the bench twin): ``position_offset`` (m) is added to the
     position reading (before quantisation), ``pressure_offset`` (Pa) to both pressure
     readings, ideal or not; 0 (the schema's default) leaves the readings untouched.
+
+    The load cell (``load_force_noise``, N standard deviation): Gaussian noise on the
+    perturbation actuator's force as read (:meth:`load_reading`, ``Measurement.load_force``),
+    from a generator of its own so that the position and pressure readings stay the same
+    numbers whatever it is; 0 (the default) leaves the reading exact; NaN (no load cell) stays
+    NaN.
     """
 
     def __init__(self, section):   # the ``sensors`` section (every key given: the schema's defaults)
@@ -51,6 +57,15 @@ class SensorModel:
         self.y_off = float(section["position_offset"])
         self.p_off = float(section["pressure_offset"])
         self.offsets = self.y_off != 0.0 or self.p_off != 0.0
+        self.load_noise = float(section.get("load_force_noise", 0.0))
+        self.load_rng = random.Random(f"load cell {section['seed']}")
+
+    def load_reading(self, force):
+        """The load cell's reading of ``force`` (N): with its noise, if any."""
+        s = self.load_noise
+        if s > 0.0 and force == force:
+            return force + self.load_rng.gauss(0.0, s)
+        return force
 
     def sample(self, plant, seq):
         if self.offsets:

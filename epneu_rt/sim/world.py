@@ -92,9 +92,10 @@ class SimWorld(WorldBase):
 
     def sample(self, seq):
         m = self.sensors.sample(self.plant, seq)
-        # the force on the carriage now (a load cell's reading; the sim's is exact)
+        # the force on the carriage now (a load cell's reading: exact, or with
+        # sensors.load_force_noise)
         load = self.load
-        m.load_force = load.force if load is not None else self.plant.force_now()
+        m.load_force = self.sensors.load_reading(load.force if load is not None else self.plant.force_now())
         return m
 
     def stats(self) -> dict:
