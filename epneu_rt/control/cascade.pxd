@@ -17,6 +17,8 @@ cdef class ForceCascade(_Base):
     cdef public long pulse_cycles, _rest, _pulse_left, breakaways
     cdef public bint breakaway_armed, rate_capped
     cdef public double breakaway_rate_limit, breakaway_rate_band, level_up, level_down, t_level_up, t_level_down
+    cdef public bint load_measured
+    cdef public double load_gain, F_meas_lp
 
     @cython.locals(tr=double, dt=double, gap=bint, y_r=double, yd_r=double, ydd_r=double, yddd_r=double,
                    y=double, v=double, a=double, F_hat=double, P_hat=double, F_rate=double,
@@ -24,9 +26,11 @@ cdef class ForceCascade(_Base):
                    v_d=double, a_d=double, j_d=double, e=double, e_dot=double, M=double,
                    P_d=double, hist=list, P_pred=double, err=double, rate=double, model=BenchModel,
                    psi=double, phi_p=double, phi_n=double, u=double, kSv=double, room_P=double, room_N=double,
-                   cap=double, lim=double, pulse_rate=double, v_want=double)
+                   cap=double, lim=double, pulse_rate=double, v_want=double, F_rest=double)
     cpdef double step(self, double t, Measurement m) except? -1.0
     cpdef applied(self, double u)
+    @cython.locals(f=double)
+    cpdef tuple _load_known(self, Measurement m, double dt)
     @cython.locals(sv=double, prev=double, moving=bint)
     cpdef double _friction_flip(self, double P_d, double F_hat, double v, double v_d) except? -1.0
     @cython.locals(rate=double, moved=double)

@@ -7,6 +7,10 @@ Structure, top to bottom, every cycle::
     desired motion   y_d = y_ref + sigma*(t), v_d, a_d, j_d   (the paper's nominal x*(t), u*(t))
     state estimate   y, v, a, P_hat, F_hat   (Kalman: F_hat = P - M a - b_v v, the force-level
                                        disturbance: load + seal friction + what the model misses)
+                     [load_force measured: F_hat = F_meas,lp + F_rest, the load cell's reading
+                      through a first-order low-pass at load_force_filter_hz, a known input of
+                      the Kalman, whose force state then estimates the rest; docs/control.md
+                      "Round 6a"]
     position loop    P_d = M a_d + b_v v_d + F_hat - M (k_p e + k_d e')        e = y - y_d
     friction flip    [stick_velocity > 0: at a reversal of the desired velocity while the
                       piston sticks, F_hat held and P_d stepped by -(F_c + F_s) sign(v before),
@@ -156,6 +160,12 @@ class ForceCascade(_Base):
         # moment the piston goes; the level is learnt from the breakaways themselves
         self.breakaway_rate_limit = float(c.breakaway_rate_limit)    # N/s
         self.breakaway_rate_band = float(c.breakaway_rate_band)      # N
+        # the measured load force (docs/control.md, "Round 6a"): the load cell's reading,
+        # low-passed, fed forward into P_d and given to the Kalman as a known input. Another
+        # estimator (exact states: the arming prediction's) has F_hat = P - M a - b_v v, the
+        # whole force, already: there the option changes nothing
+        self.load_measured = c.load_force == "measured" and self._kalman
+        self.load_gain = 1.0 - math.exp(-2.0 * math.pi * float(c.load_force_filter_hz) * self.period)
         if self._comp_valve:
             # tried (the calibrated offset and dead band inverted): no better on the twin
             # (docs/control.md); a value given would be silently unused
@@ -185,6 +195,7 @@ class ForceCascade(_Base):
         self.level_up = self.level_down = math.nan
         self.t_level_up = self.t_level_down = -1.0e9
         self.rate_capped = False
+        self.F_meas_lp = 0.0    # N: the load cell's reading low-passed (0 with load_force estimate)
 
     def _arm_extra(self, x0):
         self._reset_cascade()
@@ -200,6 +211,11 @@ class ForceCascade(_Base):
             self.air_stiffness0, c.force_integral_hz)
         design["cascade"] = {"k_f": self.k_f, "k_p": self.k_p, "k_d": self.k_d, "k_i": self.k_i,
                              "air_stiffness": self.air_stiffness0}
+        if self.load_measured:
+            f0 = m0.load_force
+            # the filter starts on the reading; none (NaN): at 0, the Kalman's force holds it all
+            self.F_meas_lp = f0 if f0 == f0 else 0.0
+            self.estimator.take_known(self.F_meas_lp)
         return design
 
     def step(self, t, m):
@@ -211,13 +227,19 @@ class ForceCascade(_Base):
         if gap:
             self._rate_hist = [0.0] * self.predict_cycles   # the commands of the gap are long done
         y_r, yd_r, ydd_r, yddd_r = self.reference.at(tr)
-        y, v, a = est.step(m, dt)
+        if self.load_measured:
+            y, v, a = self._load_known(m, dt)
+        else:
+            y, v, a = est.step(m, dt)
         if self._kalman:
             F_hat, P_hat, F_rate = est.force, est.pneumatic_force, est.force_rate
         else:
             P_hat = self.model.S * (m.p_P - m.p_N)
             F_hat = P_hat - self.mass * a - self.bv * v
             F_rate = 0.0
+        F_rest = F_hat      # what the friction flip holds: with the measured load, not the load
+        if self.load_measured:
+            F_hat = F_rest + self.F_meas_lp
         self.F_hat = F_hat
         self.y_ref, self.y_hat, self.v_hat = y_r, y, v
         self.sigma, self.sigma_dot, self.sigma_ddot = y - y_r, v - yd_r, a - ydd_r
@@ -235,7 +257,7 @@ class ForceCascade(_Base):
         M = self.mass
         P_d = M * (a_d - self.k_p * e - self.k_d * e_dot) + self.bv * v_d + F_hat
         if self.stick_velocity > 0.0:
-            P_d = self._friction_flip(P_d, F_hat, v, v_d if self.f_mode != 1 else yd_r)
+            P_d = self._friction_flip(P_d, F_rest, v, v_d if self.f_mode != 1 else yd_r)
         pulse_rate = 0.0
         v_want = v_d if self.f_mode != 1 else yd_r
         if self.pulse_cycles or self.breakaway_rate_limit > 0.0:
@@ -306,6 +328,17 @@ class ForceCascade(_Base):
         self.applied(u)
         return u
 
+    def _load_known(self, m, dt):
+        """The Kalman step with the load cell's reading as a known input (``load_force:
+        measured``): the reading low-passed at load_force_filter_hz (F_meas_lp, N), which
+        goes into P_d too. No reading (NaN: no load cell on this bench, or none yet) is no
+        fault: the filtered force is held and the Kalman's force state takes the load's
+        changes over, as with ``load_force: estimate``."""
+        f = m.load_force
+        if f == f:
+            self.F_meas_lp += self.load_gain * (f - self.F_meas_lp)
+        return self.estimator.step_known(m, dt, self.F_meas_lp)
+
     def _friction_flip(self, P_d, F_hat, v, v_d):
         """The friction's flip fed forward at a reversal of the desired motion (N): if the
         piston sticks (|v_hat| < stick_velocity) when v_d changes sign, the force estimate is
@@ -316,7 +349,9 @@ class ForceCascade(_Base):
         last_slide`` the held force is the load the last slide saw (F_hat - F_f(v_hat), the
         calibrated Stribeck curve, while |v_hat| > SLIDE_FACTOR stick_velocity) and the step
         is the breakaway F_s alone: the level that just breaks the piston loose in the new
-        direction, whatever the seals held while it stuck before the reversal."""
+        direction, whatever the seals held while it stuck before the reversal. With
+        ``load_force: measured``, F_hat here is the Kalman's rest (the load cell's force
+        stays live in P_d): the load the last slide saw is the reading now plus that rest."""
         sv = self.stick_velocity
         prev = self._vd_prev
         self._vd_prev = v_d
@@ -376,10 +411,10 @@ class ForceCascade(_Base):
         else:
             if self.breakaway_armed:
                 if moved > 0.0:
-                    self.level_up = P_hat - self.F_load_slide
+                    self.level_up = P_hat - self.F_load_slide - self.F_meas_lp
                     self.t_level_up = tr
                 else:
-                    self.level_down = P_hat - self.F_load_slide
+                    self.level_down = P_hat - self.F_load_slide - self.F_meas_lp
                     self.t_level_down = tr
             if self.pulse_cycles and self.breakaway_armed and self._pulse_left == 0 \
                     and -self.f_stribeck < v_want < self.f_stribeck:
@@ -414,10 +449,10 @@ class ForceCascade(_Base):
         level = math.nan
         if v_want > 0.0 and e < 0.0 and tr - self.t_level_up < LEVEL_AGE_S:
             d = 1.0
-            level = self.level_up + self.F_load_slide
+            level = self.level_up + self.F_load_slide + self.F_meas_lp
         elif v_want < 0.0 and e > 0.0 and tr - self.t_level_down < LEVEL_AGE_S:
             d = -1.0
-            level = self.level_down + self.F_load_slide
+            level = self.level_down + self.F_load_slide + self.F_meas_lp
         if d != 0.0 and level == level:
             if d * (level - P_pred) > band:
                 floor = level - d * band
@@ -430,12 +465,12 @@ class ForceCascade(_Base):
             self.rate_capped = True
             return d * lim
         if rate > lim:
-            level = self.level_up + self.F_load_slide
+            level = self.level_up + self.F_load_slide + self.F_meas_lp
             if level == level and P_pred > level - band:
                 self.rate_capped = True
                 return lim
         elif rate < -lim:
-            level = self.level_down + self.F_load_slide
+            level = self.level_down + self.F_load_slide + self.F_meas_lp
             if level == level and P_pred < level + band:
                 self.rate_capped = True
                 return -lim

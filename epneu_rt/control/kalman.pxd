@@ -14,3 +14,6 @@ cdef class KalmanEstimator:
 
     @cython.locals(e0=double, e1=double, y=double, v=double, P=double, dP=double, F=double, dF=double)
     cpdef tuple step(self, Measurement m, double dt)
+    @cython.locals(e0=double, e1=double, y=double, v=double, P=double, dP=double, F=double, dF=double, Ft=double)
+    cpdef tuple step_known(self, Measurement m, double dt, double force_known)
+    cpdef take_known(self, double force_known)

@@ -232,6 +232,41 @@ class KalmanEstimator:
         self.force_rate = dF
         return y, v, (P - self.bv * v - F) / self.M
 
+    def step_known(self, m, dt, force_known):
+        """:meth:`step` with a known part of the external force, ``force_known`` (N, held over
+        the step: a measured load, docs/control.md "Round 6a"): it acts on the motion in the
+        prediction as a constant F does (the columns of F in Ad), so the filter's force state
+        F (``est.force``) estimates the rest only. The gains are :meth:`step`'s (a known input
+        does not change the covariance). Returns (y, v, a) with a = (P - b_v v - F - force_known)/M."""
+        if abs(dt - self._dt_used) > 0.05 * self._dt_used:
+            self._use(dt if dt > 0.0 else self.period)
+        e0 = m.position - self._x0
+        e1 = self.S * (m.p_P - m.p_N) - self._x2
+        y = self._x0 + self._k00 * e0 + self._k01 * e1
+        v = self._x1 + self._k10 * e0 + self._k11 * e1
+        P = self._x2 + self._k20 * e0 + self._k21 * e1
+        dP = self._x3 + self._k30 * e0 + self._k31 * e1
+        F = self._x4 + self._k40 * e0 + self._k41 * e1
+        dF = self._x5 + self._k50 * e0 + self._k51 * e1
+        Ft = F + force_known
+        self._x0 = (self._a00 * y + self._a01 * v + self._a02 * P + self._a03 * dP + self._a04 * Ft
+                    + self._a05 * dF)
+        self._x1 = (self._a10 * y + self._a11 * v + self._a12 * P + self._a13 * dP + self._a14 * Ft
+                    + self._a15 * dF)
+        self._x2 = P + self._a23 * dP
+        self._x3 = dP
+        self._x4 = F + self._a45 * dF
+        self._x5 = dF
+        self.force = F
+        self.pneumatic_force = P
+        self.force_rate = dF
+        return y, v, (P - self.bv * v - Ft) / self.M
+
+    def take_known(self, force_known):
+        """At arming: the force state becomes the rest, the whole force less ``force_known`` (N)."""
+        self._x4 -= force_known
+        self.force = self._x4
+
 
 def _arguments(bench, kalman, period: float) -> dict:
     return {"mass": bench.mass, "friction": bench.friction, "area": bench.area, "period": period,
