@@ -185,13 +185,14 @@ def rows(cfg):
     return out
 
 
-def pick_corner(res, load_noise_n: float, pressure_noise_pa: float, share: float = 1.0 / 3.0) -> float:
+def pick_corner(res, load_noise_n: float, pressure_noise_pa: float, share: float = 1.0) -> float:
     """The corner the analysis gives: every step towards the raw reading damps the 36-40 Hz
     mode more, widens the margins and lowers the step's peak (the load cylinder's air spring
     taken out through the force loop instead of through the Kalman's lag), so the only cost is
     the load cell's noise in the command. The highest corner of CORNERS_HZ (stable) whose
     load-cell noise in u is at most ``share`` of what the pressure sensors already put there
-    (1/3: it adds at most 5.4 % to the command's noise, in quadrature)."""
+    (1: the load cell is not the noisiest sensor on the command; the two then add at most
+    41 % in quadrature to the pressure sensors' 0.03-0.04 V)."""
     best = None
     for fc, _g, m, _lo, _hi, noise, _ex, _ve, p_noise in res:
         if fc == 0.0 or not m.stable:
@@ -214,8 +215,8 @@ def report(cfg, out=sys.stdout, noise_n: float = 2.0):
               f"{lo[0]:.2f}, {lo[1]:.3f} | {hi[0]:.1f}, {hi[1]:.3f} | {noise * noise_n:.4f} / {pn * r_p:.4f} | "
               f"{ex[0]*1e3:.3f} / {ex[1]*1e3:.3f}, {ex[2]:.2f} | {ve[0]*1e3:.3f} |", file=out)
     fc = pick_corner(res, noise_n, r_p)
-    print(f"\nthe corner: {fc:g} Hz (the highest whose {noise_n:g} N of load-cell noise puts at most a third of "
-          f"the pressure sensors' noise into u)", file=out)
+    print(f"\nthe corner: {fc:g} Hz (the highest whose {noise_n:g} N of load-cell noise puts no more into u than "
+          f"the pressure sensors' {r_p:g} Pa do)", file=out)
     return res
 
 
