@@ -108,10 +108,12 @@ CASES = {
                       "static_friction: 89.7}", "reference={kind: constant, value: 0.04}"],
     # the cascade's rate-limited approach to the breakaway (docs/control.md, "Round 5") on the main job
     "cascade_rate_limit": ["controller.cascade.breakaway_rate_limit=500.0"],
+    # the measured load force (docs/control.md, "Round 6a") with the load cell's noise, on the main job
+    "cascade_load_cell": ["controller.cascade.load_force=measured", "sensors.load_force_noise=2.0"],
 }
 CONFIGS = {"twin": "configs/sim.yaml", "twin_stall": "configs/sim.yaml",
            "cascade": "configs/sim.yaml", "cascade_pulse": "configs/sim.yaml",
-           "cascade_rate_limit": "configs/sim.yaml"}   # the rest: configs/ideal.yaml
+           "cascade_rate_limit": "configs/sim.yaml", "cascade_load_cell": "configs/sim.yaml"}   # the rest: configs/ideal.yaml
 
 
 @pytest.mark.skipif(_build.pure_requested(), reason="EPNEU_PURE_PYTHON set: nothing compiled to compare")
