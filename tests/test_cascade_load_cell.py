@@ -190,3 +190,64 @@ def test_the_measured_load_takes_the_150_n_step_and_the_2_hz_load_down(tmp_path)
     assert peak(meas2) < peak(est2) - 0.25e-3
     for r in (est, meas, est2, meas2):
         assert r["faults"] == [] and r["tracking"]["max_abs_sigma"] < 0.03
+
+
+# --- over CAN: the load cell's frame is optional ----------------------------------------------
+@pytest.mark.parametrize("load_frames", [False, True])
+def test_over_can_the_option_reads_the_load_frame_or_falls_back_without_it(load_frames):
+    """Real parts: python-can's ``virtual`` bus, the bench emulator (the sim plant; with
+    ``load.enabled`` its load node sends the EPNEU_LOAD_SENSOR frame, 0.1 N a bit) and the
+    daemon's SocketCanBackend, stepped in lockstep; the main job's cascade with `measured` and
+    with `estimate` on the same readings. Without the load node every reading's load_force is
+    NaN and `measured` is `estimate` to the bit, nothing faults; with it the reading is the
+    frame's force and the two differ."""
+    import itertools as it
+
+    from epneu_rt.assemble import socketcan_backend
+    from epneu_rt.sim.emulator import BenchEmulator
+
+    channel = f"loadcell-{os.getpid()}-{int(load_frames)}"
+    bench = config.build({"hal": {"backend": "socketcan"},
+                          "can": {"interface": "virtual", "channel": channel, "stale_after_s": 0.5,
+                                  "open_timeout_s": 0.0},
+                          "load": {"enabled": load_frames},
+                          "plant": {"load_actuator": {"kind": "pid_cylinder" if load_frames else "ideal"}}})
+    est, meas = _controller(), _controller("controller.cascade.load_force=measured")
+    emu = BenchEmulator(bench, lockstep=True, resend_s=10.0)
+    emu.open()
+    be = socketcan_backend(bench)
+    try:
+        emu.send_sample()
+        be.open()
+        emu.resend()
+        be.safe_state()
+        m0 = be.read(0.0)
+        assert emu.step_lockstep(1.0)
+        for c in (est, meas):
+            c.arm(0.0, m0)
+        same, readings = True, []
+        for k in it.count(1):
+            if k > 300:
+                break
+            assert be.wait_for_sample(1.0)
+            m = be.read(k * 1e-3)
+            readings.append(m.load_force)
+            u_e, u_m = est.step(k * 1e-3, m), meas.step(k * 1e-3, m)
+            same = same and u_e == u_m
+            assert math.isfinite(u_m)
+            if load_frames:
+                be.write(u_m, -u_m, k * 1e-3, 50.0)
+            else:
+                be.write(u_m, -u_m, k * 1e-3)
+            assert emu.step_lockstep(1.0)
+        if load_frames:
+            assert all(math.isfinite(f) for f in readings) and max(readings) > 10.0
+            assert all(abs(10.0 * f - round(10.0 * f)) < 1e-6 for f in readings)   # the frame's 0.1 N
+            assert not same and meas.F_meas_lp > 10.0
+        else:
+            assert all(math.isnan(f) for f in readings)
+            assert same and meas.F_meas_lp == 0.0
+        assert be.stats()["faults"] == 0 and be.fault_kind == "none"
+    finally:
+        be.close()
+        emu.close()
