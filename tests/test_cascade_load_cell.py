@@ -18,11 +18,13 @@ from epneu_rt.sim.sensors import SensorModel
 from hal.base import Measurement
 
 MEASURED = ("controller.cascade.load_force=measured", "sensors.load_force_noise=2.0")
+# the main job's cascade as it is on main (explicitly: a proposal may switch configs/sim.yaml)
+ESTIMATE = ("controller.cascade.load_force=estimate", "sensors.load_force_noise=0.0")
 
 
 # --- the load cell's noise ---------------------------------------------------------------------
 def _sensors(**kw):
-    s = dict(config.load("configs/sim.yaml", [], typed=False)["sensors"])
+    s = dict(config.load("configs/sim.yaml", ["sensors.load_force_noise=0.0"], typed=False)["sensors"])
     s.update(kw)
     return SensorModel(s)
 
@@ -38,7 +40,7 @@ def test_the_load_cells_noise_has_its_deviation_and_leaves_the_other_readings_al
     # its generator is its own: the pressure noise is the same numbers with or without it
     from epneu_rt.sim.world import world_from_config
 
-    cfg = config.load("configs/sim.yaml", [], typed=False)
+    cfg = config.load("configs/sim.yaml", ["sensors.load_force_noise=0.0"], typed=False)
     cfg_n = config.load("configs/sim.yaml", ["sensors.load_force_noise=2.0"], typed=False)
     w, wn = world_from_config(cfg), world_from_config(cfg_n)
     w.reset()
@@ -61,7 +63,7 @@ def test_a_bad_value_exits_2_naming_the_key(setting, key):
 
 
 def test_print_config_shows_the_new_keys_with_their_defaults():
-    r = epneu_run("--config", "configs/sim.yaml", "--print-config")
+    r = epneu_run("--print-config")          # the embedded defaults
     assert r.returncode == 0
     assert "load_force: estimate" in r.stdout
     assert "load_force_filter_hz: 30.0" in r.stdout
@@ -108,7 +110,7 @@ def test_with_the_load_known_the_force_state_estimates_the_rest():
 
 # --- the cascade's option ----------------------------------------------------------------------
 def _controller(*sets):
-    return build_controller(config.load("configs/sim.yaml", list(sets), typed=False))
+    return build_controller(config.load("configs/sim.yaml", [*ESTIMATE, *sets], typed=False))
 
 
 def _m(k, y, p_P, p_N, load):
@@ -146,7 +148,7 @@ def test_the_reading_enters_p_d_through_its_filter_and_is_held_when_it_goes():
 
 def _run(tmp, name, *sets, duration=6.0):
     path = os.path.join(tmp, f"{name}.json")
-    extra = [a for s in sets for a in ("--set", s)]
+    extra = [a for s in (*ESTIMATE, *sets) for a in ("--set", s)]
     r = epneu_run("--config", "configs/sim.yaml", "--fast", "--no-record", "--quiet", "--summary", path,
                   "--set", f"loop.duration={duration}", *extra, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
