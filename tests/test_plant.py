@@ -67,17 +67,17 @@ def test_sensor_model_quantises_and_adds_seeded_noise():
     p = plant_from_config(config.build())
     p.y = 0.0123456789
     s = SensorModel({"ideal": False, "position_resolution": 1e-6, "pressure_noise": 300.0, "seed": 3,
-                     "position_offset": 0.0, "pressure_offset": 0.0})
+                     "position_offset": 0.0, "pressure_offset": 0.0, "load_force_noise": 0.0})
     ms = [s.sample(p, k) for k in range(2000)]
     assert ms[0].position == pytest.approx(0.012346, abs=1e-12)
     assert math.isnan(ms[0].velocity) and math.isnan(ms[0].acceleration)
     noise = np.array([m.p_P - p.p_P for m in ms])
     assert abs(noise.mean()) < 30 and noise.std() == pytest.approx(300.0, rel=0.1)
     s2 = SensorModel({"ideal": False, "position_resolution": 1e-6, "pressure_noise": 300.0, "seed": 3,
-                     "position_offset": 0.0, "pressure_offset": 0.0})
+                     "position_offset": 0.0, "pressure_offset": 0.0, "load_force_noise": 0.0})
     assert s2.sample(p, 0).p_P == ms[0].p_P
     ideal = SensorModel({"ideal": True, "position_resolution": 1e-6, "pressure_noise": 300.0, "seed": 3,
-                     "position_offset": 0.0, "pressure_offset": 0.0})
+                     "position_offset": 0.0, "pressure_offset": 0.0, "load_force_noise": 0.0})
     m = ideal.sample(p, 0)
     assert m.position == p.y and m.p_P == p.p_P and m.acceleration == p.acceleration()
 

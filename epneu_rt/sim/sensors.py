@@ -57,7 +57,7 @@ class SensorModel:
         self.y_off = float(section["position_offset"])
         self.p_off = float(section["pressure_offset"])
         self.offsets = self.y_off != 0.0 or self.p_off != 0.0
-        self.load_noise = float(section.get("load_force_noise", 0.0))
+        self.load_noise = float(section["load_force_noise"])
         self.load_rng = random.Random(f"load cell {section['seed']}")
 
     def load_reading(self, force):
