@@ -145,6 +145,14 @@ class CascadeSection(_Section):
     # the pneumatic force's change over the gap (the acceleration estimate held); `hold` = held,
     # the acceleration following the measured P (the held command moved P, not the load: docs/control.md, "Round 6b")
     gap_force: Literal["shift", "hold"] = "shift"
+    # the load on the carriage: `estimate` = the Kalman's force state alone (F_hat); `measured` =
+    # the load cell's reading (Measurement.load_force) low-passed at load_force_filter_hz, fed
+    # forward into P_d and a known input of the Kalman, whose force state estimates the rest;
+    # no reading (NaN) falls back to the estimate, no fault (docs/control.md, "Round 6a")
+    load_force: Literal["estimate", "measured"] = "estimate"
+    # Hz: the first-order low-pass on the reading (research/loaded_loop_loadcell.py: the highest
+    # corner whose 2 N of load-cell noise puts no more into u than the pressure sensors' 300 Pa)
+    load_force_filter_hz: Annotated[float, Field(gt=0.0, le=500.0)] = 30.0
 
 
 class ControllerSection(_Section):
@@ -216,6 +224,9 @@ class SensorsSection(_Section):
     seed: Int(ge=0) = 0
     position_offset: Num = 0.0             # m, added to the measured position
     pressure_offset: Num = 0.0             # Pa, added to each measured pressure
+    # N, standard deviation of the load cell's reading (Measurement.load_force, the perturbation
+    # actuator's force); 0 = exact (docs/control.md, "Round 6a")
+    load_force_noise: NonNeg = 0.0
 
 
 class LimitsSection(_Section):
