@@ -141,6 +141,11 @@ class CascadeSection(_Section):
     # the piston goes; otherwise capped at this within the band (docs/control.md, "Round 5"); 0 = off
     breakaway_rate_limit: Annotated[float, Field(ge=0.0, le=1.0e5)] = 0.0
     breakaway_rate_band: Annotated[float, Field(ge=0.0, le=1000.0)] = 20.0   # N: below the predicted level
+    # Hz: a second-order notch on the force error at the carriage's mode with the load
+    # cylinder's air spring (docs/control.md, "Round 6c"; epneu_rt/control/shaping.py); 0 = off
+    notch_hz: Annotated[float, Field(ge=0.0, le=500.0)] = 0.0
+    notch_width: Annotated[float, Field(gt=0.0, le=10.0)] = 1.6     # the notch's relative width, Delta f / f0
+    notch_depth: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.35     # its gain at notch_hz
 
 
 class ControllerSection(_Section):
