@@ -144,7 +144,7 @@ class CascadeSection(_Section):
     # Hz: a second-order notch on the force error at the carriage's mode with the load
     # cylinder's air spring (docs/control.md, "Round 6c"; epneu_rt/control/shaping.py); 0 = off
     notch_hz: Annotated[float, Field(ge=0.0, le=500.0)] = 0.0
-    notch_width: Annotated[float, Field(gt=0.0, le=10.0)] = 1.6     # the notch's relative width, Delta f / f0
+    notch_width: Annotated[float, Field(gt=0.0, le=10.0)] = 1.2     # the notch's relative width, Delta f / f0
     notch_depth: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.35     # its gain at notch_hz
 
 
