@@ -41,6 +41,7 @@ HOT_MODULES = [
     "epneu_rt.control.kalman",
     "epneu_rt.control.controller",
     "epneu_rt.control.cascade",
+    "epneu_rt.control.shaping",
     "epneu_rt.control.model",
     "epneu_rt.control.design",
     "epneu_rt.control.reference",

@@ -23,7 +23,7 @@ from epneu_rt.record import read_cycles
 ROOT = Path(__file__).resolve().parents[1]
 HOT = ["hal.base", "hal.sim", "epneu_rt.sim.plant", "epneu_rt.sim.sensors", "epneu_rt.sim.world", "epneu_rt.sim.wrapper",
        "epneu_rt.sim.delay", "epneu_rt.sim.load", "epneu_rt.runtime.supervisor", "epneu_rt.control.estimators", "epneu_rt.control.kalman",
-       "epneu_rt.control.controller", "epneu_rt.control.cascade", "epneu_rt.control.model", "epneu_rt.control.design", "epneu_rt.control.reference",
+       "epneu_rt.control.controller", "epneu_rt.control.cascade", "epneu_rt.control.shaping", "epneu_rt.control.model", "epneu_rt.control.design", "epneu_rt.control.reference",
        "epneu_rt.runtime.metrics", "epneu_rt.runtime.clocks", "epneu_rt.runtime.loop", "epneu_rt.nominal",
        "epneu_rt.record.producer"]
 TIMING_FIELDS = {"compute_us", "wakeup_us"}   # wall-clock figures: differ between any two runs

@@ -3,6 +3,7 @@ import cython
 from hal.base cimport Measurement
 from epneu_rt.control.controller cimport _Base
 from epneu_rt.control.model cimport BenchModel, friction_force, solve_input
+from epneu_rt.control.shaping cimport NotchFilter
 
 
 cdef class ForceCascade(_Base):
@@ -17,6 +18,8 @@ cdef class ForceCascade(_Base):
     cdef public long pulse_cycles, _rest, _pulse_left, breakaways
     cdef public bint breakaway_armed, rate_capped
     cdef public double breakaway_rate_limit, breakaway_rate_band, level_up, level_down, t_level_up, t_level_down
+    cdef public bint notch_on
+    cdef public NotchFilter notch
 
     @cython.locals(tr=double, dt=double, gap=bint, y_r=double, yd_r=double, ydd_r=double, yddd_r=double,
                    y=double, v=double, a=double, F_hat=double, P_hat=double, F_rate=double,

@@ -24,10 +24,12 @@ Structure, top to bottom, every cycle::
                       limit until the piston goes; otherwise, within the band of a level, the
                       rate capped at the limit; docs/control.md "Round 5"]
     force loop       B(p, sign u) u = M j_d + b_v a_d - A(p) + K_air v_d
-                                      + k_f (P_d - P_pred) + k_i int (P_d - P_pred)
+                                      + k_f N(P_d - P_pred) + k_i int N(P_d - P_pred)
                                       [+ the breakaway pulse's rate]
                                       [+ dF_f(v_d)/dt, the calibrated friction's rate]
                      P_pred = P_hat + the force the commands in flight will make (predict_s)
+                     [N: notch_hz > 0: a notch on the force error at the load cylinder's mode;
+                      identity when off; docs/control.md "Round 6c"]
     pressure guard   the chamber being filled kept under pressure_ceiling
     u (V)            saturated; the integral held while saturated the same way
 
@@ -62,6 +64,7 @@ import math
 from ..errors import DesignError
 from .controller import _Base
 from .model import friction_force, solve_input
+from .shaping import NotchFilter, notch_coefficients
 
 
 GUARD_BAND = 0.3e5    # Pa: the band below pressure_ceiling where the filling command fades out
@@ -161,6 +164,11 @@ class ForceCascade(_Base):
             # (docs/control.md); a value given would be silently unused
             raise DesignError("controller.compensation: kind force_cascade uses no valve compensation "
                               "(set valve_offset and valve_dead_zone to 0)")
+        # the notch on the force error at the load cylinder's mode (docs/control.md, "Round 6c");
+        # off: an identity never stepped, so the loop is the one without it bit for bit
+        self.notch_on = float(c.notch_hz) > 0.0
+        self.notch = NotchFilter(notch_coefficients(float(c.notch_hz), float(c.notch_width), float(c.notch_depth),
+                                                    self.period) if self.notch_on else (1.0, 0.0, 0.0, 0.0, 0.0))
         self.mass = bench.mass
         self.bv = bench.friction
         self._reset_cascade()
@@ -185,6 +193,7 @@ class ForceCascade(_Base):
         self.level_up = self.level_down = math.nan
         self.t_level_up = self.t_level_down = -1.0e9
         self.rate_capped = False
+        self.notch.reset()
 
     def _arm_extra(self, x0):
         self._reset_cascade()
@@ -253,6 +262,12 @@ class ForceCascade(_Base):
             P_pred += dt * sum(hist)
         self.P_pred = P_pred
         err = P_d - P_pred
+        if self.notch_on:
+            # the gain out at the carriage's mode on the load cylinder's air spring (~30 Hz), the
+            # loop below ~15 Hz as it was; a stall's gap is not a signal to filter
+            if gap:
+                self.notch.reset()
+            err = self.notch.step(err)
         # (not dF_hat/dt: the estimate's rate is its noisiest output; fed forward it made a
         # 2 V rms command on the twin)
         rate = M * j_d + self.bv * a_d + self.k_f * err + self.k_i * self.force_integral + pulse_rate
