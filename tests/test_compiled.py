@@ -108,10 +108,12 @@ CASES = {
                       "static_friction: 89.7}", "reference={kind: constant, value: 0.04}"],
     # the cascade's rate-limited approach to the breakaway (docs/control.md, "Round 5") on the main job
     "cascade_rate_limit": ["controller.cascade.breakaway_rate_limit=500.0"],
+    # the notch on the force error at the load cylinder's mode (docs/control.md, "Round 6c")
+    "cascade_notch": ["controller.cascade.notch_hz=30.1"],
 }
 CONFIGS = {"twin": "configs/sim.yaml", "twin_stall": "configs/sim.yaml",
            "cascade": "configs/sim.yaml", "cascade_pulse": "configs/sim.yaml",
-           "cascade_rate_limit": "configs/sim.yaml"}   # the rest: configs/ideal.yaml
+           "cascade_rate_limit": "configs/sim.yaml", "cascade_notch": "configs/sim.yaml"}   # the rest: configs/ideal.yaml
 
 
 @pytest.mark.skipif(_build.pure_requested(), reason="EPNEU_PURE_PYTHON set: nothing compiled to compare")
