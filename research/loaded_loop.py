@@ -26,7 +26,12 @@ The seals' Coulomb friction is not in it (the carriage sliding), nor the valve's
 
 prints the configured cascade's margins and least damped modes with and without the load
 cylinder, the placement told x K_L of the load cylinder's air spring
-(x = 0 ... 1), and a lower force bandwidth instead.
+(x = 0 ... 1), and a lower force bandwidth instead; then (``--notch-only``: alone) round 6c's
+table: a notch on the force error (epneu_rt/control/shaping.py) centred on the carriage's mode
+on both air springs (:func:`carriage_mode_hz`), width x depth, over the family (the load
+cylinder's stiffness +-30 %, the spool 45-90 Hz, and without the load cylinder): stability,
+the |S| peak (:func:`sensitivity_peak`), the mode's damping, the notch's lag at 7 / 15 Hz and
+the predicted line, |u / F_c| at 36.2 Hz for a force on the carriage (:func:`command_per_force`).
 """
 from __future__ import annotations
 
@@ -63,13 +68,18 @@ class LoadCylinder:
                    valve_hz=s["valve_bandwidth_hz"], rod_mass=s["rod_mass"])
 
 
-def plant_continuous_loaded(bench: la.Bench, op: la.OperatingPoint, load: LoadCylinder | None) -> ct.StateSpace:
+def plant_continuous_loaded(bench: la.Bench, op: la.OperatingPoint, load: LoadCylinder | None,
+                            carriage_force: bool = False) -> ct.StateSpace:
     """Eq. (1) linearised with the load cylinder on the carriage: inputs (opening V, F_ref N),
     outputs (y, p_P, p_N). States (y, v, p_P, p_N[, F_L, c, int e]). ``load`` None: the exact
-    F_ext (F_ref is the force itself), the carriage's mass alone."""
+    F_ext (F_ref is the force itself), the carriage's mass alone. ``carriage_force``: a third
+    input, a force on the carriage towards -y (N; what the seals' stick-slip is to the loop)."""
     S = bench.area
     base = la.plant_continuous(bench, op, with_load=True)
     if load is None:
+        if carriage_force:
+            B = np.hstack([base.B, base.B[:, 1:]])
+            return ct.ss(base.A, B, base.C, np.zeros((3, 3)))
         return base
     M = bench.mass + load.rod_mass
     A4 = np.array(base.A, dtype=float)
@@ -87,30 +97,36 @@ def plant_continuous_loaded(bench: la.Bench, op: la.OperatingPoint, load: LoadCy
     wv = wv if wv > 0.0 else 2.0 * math.pi * 1e5
     A[5, 4], A[5, 5], A[5, 6] = -wv * load.kp, -wv, wv * load.ki
     A[6, 4] = -1.0
-    B = np.zeros((n, 2))
+    B = np.zeros((n, 3 if carriage_force else 2))
     B[:4, 0] = np.asarray(base.B)[:, 0]
     B[5, 1] = wv * load.kp
     B[6, 1] = 1.0
+    if carriage_force:
+        B[1, 2] = -1.0 / M
     C = np.zeros((3, n))
     C[0, 0] = C[1, 2] = C[2, 3] = 1.0
+    if carriage_force:
+        return ct.ss(A, B, C, np.zeros((3, 3)))
     return ct.ss(A, B, C, np.zeros((3, 2)), inputs=["opening", "F_ref"], outputs=["y", "p_P", "p_N"])
 
 
-def plant_discrete_loaded(bench: la.Bench, op: la.OperatingPoint, load: LoadCylinder | None) -> ct.StateSpace:
-    """u (V, written) and F_ref (N, not delayed) -> (y, p_P, p_N) as read: command delay, ZOH,
-    spool on u, the loaded plant, measurement delay."""
+def plant_discrete_loaded(bench: la.Bench, op: la.OperatingPoint, load: LoadCylinder | None,
+                          carriage_force: bool = False) -> ct.StateSpace:
+    """u (V, written) and F_ref (N, not delayed) [and the carriage force, N] -> (y, p_P, p_N) as
+    read: command delay, ZOH, spool on u, the loaded plant, measurement delay."""
     sp = la.spool(bench)
-    pc = plant_continuous_loaded(bench, op, load)
+    pc = plant_continuous_loaded(bench, op, load, carriage_force)
     n = sp.nstates
     if n:
         A = np.block([[sp.A, np.zeros((n, pc.nstates))], [pc.B[:, :1] @ sp.C, pc.A]])
-        B = np.block([[sp.B, np.zeros((n, 1))], [pc.B[:, :1] @ sp.D, pc.B[:, 1:]]])
+        B = np.block([[sp.B, np.zeros((n, pc.ninputs - 1))], [pc.B[:, :1] @ sp.D, pc.B[:, 1:]]])
         C = np.hstack([np.zeros((3, n)), pc.C])
     else:
         A, B, C = pc.A, pc.B, pc.C
-    disc = ct.c2d(ct.ss(A, B, C, np.zeros((3, 2))), bench.period, "zoh")
+    disc = ct.c2d(ct.ss(A, B, C, np.zeros((3, pc.ninputs))), bench.period, "zoh")
     dc, dm = la.delay(bench.delay_command, bench.period, 1), la.delay(bench.delay_measurement, bench.period, 3)
-    inp = ct.append(dc, ct.ss([], [], [], [[1.0]], bench.period))
+    n_other = pc.ninputs - 1
+    inp = ct.append(dc, ct.ss([], [], [], np.eye(n_other), bench.period))
     return ct.series(inp, disc, dm)
 
 
@@ -174,9 +190,11 @@ def cascade_gains_from_config(cfg, op: la.OperatingPoint, extra_stiffness: float
                         valve_gain=M * 0.5 * (phi_p + phi_n), leak_P=leak_P, leak_N=leak_N)
 
 
-def cascade_controller(g: CascadeGains) -> ct.StateSpace:
+def cascade_controller(g: CascadeGains, notch: tuple | None = None) -> ct.StateSpace:
     """The cascade after tF at a constant reference as a discrete LTI system (y, p_P, p_N)
-    deviations -> u (V). States: the Kalman filter's prior (y, v, P, dP, F, dF)."""
+    deviations -> u (V). States: the Kalman filter's prior (y, v, P, dP, F, dF)[, the notch's
+    two]. ``notch``: the coefficients of epneu_rt.control.shaping.notch_coefficients, applied
+    to the force error as ForceCascade does (controller.cascade.notch_hz > 0)."""
     Ad, K = g.kalman_Ad, g.kalman_K
     S = g.area
     Cm = np.zeros((2, 6))
@@ -191,9 +209,20 @@ def cascade_controller(g: CascadeGains) -> ct.StateSpace:
     M = g.mass
     # rate = k_f (M (-k_p y_hat - k_d v_hat) + F_hat - P_hat); u = (rate - M psi) / (M phi)
     w = np.array([-M * g.k_p, -M * g.k_d, -1.0, 0.0, 1.0, 0.0]) * g.k_f
+    leak = np.array([0.0, g.leak_P, g.leak_N]) / g.valve_gain
     Cu = w @ Xc_x / g.valve_gain
-    Du = (w @ Xc_m - np.array([0.0, g.leak_P, g.leak_N])) / g.valve_gain
-    return ct.ss(A, B, Cu[None, :], Du[None, :], g.period, inputs=["y", "p_P", "p_N"], outputs=["u"])
+    Du = w @ Xc_m / g.valve_gain
+    if notch is not None:
+        # the force error (the whole rate here: at rest there is no feed-forward) through the
+        # notch before u = (rate - M psi) / (M phi)
+        b0, b1, b2, a1, a2 = notch
+        N = ct.ss(ct.tf([b0, b1, b2], [1.0, a1, a2], g.period))
+        nc, nn = A.shape[0], N.nstates
+        A = np.block([[A, np.zeros((nc, nn))], [N.B @ Cu[None, :], N.A]])
+        B = np.vstack([B, N.B @ Du[None, :]])
+        Cu = np.concatenate([(N.D @ Cu[None, :])[0], np.asarray(N.C)[0]])
+        Du = (N.D @ Du[None, :])[0]
+    return ct.ss(A, B, Cu[None, :], (Du - leak)[None, :], g.period, inputs=["y", "p_P", "p_N"], outputs=["u"])
 
 
 def closed_loop(P2: ct.StateSpace, C: ct.StateSpace) -> ct.StateSpace:
@@ -253,6 +282,138 @@ def modes(P2: ct.StateSpace, C: ct.StateSpace, split_hz: float = 15.0) -> tuple:
     hi = [(fi, zi) for fi, zi in zip(f, z) if fi >= split_hz]
     pick = lambda xs: min(xs, key=lambda t: t[1]) if xs else (math.nan, math.nan)   # noqa: E731
     return pick(lo), pick(hi)
+
+
+# --------------------------------------------------------------------------------------------
+# round 6c: the notch on the force error at the carriage's mode (docs/control.md)
+def carriage_mode_hz(k_air: float, k_load: float, mass: float) -> float:
+    """The carriage's undamped mode on the chambers' air spring plus the load cylinder's (above
+    its PI's crossover), Hz: sqrt((K_air + K_L) / M) / 2 pi. The notch's centre (the design
+    rule): 30.1 Hz on the main job (71.7 + 71.5 kN/m, 3.4 + 0.6 kg)."""
+    return math.sqrt((k_air + k_load) / mass) / (2.0 * math.pi)
+
+
+def sensitivity_peak(P2: ct.StateSpace, C: ct.StateSpace, f_hz=None) -> tuple:
+    """(max |S|, where in Hz) of S = 1 / (1 + L), L = -C P at the valve command: the inverse of
+    the modulus margin (the smallest distance of L to -1), the one robustness figure that holds
+    for a loop that crosses unity several times (its PM / GM pick one crossing)."""
+    f = np.linspace(0.5, 0.49 / P2.dt, 2000) if f_hz is None else np.asarray(f_hz, dtype=float)
+    z = np.exp(2j * np.pi * f * P2.dt)
+    L = np.squeeze(la.loop_gain(P2[:, 0], C)(z))
+    S = 1.0 / np.abs(1.0 + L)
+    i = int(np.argmax(S))
+    return float(S[i]), float(f[i])
+
+
+def command_per_force(P3: ct.StateSpace, C: ct.StateSpace, f_hz) -> np.ndarray:
+    """|u / F_c| (V/N) of the closed loop at ``f_hz``: the command's answer to a force on the
+    carriage (input 2 of plant_discrete_loaded(..., carriage_force=True)), what the seals'
+    stick-slip excites; its ratio with and without the notch is the predicted change of the line."""
+    f = np.atleast_1d(np.asarray(f_hz, dtype=float))
+    z = np.exp(2j * np.pi * f * P3.dt)
+    Pu = P3[:, 0](z)          # (3, 1, n) responses
+    Pf = P3[:, 2](z)
+    Cz = C(z)                 # (1, 3, n)
+    out = np.empty(f.size)
+    for k in range(f.size):
+        c = np.asarray(Cz[..., k]).reshape(1, 3)
+        pu = np.asarray(Pu[..., k]).reshape(3, 1)
+        pf = np.asarray(Pf[..., k]).reshape(3, 1)
+        out[k] = abs((c @ pf)[0, 0] / (1.0 - (c @ pu)[0, 0]))    # u = C y: positive feedback
+    return out
+
+
+def notch_lag_deg(notch: tuple, f_hz: float, period: float) -> float:
+    """The notch's phase lag at ``f_hz`` (deg, > 0 a lag): what it costs the loop below its
+    centre."""
+    from epneu_rt.control.shaping import notch_response
+
+    return -math.degrees(np.angle(notch_response(notch, f_hz, period)))
+
+
+@dataclass
+class FamilyRow:
+    load_scale: float            # x the load cylinder's stiffness (None: no load cylinder)
+    valve_hz: float
+    stable: bool
+    s_peak: float
+    s_peak_hz: float
+    mode_hz: float               # least damped mode >= 15 Hz
+    mode_zeta: float
+
+
+def family(cfg, notch: tuple | None, load_scales=(0.7, 1.0, 1.3), valve_hz=(45.0, 60.0, 90.0),
+           without_load: bool = True) -> list:
+    """The configured cascade (with ``notch``) over the load cylinder's stiffness x load_scales
+    (it follows its pressures) and the spool's bandwidth (the bench family's 45-90 Hz), and
+    without the load cylinder: stability, |S| peak, the least damped mode above 15 Hz."""
+    b = la.bench_from_config(cfg)
+    op = la.operating_point(b, 0.0, 0.0)
+    lc = load_bench(cfg) or LoadCylinder()
+    C = cascade_controller(cascade_gains_from_config(cfg, op), notch)
+    rows = []
+    scales = list(load_scales) + ([None] if without_load else [])
+    for x in scales:
+        for vh in valve_hz:
+            P2 = plant_discrete_loaded(replace(b, valve_hz=vh), op, None if x is None else replace(lc, stiffness=x * lc.stiffness))
+            st = bool(np.abs(np.linalg.eigvals(closed_loop(P2, C).A)).max() < 1.0)
+            sp, spf = sensitivity_peak(P2, C)
+            _lo, hi = modes(P2, C)
+            rows.append(FamilyRow(x, vh, st, sp, spf, hi[0], hi[1]))
+    return rows
+
+
+def notch_from_rule(cfg, width: float, depth: float) -> tuple:
+    """(centre Hz, coefficients): the notch centred on :func:`carriage_mode_hz` at the operating
+    point (the controller's mass, the chambers' air spring, the load cylinder's data)."""
+    from epneu_rt.control.shaping import notch_coefficients
+
+    b = la.bench_from_config(cfg)
+    op = la.operating_point(b, 0.0, 0.0)
+    lc = load_bench(cfg) or LoadCylinder()
+    g = cascade_gains_from_config(cfg, op)
+    f0 = carriage_mode_hz(la.air_spring_stiffness(b, op), lc.stiffness, g.mass)
+    return f0, notch_coefficients(f0, width, depth, g.period)
+
+
+def notch_report(cfg, out=sys.stdout, widths=(0.8, 1.2, 1.6, 2.0), depths=(0.2, 0.35, 0.5)) -> dict:
+    """Round 6c's tables: the notch at the carriage's mode, width x depth, over the family;
+    the predicted line (|u / F_c| at 36.2 Hz, the measured line, and the band 20-45 Hz)."""
+    from epneu_rt.control.shaping import notch_coefficients
+
+    b = la.bench_from_config(cfg)
+    op = la.operating_point(b, 0.0, 0.0)
+    lc = load_bench(cfg) or LoadCylinder()
+    g = cascade_gains_from_config(cfg, op)
+    f0, _ = notch_from_rule(cfg, 1.0, 0.0)
+    k_air = la.air_spring_stiffness(b, op)
+    spread = [carriage_mode_hz(k_air, x * lc.stiffness, g.mass) for x in (0.7, 1.3)]
+    print(f"\nround 6c: the notch on the force error at the carriage's mode sqrt((K_air + K_L)/M)/2pi = "
+          f"{f0:.1f} Hz ({spread[0]:.1f}-{spread[1]:.1f} Hz for K_L +-30 %; without the load cylinder "
+          f"{carriage_mode_hz(k_air, 0.0, g.mass):.1f} Hz); family = K_L x 0.7 / 1 / 1.3 x spool 45 / 60 / 90 Hz, "
+          f"and without the load cylinder (3 spools):", file=out)
+    print("| width | depth | lag at 7 / 15 Hz deg | nominal: |S| max, mode >= 15 Hz Hz zeta | loaded family: all stable, "
+          "|S| max, zeta min | no load cylinder: stable, |S| max | |u/F_c| at 36.2 Hz mV/N | 20-45 Hz mean mV/N |", file=out)
+    print("|---|---|---|---|---|---|---|---|", file=out)
+    P3 = plant_discrete_loaded(b, op, lc, carriage_force=True)
+    band = np.linspace(20.0, 45.0, 51)
+    res = {"f0": f0, "spread": spread, "rows": []}
+    for w, d in [(None, None)] + [(w, d) for w in widths for d in depths]:
+        notch = None if w is None else notch_coefficients(f0, w, d, g.period)
+        rows = family(cfg, notch)
+        nom = rows[4]
+        loaded, bare = rows[:9], rows[9:]
+        C = cascade_controller(g, notch)
+        line = command_per_force(P3, C, [36.2])[0]
+        bandm = float(np.mean(command_per_force(P3, C, band)))
+        lag = (0.0, 0.0) if notch is None else (notch_lag_deg(notch, 7.0, g.period), notch_lag_deg(notch, 15.0, g.period))
+        res["rows"].append((w, d, lag, nom, loaded, bare, line, bandm))
+        print(f"| {'none' if w is None else f'{w:g}'} | {'' if d is None else f'{d:g}'} | {lag[0]:.1f} / {lag[1]:.1f} | "
+              f"{nom.s_peak:.2f}, {nom.mode_hz:.1f} {nom.mode_zeta:.3f} | "
+              f"{'yes' if all(r.stable for r in loaded) else 'NO'}, {max(r.s_peak for r in loaded):.2f}, "
+              f"{min(r.mode_zeta for r in loaded):.3f} | {'yes' if all(r.stable for r in bare) else 'NO'}, "
+              f"{max(r.s_peak for r in bare):.2f} | {1e3*line:.2f} | {1e3*bandm:.2f} |", file=out, flush=True)
+    return res
 
 
 def report(cfg, out=sys.stdout) -> dict:
@@ -338,10 +499,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--config", action="append", required=True)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--notch-only", action="store_true", help="round 6c's notch tables alone")
     a = ap.parse_args(argv)
     from epneu_rt import config
 
-    report(config.load(a.config if len(a.config) > 1 else a.config[0], list(a.set)))
+    cfg = config.load(a.config if len(a.config) > 1 else a.config[0], list(a.set))
+    if not a.notch_only:
+        report(cfg)
+    notch_report(cfg)
     return 0
 
 

@@ -5,6 +5,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np
+import pytest
 
 import loaded_loop as ll
 import loop_analysis as la
@@ -21,18 +22,25 @@ def _cfg(*sets):
     return config.load(LOADED_CASCADE, list(sets))
 
 
-def test_the_linear_cascade_is_the_real_controller_for_small_signals():
+@pytest.mark.parametrize("notch", [False, True])
+def test_the_linear_cascade_is_the_real_controller_for_small_signals(notch):
     """The loaded cascade (friction values 0: no flip, a reversal is not small-signal; reference
     0 so the desired motion is at rest) stepped by epneu_rt itself about the operating point,
-    against cascade_controller()."""
+    against cascade_controller(); with the notch (controller.cascade.notch_hz, round 6c) too."""
     from hal.base import Measurement
     from epneu_rt.control.controller import build_controller
+    from epneu_rt.control.shaping import notch_coefficients
 
-    cfg = _cfg("reference={kind: constant, value: 0.0}", "controller.compensation.coulomb_friction=0",
-               "controller.compensation.static_friction=0")
+    sets = ["reference={kind: constant, value: 0.0}", "controller.compensation.coulomb_friction=0",
+            "controller.compensation.static_friction=0"]
+    if notch:
+        sets += ["controller.cascade.notch_hz=30.1", "controller.cascade.notch_width=1.2",
+                 "controller.cascade.notch_depth=0.35"]
+    cfg = _cfg(*sets)
     b = la.bench_from_config(cfg)
     op = la.operating_point(b)
-    C = ll.cascade_controller(ll.cascade_gains_from_config(cfg, op))
+    C = ll.cascade_controller(ll.cascade_gains_from_config(cfg, op),
+                              notch_coefficients(30.1, 1.2, 0.35, T) if notch else None)
     ctl = build_controller(cfg)
     ctl.arm(0.0, Measurement(0.0, 0, op.y, op.p_P, op.p_N))
     rng = np.random.default_rng(3)
@@ -107,3 +115,55 @@ def test_the_load_cylinder_is_a_spring_above_its_pi_and_none_at_rest():
         return lc.stiffness * s / (s - lc.gain * c_over_F)
     assert abs(FL_over_y(0.01)) < 0.01 * lc.stiffness
     assert abs(FL_over_y(40.0)) == __import__("pytest").approx(lc.stiffness, rel=0.15)
+
+
+# --- round 6c: the notch at the carriage's mode -------------------------------------------------
+def test_the_notchs_centre_is_the_carriages_mode_on_both_air_springs():
+    cfg = _cfg()
+    f0, _c = ll.notch_from_rule(cfg, 1.2, 0.35)
+    b = la.bench_from_config(cfg)
+    k_air = la.air_spring_stiffness(b, la.operating_point(b, 0.0, 0.0))
+    assert f0 == pytest.approx(np.sqrt((k_air + 71500.0) / 4.0) / (2 * np.pi), rel=1e-9)
+    assert f0 == pytest.approx(30.1, abs=0.05)
+
+
+def test_without_the_notch_the_family_loses_the_loop_and_with_it_every_bench_keeps_a_modulus_margin():
+    """The configured cascade over the load cylinder's stiffness x 0.7 / 1 / 1.3, the spool at 45 /
+    60 / 90 Hz and without the load cylinder: without the notch |S| peaks at 20 on the nominal
+    bench (the 39.8 Hz mode, zeta 0.010) and a stiffer load cylinder is unstable; the design
+    rule's notch (30.1 Hz, width 1.2, depth 0.35) keeps every one stable with |S| <= 2.5
+    (a modulus margin of 0.4: GM >= 4.4 dB, PM >= 23 deg), its mode damped 7 times more."""
+    cfg = _cfg()
+    rows0 = ll.family(cfg, None)
+    assert rows0[4].s_peak > 15.0 and rows0[4].mode_zeta < 0.02
+    assert not all(r.stable for r in rows0[:9])
+    _f0, c = ll.notch_from_rule(cfg, 1.2, 0.35)
+    rows = ll.family(cfg, c)
+    assert all(r.stable for r in rows)
+    assert max(r.s_peak for r in rows) <= 2.5
+    assert rows[4].mode_zeta > 7 * rows0[4].mode_zeta
+
+
+def test_the_notch_cuts_the_commands_answer_to_a_carriage_force_at_the_line():
+    """|u / F_c| at 36.2 Hz (the measured line), the closed loop with the load cylinder: the
+    notch takes it to less than half (predicted 181 -> 73 mV/N); at 2 Hz it changes < 10 %."""
+    cfg = _cfg()
+    b = la.bench_from_config(cfg)
+    op = la.operating_point(b, 0.0, 0.0)
+    g = ll.cascade_gains_from_config(cfg, op)
+    P3 = ll.plant_discrete_loaded(b, op, ll.load_bench(cfg), carriage_force=True)
+    _f0, c = ll.notch_from_rule(cfg, 1.2, 0.35)
+    off = ll.command_per_force(P3, ll.cascade_controller(g), [2.0, 36.2])
+    on = ll.command_per_force(P3, ll.cascade_controller(g, c), [2.0, 36.2])
+    assert on[1] < 0.5 * off[1]
+    assert on[0] == pytest.approx(off[0], rel=0.1)
+
+
+def test_the_carriage_force_input_is_the_load_path_without_the_load_cylinder():
+    """plant_discrete_loaded(carriage_force=True) with no load cylinder: its third input is the
+    exact F_ext's (the second), both a force on the carriage towards -y."""
+    cfg = _cfg()
+    b = la.bench_from_config(cfg)
+    op = la.operating_point(b, 0.0, 0.0)
+    P3 = ll.plant_discrete_loaded(b, op, None, carriage_force=True)
+    assert np.allclose(P3.B[:, 1], P3.B[:, 2]) and np.abs(P3.B[:, 2]).max() > 0
