@@ -128,3 +128,58 @@ def test_the_notch_takes_the_36_hz_line_out_of_the_main_jobs_command(tmp_path):
     assert band0 > 0.5          # the line is there without the notch
     assert band1 < 0.5 * band0
     assert _band_rms(u1, dt, 10.0, 499.0) < 0.8 * _band_rms(u0, dt, 10.0, 499.0)
+
+
+# --- the friction flip with the notch on -------------------------------------------------------------
+def _main_job_controller(*sets):
+    from epneu_rt.control.controller import build_controller
+
+    return build_controller(config.load(["configs/sim.yaml"], list(sets), typed=False))
+
+
+@pytest.mark.parametrize("notch", [False, True])
+def test_with_the_notch_a_rebound_against_the_wanted_motion_is_not_read_as_the_last_slide(notch):
+    """flip_target last_slide (the main job): the load the last slide saw is F_hat - F_f(v_hat)
+    while |v_hat| > SLIDE_FACTOR stick_velocity. With the notch the carriage rings after a slip
+    and rebounds against the wanted motion for a few ms, F_f(v) turned round while F_hat has
+    not followed (docs/control.md, "Round 6c"): that is not read. Without the notch, as before."""
+    from epneu_rt.control.cascade import SLIDE_FACTOR
+    from epneu_rt.control.model import friction_force
+
+    ctl = _main_job_controller(f"controller.cascade.notch_hz={30.1 if notch else 0.0}")
+    v = 1.5 * SLIDE_FACTOR * ctl.stick_velocity
+    F_f = friction_force(v, ctl.f_coulomb, ctl.f_static, ctl.f_stribeck, ctl.f_smoothing)[0]
+    ctl._friction_flip(100.0, 400.0, -v, -1e-3)          # sliding along the wanted motion (-y)
+    assert ctl.F_load_slide == pytest.approx(400.0 + F_f)
+    ctl._friction_flip(100.0, 300.0, +v, -1e-3)          # a rebound (+y) against it
+    if notch:
+        assert ctl.F_load_slide == pytest.approx(400.0 + F_f)
+    else:
+        assert ctl.F_load_slide == pytest.approx(300.0 - F_f)
+
+
+@pytest.mark.parametrize("notch", [False, True])
+def test_with_the_notch_a_reversal_met_while_slipping_flips_at_the_first_stuck_cycle(notch):
+    """The flip fires at a reversal of the wanted velocity while the piston sticks. A reversal
+    that comes during a slip: with the notch kept for STICK_HOLD_S and flipped at the first
+    stuck cycle (the breakaway towards the new direction from the last slide's load); without
+    it let go, as before."""
+    ctl = _main_job_controller(f"controller.cascade.notch_hz={30.1 if notch else 0.0}")
+    sv = ctl.stick_velocity
+    ctl._friction_flip(100.0, 400.0, -4 * sv, -1e-3)     # sliding towards -y: the load seen
+    load = ctl.F_load_slide
+    assert ctl._friction_flip(100.0, 400.0, -2 * sv, +1e-4) == 100.0   # the reversal, still moving
+    assert not ctl.stuck
+    got = ctl._friction_flip(100.0, 380.0, 0.0, +2e-4)   # the next cycle, stuck
+    if notch:
+        assert ctl.stuck
+        assert got == pytest.approx(100.0 - 380.0 + load + ctl.f_static)
+    else:
+        assert not ctl.stuck and got == 100.0
+    # past STICK_HOLD_S the kept reversal is gone
+    ctl2 = _main_job_controller(f"controller.cascade.notch_hz={30.1 if notch else 0.0}")
+    ctl2._friction_flip(100.0, 400.0, -4 * sv, -1e-3)
+    ctl2._friction_flip(100.0, 400.0, -2 * sv, +1e-4)
+    for _ in range(ctl2.hold_cycles):
+        ctl2._friction_flip(100.0, 400.0, 2 * sv, +2e-4)
+    assert ctl2._friction_flip(100.0, 380.0, 0.0, +2e-4) == 100.0 and not ctl2.stuck

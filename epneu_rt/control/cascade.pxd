@@ -19,6 +19,8 @@ cdef class ForceCascade(_Base):
     cdef public bint breakaway_armed, rate_capped
     cdef public double breakaway_rate_limit, breakaway_rate_band, level_up, level_down, t_level_up, t_level_down
     cdef public bint notch_on
+    cdef public long _flip_late
+    cdef public double _flip_before
     cdef public NotchFilter notch
 
     @cython.locals(tr=double, dt=double, gap=bint, y_r=double, yd_r=double, ydd_r=double, yddd_r=double,
@@ -30,7 +32,7 @@ cdef class ForceCascade(_Base):
                    cap=double, lim=double, pulse_rate=double, v_want=double)
     cpdef double step(self, double t, Measurement m) except? -1.0
     cpdef applied(self, double u)
-    @cython.locals(sv=double, prev=double, moving=bint)
+    @cython.locals(sv=double, prev=double, moving=bint, reversal=bint)
     cpdef double _friction_flip(self, double P_d, double F_hat, double v, double v_d) except? -1.0
     @cython.locals(rate=double, moved=double)
     cpdef double _breakaway(self, double position, double v_want, double P_hat, double tr) except? -1.0

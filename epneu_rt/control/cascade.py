@@ -194,6 +194,8 @@ class ForceCascade(_Base):
         self.t_level_up = self.t_level_down = -1.0e9
         self.rate_capped = False
         self.notch.reset()
+        self._flip_late = 0
+        self._flip_before = 0.0
 
     def _arm_extra(self, x0):
         self._reset_cascade()
@@ -336,8 +338,12 @@ class ForceCascade(_Base):
         prev = self._vd_prev
         self._vd_prev = v_d
         moving = v > sv or v < -sv
-        if (self.flip_from_slide or self.breakaway_rate_limit > 0.0) and (v > SLIDE_FACTOR * sv or v < -SLIDE_FACTOR * sv):
-            # sliding: F_hat holds the load and the seals' friction at v; the load alone
+        if (self.flip_from_slide or self.breakaway_rate_limit > 0.0) and (v > SLIDE_FACTOR * sv or v < -SLIDE_FACTOR * sv) \
+                and not (self.notch_on and v * v_d <= 0.0):
+            # sliding: F_hat holds the load and the seals' friction at v; the load alone. With the
+            # notch, only a slide along the wanted motion: the carriage's rebound after a slip (its
+            # mode, no longer driven by the force loop, rings; docs/control.md "Round 6c") turns
+            # F_f(v) round for a few ms while F_hat has not followed: the load read then is 2 F_c off
             self.F_load_slide = F_hat - friction_force(v, self.f_coulomb, self.f_static, self.f_stribeck,
                                                        self.f_smoothing)[0]
         if self._hold_left > 0:
@@ -348,7 +354,21 @@ class ForceCascade(_Base):
                 self.stuck = True
                 return P_d - F_hat + self.F_held + self.F_off
         self.stuck = False
-        if not moving and ((prev > 0.0 and v_d < 0.0) or (prev < 0.0 and v_d > 0.0)):
+        reversal = (prev > 0.0 and v_d < 0.0) or (prev < 0.0 and v_d > 0.0)
+        if self.notch_on:
+            # with the notch the carriage's slips ring longer: a reversal that comes while it
+            # slips is kept for STICK_HOLD_S and flipped at the first cycle it sticks (without the
+            # notch a reversal met while moving is let go, as before)
+            if reversal and moving:
+                self._flip_late = self.hold_cycles
+                self._flip_before = prev
+            elif self._flip_late > 0:
+                self._flip_late -= 1
+                if not moving and not reversal:
+                    reversal = True
+                    prev = self._flip_before
+                    self._flip_late = 0
+        if not moving and reversal:
             self._hold_left = self.hold_cycles
             if self.flip_from_slide:
                 # the load as the last slide saw it, and the breakaway in the new direction:
