@@ -74,7 +74,7 @@ def test_the_design_refuses_bad_values_naming_the_key(args, key):
 def test_the_notch_keys_default_off_and_print_config_shows_them():
     c = config.build()["controller"]["cascade"]
     assert (c["notch_hz"], c["notch_width"], c["notch_depth"]) == (0.0, 1.2, 0.35)
-    r = epneu_run("--config", "configs/sim.yaml", "--print-config")
+    r = epneu_run("--print-config")
     assert r.returncode == 0, r.stderr
     shown = r.stdout[r.stdout.index("cascade:"):]
     for line in ("notch_hz: 0.0", "notch_width: 1.2", "notch_depth: 0.35"):
@@ -122,7 +122,7 @@ def test_the_notch_takes_the_36_hz_line_out_of_the_main_jobs_command(tmp_path):
     tF (the load cylinder's line at 36.2 Hz) with the notch at the carriage's mode (30.1 Hz, the
     design's width and depth) at most half of what it is without (measured 0.73 -> 0.23 V rms on
     the 10 s run, docs/control.md "Round 6c"); and u above 10 Hz lower too."""
-    u0, dt = _main_job_u(tmp_path, "off")
+    u0, dt = _main_job_u(tmp_path, "off", "controller.cascade.notch_hz=0")
     u1, _ = _main_job_u(tmp_path, "notch", "controller.cascade.notch_hz=30.1")
     band0, band1 = _band_rms(u0, dt, 20.0, 45.0), _band_rms(u1, dt, 20.0, 45.0)
     assert band0 > 0.5          # the line is there without the notch

@@ -33,9 +33,8 @@ def test_the_linear_cascade_is_the_real_controller_for_small_signals(notch):
 
     sets = ["reference={kind: constant, value: 0.0}", "controller.compensation.coulomb_friction=0",
             "controller.compensation.static_friction=0"]
-    if notch:
-        sets += ["controller.cascade.notch_hz=30.1", "controller.cascade.notch_width=1.2",
-                 "controller.cascade.notch_depth=0.35"]
+    sets += (["controller.cascade.notch_hz=30.1", "controller.cascade.notch_width=1.2",
+              "controller.cascade.notch_depth=0.35"] if notch else ["controller.cascade.notch_hz=0"])
     cfg = _cfg(*sets)
     b = la.bench_from_config(cfg)
     op = la.operating_point(b)
