@@ -23,7 +23,7 @@ from epneu_rt.record import read_cycles
 ROOT = Path(__file__).resolve().parents[1]
 HOT = ["hal.base", "hal.sim", "epneu_rt.sim.plant", "epneu_rt.sim.sensors", "epneu_rt.sim.world", "epneu_rt.sim.wrapper",
        "epneu_rt.sim.delay", "epneu_rt.sim.load", "epneu_rt.runtime.supervisor", "epneu_rt.control.estimators", "epneu_rt.control.kalman",
-       "epneu_rt.control.controller", "epneu_rt.control.cascade", "epneu_rt.control.model", "epneu_rt.control.design", "epneu_rt.control.reference",
+       "epneu_rt.control.controller", "epneu_rt.control.cascade", "epneu_rt.control.shaping", "epneu_rt.control.model", "epneu_rt.control.design", "epneu_rt.control.reference",
        "epneu_rt.runtime.metrics", "epneu_rt.runtime.clocks", "epneu_rt.runtime.loop", "epneu_rt.nominal",
        "epneu_rt.record.producer"]
 TIMING_FIELDS = {"compute_us", "wakeup_us"}   # wall-clock figures: differ between any two runs
@@ -110,10 +110,13 @@ CASES = {
     "cascade_rate_limit": ["controller.cascade.breakaway_rate_limit=500.0"],
     # the measured load force (docs/control.md, "Round 6a") with the load cell's noise, on the main job
     "cascade_load_cell": ["controller.cascade.load_force=measured", "sensors.load_force_noise=2.0"],
+    # the notch on the force error at the load cylinder's mode (docs/control.md, "Round 6c")
+    "cascade_notch": ["controller.cascade.notch_hz=30.1"],
 }
 CONFIGS = {"twin": "configs/sim.yaml", "twin_stall": "configs/sim.yaml",
            "cascade": "configs/sim.yaml", "cascade_pulse": "configs/sim.yaml",
-           "cascade_rate_limit": "configs/sim.yaml", "cascade_load_cell": "configs/sim.yaml"}   # the rest: configs/ideal.yaml
+           "cascade_rate_limit": "configs/sim.yaml", "cascade_load_cell": "configs/sim.yaml",
+           "cascade_notch": "configs/sim.yaml"}   # the rest: configs/ideal.yaml
 
 
 @pytest.mark.skipif(_build.pure_requested(), reason="EPNEU_PURE_PYTHON set: nothing compiled to compare")

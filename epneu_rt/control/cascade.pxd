@@ -3,6 +3,7 @@ import cython
 from hal.base cimport Measurement
 from epneu_rt.control.controller cimport _Base
 from epneu_rt.control.model cimport BenchModel, friction_force, solve_input
+from epneu_rt.control.shaping cimport NotchFilter
 
 
 cdef class ForceCascade(_Base):
@@ -19,6 +20,10 @@ cdef class ForceCascade(_Base):
     cdef public double breakaway_rate_limit, breakaway_rate_band, level_up, level_down, t_level_up, t_level_down
     cdef public bint load_measured
     cdef public double load_gain, F_meas_lp
+    cdef public bint notch_on
+    cdef public long _flip_late
+    cdef public double _flip_before
+    cdef public NotchFilter notch
 
     @cython.locals(tr=double, dt=double, gap=bint, y_r=double, yd_r=double, ydd_r=double, yddd_r=double,
                    y=double, v=double, a=double, F_hat=double, P_hat=double, F_rate=double,
@@ -31,7 +36,7 @@ cdef class ForceCascade(_Base):
     cpdef applied(self, double u)
     @cython.locals(f=double)
     cpdef tuple _load_known(self, Measurement m, double dt)
-    @cython.locals(sv=double, prev=double, moving=bint)
+    @cython.locals(sv=double, prev=double, moving=bint, reversal=bint)
     cpdef double _friction_flip(self, double P_d, double F_hat, double v, double v_d) except? -1.0
     @cython.locals(rate=double, moved=double)
     cpdef double _breakaway(self, double position, double v_want, double P_hat, double tr) except? -1.0

@@ -28,10 +28,12 @@ Structure, top to bottom, every cycle::
                       limit until the piston goes; otherwise, within the band of a level, the
                       rate capped at the limit; docs/control.md "Round 5"]
     force loop       B(p, sign u) u = M j_d + b_v a_d - A(p) + K_air v_d
-                                      + k_f (P_d - P_pred) + k_i int (P_d - P_pred)
+                                      + k_f N(P_d - P_pred) + k_i int N(P_d - P_pred)
                                       [+ the breakaway pulse's rate]
                                       [+ dF_f(v_d)/dt, the calibrated friction's rate]
                      P_pred = P_hat + the force the commands in flight will make (predict_s)
+                     [N: notch_hz > 0: a notch on the force error at the load cylinder's mode;
+                      identity when off; docs/control.md "Round 6c"]
     pressure guard   the chamber being filled kept under pressure_ceiling
     u (V)            saturated; the integral held while saturated the same way
 
@@ -66,6 +68,7 @@ import math
 from ..errors import DesignError
 from .controller import _Base
 from .model import friction_force, solve_input
+from .shaping import NotchFilter, notch_coefficients
 
 
 GUARD_BAND = 0.3e5    # Pa: the band below pressure_ceiling where the filling command fades out
@@ -175,6 +178,11 @@ class ForceCascade(_Base):
         # command moved P). The Kalman's state only: another estimator (the arming prediction's
         # exact states) has no force state to hold, and re-synchronises as before
         self.gap_hold_force = c.gap_force == "hold" and self._kalman
+        # the notch on the force error at the load cylinder's mode (docs/control.md, "Round 6c");
+        # off: an identity never stepped, so the loop is the one without it bit for bit
+        self.notch_on = float(c.notch_hz) > 0.0
+        self.notch = NotchFilter(notch_coefficients(float(c.notch_hz), float(c.notch_width), float(c.notch_depth),
+                                                    self.period) if self.notch_on else (1.0, 0.0, 0.0, 0.0, 0.0))
         self.mass = bench.mass
         self.bv = bench.friction
         self._reset_cascade()
@@ -200,6 +208,9 @@ class ForceCascade(_Base):
         self.t_level_up = self.t_level_down = -1.0e9
         self.rate_capped = False
         self.F_meas_lp = 0.0    # N: the load cell's reading low-passed (0 with load_force estimate)
+        self.notch.reset()
+        self._flip_late = 0
+        self._flip_before = 0.0
 
     def _arm_extra(self, x0):
         self._reset_cascade()
@@ -279,6 +290,12 @@ class ForceCascade(_Base):
             P_pred += dt * sum(hist)
         self.P_pred = P_pred
         err = P_d - P_pred
+        if self.notch_on:
+            # the gain out at the carriage's mode on the load cylinder's air spring (~30 Hz), the
+            # loop below ~15 Hz as it was; a stall's gap is not a signal to filter
+            if gap:
+                self.notch.reset()
+            err = self.notch.step(err)
         # (not dF_hat/dt: the estimate's rate is its noisiest output; fed forward it made a
         # 2 V rms command on the twin)
         rate = M * j_d + self.bv * a_d + self.k_f * err + self.k_i * self.force_integral + pulse_rate
@@ -360,8 +377,12 @@ class ForceCascade(_Base):
         prev = self._vd_prev
         self._vd_prev = v_d
         moving = v > sv or v < -sv
-        if (self.flip_from_slide or self.breakaway_rate_limit > 0.0) and (v > SLIDE_FACTOR * sv or v < -SLIDE_FACTOR * sv):
-            # sliding: F_hat holds the load and the seals' friction at v; the load alone
+        if (self.flip_from_slide or self.breakaway_rate_limit > 0.0) and (v > SLIDE_FACTOR * sv or v < -SLIDE_FACTOR * sv) \
+                and not (self.notch_on and v * v_d <= 0.0):
+            # sliding: F_hat holds the load and the seals' friction at v; the load alone. With the
+            # notch, only a slide along the wanted motion: the carriage's rebound after a slip (its
+            # mode, no longer driven by the force loop, rings; docs/control.md "Round 6c") turns
+            # F_f(v) round for a few ms while F_hat has not followed: the load read then is 2 F_c off
             self.F_load_slide = F_hat - friction_force(v, self.f_coulomb, self.f_static, self.f_stribeck,
                                                        self.f_smoothing)[0]
         if self._hold_left > 0:
@@ -372,7 +393,21 @@ class ForceCascade(_Base):
                 self.stuck = True
                 return P_d - F_hat + self.F_held + self.F_off
         self.stuck = False
-        if not moving and ((prev > 0.0 and v_d < 0.0) or (prev < 0.0 and v_d > 0.0)):
+        reversal = (prev > 0.0 and v_d < 0.0) or (prev < 0.0 and v_d > 0.0)
+        if self.notch_on:
+            # with the notch the carriage's slips ring longer: a reversal that comes while it
+            # slips is kept for STICK_HOLD_S and flipped at the first cycle it sticks (without the
+            # notch a reversal met while moving is let go, as before)
+            if reversal and moving:
+                self._flip_late = self.hold_cycles
+                self._flip_before = prev
+            elif self._flip_late > 0:
+                self._flip_late -= 1
+                if not moving and not reversal:
+                    reversal = True
+                    prev = self._flip_before
+                    self._flip_late = 0
+        if not moving and reversal:
             self._hold_left = self.hold_cycles
             if self.flip_from_slide:
                 # the load as the last slide saw it, and the breakaway in the new direction:
