@@ -89,11 +89,12 @@ def main(argv=None) -> int:
     configs = [str(Path(c).resolve()) for c in a.config]
     bl, overrides = benches(a.n)
     with tempfile.TemporaryDirectory(prefix="cascade-family-") as wd, cf.ProcessPoolExecutor(min(a.jobs, 2)) as pool:
-        cal = {}
+        cal, cal_err = {}, {}
         if not a.no_calibrate:
             for i, fs, err in pool.map(calibrate, [(i, b, configs, wd) for i, b in bl]):
                 cal[i] = fs
                 if err:
+                    cal_err[i] = err
                     print(f"bench {i}: {err}", flush=True)
         jobs = []
         for i, b in bl:
@@ -124,7 +125,10 @@ def main(argv=None) -> int:
         print(f"  {ref}: {sum(1 for r in rr if r[2] == 0 and r[3] <= 5e-4)}/{len(rr)} pass, worst "
               f"{max(r[3] for r in rr) * 1e3:.2f} mm")
     if a.json:
-        Path(a.json).write_text(json.dumps({"rows": rows, "calibration": cal}, indent=1))
+        Path(a.json).write_text(json.dumps(
+            {"rows": rows, "calibration": cal, "calibration_error": cal_err,
+             "benches": {i: {k: (v.item() if hasattr(v, "item") else v) for k, v in b.items()} for i, b in bl}},
+            indent=1))
     return 0
 
 
