@@ -757,3 +757,54 @@ def test_cli_log_defaults_beside_the_output_not_over_the_last_run(tmp_path):
     assert (tmp_path / "cal.yaml").exists() and not (tmp_path / "runs").exists()
     log = read_cycles(str(tmp_path / "cal.mcap"))
     assert not log.truncated and len(log) > 100
+
+
+# --- friction on a loaded bench (issue 24: the family's benches with the load cylinder) -------------
+def test_friction_fit_keeps_a_repeatable_sliding_level_above_the_breakaway():
+    """A loaded bench's slide carries the load PID's drag on top of the seals: sliding above the
+    breakaway (here 120 N over 100 N, beyond the old 1.1 F_s + 2 N bound) comes back as it was
+    measured when the four slides agree; a changing load is still refused (the repeats' check)."""
+    model = C.ChamberModel.from_config(config.load(TWIN))
+    ff = C.fit_friction(_friction_record(model, 100.0, 120.0, 0.0), model)
+    assert ff.static_friction == pytest.approx(100.0, abs=0.05)
+    assert ff.coulomb_friction == pytest.approx(120.0, abs=1e-6)
+    assert ff.slide_speed == 0.03
+    rec = _friction_record(model, 100.0, 120.0, 0.0)
+    sl = rec.spans[7]                   # the second + slide alone: 30 N more over it
+    assert sl.kind == "slide" and sl.direction > 0
+    rec.p_P[sl.i0:sl.i1] = [p + 15.0 / model.S for p in rec.p_P[sl.i0:sl.i1]]
+    rec.p_N[sl.i0:sl.i1] = [p - 15.0 / model.S for p in rec.p_N[sl.i0:sl.i1]]
+    with pytest.raises(C.Inconclusive, match="not one Coulomb level"):
+        C.fit_friction(rec, model)
+
+
+@pytest.mark.parametrize("v_slide", [0.02, 0.016])
+def test_friction_fit_reads_a_slow_slide_on_its_plateau(v_slide):
+    """Slides that never reach min_speed (0.03 m/s: a loaded bench's drag holds them slower) are
+    read above 0.8 of the slowest one's top speed: the Coulomb level comes back exactly."""
+    model = C.ChamberModel.from_config(config.load(TWIN))
+    ff = C.fit_friction(_friction_record(model, 90.0, 70.0, 0.0, v_slide=v_slide), model)
+    assert ff.slide_speed == pytest.approx(0.8 * v_slide, rel=0.05)   # the top speed: the differentiator at its edges
+    assert ff.coulomb_friction == pytest.approx(70.0, abs=1e-6)
+    assert ff.static_friction == pytest.approx(90.0, abs=0.05)
+
+
+def test_friction_fit_refuses_a_slide_below_half_min_speed():
+    model = C.ChamberModel.from_config(config.load(TWIN))
+    with pytest.raises(C.Inconclusive, match="a slide stayed below 0.015 m/s"):
+        C.fit_friction(_friction_record(model, 90.0, 70.0, 0.0, v_slide=0.012), model)
+
+
+@pytest.mark.parametrize("coulomb,static", [(76.7, 86.0), (70.4, 64.0)])
+def test_friction_on_the_loaded_twin_where_the_old_checks_refused(coulomb, static):
+    """Two of the bench family's loaded benches (the load cylinder under its PID, 15 N of seals) that
+    the calibration used to refuse (12: sliding 126 N over a 101 N breakaway; 0: the slides at
+    24 mm/s): the breakaway is the seals' (the bench's + the load's 15 N) within 1 N, the sliding
+    level is the seals' Coulomb plus the load PID's drag (above it, and repeatable)."""
+    sets = [f"plant.coulomb_friction={coulomb}", f"plant.static_friction={static}", "disturbance=[]",
+            "plant.load_actuator={kind: pid_cylinder}"]
+    ff, rec, ctl = _run_friction(sets)
+    seals = float(config.load(TWIN, sets)["plant"]["load_actuator"]["seal_friction"])
+    assert ff.static_friction == pytest.approx(max(coulomb, static) + seals, abs=1.0)
+    assert ff.coulomb_friction > coulomb + seals
+    assert max(ff.sliding) - min(map(abs, ff.sliding)) < 2.0 and min(ff.sliding) < 0.0

@@ -41,7 +41,7 @@ def render(fit: DeadBandFit, ws: list[Window], info: dict, friction: FrictionFit
         lines.insert(-1, f"# friction ({info.get('friction_s', 0.0):.1f} s, two breakaways and two slides each way): breakaway "
                      f"drive forces {', '.join(f'{x:+.1f}' for x in f.breakaway)} N -> static {f.static_friction:.1f} N "
                      f"(+-{2 * f.se_static:.1f}), external force {f.external_force:+.1f} N; sliding above "
-                     f"{info.get('friction_min_speed', 0.03):g} m/s ({f.n_sliding} samples) -> Coulomb {f.coulomb_friction:.1f} N "
+                     f"{(f.slide_speed or info.get('friction_min_speed', 0.03)):.3g} m/s ({f.n_sliding} samples) -> Coulomb {f.coulomb_friction:.1f} N "
                      f"(+-{2 * f.se_coulomb:.1f}); stribeck_velocity not identified")
     if not (0.7 <= fit.k_plus <= 1.4 and 0.7 <= fit.k_minus <= 1.4):
         lines.append("# WARNING: the measured flow gain is far from the model's: check plant.valve.flow_scale / "
