@@ -9,6 +9,7 @@ fault, the supervisor on) and sup |sigma| after tF <= 0.5 mm.
 
 Usage: research/cascade_family.py --config configs/sim.yaml --config configs/twin-cascade.yaml
            [--set KEY=VALUE ...] [--n 40] [--jobs 2] [--no-calibrate] [--json FILE]
+           [--oracle-coulomb SEAL_N] [--coulomb-at-most-breakaway]
 (--no-calibrate: the configuration's own compensation on every bench, for a controller that
 uses none.) Run with the worktree's venv python.
 """
@@ -85,6 +86,14 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--no-calibrate", action="store_true")
     ap.add_argument("--json")
+    ap.add_argument("--oracle-coulomb", type=float, metavar="SEAL_N",
+                    help="DIAGNOSTIC ONLY, never a robustness figure: the controller's Coulomb is the bench's "
+                         "true plant.coulomb_friction + SEAL_N (the load cylinder's seals) instead of the "
+                         "calibrated sliding level (which carries the load PID's drag); F_s stays calibrated")
+    ap.add_argument("--coulomb-at-most-breakaway", action="store_true",
+                    help="the controller's Coulomb min(calibrated sliding level, calibrated breakaway): a "
+                         "sliding level above the breakaway is the load PID's drag at the slide's speed, which "
+                         "the seals do not have at a reversal (a rule on the calibration's own values)")
     a = ap.parse_args(argv)
     configs = [str(Path(c).resolve()) for c in a.config]
     bl, overrides = benches(a.n)
@@ -108,6 +117,10 @@ def main(argv=None) -> int:
                         jobs.append((i, ref, b, configs, sets, wd))
                     continue
                 F_c, F_s = cal[i]
+                if a.coulomb_at_most_breakaway:
+                    F_c = min(F_c, F_s)
+                if a.oracle_coulomb is not None:
+                    F_c = float(b["plant.coulomb_friction"]) + a.oracle_coulomb
                 sets += [f"controller.compensation.coulomb_friction={F_c}",
                          f"controller.compensation.static_friction={F_s}"]
             for ref in REFS:
