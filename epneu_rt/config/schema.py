@@ -142,11 +142,14 @@ class CascadeSection(_Section):
     breakaway_rate_limit: Annotated[float, Field(ge=0.0, le=1.0e5)] = 0.0
     breakaway_rate_band: Annotated[float, Field(ge=0.0, le=1000.0)] = 20.0   # N: below the predicted level
     # N/m: while the piston slips (|v_hat - v_d| above slip_brake_velocity, the desired motion
-    # slower than twice that), a valve-level command -slip_brake (v_hat - v_d) / B opposes the
-    # slip, bypassing the force loop: a virtual air spring of this stiffness, held in P_d and
-    # faded out as the piston re-sticks (docs/control.md, "Round 6d"); 0 = off
+    # slower than that) past the desired position, a valve-level command -slip_brake (v_hat -
+    # v_d) / B opposes the slip, bypassing the force loop: a virtual air spring of this
+    # stiffness, held in P_d and faded out as the piston re-sticks (docs/control.md, "Round
+    # 6d"); 0 = off
     slip_brake: Annotated[float, Field(ge=0.0, le=1.0e6)] = 0.0
-    slip_brake_velocity: Annotated[float, Field(gt=0.0, le=0.1)] = 0.005   # m/s: the slip's threshold
+    # m/s: the slip's threshold, above the estimate's noise while stuck (|v_hat| up to 15 mm/s
+    # on the main job, 10 mm/s on the unloaded twin)
+    slip_brake_velocity: Annotated[float, Field(gt=0.0, le=0.1)] = 0.02
 
 
 class ControllerSection(_Section):
