@@ -79,7 +79,7 @@ def test_the_section_has_its_defaults_and_print_config_shows_it():
     assert c == {"force_bandwidth_hz": 15.0, "position_pole_hz": 4.0, "mode_damping": 0.3,
                  "force_integral_hz": 0.0, "integral_limit": 200.0, "air_spring": "keep", "predict_s": 0.0, "pressure_ceiling": 690000.0,
                  "stick_velocity": 0.0, "flip_target": "estimate", "breakaway_pulse_s": 0.0, "breakaway_detect": 2.0e-6,
-                 "breakaway_rate_limit": 0.0, "breakaway_rate_band": 20.0}
+                 "breakaway_rate_limit": 0.0, "breakaway_rate_band": 20.0, "slip_brake": 0.0, "slip_brake_velocity": 0.02}
     r = epneu_run("--print-config")
     assert r.returncode == 0, r.stderr
     import yaml

@@ -17,6 +17,8 @@ cdef class ForceCascade(_Base):
     cdef public long pulse_cycles, _rest, _pulse_left, breakaways
     cdef public bint breakaway_armed, rate_capped
     cdef public double breakaway_rate_limit, breakaway_rate_band, level_up, level_down, t_level_up, t_level_down
+    cdef public double slip_brake, slip_brake_velocity, brake_fade, brake_rate_max, brake_offset, brake_rate
+    cdef public bint braking
 
     @cython.locals(tr=double, dt=double, gap=bint, y_r=double, yd_r=double, ydd_r=double, yddd_r=double,
                    y=double, v=double, a=double, F_hat=double, P_hat=double, F_rate=double,
@@ -33,6 +35,8 @@ cdef class ForceCascade(_Base):
     cpdef double _breakaway(self, double position, double v_want, double P_hat, double tr) except? -1.0
     @cython.locals(lim=double, band=double, d=double, level=double, floor=double)
     cpdef double _approach(self, double rate, double P_pred, double P_d, double e, double v_want, double tr) except? -1.0
+    @cython.locals(slip=double, thr=double, lim=double, rate=double, ahead=bint)
+    cpdef _slip_brake(self, double e, double v, double v_d)
     @cython.locals(mode=long, vf=double, F=double, _dF=double, prev=double)
     cpdef double _friction_rate(self, double dt, bint gap, double v_d, double yd_r, double v) except? -1.0
     @cython.locals(err=double, fi=double, lim=double)

@@ -23,9 +23,14 @@ Structure, top to bottom, every cycle::
                       short of it, then, within the band, the force rate below set to the
                       limit until the piston goes; otherwise, within the band of a level, the
                       rate capped at the limit; docs/control.md "Round 5"]
+    slip brake       [slip_brake > 0: while the piston slips, |v_hat - v_d| > slip_brake_velocity
+                      with |v_d| < SLOW_FACTOR slip_brake_velocity, the force rate
+                      -slip_brake (v_hat - v_d) (|u_b| <= BRAKE_LIMIT_V) at valve level, its
+                      integral held in P_d, faded out over BRAKE_FADE_S as the piston
+                      re-sticks; docs/control.md "Round 6d"]
     force loop       B(p, sign u) u = M j_d + b_v a_d - A(p) + K_air v_d
                                       + k_f (P_d - P_pred) + k_i int (P_d - P_pred)
-                                      [+ the breakaway pulse's rate]
+                                      [+ the breakaway pulse's rate] [+ the slip brake's]
                                       [+ dF_f(v_d)/dt, the calibrated friction's rate]
                      P_pred = P_hat + the force the commands in flight will make (predict_s)
     pressure guard   the chamber being filled kept under pressure_ceiling
@@ -71,6 +76,9 @@ GUARD_LOOKAHEAD = 0.005   # s: the link's delay (2 cycles) and the spool's lag (
 REST_CYCLES = 10      # cycles the measured position stays within breakaway_detect: stuck, the detector armed
 BREAKAWAY_DECAY_S = 0.01   # s: after the pulse, the drop handed back to F_hat (which follows it while sliding)
 LEVEL_AGE_S = 0.2     # s: a breakaway level older than this (the teeth of one slow stretch are 40-100 ms apart) is not approached
+SLOW_FACTOR = 1.0     # the slip brake acts while |v_d| is below this many slip_brake_velocity (the desired motion slow)
+BRAKE_LIMIT_V = 3.0   # V: the slip brake's command at most (research/cascade_brake.py: 3 or 10 V, the same slip)
+BRAKE_FADE_S = 0.01   # s: the slip brake's force, held in P_d, fades out over this once the slip has ended
 
 
 def cascade_gains(force_bandwidth_hz, position_pole_hz, mode_damping, mass, viscous, air_stiffness,
@@ -156,6 +164,12 @@ class ForceCascade(_Base):
         # moment the piston goes; the level is learnt from the breakaways themselves
         self.breakaway_rate_limit = float(c.breakaway_rate_limit)    # N/s
         self.breakaway_rate_band = float(c.breakaway_rate_band)      # N
+        # the slip brake (docs/control.md, "Round 6d"): a virtual air spring acting at the valve
+        # while the piston slips, with the spool's and the link's lag only (not the force loop's)
+        self.slip_brake = float(c.slip_brake)                    # N/m
+        self.slip_brake_velocity = float(c.slip_brake_velocity)  # m/s
+        self.brake_fade = math.exp(-self.period / BRAKE_FADE_S)
+        self.brake_rate_max = 0.0    # N/s: BRAKE_LIMIT_V through the valve's gain at arming
         if self._comp_valve:
             # tried (the calibrated offset and dead band inverted): no better on the twin
             # (docs/control.md); a value given would be silently unused
@@ -185,6 +199,8 @@ class ForceCascade(_Base):
         self.level_up = self.level_down = math.nan
         self.t_level_up = self.t_level_down = -1.0e9
         self.rate_capped = False
+        self.brake_offset = self.brake_rate = 0.0
+        self.braking = False
 
     def _arm_extra(self, x0):
         self._reset_cascade()
@@ -200,6 +216,10 @@ class ForceCascade(_Base):
             self.air_stiffness0, c.force_integral_hz)
         design["cascade"] = {"k_f": self.k_f, "k_p": self.k_p, "k_d": self.k_d, "k_i": self.k_i,
                              "air_stiffness": self.air_stiffness0}
+        if self.slip_brake > 0.0:
+            # B = M phi, the valve's force gain at the measured pressures (mean of both signs)
+            _psi, phi_p, phi_n = self.model.psi_phi(m0.position, 0.0, m0.p_P, m0.p_N, 0.0, 0.0)
+            self.brake_rate_max = BRAKE_LIMIT_V * self.mass * 0.5 * (phi_p + phi_n)
         return design
 
     def step(self, t, m):
@@ -241,6 +261,9 @@ class ForceCascade(_Base):
         if self.pulse_cycles or self.breakaway_rate_limit > 0.0:
             pulse_rate = self._breakaway(m.position, v_want, P_hat, tr)
             P_d += self.drop_offset
+        if self.slip_brake > 0.0:
+            self._slip_brake(e, v, v_d)
+            P_d += self.brake_offset
         self.P_d = P_d
         # force loop (N/s): feed-forward of the desired motion's force rate, proportional and
         # integral action on the filtered force error
@@ -260,6 +283,8 @@ class ForceCascade(_Base):
             rate += self._friction_rate(dt, gap, v_d, yd_r, v)
         if self.breakaway_rate_limit > 0.0:
             rate = self._approach(rate, P_pred, P_d, e, v_want, tr)
+        if self.slip_brake > 0.0:
+            rate += self.brake_rate
         self._err_applied = err
         self.u_n = rate / M
         self.delta_hat = -F_rate / M
@@ -440,6 +465,35 @@ class ForceCascade(_Base):
                 self.rate_capped = True
                 return -lim
         return rate
+
+    def _slip_brake(self, e, v, v_d):
+        """The slip brake: while the piston slips against a slow desired motion (|v_hat - v_d| >
+        slip_brake_velocity, |v_d| < SLOW_FACTOR slip_brake_velocity) and will be past the
+        desired position when the brake acts (e + (v_hat - v_d) GUARD_LOOKAHEAD of the same sign
+        as the slip: a slip that catches up with y_d is left alone), the force rate (N/s)
+        ``brake_rate`` = -slip_brake (v_hat - v_d), bounded at brake_rate_max (BRAKE_LIMIT_V),
+        goes to the valve beside the force loop's: dP/dt = -K_b (v - v_d), a virtual air spring
+        with the spool's and the link's lag only. Its integral is held in P_d
+        (``brake_offset``) so that the force loop does not take it back at k_f; once the slip
+        has ended the offset fades over BRAKE_FADE_S (the piston re-sticking, F_hat follows P:
+        an offset left in P_d would be integrated). Off the slide nothing acts: the loop's
+        small-signal margins at rest are the placed ones (research/cascade_brake.py)."""
+        slip = v - v_d
+        thr = self.slip_brake_velocity
+        lim = self.brake_rate_max
+        ahead = (e + slip * GUARD_LOOKAHEAD) * slip > 0.0
+        self.braking = (slip > thr or slip < -thr) and ahead and -SLOW_FACTOR * thr < v_d < SLOW_FACTOR * thr
+        if self.braking:
+            rate = -self.slip_brake * slip
+            if rate > lim:
+                rate = lim
+            elif rate < -lim:
+                rate = -lim
+            self.brake_rate = rate
+            self.brake_offset += rate * self.period
+        else:
+            self.brake_rate = 0.0
+            self.brake_offset *= self.brake_fade
 
     def _friction_rate(self, dt, gap, v_d, yd_r, v):
         """The rate of the calibrated seal friction (controller.compensation: Coulomb and
