@@ -39,7 +39,7 @@ orig = ctl.step
 
 def step(t, m):
     u = orig(t, m)
-    log.append((t, ctl.v_hat, ctl.v_hat - ctl.sigma_dot, float(ctl.braking), ctl.brake_offset, ctl.brake_rate,
+    log.append((t, ctl.v_hat, ctl.v_hat - ctl.sigma_dot + ctl.xs2, float(ctl.braking), ctl.brake_offset, ctl.brake_rate,
                 ctl.P_hat, ctl.P_d, u, m.position))
     return u
 
