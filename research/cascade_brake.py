@@ -22,6 +22,9 @@ loop), may be and may do. Two parts:
    positions, gated by |v| > the threshold: what the daemon's v_hat does in ~1 ms), bounded at
    |u_b| <= U_B V; the slip (travel until it sticks) against K_b.
 
+3. **The choice**: gated, the brake acts only during a slide (~15 ms); the largest K_b whose
+   loop grows its unstable mode at most x2 in that time (:func:`choose_k_b`).
+
 Usage: research/cascade_brake.py [--part margins|slip|all] [--config C ...] (default the main
 job, configs/sim.yaml). Needs python-control (``pip install -e '.[research]'``) for part 1.
 """
@@ -203,6 +206,25 @@ def report_slip(out=sys.stdout, rates=(300.0, 1000.0), k_bs=K_BS, limits=(3.0, 1
     return res
 
 
+SLIDE_CYCLES = 15      # a tooth's slide lasts ~15 ms (docs/control.md, "Round 5"): the longest the gated brake acts
+GROWTH_MAX = 2.0       # the unstable mode the brake makes while it acts may grow at most this much in a slide
+
+
+def choose_k_b(cfg, out=sys.stdout):
+    """The largest K_b of K_BS whose loop (the daemon's form: rate + held in P_d, the load
+    cylinder on) grows its unstable mode by at most GROWTH_MAX over SLIDE_CYCLES: gated to the
+    slide, the brake acts no longer than that, and at rest the loop is the placed one."""
+    best = 0.0
+    for k_b in K_BS:
+        _m, _mode, pmax, _g = brake_margins(cfg, k_b, True, loaded=True)
+        if pmax ** SLIDE_CYCLES <= GROWTH_MAX:
+            best = k_b
+    _m, _mode, pmax, _g = brake_margins(cfg, best, True, loaded=True)
+    print(f"\n## 3. the choice: K_b = {best / 1e3:g} kN/m (max |pole| {pmax:.4f}: x{pmax ** SLIDE_CYCLES:.2f} "
+          f"over a {SLIDE_CYCLES}-cycle slide, at most x{GROWTH_MAX:g})", file=out)
+    return best
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--config", action="append", default=[])
@@ -213,7 +235,9 @@ def main(argv=None) -> int:
         from epneu_rt import config
 
         files = a.config or [str(HERE.parent / "configs" / "sim.yaml")]
-        report_margins(config.load(files if len(files) > 1 else files[0], list(a.set)))
+        cfg = config.load(files if len(files) > 1 else files[0], list(a.set))
+        report_margins(cfg)
+        choose_k_b(cfg)
     if a.part in ("slip", "all"):
         report_slip()
     return 0
