@@ -2,7 +2,7 @@
 """The slip brake at work (docs/control.md, "Round 6d"): one run of the force cascade in
 simulated time, logging every cycle's true error, v_hat, v_d, whether the brake acts, its
 force held in P_d and its rate; prints where the sup after tF is, how many cycles braked (after
-tF), the brake's episodes (start, length, largest |v_hat - v_d|, the offset at the end), and
+tF), |v_hat| while the true position stands still (the threshold's noise floor), the brake's episodes (start, length, largest |v_hat - v_d|, the offset at the end), and
 every --every'th cycle around the sup or --at (--window s either side).
 
 Usage: research/cascade_brake_trace.py [--base f.yaml ...] [--config overlay.yaml ...]
@@ -55,6 +55,15 @@ tf = r.design["tf"]
 after = t >= tf
 i_sup = int(np.argmax(np.where(after, np.abs(s), -1.0)))
 br = L[:, 3] > 0.5
+# the estimate's noise: |v_hat| where the true position stands still (this cycle and the next)
+y = r.col("y_true")[:n]
+still = np.zeros(n, dtype=bool)
+still[1:-1] = (y[1:-1] == y[:-2]) & (y[1:-1] == y[2:])
+still &= after
+if still.any():
+    q = [float(np.percentile(np.abs(L[still, 1]), p)) * 1e3 for p in (50, 99, 99.9, 100)]
+    print(f"|v_hat| while the piston stands still after tF ({int(still.sum())} cycles): p50 {q[0]:.2f}, "
+          f"p99 {q[1]:.2f}, p99.9 {q[2]:.2f}, max {q[3]:.2f} mm/s")
 print(f"sup after tF {r.tracking['max_abs_sigma_after_tf'] * 1e3:.3f} mm at t = {t[i_sup]:.3f} s; "
       f"cycles braking after tF {int(br[after].sum())} of {int(after.sum())}")
 eps = []
