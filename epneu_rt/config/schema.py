@@ -158,6 +158,15 @@ class CascadeSection(_Section):
     notch_hz: Annotated[float, Field(ge=0.0, le=500.0)] = 0.0
     notch_width: Annotated[float, Field(gt=0.0, le=10.0)] = 1.2     # the notch's relative width, Delta f / f0
     notch_depth: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.35     # its gain at notch_hz
+    # N/m: while the piston slips (|v_hat - v_d| above slip_brake_velocity, the desired motion
+    # slower than that) past the desired position, a valve-level command -slip_brake (v_hat -
+    # v_d) / B opposes the slip, bypassing the force loop: a virtual air spring of this
+    # stiffness, held in P_d and faded out as the piston re-sticks (docs/control.md, "Round
+    # 6d"); 0 = off
+    slip_brake: Annotated[float, Field(ge=0.0, le=1.0e6)] = 0.0
+    # m/s: the slip's threshold, above the estimate's noise while stuck (|v_hat| up to 15 mm/s
+    # on the main job, 10 mm/s on the unloaded twin)
+    slip_brake_velocity: Annotated[float, Field(gt=0.0, le=0.1)] = 0.02
 
 
 class ControllerSection(_Section):
