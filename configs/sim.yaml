@@ -7,7 +7,7 @@
 # 0.6 kg and 15 N of seals). Every plant value is justified in docs/bench_twin.md ("The twin's
 # values") and docs/load_actuator.md. The controller is issue 24's force cascade with what a
 # user of this bench has (docs/bench_twin.md, "The main job"; docs/control.md, "With the load
-# actuator"). It is configs/twin.yaml + twin-tuned.yaml + twin-load.yaml + twin-cascade.yaml +
+# actuator"; the notch at the load cylinder's mode: "Round 6c"). It is configs/twin.yaml + twin-tuned.yaml + twin-load.yaml + twin-cascade.yaml +
 # twin-load-cascade.yaml merged, written out as one file; tests/test_twin.py checks that they
 # stay one. The former main job (setting G, ismc, the
 # exact F_ext): configs/twin.yaml + configs/twin-tuned.yaml. The idealised plant of the paper's
@@ -41,6 +41,12 @@ controller:
     air_spring: keep
     stick_velocity: 0.002         # m/s: twice the estimate's noise at rest
     flip_target: last_slide       # the load the last slide saw, stepped by the breakaway
+    # a notch on the force error at the carriage's mode on both air springs,
+    # sqrt((K_air + K_L)/M)/2 pi = sqrt((71.7 + 71.5 kN/m)/4 kg)/2 pi (the load cylinder's data);
+    # width and depth from the family's sensitivity peak (docs/control.md, "Round 6c")
+    notch_hz: 30.1
+    notch_width: 1.2
+    notch_depth: 0.35
   q: [1.000000e+00, 1.000000e+00, 1.000000e+00]       # the paper's Q = I for the nominal design
   estimator: kalman
   # r_pressure: the sensors' real noise (300 Pa); the rest as setting G's search left them

@@ -11,8 +11,10 @@
 # * the controller's mass is the carriage plus the load actuator's rod, 3.4 + 0.6 kg (the load
 #   cylinder's data, docs/load_actuator.md; epneu-calibrate does not measure the mass);
 # * the flip starts from the load the last slide saw (flip_target: last_slide), docs/control.md.
+# * a notch on the force error at the carriage's mode with the load cylinder's air spring
+#   (30.1 Hz; docs/control.md, "Round 6c: the load cylinder's mode").
 # The 8 cases: all within 0.5 mm after tF (docs/control.md, "With the load actuator").
 controller:
-  cascade: {flip_target: last_slide}
+  cascade: {flip_target: last_slide, notch_hz: 30.1, notch_width: 1.2, notch_depth: 0.35}
   model: {mass: 4.0}
   compensation: {coulomb_friction: 109.91, static_friction: 104.87}
