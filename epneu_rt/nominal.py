@@ -49,8 +49,8 @@ class Irregular(Exception):
 def plain_world(backend):
     """The :class:`SimWorld` behind ``backend`` when :func:`_run_plain` is that backend's
     cycle exactly (the sim backend itself, no method replaced on it, sampling ahead, over a
-    SimWorld without a load model or schedule, whose sensors are ideal without offsets and
-    whose plant is a :class:`Plant`); else None."""
+    SimWorld without a load model or schedule, whose sensors are ideal without offsets or
+    load-cell noise and whose plant is a :class:`Plant`); else None."""
     if type(backend) is not SimBackend or not getattr(backend, "_ahead", False):   # set at open()
         return None
     if any(name in vars(backend) for name in _CYCLE_METHODS):
@@ -59,8 +59,8 @@ def plain_world(backend):
     if type(world) is not SimWorld or world.load is not None or world.schedule is not None:
         return None
     sensors = world.sensors
-    if type(sensors) is not SensorModel or not sensors.ideal or sensors.offsets:
-        return None
+    if type(sensors) is not SensorModel or not sensors.ideal or sensors.offsets or sensors.load_noise != 0.0:
+        return None     # (a noisy load cell: _sample reads the plant's force exactly)
     if not isinstance(world.plant, Plant):
         return None
     return world
