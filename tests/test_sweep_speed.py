@@ -195,7 +195,7 @@ def test_the_written_out_sim_cycle_is_the_hals_calls_bit_for_bit(name, pick):
 
 def test_a_backend_that_is_not_the_plain_sim_takes_the_hals_calls():
     """A method replaced on the backend, a world that is not a SimWorld, sensors that are not
-    ideal: no written-out cycle (nominal.plain_world is None)."""
+    ideal or whose load cell is noisy: no written-out cycle (nominal.plain_world is None)."""
     from hal.sim import SimBackend
 
     from epneu_rt import nominal
@@ -209,6 +209,9 @@ def test_a_backend_that_is_not_the_plain_sim_takes_the_hals_calls():
     backend, _ = _opened(c, duration, initial)
     assert nominal.plain_world(SimBackend(_SensorDiesAt(backend.world, 0.5), 1e-3)) is None
     backend.world.sensors.ideal = False
+    assert nominal.plain_world(backend) is None
+    backend, _ = _opened(c, duration, initial)
+    backend.world.sensors.load_noise = 2.0      # a noisy load cell: the plain cycle reads it exactly
     assert nominal.plain_world(backend) is None
 
 
