@@ -92,6 +92,7 @@ def _run(*sets, configs=("configs/sim.yaml",)):
 
 
 STALL_10MS_AT_3 = "sim.faults=[{kind: stall, start: 3.0, duration: 0.01}]"
+NO_NOTCH = "controller.cascade.notch_hz=0"      # the main job before round 6c
 
 
 def test_a_10ms_stall_on_the_main_job_costs_less_with_the_force_held():
@@ -99,9 +100,11 @@ def test_a_10ms_stall_on_the_main_job_costs_less_with_the_force_held():
     re-synchronisation books the 90 N that the held command took out of P to the load
     (F_hat 390 -> 299 N against a true 432 N: research/stall_trace.py), so P_d is 130 N short
     and the piston overshoots: 0.984 mm after tF. With the force held: 0.726 mm (over noise
-    seeds 1-6: 0.714-0.750 against 0.853-0.987). Bounds with margin either way; no fault."""
-    today = _run(STALL_10MS_AT_3)
-    held = _run(STALL_10MS_AT_3, "controller.cascade.gap_force=hold")
+    seeds 1-6: 0.714-0.750 against 0.853-0.987). Bounds with margin either way; no fault. On
+    the main job as round 6b measured it, without the notch (round 6c), which the main job
+    took later."""
+    today = _run(STALL_10MS_AT_3, NO_NOTCH)
+    held = _run(STALL_10MS_AT_3, NO_NOTCH, "controller.cascade.gap_force=hold")
     for s in (today, held):
         assert s["faults"] == [] and s["timing"]["overruns"] == 10
         assert not s["backend"]["end_stop_hit"]

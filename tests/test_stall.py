@@ -48,14 +48,15 @@ def test_a_100ms_stall_recovers_within_a_second(tmp_path, estimator):
     assert not s["backend"]["end_stop_hit"]
 
 
-@pytest.mark.parametrize("configs, back_within", [
+@pytest.mark.parametrize("configs, pushed_off, back_within", [
     # setting G on the exact F_ext (the main job before issue 27 item 3), searched with this stall
     # in its objective: back within 0.5 mm 1 s after (docs/bench_twin.md)
-    (("configs/twin.yaml", "configs/twin-tuned.yaml"), 0.5e-3),
-    # the main job now (the twin with its load actuator, the loaded force cascade): measured
-    # 0.686 mm 1 s after, short of G's 0.5 mm (docs/bench_twin.md, "The main job")
-    (("configs/sim.yaml",), 0.72e-3)])
-def test_a_100ms_stall_on_the_bench_twin_recovers_within_a_second(tmp_path, configs, back_within):
+    (("configs/twin.yaml", "configs/twin-tuned.yaml"), 2e-3, 0.5e-3),
+    # the main job now (the twin with its load actuator, the loaded force cascade with the notch
+    # at the load cylinder's mode): 1.494 mm off in the 0.1 s after, 0.471 mm 1 s after (without
+    # the notch 0.686 mm; docs/control.md, "Round 6c")
+    (("configs/sim.yaml",), 1e-3, 0.5e-3)])
+def test_a_100ms_stall_on_the_bench_twin_recovers_within_a_second(tmp_path, configs, pushed_off, back_within):
     """The bench twin (plant, one period of link delay each way) with a controller of the main
     job. During the stall the valves hold a command of a few volts, so the carriage leaves the
     reference by millimetres; within 1 s of the stall's end it is back within ``back_within``.
@@ -68,25 +69,27 @@ def test_a_100ms_stall_on_the_bench_twin_recovers_within_a_second(tmp_path, conf
     assert s["timing"]["overruns"] == 100
     t, e = log.column("t"), np.abs(log.column("y_true") - log.column("y_ref"))
     assert not ((t > 3.0) & (t < 3.1)).any()
-    assert e[(t >= 3.1) & (t <= 3.2)].max() > 2e-3          # the stall did push it off
+    assert e[(t >= 3.1) & (t <= 3.2)].max() > pushed_off    # the stall did push it off
     assert e[t > 4.1].max() <= back_within
     assert np.abs(log.column("y_true")).max() < 0.060       # away from the 72 mm end stop
     assert not s["backend"]["end_stop_hit"]
 
 
 def test_a_long_stall_on_the_bench_twin_goes_safe_on_the_first_cycle_after_it(tmp_path):
-    """The main job stalled for 2 s: the valves hold a command of volts meanwhile, so the
-    carriage reaches the end stop during the stall (a stopped loop cannot act; on a bench the
+    """The main job stalled for 4 s: the valves hold the command of 3.0 s meanwhile (-0.58 V
+    with the notch; a 2 s stall then ends 50 mm off, without a fault), so the carriage reaches
+    the end stop during the stall (a stopped loop cannot act; on a bench the
     servo-distributor's own command timeout is the guard, which the twin does not model:
     docs/bench_twin.md, "The main job"). The first cycle after the stall latches the fault and
     writes 0 V, and the log stays readable."""
-    r, s, log = _stall_run(tmp_path, 2.0, config="configs/sim.yaml")
+    r, s, log = _stall_run(tmp_path, 4.0, config="configs/sim.yaml")
     assert r.returncode == 3
     first = s["faults"][0]
-    assert first["t"] == pytest.approx(5.0)
+    assert first["t"] == pytest.approx(7.0)
+    assert s["backend"]["end_stop_hit"]
     t = log.column("t")
-    assert (log.column("u_P")[t >= 5.0] == 0.0).all() and (log.column("u_N")[t >= 5.0] == 0.0).all()
-    assert not ((t > 3.0) & (t < 5.0)).any() and len(t) == s["record"]["rows"]
+    assert (log.column("u_P")[t >= 7.0] == 0.0).all() and (log.column("u_N")[t >= 7.0] == 0.0).all()
+    assert not ((t > 3.0) & (t < 7.0)).any() and len(t) == s["record"]["rows"]
 
 
 def test_a_long_stall_goes_safe_on_the_first_cycle_after_it(tmp_path):
