@@ -544,7 +544,9 @@ def test_the_rate_limit_on_the_main_job_takes_sine_tf2_down_but_not_the_8_cases(
     (docs/control.md, "Round 5"): sine tF = 2 0.480 -> 0.437 mm, sine tF = 3 0.474 -> 0.565 mm
     (the 8 cases' worst; without the limit 0.480): it does NOT beat the main job's setting.
     The bounds are the measured figures with a small margin, so a regression shows."""
-    out = [_run(str(tmp_path), "sine", tf, "controller.cascade.breakaway_rate_limit=500.0", configs=("configs/sim.yaml",))
+    # on the main job as round 5 measured it, without the notch (round 6c) it took later
+    out = [_run(str(tmp_path), "sine", tf, "controller.cascade.breakaway_rate_limit=500.0", "controller.cascade.notch_hz=0",
+                configs=("configs/sim.yaml",))
            for tf in (2.0, 3.0)]
     for r in out:
         assert r["faults"] == [], r

@@ -182,7 +182,10 @@ def test_the_measured_load_takes_the_150_n_step_and_the_2_hz_load_down(tmp_path)
     2.458 -> 2.334 mm (the 10 V bound of rule 4 is 2.29 mm), 200 N at 2 Hz 2.769 -> 2.240 mm;
     asserted with half the gain as margin."""
     tmp = str(tmp_path)
-    runs = [("est", *STEP), ("meas", *STEP, *MEASURED), ("est2", *TWO_HZ), ("meas2", *TWO_HZ, *MEASURED)]
+    # on the main job as round 6a measured it, without the notch (round 6c) it took later
+    no_notch = "controller.cascade.notch_hz=0"
+    runs = [("est", no_notch, *STEP), ("meas", no_notch, *STEP, *MEASURED), ("est2", no_notch, *TWO_HZ),
+            ("meas2", no_notch, *TWO_HZ, *MEASURED)]
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
         est, meas, est2, meas2 = pool.map(lambda s: _run(tmp, *s, duration=10.0), runs)
     peak = lambda r: r["tracking"]["max_abs_sigma_after_tf"]     # noqa: E731 (the step's peak: tF = 2 s)

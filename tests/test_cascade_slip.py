@@ -17,6 +17,7 @@ from epneu_rt.simulate import simulate
 
 MAIN = "configs/sim.yaml"
 K_B = 100000.0          # N/m: the analysis' choice (research/cascade_brake.py)
+NO_NOTCH = "controller.cascade.notch_hz=0"     # the main job as round 6d measured it, before round 6c
 B_VALVE = 3140.0        # N/(s V): the valve's force gain at 5.0157 bar, flow scale 0.1 (docs/control.md rule 1)
 
 
@@ -144,12 +145,12 @@ def _run(tmp, ref, tf, *sets):
 def test_off_is_the_main_job_bit_for_bit_whatever_its_threshold(tmp_path):
     """slip_brake 0 with another slip_brake_velocity is the main job as it is: the same
     tracking and command figures to the last bit (sine tF = 2: 0.480 mm, docs/control.md)."""
-    plain = _run(str(tmp_path), "sine", 2.0)
-    off = _run(str(tmp_path), "sine", 2.0, "controller.cascade.slip_brake=0.0",
+    plain = _run(str(tmp_path), "sine", 2.0, NO_NOTCH)
+    off = _run(str(tmp_path), "sine", 2.0, NO_NOTCH, "controller.cascade.slip_brake=0.0",
                "controller.cascade.slip_brake_velocity=0.005")
     assert off["tracking"] == plain["tracking"] and off["control"] == plain["control"]
     assert round(plain["tracking"]["max_abs_sigma_after_tf"] * 1e3, 3) == 0.480
-    on = _run(str(tmp_path), "sine", 2.0, f"controller.cascade.slip_brake={K_B}")
+    on = _run(str(tmp_path), "sine", 2.0, NO_NOTCH, f"controller.cascade.slip_brake={K_B}")
     assert on["tracking"] != plain["tracking"]
 
 
@@ -159,8 +160,8 @@ def test_the_brake_on_the_main_job_does_not_beat_it(tmp_path):
     eight, the same to the digit): with slip_brake 100 kN/m the constant tF = 2 goes 0.417 ->
     0.261 mm, the sine tF = 2 0.480 -> 0.651 mm: the brake does NOT beat the main job. The
     bounds are the measured figures with a small margin, so a regression shows."""
-    sine = _run(str(tmp_path), "sine", 2.0, f"controller.cascade.slip_brake={K_B}")
-    const = _run(str(tmp_path), "constant", 2.0, f"controller.cascade.slip_brake={K_B}")
+    sine = _run(str(tmp_path), "sine", 2.0, NO_NOTCH, f"controller.cascade.slip_brake={K_B}")
+    const = _run(str(tmp_path), "constant", 2.0, NO_NOTCH, f"controller.cascade.slip_brake={K_B}")
     for s in (sine, const):
         assert s["faults"] == [], s["faults"]
     assert const["tracking"]["max_abs_sigma_after_tf"] <= 0.27e-3
