@@ -12,7 +12,6 @@ cdef class KalmanEstimator:
     cdef public double _a00, _a01, _a02, _a03, _a04, _a05, _a10, _a11, _a12, _a13, _a14, _a15, _a23, _a45
     cdef public double _k00, _k01, _k10, _k11, _k20, _k21, _k30, _k31, _k40, _k41, _k50, _k51
 
-    @cython.locals(e0=double, e1=double, y=double, v=double, P=double, dP=double, F=double, dF=double)
     cpdef tuple step(self, Measurement m, double dt)
     @cython.locals(e0=double, e1=double, y=double, v=double, P=double, dP=double, F=double, dF=double, Ft=double)
     cpdef tuple step_known(self, Measurement m, double dt, double force_known)

@@ -213,30 +213,9 @@ class KalmanEstimator:
         self._x5 = 0.0
 
     def step(self, m, dt):
-        """Correct with this sample (y, pressures), return (y, v, a) at t_k, predict to t_k + dt."""
-        if abs(dt - self._dt_used) > 0.05 * self._dt_used:
-            self._use(dt if dt > 0.0 else self.period)
-        e0 = m.position - self._x0
-        e1 = self.S * (m.p_P - m.p_N) - self._x2
-        y = self._x0 + self._k00 * e0 + self._k01 * e1
-        v = self._x1 + self._k10 * e0 + self._k11 * e1
-        P = self._x2 + self._k20 * e0 + self._k21 * e1
-        dP = self._x3 + self._k30 * e0 + self._k31 * e1
-        F = self._x4 + self._k40 * e0 + self._k41 * e1
-        dF = self._x5 + self._k50 * e0 + self._k51 * e1
-        # block structure: rows 0, 1 couple everything; P and F blocks are [[1, dt], [0, 1]]
-        self._x0 = (self._a00 * y + self._a01 * v + self._a02 * P + self._a03 * dP + self._a04 * F
-                    + self._a05 * dF)
-        self._x1 = (self._a10 * y + self._a11 * v + self._a12 * P + self._a13 * dP + self._a14 * F
-                    + self._a15 * dF)
-        self._x2 = P + self._a23 * dP
-        self._x3 = dP
-        self._x4 = F + self._a45 * dF
-        self._x5 = dF
-        self.force = F
-        self.pneumatic_force = P
-        self.force_rate = dF
-        return y, v, (P - self.bv * v - F) / self.M
+        """Correct with this sample (y, pressures), return (y, v, a) at t_k, predict to t_k + dt:
+        :meth:`step_known` with no known force (F + 0.0 is F: the same numbers)."""
+        return self.step_known(m, dt, 0.0)
 
     def step_known(self, m, dt, force_known):
         """:meth:`step` with a known part of the external force, ``force_known`` (N, held over
