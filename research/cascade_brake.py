@@ -52,15 +52,10 @@ def brake_controller(g, k_b: float, hold_in_pd: bool):
     """loaded_loop's linear cascade (y, p_P, p_N) -> u with the brake added to the force rate:
     -K_b v_hat, and with ``hold_in_pd`` its integral -K_b y_hat in P_d too (through k_f)."""
     import control as ct
+    import loaded_loop as ll
 
-    Ad, K = g.kalman_Ad, g.kalman_K
-    S = g.area
-    Cm = np.zeros((2, 6))
-    Cm[0, 0] = 1.0
-    Cm[1, 2] = 1.0
-    Zm = np.array([[1.0, 0.0, 0.0], [0.0, S, -S]])
-    Xc_x = np.eye(6) - K @ Cm
-    Xc_m = K @ Zm
+    Ad = g.kalman_Ad
+    Xc_x, Xc_m = ll.kalman_correction(g)
     M = g.mass
     w = np.array([-M * g.k_p, -M * g.k_d, -1.0, 0.0, 1.0, 0.0]) * g.k_f
     w[1] -= k_b                       # the brake's rate, straight to the valve

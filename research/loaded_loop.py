@@ -190,20 +190,25 @@ def cascade_gains_from_config(cfg, op: la.OperatingPoint, extra_stiffness: float
                         valve_gain=M * 0.5 * (phi_p + phi_n), leak_P=leak_P, leak_N=leak_N)
 
 
+def kalman_correction(g: CascadeGains) -> tuple:
+    """The Kalman filter's correction as matrices: corrected estimate = Xc_x x + Xc_m m, with x
+    its prior (y, v, P, dP, F, dF) and m the measured (y, p_P, p_N) deviations (it reads
+    z = (y, S (p_P - p_N)))."""
+    K, S = g.kalman_K, g.area
+    Cm = np.zeros((2, 6))
+    Cm[0, 0] = 1.0
+    Cm[1, 2] = 1.0
+    Zm = np.array([[1.0, 0.0, 0.0], [0.0, S, -S]])
+    return np.eye(6) - K @ Cm, K @ Zm
+
+
 def cascade_controller(g: CascadeGains, notch: tuple | None = None) -> ct.StateSpace:
     """The cascade after tF at a constant reference as a discrete LTI system (y, p_P, p_N)
     deviations -> u (V). States: the Kalman filter's prior (y, v, P, dP, F, dF)[, the notch's
     two]. ``notch``: the coefficients of epneu_rt.control.shaping.notch_coefficients, applied
     to the force error as ForceCascade does (controller.cascade.notch_hz > 0)."""
-    Ad, K = g.kalman_Ad, g.kalman_K
-    S = g.area
-    Cm = np.zeros((2, 6))
-    Cm[0, 0] = 1.0
-    Cm[1, 2] = 1.0
-    Zm = np.array([[1.0, 0.0, 0.0], [0.0, S, -S]])       # z = (y, S (p_P - p_N)) from (y, p_P, p_N)
-    I6 = np.eye(6)
-    Xc_x = I6 - K @ Cm                                     # corrected estimate = Xc_x x + Xc_m m
-    Xc_m = K @ Zm
+    Ad = g.kalman_Ad
+    Xc_x, Xc_m = kalman_correction(g)
     A = Ad @ Xc_x
     B = Ad @ Xc_m
     M = g.mass

@@ -83,14 +83,8 @@ def cascade_controller_measured(g: ll.CascadeGains, gain: float) -> ct.StateSpac
     """The cascade after tF at a constant reference with the load cell fed forward, discrete:
     (y, p_P, p_N, F_meas) deviations -> u (V). States: the Kalman prior (6) and F_lp,k-1.
     ``gain`` 0 is :func:`loaded_loop.cascade_controller` (F_lp stays 0) with one more state."""
-    Ad, K = g.kalman_Ad, g.kalman_K
-    S = g.area
-    Cm = np.zeros((2, 6))
-    Cm[0, 0] = 1.0
-    Cm[1, 2] = 1.0
-    Zm = np.array([[1.0, 0.0, 0.0], [0.0, S, -S]])
-    Xc_x = np.eye(6) - K @ Cm
-    Xc_m = K @ Zm
+    Ad = g.kalman_Ad
+    Xc_x, Xc_m = ll.kalman_correction(g)
     bk = np.zeros(6)
     bk[0], bk[1] = Ad[0, 4], Ad[1, 4]       # the known force acts as a constant F over the step
     a = 1.0 - gain
@@ -228,7 +222,13 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     from epneu_rt import config
 
-    report(config.load(a.config if len(a.config) > 1 else a.config[0], list(a.set)), noise_n=a.noise)
+    cfg = config.load(a.config if len(a.config) > 1 else a.config[0], list(a.set))
+    if cfg["controller"]["cascade"]["notch_hz"] > 0.0:
+        # the linear model here has no notch (round 6c came after): refuse, not mislead
+        print("loaded_loop_loadcell: controller.cascade.notch_hz > 0 is not in this model; "
+              "add --set controller.cascade.notch_hz=0 (the main job before round 6c)", file=sys.stderr)
+        return 2
+    report(cfg, noise_n=a.noise)
     return 0
 
 

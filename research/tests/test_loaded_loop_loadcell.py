@@ -18,7 +18,8 @@ T = 1e-3
 def _cfg(*sets):
     from epneu_rt import config
 
-    return config.load(str(ROOT / "configs" / "sim.yaml"), list(sets))
+    # the main job before round 6c: this linear model has no notch
+    return config.load(str(ROOT / "configs" / "sim.yaml"), ["controller.cascade.notch_hz=0", *sets])
 
 
 def test_the_linear_cascade_with_the_load_cell_is_the_real_controller_for_small_signals():

@@ -38,11 +38,13 @@ def test_the_gap_propagation_matches_the_plant_integrated_with_the_command_held(
 
 
 def test_the_trace_runs_from_anywhere_and_shows_the_shifted_force():
-    """The 10 ms stall at 3.0 s on the main job (today's re-synchronisation): the error at the
-    stall's end is +0.222 mm and v_hat is 40 mm/s off (held); the oracle sets it right."""
+    """The 10 ms stall at 3.0 s on the main job as round 6b traced it, before the notch (round
+    6c; today's re-synchronisation): the error at the stall's end is +0.222 mm and v_hat is
+    40 mm/s off (held); the oracle sets it right."""
     def run(*extra):
         r = subprocess.run([sys.executable, os.path.join(RESEARCH, "stall_trace.py"), "--duration", "0.01",
-                            "--summary", *extra], capture_output=True, text=True, timeout=300, cwd="/")
+                            "--set", "controller.cascade.notch_hz=0", "--summary", *extra],
+                           capture_output=True, text=True, timeout=300, cwd="/")
         assert r.returncode == 0, r.stderr[-2000:]
         words = r.stdout.split()
         return {words[i]: float(words[i + 1]) for i in range(0, len(words) - 1, 2)}
