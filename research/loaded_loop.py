@@ -500,15 +500,42 @@ def _plain(x):
     return x
 
 
+def position_per_load_reference(cfg, f_hz: float) -> float:
+    """|y / F_ref| (m/N) of the configured cascade (its notch included when notch_hz > 0) on the
+    loaded twin at ``f_hz``: the position's answer to the load's reference through the vendor
+    PI and the load cylinder (issue 24's "200 N at 2 Hz" row, linear, no friction)."""
+    from epneu_rt.control.shaping import notch_coefficients
+
+    b = la.bench_from_config(cfg)
+    op = la.operating_point(b, 0.0, 0.0)
+    g = cascade_gains_from_config(cfg, op)
+    c = cfg["controller"]["cascade"]
+    notch = (notch_coefficients(c["notch_hz"], c["notch_width"], c["notch_depth"], g.period)
+             if c["notch_hz"] > 0.0 else None)
+    C = cascade_controller(g, notch)
+    P = plant_discrete_loaded(b, op, load_bench(cfg))
+    z = np.exp(2j * np.pi * f_hz * P.dt)
+    pu = np.asarray(P[:, 0](z)).reshape(3, 1)
+    pf = np.asarray(P[:, 1](z)).reshape(3, 1)
+    cz = np.asarray(C(z)).reshape(1, 3)
+    return float(abs((np.linalg.inv(np.eye(3) - pu @ cz) @ pf)[0, 0]))     # u = C y: positive feedback
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--config", action="append", required=True)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--notch-only", action="store_true", help="round 6c's notch tables alone")
+    ap.add_argument("--load-response", type=float, metavar="HZ", default=None,
+                    help="only |y/F_ref| at HZ (the position's answer to the load's reference)")
     a = ap.parse_args(argv)
     from epneu_rt import config
 
     cfg = config.load(a.config if len(a.config) > 1 else a.config[0], list(a.set))
+    if a.load_response is not None:
+        r = position_per_load_reference(cfg, a.load_response)
+        print(f"|y/F_ref| at {a.load_response:g} Hz: {r * 1e6:.3f} um/N (200 N: {r * 200 * 1e3:.3f} mm)")
+        return 0
     if not a.notch_only:
         report(cfg)
     notch_report(cfg)

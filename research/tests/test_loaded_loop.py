@@ -1,5 +1,6 @@
 """research/loaded_loop.py: its linear cascade against epneu-rt's own ForceCascade stepped with
 small signals, and its loaded plant against the sim backend's twin with the load cylinder."""
+import math
 import sys
 from pathlib import Path
 
@@ -166,3 +167,16 @@ def test_the_carriage_force_input_is_the_load_path_without_the_load_cylinder():
     op = la.operating_point(b, 0.0, 0.0)
     P3 = ll.plant_discrete_loaded(b, op, None, carriage_force=True)
     assert np.allclose(P3.B[:, 1], P3.B[:, 2]) and np.abs(P3.B[:, 2]).max() > 0
+
+
+def test_the_2_hz_load_uses_most_of_the_2_mm_in_the_linear_loop():
+    """Issue 24's 200 N at 2 Hz row (measured 2.756 mm on the main job, the sawtooth on top):
+    the linear loaded loop alone answers the load's reference with 9.57 um/N at 2 Hz (1.91 mm
+    for 200 N; 9.19 without the notch), and a slow load (0.08 Hz, the paper's 500 sin 0.5t) with
+    almost nothing: the vendor PI and the cascade's force estimate take it."""
+    cfg = _cfg()
+    at2 = ll.position_per_load_reference(cfg, 2.0)
+    assert at2 == pytest.approx(9.569e-6, rel=0.01)
+    assert ll.position_per_load_reference(_cfg("controller.cascade.notch_hz=0"), 2.0) == pytest.approx(9.194e-6, rel=0.01)
+    assert 1.5e-3 < 200.0 * at2 < 2.756e-3
+    assert ll.position_per_load_reference(cfg, 0.5 / (2 * math.pi)) < 0.05 * at2
