@@ -632,7 +632,7 @@ def ismc_gains_from_config(cfg, op: OperatingPoint) -> ISMCGains:
     c = cfg["controller"]
     if c["kind"] != "ismc" or c["estimator"] != "kalman" or c["tracking_q"] is None:
         raise ValueError("ismc_gains_from_config covers controller.kind ismc with the kalman estimator "
-                         "and a tracking_q (today's main job)")
+                         "and a tracking_q (setting G, configs/twin.yaml + twin-tuned.yaml)")
     if c["observer"]["G"] not in ([0.0, 0.0, 1.0], (0.0, 0.0, 1.0)) or c["observer"]["discretisation"] != "implicit":
         raise ValueError("the observer's linearisation assumes G = [0, 0, 1], implicit")
     params = section(c)
